@@ -1,0 +1,1 @@
+"""Design package of the MR-suspension workbench."""

@@ -1,0 +1,1 @@
+"""Estimation package of the MR-suspension workbench."""

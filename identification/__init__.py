@@ -1,0 +1,1 @@
+"""Identification package of the MR-suspension workbench."""

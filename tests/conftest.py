@@ -1,0 +1,37 @@
+"""Test configuration: 64-bit JAX, fixed keys, one shared tolerance helper."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("WORKBENCH_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+
+def assert_allclose(actual, desired, *, rtol: float = 1e-7, atol: float = 0.0, err_msg: str = ""):
+    """The one tolerance check used across the suite (numpy semantics, arrays or scalars)."""
+    np.testing.assert_allclose(
+        np.asarray(actual), np.asarray(desired), rtol=rtol, atol=atol, err_msg=err_msg
+    )
+
+
+@pytest.fixture
+def key():
+    """Fixed PRNG key; tests that need several split it."""
+    return jax.random.PRNGKey(20240611)
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    """The read-only third-party data folder (skips when it is absent)."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"third-party data folder {SHARED_DATA} not found")
+    return SHARED_DATA

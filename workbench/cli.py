@@ -1,0 +1,123 @@
+"""Command line: ``workbench run CONFIG --out DIR``, ``workbench reproduce [--out DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from workbench.config import ConfigError, Field, load_toml, validate
+from workbench.registry import commands, load_plugins, runners
+from workbench.results import ExperimentResult, atomic_write_text, commit_dir, staging_dir
+
+__all__ = ["main", "run_config", "run_configs"]
+
+COMMON = {
+    "kind": Field((str,), required=True, doc="experiment kind"),
+    "name": Field((str,), doc="experiment name (default: file stem)"),
+    "title": Field((str,), default="", doc="heading in report.md"),
+    "reproduce": Field((bool,), default=True, doc="part of `workbench reproduce`"),
+}
+
+
+def parse_config(path: Path) -> tuple[dict, str]:
+    """Load and validate one config; returns ``(cfg, source)``."""
+    source = str(path)
+    data = load_toml(path)
+    kinds = runners()
+    kind = data.get("kind")
+    if not isinstance(kind, str) or kind not in kinds:
+        raise ConfigError(
+            f"{source}: key 'kind' = {kind!r} is not a known experiment kind; allowed: "
+            f"{', '.join(sorted(kinds))}"
+        )
+    _, schema = kinds[kind]
+    cfg = validate(data, {**COMMON, **schema}, source)
+    if cfg["name"] is None:
+        cfg["name"] = path.stem
+    return cfg, source
+
+
+def run_configs(paths: list[Path], out: Path, *, report_title: str) -> list[ExperimentResult]:
+    """Run configs into ``out``; each experiment folder appears only once complete.
+
+    If ``out`` did not exist and any run fails, nothing is left behind.
+    """
+    load_plugins()
+    parsed = [parse_config(p) for p in paths]  # validate everything before running anything
+    created = not out.exists()
+    results: list[ExperimentResult] = []
+    try:
+        for cfg, source in parsed:
+            runner, _ = runners()[cfg["kind"]]
+            stage = staging_dir(out, cfg["name"])
+            t0 = time.perf_counter()
+            try:
+                res = runner(cfg, source, stage)
+            except BaseException:
+                shutil.rmtree(stage, ignore_errors=True)
+                raise
+            commit_dir(stage, out / cfg["name"])
+            print(
+                f"[workbench] {cfg['name']}: done in {time.perf_counter() - t0:.1f} s", flush=True
+            )
+            results.append(res)
+        blocks = [f"# {report_title}\n"] + [r.report_md.rstrip() + "\n" for r in results]
+        atomic_write_text(out / "report.md", "\n".join(blocks))
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    return results
+
+
+def run_config(path: Path, out: Path) -> ExperimentResult:
+    """Run one config file into ``out``."""
+    return run_configs([path], out, report_title=f"Workbench report: {path.name}")[0]
+
+
+def _default_experiments() -> Path:
+    return Path.cwd() / "experiments"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``workbench`` console command."""
+    load_plugins()
+    ap = argparse.ArgumentParser(prog="workbench", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    p_run = sub.add_parser("run", help="run one config file")
+    p_run.add_argument("config", type=Path)
+    p_run.add_argument("--out", type=Path, default=Path("results"))
+    p_rep = sub.add_parser("reproduce", help="run every reproduction config of the paper")
+    p_rep.add_argument("--out", type=Path, default=Path("results"))
+    p_rep.add_argument("--experiments", type=Path, default=None, help="folder of configs")
+    for add in commands().values():
+        add(sub)
+    args = ap.parse_args(argv)
+    try:
+        if args.command == "run":
+            run_config(args.config, args.out)
+        elif args.command == "reproduce":
+            folder = args.experiments or _default_experiments()
+            paths = sorted(folder.glob("*.toml"))
+            if not paths:
+                raise ConfigError(f"{folder}: no *.toml configs found")
+            keep = []
+            for p in paths:
+                data = load_toml(p)
+                if data.get("reproduce", True):
+                    keep.append(p)
+            run_configs(keep, args.out, report_title="Reproduction of the seed paper")
+            print(f"[workbench] report written to {args.out / 'report.md'}")
+        else:
+            return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"workbench: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

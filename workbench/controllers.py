@@ -1,0 +1,185 @@
+"""Semi-active control laws as pure ``init``/``step`` functions.
+
+Every controller is an immutable module with ``init() -> state`` and
+``step(state, obs) -> (state, current_command)``; ``obs`` carries measured or
+estimated signals (``v_s``, ``v_u``, ``a_s`` in SI units). Currents in A.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from workbench._validate import ParameterError, check_positive, check_range
+
+__all__ = [
+    "ADD",
+    "FUZZY_TABLE_C1",
+    "Controller",
+    "FuzzyController",
+    "Groundhook",
+    "HybridSkyGround",
+    "Passive",
+    "SkyHook",
+    "skyhook_on",
+]
+
+
+class Controller(eqx.Module):
+    """Interface: ``init() -> state``, ``step(state, obs) -> (state, current)``."""
+
+    def init(self) -> Any:
+        return ()
+
+    def step(self, state: Any, obs: Any):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def _check_limits(owner: str, i_min: float, i_max: float) -> None:
+    check_range(owner, "i_min", i_min, 0.0, 3.0)
+    check_range(owner, "i_max", i_max, 0.0, 3.0)
+    if float(i_min) > float(i_max):
+        raise ParameterError(f"{owner}.i_min = {i_min} exceeds i_max = {i_max}")
+
+
+class Passive(Controller):
+    """Constant current (``current = 0`` is the paper's 'passive', Appendix C)."""
+
+    current: float = 0.0
+
+    def __check_init__(self) -> None:
+        check_range("Passive", "current", self.current, 0.0, 3.0)
+
+    def step(self, state, obs):
+        return state, jnp.asarray(self.current, dtype=jnp.result_type(obs.v_s))
+
+
+def skyhook_on(v_s, v_rel):
+    """Eq. (4) switching condition: ``v_s (v_s - v_u) >= 0``."""
+    return v_s * v_rel >= 0.0
+
+
+class SkyHook(Controller):
+    """On/off sky-hook, eq. (4): ``I_max`` when ``v_s (v_s - v_u) >= 0`` else ``I_min``."""
+
+    i_min: float = 0.0
+    i_max: float = 3.0
+
+    def __check_init__(self) -> None:
+        _check_limits("SkyHook", self.i_min, self.i_max)
+
+    def step(self, state, obs):
+        on = skyhook_on(obs.v_s, obs.v_s - obs.v_u)
+        return state, jnp.where(on, self.i_max, self.i_min)
+
+
+class Groundhook(Controller):
+    """On/off groundhook: ``I_max`` when ``-v_u (v_s - v_u) >= 0`` (damps wheel hop)."""
+
+    i_min: float = 0.0
+    i_max: float = 3.0
+
+    def __check_init__(self) -> None:
+        _check_limits("Groundhook", self.i_min, self.i_max)
+
+    def step(self, state, obs):
+        on = -obs.v_u * (obs.v_s - obs.v_u) >= 0.0
+        return state, jnp.where(on, self.i_max, self.i_min)
+
+
+class HybridSkyGround(Controller):
+    """Hybrid sky/ground-hook: ``I = I_min + (I_max - I_min)(w s_sky + (1 - w) s_gnd)``.
+
+    ``s_sky``, ``s_gnd`` are the on/off decisions of :class:`SkyHook` and
+    :class:`Groundhook`; ``weight`` = 1 is pure sky-hook, 0 pure groundhook.
+    """
+
+    weight: float = 0.5
+    i_min: float = 0.0
+    i_max: float = 3.0
+
+    def __check_init__(self) -> None:
+        check_range("HybridSkyGround", "weight", self.weight, 0.0, 1.0)
+        _check_limits("HybridSkyGround", self.i_min, self.i_max)
+
+    def step(self, state, obs):
+        v_rel = obs.v_s - obs.v_u
+        sky = (obs.v_s * v_rel >= 0.0).astype(v_rel.dtype)
+        gnd = (-obs.v_u * v_rel >= 0.0).astype(v_rel.dtype)
+        frac = self.weight * sky + (1.0 - self.weight) * gnd
+        return state, self.i_min + (self.i_max - self.i_min) * frac
+
+
+class ADD(Controller):
+    """Acceleration-driven damper (Savaresi et al. 2005): ``I_max`` when ``a_s (v_s - v_u) > 0``."""
+
+    i_min: float = 0.0
+    i_max: float = 3.0
+
+    def __check_init__(self) -> None:
+        _check_limits("ADD", self.i_min, self.i_max)
+
+    def step(self, state, obs):
+        on = obs.a_s * (obs.v_s - obs.v_u) > 0.0
+        return state, jnp.where(on, self.i_max, self.i_min)
+
+
+# Table C1: rows are dz_s/dt, columns dz_s/dt - dz_u/dt, both in the order
+# NB, NS, Z, PS, PB (the printed header lists PB before PS; the rows are
+# symmetric in PS/PB, so the table is the same either way). Output labels
+# S (small), M (medium), H (high).
+FUZZY_LABELS = ("NB", "NS", "Z", "PS", "PB")
+FUZZY_TABLE_C1 = (
+    ("H", "H", "M", "S", "S"),
+    ("H", "H", "M", "S", "S"),
+    ("M", "M", "M", "M", "M"),
+    ("S", "S", "M", "H", "H"),
+    ("S", "S", "M", "H", "H"),
+)
+_OUTPUT_LEVEL = {"S": 0.0, "M": 0.5, "H": 1.0}
+
+
+def _tri_memberships(u):
+    """Five triangular memberships on ``[-1, 1]`` with peaks at -1, -0.5, 0, 0.5, 1.
+
+    Inputs are saturated at +/-1, so the outer sets act as shoulders; memberships
+    sum to one everywhere.
+    """
+    u = jnp.clip(u, -1.0, 1.0)
+    centres = jnp.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+    return jnp.clip(1.0 - jnp.abs(u - centres) / 0.5, 0.0, 1.0)
+
+
+class FuzzyController(Controller):
+    """Fuzzy controller of Table C1.
+
+    Inputs ``v_s / v_s_scale`` and ``(v_s - v_u) / v_rel_scale`` (scales in m/s,
+    config values), five triangular sets each (:func:`_tri_memberships`),
+    product inference and weighted-average defuzzification of the singletons
+    S = 0, M = 0.5, H = 1 (times ``I_max - I_min``, plus ``I_min``).
+    """
+
+    v_s_scale: float = 0.1
+    v_rel_scale: float = 0.2
+    i_min: float = 0.0
+    i_max: float = 3.0
+
+    def __check_init__(self) -> None:
+        check_positive("FuzzyController", "v_s_scale", self.v_s_scale)
+        check_positive("FuzzyController", "v_rel_scale", self.v_rel_scale)
+        _check_limits("FuzzyController", self.i_min, self.i_max)
+
+    @staticmethod
+    def rule_matrix() -> np.ndarray:
+        """Table C1 as output levels, rows dz_s, columns dz_s - dz_u (NB..PB)."""
+        return np.array([[_OUTPUT_LEVEL[c] for c in row] for row in FUZZY_TABLE_C1])
+
+    def step(self, state, obs):
+        mu_s = _tri_memberships(obs.v_s / self.v_s_scale)
+        mu_r = _tri_memberships((obs.v_s - obs.v_u) / self.v_rel_scale)
+        w = mu_s[:, None] * mu_r[None, :]
+        level = jnp.sum(w * jnp.asarray(self.rule_matrix())) / jnp.sum(w)
+        return state, self.i_min + (self.i_max - self.i_min) * level

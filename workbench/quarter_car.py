@@ -1,0 +1,175 @@
+"""Quarter car with double-wishbone geometry and an MR damper, eq. (9)-(10).
+
+State ``x = [z_s, z_u, v_s, v_u, z_bw, i_coil]``: sprung and unsprung
+displacement from static equilibrium (m), their velocities (m/s), the damper's
+Bouc-Wen state and the coil current (A). Input ``u``: commanded current (A).
+``road``: road displacement under the tyre (m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from workbench._validate import check_positive
+from workbench.damper import (
+    TABLE1_PRINTED,
+    MRDamperParams,
+    bouc_wen_force,
+    bouc_wen_zdot,
+    coil_current_rate,
+)
+from workbench.geometry import (
+    TABLE_B1,
+    DoubleWishboneGeometry,
+    damper_dip_angle,
+    lambda_closed_form,
+)
+
+__all__ = [
+    "SECTION41_PRINTED",
+    "SECTION41_SWAPPED",
+    "QuarterCar",
+    "QuarterCarObs",
+    "QuarterCarParams",
+    "linear_state_space",
+]
+
+
+class QuarterCarParams(eqx.Module):
+    """Quarter-car parameters (section 4.1, Table B1, Table 1).
+
+    Attributes
+    ----------
+    m_s, m_u : float
+        Sprung and unsprung mass [kg].
+    k_s, k_t : float
+        Suspension spring and tyre stiffness [N/m].
+    geometry : DoubleWishboneGeometry
+        Linkage of Appendix B; gives lambda and beta.
+    damper : MRDamperParams
+        MR damper model.
+    """
+
+    m_s: float | jax.Array = 510.6
+    m_u: float | jax.Array = 173.2
+    k_s: float | jax.Array = 278e3
+    k_t: float | jax.Array = 110e3
+    geometry: DoubleWishboneGeometry = TABLE_B1
+    damper: MRDamperParams = TABLE1_PRINTED
+
+    def __check_init__(self) -> None:
+        for name in ("m_s", "m_u", "k_s", "k_t"):
+            check_positive("QuarterCarParams", name, getattr(self, name))
+
+    @property
+    def lam(self) -> jax.Array:
+        """Lever ratio lambda (eq. B-9)."""
+        return lambda_closed_form(self.geometry)
+
+    @property
+    def beta(self) -> jax.Array:
+        """Damper dip angle beta [rad] (eq. B-1)."""
+        return damper_dip_angle(self.geometry)
+
+    def replace(self, **changes) -> QuarterCarParams:
+        """A copy with some fields changed (validated)."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        fields.update(changes)
+        return QuarterCarParams(**fields)
+
+
+# Section 4.1 as printed (ks = 278 kN/m, kt = 110 kN/m) and with the two swapped,
+# which is what a 510.6 kg corner of an SUV needs (docs/seed-notes.md).
+SECTION41_PRINTED = QuarterCarParams()
+SECTION41_SWAPPED = QuarterCarParams(k_s=110e3, k_t=278e3)
+
+
+class QuarterCarObs(NamedTuple):
+    """What a quarter-car controller sees (true or estimated)."""
+
+    v_s: jax.Array  # sprung mass velocity [m/s]
+    v_u: jax.Array  # unsprung mass velocity [m/s]
+    a_s: jax.Array  # sprung mass acceleration [m/s^2]
+    x_rel: jax.Array  # suspension deflection z_s - z_u [m]
+
+
+class QuarterCar(eqx.Module):
+    """Nonlinear quarter-car plant of eq. (9) with the damper's internal states."""
+
+    n_states: int = eqx.field(static=True, default=6)
+
+    def initial_state(self, params: QuarterCarParams) -> jax.Array:
+        """Static equilibrium, zero Bouc-Wen state, current at ``i_min``."""
+        return jnp.zeros(6).at[5].set(params.damper.i_min)
+
+    def initial_command(self, params: QuarterCarParams) -> jax.Array:
+        """Current command before the first control instant."""
+        return jnp.asarray(params.damper.i_min)
+
+    def forces(self, x: jax.Array, road: jax.Array, params: QuarterCarParams):
+        """Damper force F, suspension force F_d on the lower arm (B-7) and tyre force."""
+        z_s, z_u, v_s, v_u, z_bw, i_coil = x
+        f_damper = bouc_wen_force(params.damper, z_s - z_u, v_s - v_u, z_bw, i_coil)
+        f_d = (params.k_s * (z_u - z_s) - f_damper) / jnp.cos(params.beta)
+        f_tyre = params.k_t * (road - z_u)
+        return f_damper, f_d, f_tyre
+
+    def rhs(self, x: jax.Array, u: jax.Array, road: jax.Array, params: QuarterCarParams):
+        """State derivative, eq. (9).
+
+        ``m_s z_s'' = lambda F_d`` and ``m_u z_u'' = -lambda F_d + k_t (z_r - z_u)``.
+        """
+        _, _, v_s, v_u, z_bw, i_coil = x
+        _, f_d, f_tyre = self.forces(x, road, params)
+        lam = params.lam
+        a_s = lam * f_d / params.m_s
+        a_u = (-lam * f_d + f_tyre) / params.m_u
+        zdot = bouc_wen_zdot(params.damper, v_s - v_u, z_bw)
+        idot = coil_current_rate(params.damper, i_coil, u)
+        return jnp.stack([v_s, v_u, a_s, a_u, zdot, idot])
+
+    def observe(self, x: jax.Array, xdot: jax.Array) -> QuarterCarObs:
+        """True-state observation for the controller."""
+        return QuarterCarObs(v_s=x[2], v_u=x[3], a_s=xdot[2], x_rel=x[0] - x[1])
+
+    def signals(self, x: jax.Array, xdot: jax.Array, road: jax.Array, params: QuarterCarParams):
+        """Named output signals (SI) at one instant."""
+        f_damper, _, f_tyre = self.forces(x, road, params)
+        return {
+            "body_acc": xdot[2],
+            "wheel_acc": xdot[3],
+            "body_vel": x[2],
+            "wheel_vel": x[3],
+            "suspension_travel": x[0] - x[1],
+            "relative_velocity": x[2] - x[3],
+            "tyre_load": f_tyre,
+            "damper_force": f_damper,
+            "current": x[5],
+            "road": road,
+        }
+
+
+def linear_state_space(params: QuarterCarParams, c_lin: float = 0.0):
+    """Matrices of eq. (10), ``X = [z_u, z_s, z_u', z_s']``, ``U = [z_r, F]``.
+
+    ``c_lin`` [N s/m] adds a linear damper inside A (the paper's A has none:
+    there the damper force is the input F). Returns ``(A, B, C, D)``.
+    """
+    lam, cb = params.lam, jnp.cos(params.beta)
+    ks, kt, ms, mu = params.k_s, params.k_t, params.m_s, params.m_u
+    g = lam / cb
+    a = jnp.array(
+        [
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+            [-g * ks / mu - kt / mu, g * ks / mu, -g * c_lin / mu, g * c_lin / mu],
+            [g * ks / ms, -g * ks / ms, g * c_lin / ms, -g * c_lin / ms],
+        ]
+    )
+    b = jnp.array([[0.0, 0.0], [0.0, 0.0], [kt / mu, g / mu], [0.0, -g / ms]])
+    return a, b, jnp.eye(4), jnp.zeros((4, 2))

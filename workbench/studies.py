@@ -1,0 +1,1 @@
+"""Experiment kinds implemented by ``workbench`` itself (quarter-car studies)."""
