@@ -84,6 +84,10 @@ def _default_experiments() -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``workbench`` console command."""
+    import jax
+
+    # The workbench's references and calibrations are float64 throughout.
+    jax.config.update("jax_enable_x64", True)
     load_plugins()
     ap = argparse.ArgumentParser(prog="workbench", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)

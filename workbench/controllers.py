@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -24,6 +25,7 @@ __all__ = [
     "HybridSkyGround",
     "Passive",
     "SkyHook",
+    "SmoothSkyHook",
     "skyhook_on",
 ]
 
@@ -74,6 +76,27 @@ class SkyHook(Controller):
     def step(self, state, obs):
         on = skyhook_on(obs.v_s, obs.v_s - obs.v_u)
         return state, jnp.where(on, self.i_max, self.i_min)
+
+
+class SmoothSkyHook(Controller):
+    """Differentiable surrogate of eq. (4) for gradient-based tuning and calibration.
+
+    ``I = I_min + (I_max - I_min) sigmoid(v_s (v_s - v_u) / width)``; tends to
+    :class:`SkyHook` as ``width`` [m^2/s^2] -> 0. Results are always checked on
+    the exact law.
+    """
+
+    width: float = 1e-4
+    i_min: float = 0.0
+    i_max: float = 3.0
+
+    def __check_init__(self) -> None:
+        check_positive("SmoothSkyHook", "width", self.width)
+        _check_limits("SmoothSkyHook", self.i_min, self.i_max)
+
+    def step(self, state, obs):
+        s = obs.v_s * (obs.v_s - obs.v_u) / self.width
+        return state, self.i_min + (self.i_max - self.i_min) * jax.nn.sigmoid(s)
 
 
 class Groundhook(Controller):

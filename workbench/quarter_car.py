@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from workbench._validate import check_positive
 from workbench.damper import (
+    TABLE1_CORRECTED,
     TABLE1_PRINTED,
     MRDamperParams,
     bouc_wen_force,
@@ -31,6 +32,8 @@ from workbench.geometry import (
 )
 
 __all__ = [
+    "CALIBRATED",
+    "CALIBRATED_DAMPER",
     "SECTION41_PRINTED",
     "SECTION41_SWAPPED",
     "QuarterCar",
@@ -87,6 +90,14 @@ class QuarterCarParams(eqx.Module):
 # which is what a 510.6 kg corner of an SUV needs (docs/seed-notes.md).
 SECTION41_PRINTED = QuarterCarParams()
 SECTION41_SWAPPED = QuarterCarParams(k_s=110e3, k_t=278e3)
+
+# Embedded defaults: the values that ``experiments/quarter_car_table3.toml``
+# (identification.table3) calibrates against Table 3; that experiment recomputes
+# them on every reproduction and reports any drift from these numbers.
+# Both alpha and tau_coil end on a bound of the search box (0 N and 50 ms).
+CALIBRATED_DAMPER = TABLE1_CORRECTED.replace(alpha=0.0, tau_coil=0.05)
+CALIBRATED = SECTION41_SWAPPED.replace(damper=CALIBRATED_DAMPER)
+CALIBRATED_GD = 4.372e-5  # m^3, G_d(0.1) of the calibrated road
 
 
 class QuarterCarObs(NamedTuple):

@@ -1,1 +1,411 @@
-"""Experiment kinds implemented by ``workbench`` itself (quarter-car studies)."""
+"""Quarter-car studies driven by config files (kind ``quarter_car``).
+
+A study simulates each configured controller on the same road realisations
+(one per seed, common random numbers), averages the metrics over seeds and
+sets them beside the paper's values (:mod:`workbench.paper`).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+from workbench.config import ConfigError, Field
+from workbench.controllers import (
+    ADD,
+    FuzzyController,
+    Groundhook,
+    HybridSkyGround,
+    Passive,
+    SkyHook,
+    SmoothSkyHook,
+)
+from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED
+from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
+from workbench.paper import REFERENCES
+from workbench.quarter_car import (
+    CALIBRATED,
+    CALIBRATED_DAMPER,
+    SECTION41_PRINTED,
+    SECTION41_SWAPPED,
+    QuarterCar,
+    QuarterCarParams,
+)
+from workbench.registry import register_kind
+from workbench.results import ExperimentResult, write_json
+from workbench.roads import (
+    ISO8608_CLASSES,
+    SampledRoad,
+    iso8608_gd,
+    iso8608_harmonics,
+    iso8608_white_noise,
+)
+from workbench.simulate import check_finite, closed_loop
+
+__all__ = [
+    "QUARTER_CAR_SCHEMA",
+    "build_controller",
+    "build_quarter_car_params",
+    "make_roads",
+    "quarter_car_metrics",
+    "run_quarter_car_batch",
+]
+
+VEHICLE_PRESETS = {
+    "calibrated": CALIBRATED,
+    "section41_printed": SECTION41_PRINTED,
+    "section41_swapped": SECTION41_SWAPPED,
+}
+DAMPER_PRESETS = {
+    "calibrated": CALIBRATED_DAMPER,
+    "table1_printed": TABLE1_PRINTED,
+    "table1_corrected": TABLE1_CORRECTED,
+}
+# config key -> MRDamperParams field
+DAMPER_KEYS = {
+    "c0_n_s_per_m": "c0",
+    "c1_n_s_per_m_a": "c1",
+    "k0_n_per_m": "k0",
+    "k1_n_per_m_a": "k1",
+    "alpha_n": "alpha",
+    "gamma_per_m": "gamma",
+    "zeta_per_m": "zeta",
+    "a_per_m": "A",
+    "n": "n",
+    "tau_coil_s": "tau_coil",
+    "i_min_a": "i_min",
+    "i_max_a": "i_max",
+}
+VEHICLE_KEYS = {"m_s_kg": "m_s", "m_u_kg": "m_u", "k_s_n_per_m": "k_s", "k_t_n_per_m": "k_t"}
+CONTROLLER_TYPES = ("passive", "skyhook", "smooth_skyhook", "groundhook", "hybrid", "add", "fuzzy")
+METRIC_NAMES = (
+    "rms_body_acc",
+    "peak_body_acc",
+    "rms_suspension_travel",
+    "rms_tyre_load",
+    "peak_tyre_load",
+    "wk_rms_body_acc",
+)
+
+_pos = {"lo": 0.0, "lo_open": True}
+_num = (float,)
+ROAD_SCHEMA = {
+    "profile": Field((str,), default="iso8608", choices=("iso8608",)),
+    "class": Field((str,), default="B", choices=tuple(ISO8608_CLASSES)),
+    "gd_m3": Field(_num, default=None, **_pos, doc="overrides the class value"),
+    "speed_kmh": Field(_num, default=20.0, **_pos),
+    "duration_s": Field(_num, default=20.0, **_pos),
+    "method": Field((str,), default="white_noise", choices=("white_noise", "harmonics")),
+    "n1_per_m": Field(_num, default=0.011, **_pos),
+    "paper_eq12_scaling": Field((bool,), default=False),
+    "sample_rate_hz": Field(_num, default=2000.0, **_pos),
+    "seeds": Field((list,), default=[0, 1, 2, 3, 4, 5, 6, 7], item_types=(int,)),
+}
+VEHICLE_SCHEMA = {"preset": Field((str,), default="calibrated", choices=tuple(VEHICLE_PRESETS))}
+VEHICLE_SCHEMA.update({k: Field(_num, default=None, **_pos) for k in VEHICLE_KEYS})
+DAMPER_SCHEMA = {"preset": Field((str,), default="calibrated", choices=tuple(DAMPER_PRESETS))}
+DAMPER_SCHEMA.update({k: Field(_num, default=None) for k in DAMPER_KEYS})
+DAMPER_SCHEMA["tau_coil_s"] = Field(_num, default=None, **_pos)
+DAMPER_SCHEMA["i_min_a"] = Field(_num, default=None, lo=0.0, hi=3.0)
+DAMPER_SCHEMA["i_max_a"] = Field(_num, default=None, lo=0.0, hi=3.0)
+SIM_SCHEMA = {
+    "control_rate_hz": Field(_num, default=400.0, **_pos),
+    "substeps": Field((int,), default=5, lo=1),
+}
+CONTROLLER_SCHEMA = {
+    "name": Field((str,), required=True),
+    "type": Field((str,), required=True, choices=CONTROLLER_TYPES),
+    "current_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
+    "i_min_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
+    "i_max_a": Field(_num, default=3.0, lo=0.0, hi=3.0),
+    "weight": Field(_num, default=0.5, lo=0.0, hi=1.0),
+    "width_m2_per_s2": Field(_num, default=1e-4, **_pos),
+    "v_s_scale_m_per_s": Field(_num, default=0.1, **_pos),
+    "v_rel_scale_m_per_s": Field(_num, default=0.2, **_pos),
+}
+QUARTER_CAR_SCHEMA = {
+    "reference": Field((str,), default="none", choices=("none", *REFERENCES)),
+    "road": ROAD_SCHEMA,
+    "vehicle": VEHICLE_SCHEMA,
+    "damper": DAMPER_SCHEMA,
+    "simulation": SIM_SCHEMA,
+    "controllers": [CONTROLLER_SCHEMA],
+}
+
+
+def _wrap(source: str, where: str, fn, *args, **kw):
+    """Re-raise parameter errors from the models as config errors naming the key."""
+    try:
+        return fn(*args, **kw)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: key '{where}': {exc}") from exc
+
+
+def build_quarter_car_params(cfg: dict, source: str) -> QuarterCarParams:
+    """Quarter-car parameters from the ``vehicle`` and ``damper`` tables."""
+    d = cfg["damper"]
+    damper = DAMPER_PRESETS[d["preset"]]
+    changes = {DAMPER_KEYS[k]: d[k] for k in DAMPER_KEYS if d.get(k) is not None}
+    if changes:
+        damper = _wrap(source, "damper", damper.replace, **changes)
+    v = cfg["vehicle"]
+    base = VEHICLE_PRESETS[v["preset"]]
+    vchanges = {VEHICLE_KEYS[k]: v[k] for k in VEHICLE_KEYS if v.get(k) is not None}
+    return _wrap(source, "vehicle", base.replace, damper=damper, **vchanges)
+
+
+def build_controller(c: dict, source: str, where: str):
+    """One controller from a ``[[controllers]]`` table."""
+    lim = {"i_min": c["i_min_a"], "i_max": c["i_max_a"]}
+    t = c["type"]
+    make = {
+        "passive": lambda: Passive(c["current_a"]),
+        "skyhook": lambda: SkyHook(**lim),
+        "smooth_skyhook": lambda: SmoothSkyHook(c["width_m2_per_s2"], **lim),
+        "groundhook": lambda: Groundhook(**lim),
+        "hybrid": lambda: HybridSkyGround(c["weight"], **lim),
+        "add": lambda: ADD(**lim),
+        "fuzzy": lambda: FuzzyController(c["v_s_scale_m_per_s"], c["v_rel_scale_m_per_s"], **lim),
+    }[t]
+    return _wrap(source, where, make)
+
+
+def make_roads(road: dict, seeds: list[int] | None = None) -> SampledRoad:
+    """Road realisations for every seed, stacked on a leading batch axis."""
+    seeds = road["seeds"] if seeds is None else seeds
+    gd = road["gd_m3"] if road["gd_m3"] is not None else iso8608_gd(road["class"])
+    speed = road["speed_kmh"] / 3.6
+    dt = 1.0 / road["sample_rate_hz"]
+    duration = road["duration_s"] + 2 * dt
+    values = []
+    for s in seeds:
+        k = jax.random.PRNGKey(s)
+        if road["method"] == "white_noise":
+            r = iso8608_white_noise(
+                k,
+                gd,
+                speed,
+                duration,
+                dt,
+                n1=road["n1_per_m"],
+                paper_eq12_scaling=road["paper_eq12_scaling"],
+            )
+        else:
+            r = iso8608_harmonics(k, gd, speed, duration, dt, n_min=road["n1_per_m"])
+        values.append(r.values)
+    return SampledRoad(jnp.stack(values), dt)
+
+
+@eqx.filter_jit
+def _batched_loop(plant, params, controller, roads, n_steps, dt_control, n_substeps):
+    def one(values):
+        road = SampledRoad(values, roads.dt)
+        x0 = plant.initial_state(params).at[0].set(values[0]).at[1].set(values[0])
+        return closed_loop(
+            plant,
+            params,
+            controller,
+            road,
+            n_steps=n_steps,
+            dt_control=dt_control,
+            n_substeps=n_substeps,
+            x0=x0,
+        )
+
+    return jax.vmap(one)(roads.values)
+
+
+def run_quarter_car_batch(
+    params: QuarterCarParams,
+    controller,
+    roads: SampledRoad,
+    duration: float,
+    *,
+    control_rate_hz: float = 400.0,
+    substeps: int = 5,
+):
+    """Closed loops over the batch of roads; the car starts at rest on the road's first height."""
+    dt = 1.0 / control_rate_hz
+    n_steps = round(duration / dt)
+    to_arr = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    traj = _batched_loop(
+        QuarterCar(), to_arr(params), to_arr(controller), roads, n_steps, dt, substeps
+    )
+    for i in range(roads.values.shape[0]):
+        check_finite(jax.tree_util.tree_map(lambda a, i=i: a[i], traj))
+    return traj
+
+
+def quarter_car_metrics(signals: dict[str, Any], fs: float) -> dict[str, float]:
+    """The output-contract metrics of one run (SI units)."""
+    return {
+        "rms_body_acc": rms(signals["body_acc"]),
+        "peak_body_acc": peak(signals["body_acc"]),
+        "rms_suspension_travel": rms(signals["suspension_travel"]),
+        "rms_tyre_load": rms(signals["tyre_load"]),
+        "peak_tyre_load": peak(signals["tyre_load"]),
+        "wk_rms_body_acc": wk_weighted_rms(signals["body_acc"], fs),
+    }
+
+
+def batch_metrics(traj, fs: float) -> dict[str, dict[str, float]]:
+    """Per-seed metrics averaged: ``{metric: mean}`` and ``{metric + '_std': std}``."""
+    n = np.asarray(traj.t).shape[0]
+    per = [
+        quarter_car_metrics({k: np.asarray(v[i]) for k, v in traj.signals.items()}, fs)
+        for i in range(n)
+    ]
+    out = {}
+    for m in METRIC_NAMES:
+        vals = np.array([p[m] for p in per])
+        out[m] = float(vals.mean())
+        out[m + "_std"] = float(vals.std(ddof=1)) if len(vals) > 1 else 0.0
+    return out
+
+
+def _fmt(v: float) -> str:
+    if v == 0 or not math.isfinite(v):
+        return f"{v}"
+    return f"{v:.4g}"
+
+
+def comparison_table(metrics: dict, reference: dict | None, names: list[str]) -> str:
+    """Markdown table: metric rows, each controller's value (and the paper's)."""
+    keys = [m for m in METRIC_NAMES if m != "wk_rms_body_acc"] + ["wk_rms_body_acc"]
+    head = ["metric"]
+    for n in names:
+        head.append(f"{n} (ours)")
+        if reference and n in reference:
+            head.append(f"{n} (paper)")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for k in keys:
+        row = [f"`{k}`"]
+        for n in names:
+            m = metrics[n]
+            row.append(f"{_fmt(m[k])} ± {_fmt(m[k + '_std'])}")
+            if reference and n in reference:
+                row.append(_fmt(reference[n].get(k, float("nan"))) if k in reference[n] else "—")
+        lines.append("| " + " | ".join(row) + " |")
+    base = names[0]
+    if len(names) > 1:
+        lines.append("")
+        lines.append(f"Reduction ratio eq. (13) against `{base}` [%]:")
+        lines.append("")
+        rh = ["metric"]
+        for n in names[1:]:
+            rh.append(f"{n} (ours)")
+            if reference and n in reference and base in reference:
+                rh.append(f"{n} (paper)")
+        lines += ["| " + " | ".join(rh) + " |", "|" + "---|" * len(rh)]
+        for k in keys:
+            row = [f"`{k}`"]
+            for n in names[1:]:
+                row.append(f"{reduction_ratio(metrics[base][k], metrics[n][k]):.2f}")
+                if reference and n in reference and base in reference:
+                    if k in reference[n] and k in reference[base]:
+                        row.append(f"{reduction_ratio(reference[base][k], reference[n][k]):.2f}")
+                    else:
+                        row.append("—")
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def plot_quarter_car(trajs: dict, fs: float, out_dir: Path, stem: str) -> list[str]:
+    """Figure 14 / C1 style time histories (first seed) and the body-acceleration PSD."""
+    files = []
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for name, tr in trajs.items():
+        t = np.asarray(tr.t[0])
+        axes[0].plot(t, np.asarray(tr.signals["body_acc"][0]), lw=0.7, label=name)
+        axes[1].plot(t, np.asarray(tr.signals["tyre_load"][0]), lw=0.7, label=name)
+    axes[0].set_ylabel("sprung mass acc. [m/s²]")
+    axes[1].set_ylabel("tyre dynamic load [N]")
+    axes[1].set_xlabel("time [s]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / f"{stem}_time.png", dpi=110)
+    plt.close(fig)
+    files.append(f"{stem}_time.png")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, tr in trajs.items():
+        f, p = psd(np.asarray(tr.signals["body_acc"][0]), fs)
+        ax.semilogy(f, p, lw=0.8, label=name)
+    ax.set_xlim(0, 25)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("PSD body acc. [(m/s²)²/Hz]")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / f"{stem}_psd.png", dpi=110)
+    plt.close(fig)
+    files.append(f"{stem}_psd.png")
+    return files
+
+
+def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
+    """Simulate every configured controller; returns ``(metrics, trajectories)``."""
+    if not cfg["controllers"]:
+        raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]] table")
+    if not cfg["road"]["seeds"]:
+        raise ConfigError(f"{source}: key 'road.seeds' must list at least one seed")
+    params = build_quarter_car_params(cfg, source) if params is None else params
+    controllers = {}
+    for i, c in enumerate(cfg["controllers"]):
+        if c["name"] in controllers:
+            raise ConfigError(f"{source}: key 'controllers[{i}].name' = {c['name']!r} repeats")
+        controllers[c["name"]] = build_controller(c, source, f"controllers[{i}]")
+    roads = make_roads(cfg["road"])
+    sim = cfg["simulation"]
+    fs = sim["control_rate_hz"]
+    metrics, trajs = {}, {}
+    for name, ctrl in controllers.items():
+        tr = run_quarter_car_batch(
+            params,
+            ctrl,
+            roads,
+            cfg["road"]["duration_s"],
+            control_rate_hz=fs,
+            substeps=sim["substeps"],
+        )
+        trajs[name] = tr
+        metrics[name] = batch_metrics(tr, fs)
+    return metrics, trajs
+
+
+@register_kind("quarter_car", QUARTER_CAR_SCHEMA)
+def quarter_car_study(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """Kind ``quarter_car``: controllers on ISO 8608 roads, metrics beside the paper's."""
+    metrics, trajs = run_study(cfg, source)
+    names = list(metrics)
+    ref = REFERENCES.get(cfg["reference"])
+    contract = {n: {k: m[k] for k in METRIC_NAMES} for n, m in metrics.items()}
+    write_json(out_dir / "metrics.json", contract)
+    write_json(
+        out_dir / "metrics_std.json",
+        {n: {k: m[k + "_std"] for k in METRIC_NAMES} for n, m in metrics.items()},
+    )
+    plots = plot_quarter_car(trajs, cfg["simulation"]["control_rate_hz"], out_dir, "quarter_car")
+    road = cfg["road"]
+    gd = road["gd_m3"] if road["gd_m3"] is not None else iso8608_gd(road["class"])
+    title = cfg["title"] or cfg["name"]
+    md = [
+        f"## {title}",
+        "",
+        f"Road: ISO 8608 G_d(0.1) = {gd:.3g} m³ ({road['method']}), {road['speed_kmh']} km/h, "
+        f"{road['duration_s']} s, {len(road['seeds'])} seeds (mean ± std over seeds). "
+        f"Vehicle preset `{cfg['vehicle']['preset']}`, damper preset `{cfg['damper']['preset']}`.",
+        "",
+        comparison_table(metrics, ref, names),
+        "",
+        "Plots: " + ", ".join(f"`{cfg['name']}/{p}`" for p in plots),
+    ]
+    return ExperimentResult(cfg["name"], "\n".join(md), contract)
