@@ -60,7 +60,7 @@ def edit(old: str, new: str) -> str:
                 'preset = "calibrated"\n[damper]',
                 'preset = "calibrated"\nm_s_kg = -510.6\n[damper]',
             ),
-            ["'vehicle.m_s_kg'", "-510.6", "(0.0, inf]"],
+            ["'vehicle.m_s_kg'", "-510.6", "(0.0, inf)"],
         ),
         (
             edit("current_a = 0.0", "current_a = 3.5"),
@@ -68,7 +68,7 @@ def edit(old: str, new: str) -> str:
         ),
         (edit("current_a = 0.0", "current_a = -0.1"), ["'controllers[0].current_a'", "-0.1"]),
         (edit('class = "B"', 'class = "Z"'), ["'road.class'", "'Z'", "'A', 'B'", "'H'"]),
-        (edit("speed_kmh = 20.0", "speed_kmh = 0.0"), ["'road.speed_kmh'", "0.0", "(0.0, inf]"]),
+        (edit("speed_kmh = 20.0", "speed_kmh = 0.0"), ["'road.speed_kmh'", "0.0", "(0.0, inf)"]),
         (edit("speed_kmh = 20.0", "speed_kmh = -5"), ["'road.speed_kmh'", "-5"]),
         (edit("duration_s = 1.0", "duration_s = 0.0"), ["'road.duration_s'", "0.0"]),
         (edit("duration_s = 1.0", "duration_s = -2.0"), ["'road.duration_s'", "-2.0"]),

@@ -78,6 +78,21 @@ def run_config(path: Path, out: Path) -> ExperimentResult:
     return run_configs([path], out, report_title=f"Workbench report: {path.name}")[0]
 
 
+def describe_schema(schema: dict, prefix: str = "") -> list[str]:
+    """One line per config key: dotted name, what is allowed, default."""
+    lines = []
+    for k, spec in schema.items():
+        if isinstance(spec, dict):
+            lines += describe_schema(spec, f"{prefix}{k}.")
+        elif isinstance(spec, list):
+            lines += describe_schema(spec[0], f"{prefix}{k}[].")
+        else:
+            default = "required" if spec.required else f"default {spec.default!r}"
+            doc = f"  ({spec.doc})" if spec.doc else ""
+            lines.append(f"  {prefix}{k}: {spec.describe()}; {default}{doc}")
+    return lines
+
+
 def _default_experiments() -> Path:
     return Path.cwd() / "experiments"
 
@@ -97,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     p_rep = sub.add_parser("reproduce", help="run every reproduction config of the paper")
     p_rep.add_argument("--out", type=Path, default=Path("results"))
     p_rep.add_argument("--experiments", type=Path, default=None, help="folder of configs")
+    p_kinds = sub.add_parser("kinds", help="list experiment kinds and their config keys")
+    p_kinds.add_argument("kind", nargs="?", default=None)
     for add in commands().values():
         add(sub)
     args = ap.parse_args(argv)
@@ -115,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
                     keep.append(p)
             run_configs(keep, args.out, report_title="Reproduction of the seed paper")
             print(f"[workbench] report written to {args.out / 'report.md'}")
+        elif args.command == "kinds":
+            for name, (_, schema) in sorted(runners().items()):
+                if args.kind in (None, name):
+                    print(f"kind = {name!r}")
+                    print("\n".join(describe_schema({**COMMON, **schema})))
         else:
             return int(args.func(args) or 0)
     except ConfigError as exc:

@@ -45,7 +45,8 @@ class Field:
         if self.lo is not None or self.hi is not None:
             lo = "-inf" if self.lo is None else repr(self.lo)
             hi = "inf" if self.hi is None else repr(self.hi)
-            left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+            left = "(" if self.lo_open or self.lo is None else "["
+            right = ")" if self.hi_open or self.hi is None else "]"
             parts.append(f"a number in {left}{lo}, {hi}{right}")
         if not parts:
             parts.append(" or ".join(_type_name(t) for t in self.types))
