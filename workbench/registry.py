@@ -18,6 +18,7 @@ __all__ = ["PLUGIN_MODULES", "load_plugins", "register_command", "register_kind"
 # Modules imported (if installed) before the CLI dispatches.
 PLUGIN_MODULES = (
     "workbench.studies",
+    "workbench.full_studies",
     "identification.plugin",
     "estimation.plugin",
     "design.plugin",

@@ -1,0 +1,753 @@
+"""Full-vehicle experiment kinds: proving-ground road tests (Tables 5-10) and the
+rho/mu grid of Appendix D.
+
+``full_vehicle_road_test``: one track per config (one experiment per track, so
+``metrics.json`` keeps the contract controller -> metric -> value). Passive (the
+original 1800 N s/m damper), sky-hook and the combined controller run on the same
+road realisations and sensor-noise draws, ``repetitions`` times, all batched by
+``vmap`` in one compiled loop. Metrics are means over the repetitions; the
+per-repetition values go to ``repetitions.json``.
+
+``full_vehicle_appendix_d``: the mixed rule on a ``rho`` x ``mu`` grid under 1-10 Hz
+white-noise excitation at the four wheels, index = peak body acceleration (mean over
+seeds), batched by ``vmap``; heat map and argmin beside the paper's 0.70/0.10.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from workbench import damper as damper_module
+from workbench._validate import ParameterError
+from workbench.attitude import EQ7_READINGS, MixedController
+from workbench.config import ConfigError, Field
+from workbench.damper import MRDamperParams
+from workbench.full_vehicle import (
+    APPENDIX_A_FREQUENCIES_HZ,
+    SECTION22_LINEAR,
+    SUV_DEFAULT,
+    FullVehicle,
+    FullVehicleParams,
+    modal_analysis,
+    passive_damper,
+)
+from workbench.metrics import peak, psd, reduction_ratio, rms
+from workbench.registry import register_kind
+from workbench.results import ExperimentResult, write_json
+from workbench.sensors import PaperEstimator, SensorObserver, SensorSpec, check_rates
+from workbench.sensors import full_vehicle_loop as _loop
+from workbench.tracks import (
+    TABLE5_SPEEDS_KMH,
+    TABLE5_TARGET_MODES,
+    TRACK_DIMENSIONS,
+    TRACK_NAMES,
+    four_wheel_road,
+    make_track,
+    white_noise_road,
+)
+
+__all__ = [
+    "CONTROLLERS",
+    "METRIC_NAMES",
+    "PAPER_TABLES",
+    "damper_set",
+    "damper_set_names",
+    "run_appendix_d",
+    "run_road_test",
+    "trajectory_metrics",
+]
+
+CONTROLLERS = ("passive", "skyhook", "combined")
+METRIC_NAMES = (
+    "rms_body_acc",
+    "peak_body_acc",
+    "rms_suspension_travel",
+    "rms_tyre_load",
+    "peak_tyre_load",
+    "rms_pitch_deg",
+    "peak_pitch_deg",
+    "rms_roll_deg",
+    "peak_roll_deg",
+)
+MODE_METRIC = {"vertical": "rms_body_acc", "pitch": "rms_pitch_deg", "roll": "rms_roll_deg"}
+
+# Tables 6-10: rows (label, metric, passive, sky-hook, combined, Gamma_sky [%], Gamma_comb [%]).
+PAPER_TABLES: dict[str, dict[str, Any]] = {
+    "6": {
+        "track": "same_sine",
+        "rows": [
+            ("RMS vertical acceleration (m/s^2)", "rms_body_acc", 3.3075, 1.6949, 1.5261, 48.96, 53.86),
+            ("Peak vertical acceleration (m/s^2)", "peak_body_acc", 8.4968, 4.3689, 3.8288, 49.58, 53.94),
+        ],
+    },
+    "7": {
+        "track": "opposite_sine",
+        "rows": [
+            ("RMS roll angle (deg)", "rms_roll_deg", 3.0713, 2.3008, 2.0260, 25.04, 34.09),
+            ("Peak roll angle (deg)", "peak_roll_deg", 5.7373, 3.9549, 3.6705, 31.07, 36.02),
+        ],
+    },
+    "8": {
+        "track": "torture_pits",
+        "rows": [
+            ("RMS body vertical acceleration (m/s^2)", "rms_body_acc", 0.8918, 0.5576, 0.4669, 37.47, 47.65),
+            ("RMS pitch angle (deg)", "rms_pitch_deg", 0.7826, 0.4428, 0.3849, 43.42, 50.82),
+            ("RMS roll angle (deg)", "rms_roll_deg", 0.6591, 0.4312, 0.3997, 34.58, 39.36),
+            ("Peak body vertical acceleration (m/s^2)", "peak_body_acc", 4.6760, 3.1542, 2.5070, 32.54, 46.38),
+            ("Peak pitch angle (deg)", "peak_pitch_deg", 3.3583, 2.5350, 2.1280, 24.52, 36.63),
+            ("Peak roll angle (deg)", "peak_roll_deg", 2.8935, 1.8587, 1.7169, 36.80, 40.66),
+        ],
+    },
+    "9": {
+        "track": "impact_bump",
+        "rows": [
+            ("RMS body vertical acceleration (m/s^2)", "rms_body_acc", 1.7179, 1.2855, 1.1007, 25.17, 35.93),
+            ("RMS pitch angle (deg)", "rms_pitch_deg", 1.2484, 1.0082, 0.9213, 19.24, 26.20),
+            ("Peak body vertical acceleration (m/s^2)", "peak_body_acc", 6.8667, 4.8167, 3.9020, 29.85, 43.18),
+            ("Peak pitch angle (deg)", "peak_pitch_deg", 3.1782, 2.7381, 2.3354, 13.85, 26.52),
+        ],
+    },
+    "10": {
+        "track": "random_mix",
+        "rows": [
+            ("RMS body vertical acceleration (m/s^2)", "rms_body_acc", 0.1847, 0.1480, 0.1326, 19.87, 28.21),
+            ("RMS pitch angle (deg)", "rms_pitch_deg", 0.0932, 0.0669, 0.0544, 28.22, 41.63),
+            ("RMS roll angle (deg)", "rms_roll_deg", 0.1730, 0.1033, 0.0892, 40.29, 48.44),
+            ("Peak body vertical acceleration (m/s^2)", "peak_body_acc", 0.8187, 0.7288, 0.5555, 10.98, 32.15),
+            ("Peak pitch angle (deg)", "peak_pitch_deg", 0.4181, 0.2724, 0.2499, 34.85, 40.23),
+            ("Peak roll angle (deg)", "peak_roll_deg", 0.4922, 0.3756, 0.2806, 23.69, 42.99),
+        ],
+    },
+}
+
+
+# -- damper and vehicle from config -------------------------------------------------
+def damper_set_names() -> tuple[str, ...]:
+    """Damper parameter sets a config may name (lower-case).
+
+    Every :class:`MRDamperParams` constant of :mod:`workbench.damper` (so a newly
+    calibrated set is picked up by name) and ``section22_linear``.
+    """
+    names = {
+        k.lower()
+        for k, v in vars(damper_module).items()
+        if k.isupper() and isinstance(v, MRDamperParams)
+    }
+    names.add("section22_linear")
+    return tuple(sorted(names))
+
+
+def damper_set(name: str, alpha_n: float | None = None) -> MRDamperParams:
+    """The damper parameter set ``name``, with ``alpha`` replaced by ``alpha_n`` [N] if given."""
+    if name not in damper_set_names():
+        raise ParameterError(
+            f"damper = {name!r} is not a known damper set; allowed: {', '.join(damper_set_names())}"
+        )
+    d = SECTION22_LINEAR if name == "section22_linear" else getattr(damper_module, name.upper())
+    return d if alpha_n is None else d.replace(alpha=float(alpha_n))
+
+
+_VEHICLE_KEYS = {
+    "m_s_kg": ("m_s", None),
+    "i_yy_kgm2": ("i_yy", None),
+    "i_xx_kgm2": ("i_xx", None),
+    "l_f_m": ("l_f", None),
+    "l_r_m": ("l_r", None),
+    "b_f_m": ("b_f", None),
+    "b_r_m": ("b_r", None),
+    "k_s_front_n_per_m": ("k_s", "front"),
+    "k_s_rear_n_per_m": ("k_s", "rear"),
+    "k_t_front_n_per_m": ("k_t", "front"),
+    "k_t_rear_n_per_m": ("k_t", "rear"),
+    "m_u_front_kg": ("m_u", "front"),
+    "m_u_rear_kg": ("m_u", "rear"),
+}
+
+
+def _vehicle_schema() -> dict:
+    s = {
+        "damper": Field((str,), default="section22_linear", choices=damper_set_names(),
+                        doc="MR damper parameter set"),
+        "alpha_n": Field((float,), default=None, doc="override of the hysteretic force alpha [N]"),
+        "tau_coil_s": Field((float,), default=None, lo=0.0, lo_open=True,
+                            doc="override of the coil time constant [s]"),
+        "passive_c_ns_per_m": Field((float,), default=1800.0, lo=0.0,
+                                    doc="original passive damper (section 2.2) [N s/m]"),
+        "tyre_liftoff": Field((bool,), default=True, doc="tyres cannot pull"),
+    }
+    for key in _VEHICLE_KEYS:
+        s[key] = Field((float,), default=None, lo=0.0, lo_open=True,
+                       doc="override of the calibrated SUV value (SI)")
+    return s
+
+
+def _build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicleParams]:
+    """Semi-active and passive vehicles from the ``[vehicle]`` table."""
+    v = cfg["vehicle"]
+    base = SUV_DEFAULT
+    changes: dict[str, Any] = {}
+    for key, (field, axle) in _VEHICLE_KEYS.items():
+        if v[key] is None:
+            continue
+        if axle is None:
+            changes[field] = v[key]
+        else:
+            arr = np.asarray(changes.get(field, getattr(base, field)), dtype=float).copy()
+            arr[[0, 1] if axle == "front" else [2, 3]] = v[key]
+            changes[field] = arr
+    try:
+        mr = damper_set(v["damper"], v["alpha_n"])
+        if v["tau_coil_s"] is not None:
+            mr = mr.replace(tau_coil=v["tau_coil_s"])
+        veh = base.replace(**changes, damper=mr, tyre_liftoff=v["tyre_liftoff"])
+        passive = veh.with_damper(passive_damper(v["passive_c_ns_per_m"]))
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: [vehicle]: {exc}") from exc
+    return veh, passive
+
+
+_CONTROLLER_SCHEMA = {
+    "rho": Field((float,), default=0.70, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
+    "mu": Field((float,), default=0.10, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
+    "theta_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
+    "phi_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
+    "eq7": Field((str,), default="principle", choices=EQ7_READINGS, doc="eq. (7) reading"),
+    "i_max_a": Field((float,), default=3.0, lo=0.0, hi=3.0, doc="maximum current [A]"),
+}
+
+_SENSOR_SCHEMA = {
+    "enabled": Field((bool,), default=True, doc="sensors + paper estimator (else true states)"),
+    "rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True, doc="sampling rate"),
+    "lowpass_hz": Field((float,), default=100.0, lo=0.0, lo_open=True, doc="low-pass cut-off"),
+    "acc_noise_ms2": Field((float,), default=0.05, lo=0.0, doc="accelerometer noise std"),
+    "acc_bias_ms2": Field((float,), default=0.0, doc="accelerometer bias"),
+    "imu_acc_noise_ms2": Field((float,), default=0.02, lo=0.0, doc="IMU acceleration noise"),
+    "imu_acc_bias_ms2": Field((float,), default=0.0, doc="IMU acceleration bias"),
+    "angle_noise_deg": Field((float,), default=0.02, lo=0.0, doc="IMU angle noise std"),
+    "angle_bias_deg": Field((float,), default=0.0, doc="IMU angle bias"),
+    "integrator_highpass_hz": Field((float,), default=0.1, lo=0.0, lo_open=True,
+                                    doc="cut-off of the estimator's band-limited integrator"),
+}
+
+_SIM_SCHEMA = {
+    "control_rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True),
+    "integration_rate_hz": Field((float,), default=2000.0, lo=0.0, lo_open=True),
+}
+
+
+def _track_schema() -> dict:
+    s: dict[str, Field] = {"name": Field((str,), required=True, choices=TRACK_NAMES)}
+    for dims in TRACK_DIMENSIONS.values():
+        for key, (default, lo, hi, doc) in dims.items():
+            if key in s:
+                continue
+            if isinstance(default, str):
+                s[key] = Field((str,), default=None, doc=doc)
+            elif isinstance(default, int) and not isinstance(default, bool):
+                s[key] = Field((int,), default=None, lo=lo, hi=hi, doc=doc)
+            else:
+                s[key] = Field((float,), default=None, lo=lo, hi=hi, doc=doc)
+    return s
+
+
+def _build_track(tcfg: dict, source: str):
+    name = tcfg["name"]
+    allowed = TRACK_DIMENSIONS[name]
+    dims = {}
+    for key, value in tcfg.items():
+        if key == "name" or value is None:
+            continue
+        if key not in allowed:
+            raise ConfigError(
+                f"{source}: key 'track.{key}' does not apply to track {name!r}; allowed: "
+                f"{', '.join(sorted(allowed))}"
+            )
+        dims[key] = value
+    try:
+        return make_track(name, **dims)
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: [track]: {exc}") from exc
+
+
+def _observer(cfg: dict, source: str) -> tuple[Any, float]:
+    s, sim = cfg["sensors"], cfg["simulation"]
+    try:
+        if not s["enabled"]:
+            check_rates(sim["control_rate_hz"], sim["control_rate_hz"])
+            return None, sim["control_rate_hz"]
+        check_rates(s["rate_hz"], sim["control_rate_hz"])
+        spec = SensorSpec(
+            rate_hz=s["rate_hz"],
+            lowpass_hz=s["lowpass_hz"],
+            acc_noise_std=s["acc_noise_ms2"],
+            acc_bias=s["acc_bias_ms2"],
+            imu_acc_noise_std=s["imu_acc_noise_ms2"],
+            imu_acc_bias=s["imu_acc_bias_ms2"],
+            angle_noise_std=math.radians(s["angle_noise_deg"]),
+            angle_bias=math.radians(s["angle_bias_deg"]),
+        )
+        est = PaperEstimator(rate_hz=s["rate_hz"], highpass_hz=s["integrator_highpass_hz"])
+    except ParameterError as exc:
+        raise ConfigError(
+            f"{source}: [sensors]/[simulation]: {exc} (keys 'sensors.rate_hz', "
+            f"'simulation.control_rate_hz')"
+        ) from exc
+    rate = s["rate_hz"]
+    ratio = sim["integration_rate_hz"] / rate
+    if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+        raise ConfigError(
+            f"{source}: key 'simulation.integration_rate_hz' = {sim['integration_rate_hz']:g} "
+            f"is not an integer multiple of the sensor rate {rate:g} Hz"
+        )
+    return SensorObserver(spec, est), rate
+
+
+# -- batched simulation ----------------------------------------------------------------
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def _as_leaves(tree):
+    return jax.tree_util.tree_map(
+        lambda v: jnp.asarray(v, dtype=float) if isinstance(v, float | int) else v, tree
+    )
+
+
+@eqx.filter_jit
+def _batched(plant, params, controllers, roads, keys, observer, duration_s, control, integration):
+    def one(p, c, r, k):
+        traj = _loop(
+            plant,
+            p,
+            c,
+            r,
+            duration_s=duration_s,
+            observer=observer,
+            control_rate_hz=control,
+            integration_rate_hz=integration,
+            key=k,
+        )
+        return traj.signals
+
+    return jax.vmap(one)(params, controllers, roads, keys)
+
+
+def run_batch(
+    plant, params_list, controllers, roads, keys, observer, duration_s, control, integration
+):
+    """Simulate ``len(params_list)`` closed loops in one ``vmap``; returns numpy signals."""
+    out = _batched(
+        plant,
+        _stack([_as_leaves(p) for p in params_list]),
+        _stack([_as_leaves(c) for c in controllers]),
+        _stack(roads),
+        jnp.stack(keys),
+        observer,
+        float(duration_s),
+        float(control),
+        float(integration),
+    )
+    out = {k: np.asarray(v) for k, v in out.items()}
+    for k, v in out.items():
+        if not np.all(np.isfinite(v)):
+            raise ParameterError(f"simulation diverged: signal {k!r} is not finite")
+    return out
+
+
+def trajectory_metrics(sig: dict[str, np.ndarray], index: int | None = None) -> dict[str, float]:
+    """Metrics of the output contract from one run's signals (SI; angles in degrees)."""
+    g = (lambda k: sig[k]) if index is None else (lambda k: sig[k][index])
+    return {
+        "rms_body_acc": rms(g("body_acc")),
+        "peak_body_acc": peak(g("body_acc")),
+        "rms_suspension_travel": rms(g("suspension_travel")),
+        "rms_tyre_load": rms(g("tyre_load")),
+        "peak_tyre_load": peak(g("tyre_load")),
+        "rms_pitch_deg": rms(np.degrees(g("pitch"))),
+        "peak_pitch_deg": peak(np.degrees(g("pitch"))),
+        "rms_roll_deg": rms(np.degrees(g("roll"))),
+        "peak_roll_deg": peak(np.degrees(g("roll"))),
+    }
+
+
+def _controllers(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
+    common = dict(
+        theta_threshold=math.radians(c["theta_threshold_deg"]),
+        phi_threshold=math.radians(c["phi_threshold_deg"]),
+        eq7=c["eq7"],
+    )
+    i_max = c["i_max_a"]
+    return {
+        "passive": MixedController.for_vehicle(veh, rho=1.0, mu=0.0, i_max=0.0, **common),
+        "skyhook": MixedController.for_vehicle(veh, rho=1.0, mu=0.0, i_max=i_max, **common),
+        "combined": MixedController.for_vehicle(
+            veh, rho=c["rho"], mu=c["mu"], i_max=i_max, **common
+        ),
+    }
+
+
+# -- road tests ------------------------------------------------------------------------
+ROAD_TEST_SCHEMA = {
+    "duration_s": Field((float,), default=20.0, lo=0.0, lo_open=True, doc="run length"),
+    "speed_kmh": Field((float,), default=None, doc="vehicle speed; default Table 5"),
+    "repetitions": Field((int,), default=5, lo=1, hi=64, doc="road/noise realisations"),
+    "seed": Field((int,), default=0, lo=0, doc="base seed"),
+    "paper_table": Field((str,), default="none", choices=("none", *PAPER_TABLES),
+                         doc="Table 6-10 to compare with"),
+    "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True, doc="road sampling step"),
+    "vehicle": _vehicle_schema(),
+    "controller": _CONTROLLER_SCHEMA,
+    "sensors": _SENSOR_SCHEMA,
+    "simulation": _SIM_SCHEMA,
+    "track": _track_schema(),
+}
+
+
+def _speed(cfg: dict, name: str, source: str) -> float:
+    speed = cfg["speed_kmh"]
+    if speed is None:
+        if name not in TABLE5_SPEEDS_KMH:
+            raise ConfigError(f"{source}: key 'speed_kmh' is required for track {name!r}")
+        speed = TABLE5_SPEEDS_KMH[name]
+    if not (math.isfinite(speed) and speed > 0):
+        raise ConfigError(f"{source}: key 'speed_kmh' = {speed!r} must be a number > 0")
+    return float(speed)
+
+
+@register_kind("full_vehicle_road_test", ROAD_TEST_SCHEMA)
+def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """Passive, sky-hook and combined controller on one track (Tables 5-10)."""
+    track = _build_track(cfg["track"], source)
+    speed = _speed(cfg, track.name, source)
+    veh, passive = _build_vehicle(cfg, source)
+    observer, _ = _observer(cfg, source)
+    sim = cfg["simulation"]
+    n_rep = cfg["repetitions"]
+    try:
+        roads = [
+            four_wheel_road(
+                track, float(veh.wheelbase), speed, cfg["duration_s"], cfg["road_dt_s"],
+                seed=cfg["seed"] + r,
+            )
+            for r in range(n_rep)
+        ]
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: [track]/duration_s/speed_kmh: {exc}") from exc
+    ctrls = _controllers(veh, cfg["controller"])
+    plant = FullVehicle.for_params(veh, signal_set="full")
+    if FullVehicle.for_params(passive).bw_n != plant.bw_n:
+        plant = FullVehicle(signal_set="full")
+    p_list, c_list, r_list, k_list = [], [], [], []
+    for name in CONTROLLERS:
+        for r in range(n_rep):
+            p_list.append(passive if name == "passive" else veh)
+            c_list.append(ctrls[name])
+            r_list.append(roads[r])
+            k_list.append(jax.random.PRNGKey(cfg["seed"] * 1000 + r))
+    sig = run_batch(
+        plant, p_list, c_list, r_list, k_list, observer, cfg["duration_s"],
+        sim["control_rate_hz"], sim["integration_rate_hz"],
+    )
+    per_rep = {
+        name: [trajectory_metrics(sig, i * n_rep + r) for r in range(n_rep)]
+        for i, name in enumerate(CONTROLLERS)
+    }
+    metrics = {
+        name: {m: float(np.mean([row[m] for row in rows])) for m in METRIC_NAMES}
+        for name, rows in per_rep.items()
+    }
+    write_json(out_dir / "metrics.json", metrics)
+    write_json(out_dir / "repetitions.json", per_rep)
+    write_json(
+        out_dir / "setup.json",
+        {"track": track.name, "speed_kmh": speed, "dims": track.dims,
+         "wheelbase_m": float(veh.wheelbase), "repetitions": n_rep,
+         "damper": cfg["vehicle"]["damper"], "sensors": cfg["sensors"]["enabled"]},
+    )
+    _road_plots(out_dir, sig, n_rep, cfg, track.name)
+    report = _road_report(cfg, track, speed, metrics, per_rep)
+    return ExperimentResult(cfg["name"], report, metrics)
+
+
+def _gamma(metrics, ctrl, m):
+    p0 = metrics["passive"][m]
+    if p0 == 0:
+        return float("nan")
+    return reduction_ratio(p0, metrics[ctrl][m])
+
+
+def _gamma_reps(per_rep, ctrl, m):
+    vals = []
+    for a, b in zip(per_rep["passive"], per_rep[ctrl], strict=True):
+        if a[m] > 0:
+            vals.append(reduction_ratio(a[m], b[m]))
+    return np.asarray(vals)
+
+
+def _fmt_gamma(g, reps):
+    if not np.isfinite(g):
+        return "n/a"
+    if len(reps) > 1:
+        return f"{g:+.1f} ± {np.std(reps, ddof=1):.1f}"
+    return f"{g:+.1f}"
+
+
+def _road_report(cfg, track, speed, metrics, per_rep) -> str:
+    title = cfg["title"] or f"Full vehicle on {track.name}"
+    lines = [f"## {title}", ""]
+    lines.append(
+        f"Track `{track.name}` at {speed:g} km/h, {cfg['duration_s']:g} s, "
+        f"{cfg['repetitions']} repetition(s); damper `{cfg['vehicle']['damper']}`; "
+        f"sensors + paper estimator: {cfg['sensors']['enabled']}. Reduction ratio eq. (13), "
+        "mean ± std over repetitions (positive = better than passive)."
+    )
+    lines += ["", "| metric | passive | sky-hook | combined | Γ sky-hook [%] | Γ combined [%] |",
+              "|---|---|---|---|---|---|"]
+    for m in METRIC_NAMES:
+        gs, gc = _gamma(metrics, "skyhook", m), _gamma(metrics, "combined", m)
+        lines.append(
+            f"| {m} | {metrics['passive'][m]:.4g} | {metrics['skyhook'][m]:.4g} | "
+            f"{metrics['combined'][m]:.4g} | {_fmt_gamma(gs, _gamma_reps(per_rep, 'skyhook', m))} | "
+            f"{_fmt_gamma(gc, _gamma_reps(per_rep, 'combined', m))} |"
+        )
+    modes = TABLE5_TARGET_MODES.get(track.name)
+    if modes:
+        lines += ["", "Targeted modes of Table 5 (RMS, better than passive?):", ""]
+        for mode in modes:
+            m = MODE_METRIC[mode]
+            verdict = []
+            for ctrl in ("skyhook", "combined"):
+                g = _gamma(metrics, ctrl, m)
+                verdict.append(f"{ctrl} {'yes' if g > 0 else 'NO'} ({g:+.1f} %)")
+            lines.append(f"- {mode} (`{m}`): " + ", ".join(verdict))
+    table = cfg["paper_table"]
+    if table != "none":
+        t = PAPER_TABLES[table]
+        lines += ["", f"Table {table} of the paper beside ours (Γ in %):", "",
+                  "| row | paper passive | ours passive | paper Γ sky | ours Γ sky | "
+                  "paper Γ comb | ours Γ comb | sign agrees | combined vs sky-hook (paper / ours) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for label, m, p0, _ps, _pc, gs_p, gc_p in t["rows"]:
+            gs, gc = _gamma(metrics, "skyhook", m), _gamma(metrics, "combined", m)
+            agree = all(np.sign(a) == np.sign(b) for a, b in ((gs_p, gs), (gc_p, gc)))
+            better_p = "better" if gc_p > gs_p else "worse"
+            better_o = "better" if gc > gs else "worse"
+            lines.append(
+                f"| {label} | {p0:.4g} | {metrics['passive'][m]:.4g} | {gs_p:+.2f} | "
+                f"{_fmt_gamma(gs, _gamma_reps(per_rep, 'skyhook', m))} | {gc_p:+.2f} | "
+                f"{_fmt_gamma(gc, _gamma_reps(per_rep, 'combined', m))} | "
+                f"{'yes' if agree else '**NO**'} | {better_p} / {better_o} |"
+            )
+        if any(
+            np.sign(_gamma(metrics, c, r[1])) != 1
+            for r in t["rows"]
+            for c in ("skyhook", "combined")
+        ):
+            lines += ["", "Where a sign disagrees, docs/full-vehicle.md (section 'Where we "
+                      "disagree with the paper') explains why."]
+    lines += ["", "Plots: `time_history.png`, `psd.png`, `error_bars.png`.", ""]
+    return "\n".join(lines)
+
+
+def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fs = cfg["sensors"]["rate_hz"] if cfg["sensors"]["enabled"] else cfg["simulation"][
+        "control_rate_hz"]
+    n = sig["body_acc"].shape[1]
+    t = np.arange(n) / fs
+    colours = {"passive": "0.4", "skyhook": "tab:blue", "combined": "tab:red"}
+    panels = [("body_acc", "body acc. [m/s²]", 1.0), ("pitch", "pitch [deg]", 180 / np.pi),
+              ("roll", "roll [deg]", 180 / np.pi)]
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for ax, (key, lab, scale) in zip(axes, panels, strict=True):
+        for i, name in enumerate(CONTROLLERS):
+            ax.plot(t, scale * sig[key][i * n_rep], lw=0.8, color=colours[name], label=name)
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"{track_name}: time histories (repetition 1)")
+    fig.tight_layout()
+    fig.savefig(out_dir / "time_history.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
+    for ax, (key, lab, scale) in zip(axes, panels, strict=True):
+        for i, name in enumerate(CONTROLLERS):
+            pxx = []
+            for r in range(n_rep):
+                f, p = psd(scale * sig[key][i * n_rep + r], fs, nperseg=min(n, 2048))
+                pxx.append(p)
+            ax.semilogy(f, np.mean(pxx, axis=0), color=colours[name], lw=0.9, label=name)
+        ax.set_xlim(0, 15)
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_title(f"PSD of {lab}", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / "psd.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    vals = [[rms(sig["body_acc"][i * n_rep + r]) for r in range(n_rep)]
+            for i in range(len(CONTROLLERS))]
+    ax.bar(CONTROLLERS, [np.mean(v) for v in vals],
+           yerr=[np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals],
+           color=[colours[c] for c in CONTROLLERS], capsize=6)
+    ax.set_ylabel("RMS body acc. [m/s²]")
+    ax.set_title(f"{track_name}: mean ± std over {n_rep} repetition(s)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_dir / "error_bars.png", dpi=110)
+    plt.close(fig)
+
+
+# -- Appendix D ------------------------------------------------------------------------
+APPENDIX_D_SCHEMA = {
+    "duration_s": Field((float,), default=10.0, lo=0.0, lo_open=True),
+    "n_rho": Field((int,), default=11, lo=2, hi=101),
+    "n_mu": Field((int,), default=11, lo=2, hi=101),
+    "seeds": Field((int,), default=3, lo=1, hi=32, doc="white-noise realisations"),
+    "seed": Field((int,), default=0, lo=0),
+    "f_lo_hz": Field((float,), default=1.0, lo=0.0),
+    "f_hi_hz": Field((float,), default=10.0, lo=0.0, lo_open=True),
+    "rms_mm": Field((float,), default=5.0, lo=0.0, lo_open=True, doc="road RMS per wheel"),
+    "independent_wheels": Field((bool,), default=True, doc="four independent inputs"),
+    "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
+    "vehicle": _vehicle_schema(),
+    "controller": _CONTROLLER_SCHEMA,
+    "sensors": {**_SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
+    "simulation": _SIM_SCHEMA,
+}
+
+
+@register_kind("full_vehicle_appendix_d", APPENDIX_D_SCHEMA)
+def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """Peak body acceleration over a rho x mu grid (Appendix D)."""
+    veh, _ = _build_vehicle(cfg, source)
+    observer, _ = _observer(cfg, source)
+    sim, c = cfg["simulation"], cfg["controller"]
+    rhos = np.linspace(0.0, 1.0, cfg["n_rho"])
+    mus = np.linspace(0.0, 1.0, cfg["n_mu"])
+    try:
+        roads = [
+            white_noise_road(
+                cfg["seed"] + s, cfg["duration_s"], cfg["road_dt_s"], f_lo_hz=cfg["f_lo_hz"],
+                f_hi_hz=cfg["f_hi_hz"], rms_m=cfg["rms_mm"] * 1e-3,
+                independent=cfg["independent_wheels"],
+            )
+            for s in range(cfg["seeds"])
+        ]
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: {exc}") from exc
+    plant = FullVehicle.for_params(veh, signal_set="body_acc")
+    base = _controllers(veh, c)["combined"]
+    grid_ctrls = [
+        eqx.tree_at(lambda m: (m.rho, m.mu), base, (float(r), float(u)))
+        for r in rhos
+        for u in mus
+    ]
+    peaks = np.zeros((cfg["seeds"], len(rhos), len(mus)))
+    rmss = np.zeros_like(peaks)
+    for s, road in enumerate(roads):
+        n = len(grid_ctrls)
+        sig = run_batch(
+            plant, [veh] * n, grid_ctrls, [road] * n,
+            [jax.random.PRNGKey(cfg["seed"] * 1000 + s)] * n, observer, cfg["duration_s"],
+            sim["control_rate_hz"], sim["integration_rate_hz"],
+        )
+        acc = sig["body_acc"]
+        peaks[s] = np.max(np.abs(acc), axis=1).reshape(len(rhos), len(mus))
+        rmss[s] = np.sqrt(np.mean(acc**2, axis=1)).reshape(len(rhos), len(mus))
+    mean_peak = peaks.mean(axis=0)
+    i, j = np.unravel_index(np.argmin(mean_peak), mean_peak.shape)
+    ip, jp = int(np.argmin(np.abs(rhos - 0.70))), int(np.argmin(np.abs(mus - 0.10)))
+    metrics = {
+        f"argmin_rho{rhos[i]:.2f}_mu{mus[j]:.2f}": {
+            "peak_body_acc": float(mean_peak[i, j]), "rms_body_acc": float(rmss.mean(0)[i, j]),
+        },
+        f"paper_rho{rhos[ip]:.2f}_mu{mus[jp]:.2f}": {
+            "peak_body_acc": float(mean_peak[ip, jp]),
+            "rms_body_acc": float(rmss.mean(0)[ip, jp]),
+        },
+        "skyhook_rho1.00_mu0.00": {
+            "peak_body_acc": float(mean_peak[-1, 0]), "rms_body_acc": float(rmss.mean(0)[-1, 0]),
+        },
+    }
+    write_json(out_dir / "metrics.json", metrics)
+    write_json(out_dir / "grid.json", {
+        "rho": rhos, "mu": mus, "mean_peak_body_acc": mean_peak,
+        "std_peak_body_acc": peaks.std(axis=0, ddof=1) if cfg["seeds"] > 1 else 0 * mean_peak,
+        "mean_rms_body_acc": rmss.mean(axis=0), "argmin": {"rho": rhos[i], "mu": mus[j]},
+    })
+    _heat_map(out_dir, rhos, mus, mean_peak, (i, j), (ip, jp))
+    spread = (mean_peak.max() - mean_peak.min()) / mean_peak.min() * 100
+    se = peaks.std(axis=0, ddof=1).mean() / math.sqrt(cfg["seeds"]) if cfg["seeds"] > 1 else 0.0
+    report = "\n".join([
+        f"## {cfg['title'] or 'Appendix D: rho/mu grid'}",
+        "",
+        f"{len(rhos)} x {len(mus)} grid of the mixed rule, {cfg['f_lo_hz']:g}-"
+        f"{cfg['f_hi_hz']:g} Hz white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
+        f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
+        f"{cfg['duration_s']:g} s, {cfg['seeds']} seed(s); index = peak body acceleration "
+        "at the centre of mass (mean over seeds). Heat map: `heat_map.png`.",
+        "",
+        "| | rho | mu | peak body acc. [m/s²] | RMS body acc. [m/s²] |",
+        "|---|---|---|---|---|",
+        f"| our argmin | {rhos[i]:.2f} | {mus[j]:.2f} | {mean_peak[i, j]:.4f} | "
+        f"{rmss.mean(0)[i, j]:.4f} |",
+        f"| paper (Appendix D) | 0.70 | 0.10 | {mean_peak[ip, jp]:.4f} | "
+        f"{rmss.mean(0)[ip, jp]:.4f} |",
+        f"| sky-hook (rho 1, mu 0) | 1.00 | 0.00 | {mean_peak[-1, 0]:.4f} | "
+        f"{rmss.mean(0)[-1, 0]:.4f} |",
+        "",
+        f"Spread of the index over the grid: {spread:.1f} %; mean standard error of one "
+        f"grid value over seeds: {se:.4f} m/s².",
+        "",
+        _modal_table(veh),
+        "",
+    ])
+    return ExperimentResult(cfg["name"], report, metrics)
+
+
+def _modal_table(veh: FullVehicleParams) -> str:
+    """The vehicle's undamped modes beside Appendix A."""
+    modes = modal_analysis(veh)
+    rows = ["Vehicle model (calibrated SUV set): undamped modes beside Appendix A.", "",
+            "| mode | Appendix A [Hz] | model [Hz] | error [%] |", "|---|---|---|---|"]
+    for lab, t, f in zip(modes.labels, APPENDIX_A_FREQUENCIES_HZ,
+                         np.asarray(modes.frequencies_hz), strict=True):
+        rows.append(f"| {lab} | {t:.2f} | {f:.3f} | {100 * (f / t - 1):+.2f} |")
+    return "\n".join(rows)
+
+
+def _heat_map(out_dir, rhos, mus, z, best, paper) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.6, 4.6))
+    im = ax.imshow(z, origin="lower", aspect="auto", cmap="viridis",
+                   extent=(mus[0], mus[-1], rhos[0], rhos[-1]))
+    fig.colorbar(im, ax=ax, label="peak body acceleration [m/s²]")
+    ax.plot(mus[best[1]], rhos[best[0]], "w*", ms=14, label="our argmin")
+    ax.plot(mus[paper[1]], rhos[paper[0]], "rx", ms=10, mew=2, label="paper 0.70/0.10")
+    ax.set_xlabel("μ")
+    ax.set_ylabel("ρ")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("Appendix D: mixed-rule grid", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_dir / "heat_map.png", dpi=110)
+    plt.close(fig)
+

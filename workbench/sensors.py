@@ -1,0 +1,377 @@
+"""Sensors of section 5.1 and the paper's velocity estimator of section 3.1.
+
+The sensor model and the estimator are separate modules so that another estimator
+(a Kalman filter) can replace :class:`PaperEstimator` behind the same
+:class:`SensorObserver`:
+
+- :class:`SensorSpec`: four sprung and four unsprung accelerometers at the damper ends,
+  an IMU at the centre of mass (vertical acceleration, pitch and roll angles), sampled
+  at ``rate_hz`` (400 Hz) with white noise, constant bias and a digital Butterworth
+  low-pass at ``lowpass_hz`` (100 Hz). Accelerometers read the dynamic acceleration
+  (gravity calibrated out) along the body vertical (small angles).
+- :class:`PaperEstimator`: integrates the accelerations (band-limited integrator
+  ``s / (s + w_c)^2``, which rejects bias and drift), forms the body heave, pitch and
+  roll rates at the centre of mass, moves them to the four corners with the geometric
+  layout, and gives each damper's relative velocity.
+
+The simulator calls the observer once per step of ``1 / rate_hz``; controllers that
+run slower are wrapped in :class:`HeldController`. :func:`full_vehicle_loop` puts the
+pieces together.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import scipy.signal
+
+from workbench._validate import ParameterError, check_nonnegative, check_positive
+from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, true_observer
+from workbench.simulate import closed_loop
+
+__all__ = [
+    "HeldController",
+    "Measurements",
+    "PaperEstimator",
+    "SensorObserver",
+    "SensorSpec",
+    "check_rates",
+    "full_vehicle_loop",
+]
+
+N_CHANNELS = 11  # a_s (4), a_u (4), IMU a_g, theta, phi
+
+
+class Measurements(NamedTuple):
+    """One sample of the sensor set (after the low-pass), SI units."""
+
+    a_s: jax.Array  # (4,) body accelerometers above the dampers [m/s^2]
+    a_u: jax.Array  # (4,) wheel-side accelerometers [m/s^2]
+    a_g: jax.Array  # IMU vertical acceleration at the centre of mass [m/s^2]
+    theta: jax.Array  # IMU pitch angle [rad]
+    phi: jax.Array  # IMU roll angle [rad]
+
+
+@functools.lru_cache(maxsize=64)
+def _butter(order: int, cutoff_hz: float, rate_hz: float) -> tuple[tuple, tuple]:
+    b, a = scipy.signal.butter(order, cutoff_hz, btype="low", fs=rate_hz)
+    return tuple(float(v) for v in b), tuple(float(v) for v in a)
+
+
+@functools.lru_cache(maxsize=64)
+def _band_integrator(cutoff_hz: float, rate_hz: float) -> tuple[tuple, tuple]:
+    """Tustin discretisation of ``s / (s + w_c)^2``."""
+    wc = 2.0 * math.pi * cutoff_hz
+    b, a = scipy.signal.bilinear([1.0, 0.0], [1.0, 2.0 * wc, wc * wc], fs=rate_hz)
+    return tuple(float(v) for v in b), tuple(float(v) for v in a)
+
+
+def _iir_init(order: int, n: int) -> jax.Array:
+    return jnp.zeros((order, n))
+
+
+def _iir_step(b: tuple, a: tuple, z: jax.Array, x: jax.Array):
+    """Direct form II transposed, one sample for every channel; ``a[0] = 1``."""
+    y = b[0] * x + z[0]
+    order = len(a) - 1
+    rows = [z[k + 1] + b[k + 1] * x - a[k + 1] * y for k in range(order - 1)]
+    rows.append(b[order] * x - a[order] * y)
+    return jnp.stack(rows), y
+
+
+class SensorSpec(eqx.Module):
+    """Sensor set of section 5.1 (noise std and bias per sensor type, SI units).
+
+    Attributes
+    ----------
+    rate_hz : float
+        Sampling rate [Hz] (400).
+    lowpass_hz : float
+        Butterworth low-pass cut-off [Hz] (100); ``lowpass_order`` its order (2).
+    acc_noise_std, acc_bias : float or (4,)
+        Sprung and unsprung accelerometers: white noise std and bias [m/s^2].
+    imu_acc_noise_std, imu_acc_bias : float
+        IMU vertical acceleration noise std and bias [m/s^2].
+    angle_noise_std, angle_bias : float
+        IMU pitch and roll noise std and bias [rad].
+    """
+
+    rate_hz: float = eqx.field(static=True, default=400.0)
+    lowpass_hz: float = eqx.field(static=True, default=100.0)
+    lowpass_order: int = eqx.field(static=True, default=2)
+    acc_noise_std: Any = 0.05
+    acc_bias: Any = 0.0
+    imu_acc_noise_std: Any = 0.02
+    imu_acc_bias: Any = 0.0
+    angle_noise_std: Any = math.radians(0.02)
+    angle_bias: Any = 0.0
+
+    def __check_init__(self) -> None:
+        o = "SensorSpec"
+        check_positive(o, "rate_hz", self.rate_hz)
+        check_positive(o, "lowpass_hz", self.lowpass_hz)
+        if not self.lowpass_hz < 0.5 * self.rate_hz:
+            raise ParameterError(
+                f"{o}.lowpass_hz = {self.lowpass_hz} must be below the Nyquist frequency "
+                f"{0.5 * self.rate_hz} Hz of rate_hz = {self.rate_hz}"
+            )
+        if not (isinstance(self.lowpass_order, int) and 1 <= self.lowpass_order <= 8):
+            raise ParameterError(f"{o}.lowpass_order = {self.lowpass_order!r} must be 1..8")
+        for name in ("acc_noise_std", "imu_acc_noise_std", "angle_noise_std"):
+            check_nonnegative(o, name, getattr(self, name))
+
+    def init(self) -> jax.Array:
+        """Low-pass filter state."""
+        return _iir_init(self.lowpass_order, N_CHANNELS)
+
+    def true_channels(self, plant, x, xdot, params: FullVehicleParams) -> jax.Array:
+        """The 11 noise-free channels ``[a_s (4), a_u (4), a_g, theta, phi]``."""
+        a_s = plant.sprung_acc(xdot, params)
+        return jnp.concatenate([a_s, xdot[10:14], jnp.stack([xdot[7], x[1], x[2]])])
+
+    def step(
+        self, state, plant, x, xdot, params, key, normal=None
+    ) -> tuple[jax.Array, Measurements]:
+        """Sample, add noise and bias, low-pass; returns ``(state, measurements)``.
+
+        ``normal`` (11,) are the standard normal draws for this sample; when absent
+        they are drawn from ``key``.
+        """
+        ones4 = jnp.ones(4)
+        std = jnp.concatenate(
+            [
+                ones4 * self.acc_noise_std,
+                ones4 * self.acc_noise_std,
+                jnp.stack(
+                    [
+                        jnp.asarray(self.imu_acc_noise_std, float),
+                        jnp.asarray(self.angle_noise_std, float),
+                        jnp.asarray(self.angle_noise_std, float),
+                    ]
+                ),
+            ]
+        )
+        bias = jnp.concatenate(
+            [
+                ones4 * self.acc_bias,
+                ones4 * self.acc_bias,
+                jnp.stack(
+                    [
+                        jnp.asarray(self.imu_acc_bias, float),
+                        jnp.asarray(self.angle_bias, float),
+                        jnp.asarray(self.angle_bias, float),
+                    ]
+                ),
+            ]
+        )
+        raw = self.true_channels(plant, x, xdot, params)
+        if normal is None:
+            normal = jax.random.normal(key, (N_CHANNELS,), dtype=raw.dtype)
+        raw = raw + bias + std * normal
+        b, a = _butter(self.lowpass_order, float(self.lowpass_hz), float(self.rate_hz))
+        state, y = _iir_step(b, a, state, raw)
+        return state, Measurements(y[0:4], y[4:8], y[8], y[9], y[10])
+
+
+class _Layout(NamedTuple):
+    pitch_levers: jax.Array
+    roll_levers: jax.Array
+    body_from_corners: jax.Array  # (3, 4) least squares [a_g, theta'', phi''] from a_s
+
+
+class PaperEstimator(eqx.Module):
+    """Section 3.1: integrate, low-pass, corner velocities from the centre-of-mass signals.
+
+    Heave acceleration from the IMU; pitch and roll accelerations from the four body
+    accelerometers (least squares on ``a_si = a_g + a_i theta'' + b_i phi''``); each
+    integrated by ``s / (s + w_c)^2`` with ``w_c = 2 pi highpass_hz``; corner
+    velocities ``v_si = v_g + a_i theta' + b_i phi'``; wheel velocities from the wheel
+    accelerometers; damper relative velocity ``v_si - v_ui``.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Sample rate of the measurements [Hz].
+    highpass_hz : float
+        Cut-off of the band-limited integrator [Hz] (integration drift and bias).
+    """
+
+    rate_hz: float = eqx.field(static=True, default=400.0)
+    highpass_hz: float = eqx.field(static=True, default=0.1)
+
+    def __check_init__(self) -> None:
+        check_positive("PaperEstimator", "rate_hz", self.rate_hz)
+        check_positive("PaperEstimator", "highpass_hz", self.highpass_hz)
+        if not self.highpass_hz < 0.5 * self.rate_hz:
+            raise ParameterError(
+                f"PaperEstimator.highpass_hz = {self.highpass_hz} must be below Nyquist"
+            )
+
+    def init(self, plant, params: FullVehicleParams):
+        a, b = params.pitch_levers, params.roll_levers
+        g = jnp.stack([jnp.ones(4), a, b], axis=1)
+        layout = _Layout(a, b, jnp.linalg.pinv(g))
+        return layout, _iir_init(2, 7)
+
+    def step(self, state, meas: Measurements):
+        layout, z = state
+        body = layout.body_from_corners @ meas.a_s
+        acc = jnp.concatenate([jnp.stack([meas.a_g, body[1], body[2]]), meas.a_u])
+        b, a = _band_integrator(float(self.highpass_hz), float(self.rate_hz))
+        z, vel = _iir_step(b, a, z, acc)
+        v_s = vel[0] + layout.pitch_levers * vel[1] + layout.roll_levers * vel[2]
+        obs = FullVehicleObs(
+            v_s=v_s, v_u=vel[3:7], a_s=meas.a_s, theta=meas.theta, phi=meas.phi, a_g=meas.a_g
+        )
+        return (layout, z), obs
+
+
+class SensorObserver(eqx.Module):
+    """Observer hook for :func:`workbench.simulate.closed_loop`: sensors then estimator.
+
+    ``noise`` optionally holds the standard normal draws of the whole run, shape
+    ``(n_samples, 11)``, sample ``k`` used at ``t = k / rate_hz``; drawing them in one
+    batch is much faster than one draw per step. Without it each step draws from its
+    key. :meth:`with_noise` fills it.
+    """
+
+    sensors: SensorSpec = SensorSpec()
+    estimator: Any = PaperEstimator()
+    noise: jax.Array | None = None
+
+    def with_noise(self, key: jax.Array, n_samples: int) -> SensorObserver:
+        """A copy with the noise draws of ``n_samples`` samples taken from ``key``."""
+        table = jax.random.normal(key, (n_samples, N_CHANNELS))
+        return SensorObserver(self.sensors, self.estimator, table)
+
+    def init(self, plant, params):
+        return params, self.sensors.init(), self.estimator.init(plant, params)
+
+    def step(self, state, plant, x, xdot, road_value, t, key):
+        params, s_state, e_state = state
+        normal = None
+        if self.noise is not None:
+            k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
+            normal = self.noise[jnp.clip(k, 0, self.noise.shape[0] - 1)]
+        s_state, meas = self.sensors.step(s_state, plant, x, xdot, params, key, normal)
+        e_state, obs = self.estimator.step(e_state, meas)
+        return (params, s_state, e_state), obs
+
+
+def check_rates(sensor_rate_hz: float, control_rate_hz: float) -> int:
+    """Number of sensor samples per control period; the ratio must be a whole number.
+
+    Raises
+    ------
+    ParameterError
+        If either rate is not positive or ``sensor_rate_hz`` is not an integer
+        multiple of ``control_rate_hz``.
+    """
+    for name, v in (("sensor_rate_hz", sensor_rate_hz), ("control_rate_hz", control_rate_hz)):
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise ParameterError(f"{name} = {v!r} must be a number > 0")
+    ratio = sensor_rate_hz / control_rate_hz
+    k = round(ratio)
+    if k < 1 or abs(ratio - k) > 1e-9 * max(ratio, 1.0):
+        raise ParameterError(
+            f"sensor_rate_hz = {sensor_rate_hz:g} is not an integer multiple of "
+            f"control_rate_hz = {control_rate_hz:g} (ratio {ratio:.6g})"
+        )
+    return k
+
+
+class HeldController(eqx.Module):
+    """Runs ``inner`` every ``hold`` calls and holds its (4,) command in between.
+
+    The simulator steps at the sensor rate; this makes the controller run at
+    ``sensor rate / hold``. Scalar commands are broadcast to the four corners.
+    """
+
+    inner: Any
+    hold: int = eqx.field(static=True, default=1)
+
+    def __check_init__(self) -> None:
+        if not (isinstance(self.hold, int) and self.hold >= 1):
+            raise ParameterError(f"HeldController.hold = {self.hold!r} must be an integer >= 1")
+
+    def init(self):
+        return self.inner.init(), jnp.zeros((), dtype=jnp.int32), jnp.zeros(4)
+
+    def step(self, state, obs):
+        c_state, count, last = state
+        new_c, u = self.inner.step(c_state, obs)
+        u = jnp.broadcast_to(jnp.asarray(u, dtype=jnp.result_type(obs.v_s)), (4,))
+        if self.hold == 1:
+            return (new_c, count, u), u
+        fire = count % self.hold == 0
+        u = jnp.where(fire, u, last)
+        c_state = jax.tree_util.tree_map(lambda n, o: jnp.where(fire, n, o), new_c, c_state)
+        return (c_state, count + 1, u), u
+
+
+def full_vehicle_loop(
+    plant,
+    params: FullVehicleParams,
+    controller,
+    road,
+    *,
+    duration_s: float,
+    observer=None,
+    control_rate_hz: float = 400.0,
+    integration_rate_hz: float = 2000.0,
+    key: jax.Array | None = None,
+):
+    """Pure closed loop of the full vehicle with sensors (traceable, ``vmap``-able).
+
+    The simulator steps at the observer's sensor rate (``observer.sensors.rate_hz``,
+    or ``control_rate_hz`` for a true-state observer); the controller runs at
+    ``control_rate_hz`` through :class:`HeldController`; the plant is integrated by RK4
+    at ``integration_rate_hz``. A :class:`SensorObserver` without a noise table gets
+    one drawn from ``key``. Returns the :class:`workbench.simulate.Trajectory`.
+
+    Raises
+    ------
+    ParameterError
+        If the sensor rate is not a multiple of the control rate, the integration
+        rate not a multiple of the sensor rate, or ``duration_s`` not positive.
+    """
+    if observer is None:
+        observer = true_observer()
+    sensor_rate = getattr(getattr(observer, "sensors", None), "rate_hz", control_rate_hz)
+    hold = check_rates(sensor_rate, control_rate_hz)
+    est_rate = getattr(getattr(observer, "estimator", None), "rate_hz", sensor_rate)
+    if est_rate != sensor_rate:
+        raise ParameterError(
+            f"estimator rate_hz = {est_rate:g} differs from sensor rate_hz = {sensor_rate:g}"
+        )
+    ratio = integration_rate_hz / sensor_rate
+    n_sub = round(ratio)
+    if n_sub < 1 or abs(ratio - n_sub) > 1e-9 * ratio:
+        raise ParameterError(
+            f"integration_rate_hz = {integration_rate_hz:g} is not an integer multiple of "
+            f"the sensor rate {sensor_rate:g} Hz"
+        )
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ParameterError(f"duration_s = {duration_s!r} must be > 0")
+    dt = 1.0 / sensor_rate
+    n_steps = round(duration_s * sensor_rate)
+    key = jax.random.PRNGKey(0) if key is None else key
+    if isinstance(observer, SensorObserver) and observer.noise is None:
+        observer = observer.with_noise(jax.random.fold_in(key, 0x5E45), n_steps)
+    return closed_loop(
+        plant,
+        params,
+        HeldController(controller, hold),
+        road,
+        n_steps=n_steps,
+        dt_control=dt,
+        n_substeps=n_sub,
+        observer=observer,
+        key=key,
+    )
+
