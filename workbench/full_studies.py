@@ -77,6 +77,17 @@ METRIC_NAMES = (
     "peak_roll_deg",
 )
 MODE_METRIC = {"vertical": "rms_body_acc", "pitch": "rms_pitch_deg", "roll": "rms_roll_deg"}
+# Below these passive levels a motion counts as not excited (a symmetric track leaves
+# roll at rounding level) and no reduction ratio is formed: m/s^2, deg, m, N.
+NOT_EXCITED = {"acc": 1e-2, "deg": 1e-2, "travel": 1e-5, "load": 1.0}
+
+
+def _floor(metric: str) -> float:
+    if "acc" in metric:
+        return NOT_EXCITED["acc"]
+    if metric.endswith("_deg"):
+        return NOT_EXCITED["deg"]
+    return NOT_EXCITED["travel"] if "travel" in metric else NOT_EXCITED["load"]
 
 # Tables 6-10: rows (label, metric, passive, sky-hook, combined, Gamma_sky [%], Gamma_comb [%]).
 PAPER_TABLES: dict[str, dict[str, Any]] = {
@@ -478,7 +489,7 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
 
 def _gamma(metrics, ctrl, m):
     p0 = metrics["passive"][m]
-    if p0 == 0:
+    if p0 < _floor(m):
         return float("nan")
     return reduction_ratio(p0, metrics[ctrl][m])
 
@@ -486,14 +497,14 @@ def _gamma(metrics, ctrl, m):
 def _gamma_reps(per_rep, ctrl, m):
     vals = []
     for a, b in zip(per_rep["passive"], per_rep[ctrl], strict=True):
-        if a[m] > 0:
+        if a[m] >= _floor(m):
             vals.append(reduction_ratio(a[m], b[m]))
     return np.asarray(vals)
 
 
 def _fmt_gamma(g, reps):
     if not np.isfinite(g):
-        return "n/a"
+        return "n/a (not excited)"
     if len(reps) > 1:
         return f"{g:+.1f} ± {np.std(reps, ddof=1):.1f}"
     return f"{g:+.1f}"
@@ -525,7 +536,10 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
             verdict = []
             for ctrl in ("skyhook", "combined"):
                 g = _gamma(metrics, ctrl, m)
-                verdict.append(f"{ctrl} {'yes' if g > 0 else 'NO'} ({g:+.1f} %)")
+                if not np.isfinite(g):
+                    verdict.append(f"{ctrl} n/a (not excited)")
+                else:
+                    verdict.append(f"{ctrl} {'yes' if g > 0 else 'NO'} ({g:+.1f} %)")
             lines.append(f"- {mode} (`{m}`): " + ", ".join(verdict))
     table = cfg["paper_table"]
     if table != "none":

@@ -545,8 +545,15 @@ class FullVehicle(eqx.Module):
         """State derivative: Newton-Euler for the body and the wheels, eq. (A-1) with MR forces."""
         _, _, v_rel, _, f_body, f_tyre = self._forces(x, road, params)
         a, b = params.pitch_levers, params.roll_levers
-        to_body = jnp.stack([jnp.ones(4) / params.m_s, a / params.i_yy, b / params.i_xx])
-        acc_body = to_body @ f_body
+        # Elementwise sums, not a dot product: a fused multiply-add would leave a
+        # rounding residue that excites roll on a symmetric vehicle and road.
+        acc_body = jnp.stack(
+            [
+                jnp.sum(f_body) / params.m_s,
+                jnp.sum(a * f_body) / params.i_yy,
+                jnp.sum(b * f_body) / params.i_xx,
+            ]
+        )
         acc_wheel = (f_tyre - f_body) / params.m_u
         zdot = self._bouc_wen_zdot(params.damper, v_rel, x[14:18])
         cmd = jnp.broadcast_to(u, (4,))

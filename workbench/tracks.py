@@ -137,7 +137,8 @@ TRACK_DIMENSIONS: dict[str, dict[str, tuple[Any, float, float, str]]] = {
         "road_class": ("C", None, None, "ISO 8608 class A-H"),
         "lr_coherence": (0.0, 0.0, 1.0, "left/right correlation (0 independent, 1 identical)"),
         "n1_per_m": (0.011, 1e-4, 1.0, "low cut-off spatial frequency of eq. (12) [1/m]"),
-        "fade_m": (5.0, 0.0, 1e3, "linear fade-in from x = 0 [m]"),
+        "start_m": (3.0, 0.0, 1e4, "flat lead-in [m]"),
+        "fade_m": (5.0, 0.0, 1e3, "linear fade-in after start_m [m]"),
     },
 }
 for _name in ("belgian_block", "cobblestone"):
@@ -348,7 +349,7 @@ def _iso(track, x, wheelbase, seed):
     """
     d = track.dims
     a, b = _iso_pair(x, str(d["road_class"]), float(d["lr_coherence"]), float(d["n1_per_m"]), seed)
-    w = _fade(x, 0.0, float(d["fade_m"]))
+    w = _fade(x, float(d["start_m"]), float(d["fade_m"]))
     return w * a, w * b
 
 
