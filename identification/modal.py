@@ -282,7 +282,10 @@ def report(result: CalibrationResult, priors: dict[str, Prior] = SUV_PRIORS) -> 
     """Markdown tables of the fit: frequencies, parameters and their identifiability."""
     lines = ["| mode | Appendix A [Hz] | fitted [Hz] | error [%] |", "|---|---|---|---|"]
     for lab, t, f, e in zip(
-        result.labels, result.targets_hz, result.frequencies_hz, result.relative_errors,
+        result.labels,
+        result.targets_hz,
+        result.frequencies_hz,
+        result.relative_errors,
         strict=True,
     ):
         lines.append(f"| {lab} | {t:.2f} | {f:.4f} | {100 * e:+.3f} |")

@@ -142,8 +142,9 @@ def test_trigger_threshold_is_strict():
 
 def _obs(v_s, v_u, th, ph):
     z = jnp.zeros(4)
-    return FullVehicleObs(jnp.asarray(v_s), jnp.asarray(v_u), z, jnp.asarray(th), jnp.asarray(ph),
-                          jnp.asarray(0.0))
+    return FullVehicleObs(
+        jnp.asarray(v_s), jnp.asarray(v_u), z, jnp.asarray(th), jnp.asarray(ph), jnp.asarray(0.0)
+    )
 
 
 def test_attitude_controller_threshold_and_corners():
@@ -190,8 +191,9 @@ def test_mixed_with_rho1_mu0_equals_skyhook_and_imax0_is_passive():
     passive = MixedController.for_vehicle(SUV_DEFAULT, i_max=0.0)
     for _ in range(50):
         obs = _obs(rng.normal(size=4), rng.normal(size=4), *rng.normal(scale=0.02, size=2))
-        np.testing.assert_array_equal(np.asarray(mixed.step((), obs)[1]),
-                                      np.asarray(sky.step((), obs)[1]))
+        np.testing.assert_array_equal(
+            np.asarray(mixed.step((), obs)[1]), np.asarray(sky.step((), obs)[1])
+        )
         np.testing.assert_array_equal(np.asarray(passive.step((), obs)[1]), 0.0)
 
 

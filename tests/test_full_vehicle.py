@@ -37,8 +37,15 @@ ZERO_DAMPER = MRDamperParams(
 def asymmetric(**kw) -> FullVehicleParams:
     """A vehicle with four different corners (reveals sign errors that symmetry hides)."""
     base = dict(
-        m_s=1800.0, i_yy=3100.0, i_xx=750.0, l_f=1.2, l_r=1.55, b_f=1.52, b_r=1.58,
-        k_s=(31e3, 27e3, 35e3, 29e3), k_t=(250e3, 262e3, 281e3, 295e3),
+        m_s=1800.0,
+        i_yy=3100.0,
+        i_xx=750.0,
+        l_f=1.2,
+        l_r=1.55,
+        b_f=1.52,
+        b_r=1.58,
+        k_s=(31e3, 27e3, 35e3, 29e3),
+        k_t=(250e3, 262e3, 281e3, 295e3),
         m_u=(160.0, 171.0, 152.0, 148.0),
     )
     base.update(kw)
@@ -61,18 +68,30 @@ def test_mass_and_stiffness_symmetric_positive_definite(p):
         assert np.linalg.eigvalsh(mat).min() > 0.0
     # independent generalised eigen-solver gives the same frequencies as modal_analysis
     w2 = scipy.linalg.eigh(k, m, eigvals_only=True)
-    assert_allclose(np.asarray(modal_analysis(p).frequencies_hz), np.sqrt(w2) / (2 * np.pi),
-                    rtol=1e-10)
+    assert_allclose(
+        np.asarray(modal_analysis(p).frequencies_hz), np.sqrt(w2) / (2 * np.pi), rtol=1e-10
+    )
 
 
 def test_energy_conserved_without_damping():
     """Zero damping, still road: kinetic + elastic energy is constant to 1e-6 over 10 s."""
     p = asymmetric(damper=ZERO_DAMPER, tyre_liftoff=False)
-    x0 = jnp.zeros(22).at[0].set(0.02).at[1].set(0.01).at[2].set(-0.012).at[3:7].set(
-        jnp.array([0.005, -0.004, 0.003, -0.006])
-    ).at[8].set(0.05)
-    traj = simulate(FullVehicle(), p, _Zero(), lambda t: jnp.zeros(4), 10.0, x0=x0,
-                    observer=true_observer())
+    x0 = (
+        jnp.zeros(22)
+        .at[0]
+        .set(0.02)
+        .at[1]
+        .set(0.01)
+        .at[2]
+        .set(-0.012)
+        .at[3:7]
+        .set(jnp.array([0.005, -0.004, 0.003, -0.006]))
+        .at[8]
+        .set(0.05)
+    )
+    traj = simulate(
+        FullVehicle(), p, _Zero(), lambda t: jnp.zeros(4), 10.0, x0=x0, observer=true_observer()
+    )
     e = np.asarray(energy(traj.states, jnp.zeros(4), p))
     assert e[0] > 1.0
     assert np.max(np.abs(e / e[0] - 1.0)) < 1e-6
@@ -94,15 +113,26 @@ def test_static_equilibrium_corner_loads_lever_rule():
     assert q[0] < 0 and abs(q[2]) < 1e-15  # body sinks, no roll
     # asymmetric vehicle: loads still balance weight and the pitch/roll moments about the CoM
     pa = asymmetric()
-    _, sa, ta = (np.asarray(v) for v in static_equilibrium(pa))
+    _, sa, _ta = (np.asarray(v) for v in static_equilibrium(pa))
     assert_allclose(sa.sum(), float(pa.m_s) * g, rtol=1e-12)
     assert_allclose(np.dot(np.asarray(pa.pitch_levers), sa), 0.0, atol=1e-8)
     assert_allclose(np.dot(np.asarray(pa.roll_levers), sa), 0.0, atol=1e-8)
 
 
 def _sym_vehicle(**kw):
-    base = dict(m_s=2000.0, i_yy=3600.0, i_xx=900.0, l_f=1.4, l_r=1.4, b_f=1.6, b_r=1.6,
-                k_s=30e3, k_t=270e3, m_u=180.0, damper=TABLE1_CORRECTED)
+    base = dict(
+        m_s=2000.0,
+        i_yy=3600.0,
+        i_xx=900.0,
+        l_f=1.4,
+        l_r=1.4,
+        b_f=1.6,
+        b_r=1.6,
+        k_s=30e3,
+        k_t=270e3,
+        m_u=180.0,
+        damper=TABLE1_CORRECTED,
+    )
     base.update(kw)
     return FullVehicleParams(**base)
 
@@ -111,8 +141,9 @@ def test_pure_heave_input_excites_no_pitch_or_roll_on_symmetric_vehicle():
     road = lambda t: 0.03 * jnp.sin(2 * jnp.pi * 1.3 * t) * jnp.ones(4)  # noqa: E731
     from workbench.attitude import CornerSkyHook
 
-    traj = simulate(FullVehicle(), _sym_vehicle(), CornerSkyHook(), road, 3.0,
-                    observer=true_observer())
+    traj = simulate(
+        FullVehicle(), _sym_vehicle(), CornerSkyHook(), road, 3.0, observer=true_observer()
+    )
     s = traj.signals
     heave = np.max(np.abs(np.asarray(traj.states)[:, 0]))
     assert heave > 0.01 and np.max(np.abs(np.asarray(s["body_acc"]))) > 1.0
@@ -121,8 +152,9 @@ def test_pure_heave_input_excites_no_pitch_or_roll_on_symmetric_vehicle():
     assert 1.4 * np.max(np.abs(np.asarray(s["pitch"]))) < 1e-12 * heave
     assert 0.8 * np.max(np.abs(np.asarray(s["roll"]))) < 1e-12 * heave
     # the calibrated SUV is left/right symmetric: heave input, no roll (pitch is coupled)
-    traj = simulate(FullVehicle(), SUV_DEFAULT, CornerSkyHook(), road, 3.0,
-                    observer=true_observer())
+    traj = simulate(
+        FullVehicle(), SUV_DEFAULT, CornerSkyHook(), road, 3.0, observer=true_observer()
+    )
     assert np.max(np.abs(np.asarray(traj.signals["roll"]))) < 1e-12 * heave
     assert np.max(np.abs(np.asarray(traj.signals["pitch"]))) > 1e-4
 
@@ -134,8 +166,11 @@ def test_appendix_a_entry_by_entry():
     a2, b2 = a[7:, :7], b[7:, :]
     pa2, pb2 = appendix_a_printed(p)
     names = [f"{r}{j + 1}" for r in "abcdefg" for j in range(7)]
-    differ = {n for n, x, y in zip(names, a2.ravel(), pa2.ravel(), strict=True)
-              if not np.isclose(x, y, rtol=1e-12, atol=1e-12)}
+    differ = {
+        n
+        for n, x, y in zip(names, a2.ravel(), pa2.ravel(), strict=True)
+        if not np.isclose(x, y, rtol=1e-12, atol=1e-12)
+    }
     assert differ == {"b3", "c5"}
     assert_allclose(b2, pb2, rtol=1e-12, atol=1e-15)
     assert_allclose(a[:7], np.hstack([np.zeros((7, 7)), np.eye(7)]), rtol=0)
@@ -153,8 +188,8 @@ def test_rhs_linearisation_is_the_state_space():
     p = asymmetric(damper=passive_damper(1500.0), tyre_liftoff=False)
     plant = FullVehicle()
     x0, u0, r0 = jnp.zeros(22), jnp.zeros(4), jnp.zeros(4)
-    jx = np.asarray(jax.jacfwd(plant.rhs, argnums=0)(x0, u0, r0, p))
-    jr = np.asarray(jax.jacfwd(plant.rhs, argnums=2)(x0, u0, r0, p))
+    jx, jr = jax.jit(jax.jacfwd(plant.rhs, argnums=(0, 2)))(x0, u0, r0, p)
+    jx, jr = np.asarray(jx), np.asarray(jr)
     a, b, _, _ = (np.asarray(v) for v in state_space(p, c_lin=1500.0))
     assert_allclose(jx[:14, :14], a, rtol=1e-12, atol=1e-12)
     assert_allclose(jr[:14], b[:, :4], rtol=1e-12, atol=1e-12)
@@ -171,7 +206,11 @@ def test_closed_loop_matches_scipy_solve_ivp_of_state_space():
     am, fr = np.asarray(amp), np.asarray(freq)
     sol = scipy.integrate.solve_ivp(
         lambda t, x: a @ x + b[:, :4] @ (am * np.sin(2 * np.pi * fr * t)),
-        (0.0, 2.0), np.zeros(14), t_eval=np.asarray(traj.t), rtol=1e-10, atol=1e-13,
+        (0.0, 2.0),
+        np.zeros(14),
+        t_eval=np.asarray(traj.t),
+        rtol=1e-10,
+        atol=1e-13,
         method="DOP853",
     )
     ours = np.asarray(traj.states)[:, :14]
@@ -185,8 +224,11 @@ def test_integer_power_fast_path_matches_eq1(n):
     plant = FullVehicle(bw_n=n)
     rng = np.random.default_rng(n)
     v, z = rng.normal(size=4), rng.normal(scale=0.8, size=4)
-    assert_allclose(plant._bouc_wen_zdot(d, jnp.asarray(v), jnp.asarray(z)),
-                    bouc_wen_zdot(d, jnp.asarray(v), jnp.asarray(z)), rtol=1e-13)
+    assert_allclose(
+        plant._bouc_wen_zdot(d, jnp.asarray(v), jnp.asarray(z)),
+        bouc_wen_zdot(d, jnp.asarray(v), jnp.asarray(z)),
+        rtol=1e-13,
+    )
     assert FullVehicle.for_params(SUV_DEFAULT.with_damper(d)).bw_n == n
     assert FullVehicle.for_params(SUV_DEFAULT.with_damper(d.replace(n=1.5))).bw_n is None
 
@@ -207,8 +249,11 @@ def test_passive_damper_is_linear_and_tyre_cannot_pull():
     x = jnp.zeros(22).at[3].set(0.2)
     f = plant.tyre_force(x, jnp.zeros(4), p)
     assert_allclose(f[0], -p.tyre_preload[0], rtol=1e-12)
-    assert_allclose(FullVehicle().tyre_force(x, jnp.zeros(4), p.replace(tyre_liftoff=False))[0],
-                    -float(p.k_t[0]) * 0.2, rtol=1e-12)
+    assert_allclose(
+        FullVehicle().tyre_force(x, jnp.zeros(4), p.replace(tyre_liftoff=False))[0],
+        -float(p.k_t[0]) * 0.2,
+        rtol=1e-12,
+    )
 
 
 def test_bad_parameters_are_clear_errors():
@@ -233,8 +278,16 @@ def test_vmap_over_parameters_matches_single_runs():
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *ps)
 
     def run(p):
-        return closed_loop(plant, p, _Zero(), road, n_steps=200, dt_control=1 / 400,
-                           n_substeps=5, observer=true_observer()).signals["body_acc"]
+        return closed_loop(
+            plant,
+            p,
+            _Zero(),
+            road,
+            n_steps=200,
+            dt_control=1 / 400,
+            n_substeps=5,
+            observer=true_observer(),
+        ).signals["body_acc"]
 
     batch = jax.jit(jax.vmap(run))(stacked)
     for i, p in enumerate(ps):

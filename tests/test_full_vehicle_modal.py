@@ -30,11 +30,23 @@ from workbench.full_vehicle import (
 
 def _default_vector() -> np.ndarray:
     p = SUV_DEFAULT
-    return np.array([
-        float(p.m_s), float(p.i_yy), float(p.i_xx), float(p.l_f), float(p.l_r), float(p.b_f),
-        float(p.b_r), float(p.k_s[0]), float(p.k_s[2]), float(p.k_t[0]), float(p.k_t[2]),
-        float(p.m_u[0]), float(p.m_u[2]),
-    ])
+    return np.array(
+        [
+            float(p.m_s),
+            float(p.i_yy),
+            float(p.i_xx),
+            float(p.l_f),
+            float(p.l_r),
+            float(p.b_f),
+            float(p.b_r),
+            float(p.k_s[0]),
+            float(p.k_s[2]),
+            float(p.k_t[0]),
+            float(p.k_t[2]),
+            float(p.m_u[0]),
+            float(p.m_u[2]),
+        ]
+    )
 
 
 def test_default_set_hits_appendix_a_within_2_percent():
@@ -54,8 +66,18 @@ def test_default_set_hits_appendix_a_within_2_percent():
 
 def test_decoupled_limits_are_analytic():
     """Very stiff tyres and light wheels decouple the body modes: f = sqrt(k/m) / 2 pi."""
-    p = FullVehicleParams(m_s=2000.0, i_yy=3000.0, i_xx=800.0, l_f=1.4, l_r=1.4, b_f=1.6,
-                          b_r=1.6, k_s=25e3, k_t=1e9, m_u=1.0)
+    p = FullVehicleParams(
+        m_s=2000.0,
+        i_yy=3000.0,
+        i_xx=800.0,
+        l_f=1.4,
+        l_r=1.4,
+        b_f=1.6,
+        b_r=1.6,
+        k_s=25e3,
+        k_t=1e9,
+        m_u=1.0,
+    )
     f = np.sort(np.asarray(modal_frequencies(p)))[:3]
     heave = np.sqrt(4 * 25e3 / 2000.0) / (2 * np.pi)
     pitch = np.sqrt(4 * 25e3 * 1.4**2 / 3000.0) / (2 * np.pi)
@@ -66,7 +88,9 @@ def test_decoupled_limits_are_analytic():
 
 def test_frequency_gradient_matches_central_differences():
     v = jnp.asarray(_default_vector())
-    fun = lambda lv: jnp.sum(modal_frequencies(params_from_vector(jnp.exp(lv))) * jnp.arange(1, 8))  # noqa: E731
+    fun = jax.jit(
+        lambda lv: jnp.sum(modal_frequencies(params_from_vector(jnp.exp(lv))) * jnp.arange(1, 8))
+    )
     lv = jnp.log(v)
     g = np.asarray(jax.grad(fun)(lv))
     h = 1e-6
@@ -76,12 +100,14 @@ def test_frequency_gradient_matches_central_differences():
 
 def test_default_set_is_the_calibration_optimum():
     """The stored SUV_DEFAULT is what calibrate() returns from the documented priors."""
-    res = calibrate(steps=400)
+    res = calibrate(steps=800)
     got = np.array([res.values[n] for n in CALIBRATED_NAMES])
     assert_allclose(got, _default_vector(), rtol=5e-5)
     assert np.max(np.abs(res.relative_errors)) < 1e-3
     g = jax.grad(calibration_loss)(jnp.log(jnp.asarray(_default_vector())))
-    g0 = jax.grad(calibration_loss)(jnp.log(jnp.array([SUV_PRIORS[n].value for n in CALIBRATED_NAMES])))
+    g0 = jax.grad(calibration_loss)(
+        jnp.log(jnp.array([SUV_PRIORS[n].value for n in CALIBRATED_NAMES]))
+    )
     assert float(jnp.linalg.norm(g)) < 1e-2 * float(jnp.linalg.norm(g0))
     text = report(res)
     assert "| heave | 1.15 |" in text and "posterior/prior" in text

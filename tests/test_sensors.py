@@ -40,8 +40,7 @@ def _filter(b, a, x):
 def test_lowpass_matches_scipy_lfilter(key):
     x = np.asarray(jax.random.normal(key, (2000, 11)))
     b, a = _butter(2, 100.0, 400.0)
-    assert_allclose(_filter(b, a, x), scipy.signal.lfilter(b, a, x, axis=0), rtol=1e-10,
-                    atol=1e-12)
+    assert_allclose(_filter(b, a, x), scipy.signal.lfilter(b, a, x, axis=0), rtol=1e-10, atol=1e-12)
     # -3 dB at the 100 Hz cut-off (Butterworth), unit gain at DC
     _, h = scipy.signal.freqz(b, a, worN=[0.0, 100.0], fs=400.0)
     assert_allclose(np.abs(h), [1.0, 1 / math.sqrt(2)], rtol=1e-9)
@@ -76,8 +75,9 @@ def test_observer_estimates_track_the_true_relative_velocities(key):
     plant = FullVehicle.for_params(p)
     road = lambda t: 0.02 * jnp.sin(2 * jnp.pi * jnp.array([1.2, 1.3, 1.4, 1.0]) * t)  # noqa: E731
     obs = SensorObserver(SensorSpec(acc_noise_std=0.05, imu_acc_noise_std=0.02))
-    traj = full_vehicle_loop(plant, p, EchoRelativeVelocity(), road, duration_s=12.0,
-                             observer=obs, key=key)
+    traj = full_vehicle_loop(
+        plant, p, EchoRelativeVelocity(), road, duration_s=12.0, observer=obs, key=key
+    )
     sig = {k: np.asarray(v) for k, v in traj.signals.items()}
     est = np.asarray(traj.commands)
     # implementation: the chain equals low-pass then s/(s + w_c)^2 applied to the true
@@ -108,16 +108,22 @@ def test_closed_loop_with_sensors_close_to_true_state_loop(key):
     road = lambda t: 0.02 * jnp.sin(2 * jnp.pi * jnp.array([1.2, 1.0, 1.2, 1.0]) * t)  # noqa: E731
     ctrl = MixedController.for_vehicle(p)
     a = full_vehicle_loop(plant, p, ctrl, road, duration_s=6.0, key=key).signals["body_acc"]
-    b = full_vehicle_loop(plant, p, ctrl, road, duration_s=6.0, observer=SensorObserver(),
-                          key=key).signals["body_acc"]
+    b = full_vehicle_loop(
+        plant, p, ctrl, road, duration_s=6.0, observer=SensorObserver(), key=key
+    ).signals["body_acc"]
     rms = lambda v: float(jnp.sqrt(jnp.mean(v[800:] ** 2)))  # noqa: E731
     assert rms(a) > 0.3
     assert abs(rms(b) / rms(a) - 1.0) < 0.05
 
 
 def test_noise_and_bias_reach_the_measurements(key):
-    spec = SensorSpec(acc_noise_std=0.1, acc_bias=0.5, angle_noise_std=0.0,
-                      angle_bias=math.radians(1.0), lowpass_hz=190.0)
+    spec = SensorSpec(
+        acc_noise_std=0.1,
+        acc_bias=0.5,
+        angle_noise_std=0.0,
+        angle_bias=math.radians(1.0),
+        lowpass_hz=190.0,
+    )
     plant = FullVehicle()
     x, xd = jnp.zeros(22), jnp.zeros(22)
     keys = jax.random.split(key, 3000)
@@ -164,11 +170,23 @@ def test_rates_must_be_multiples():
         check_rates(-1.0, 400.0)
     obs = SensorObserver(SensorSpec(rate_hz=1000.0), PaperEstimator(rate_hz=1000.0))
     with pytest.raises(ParameterError, match="sensor_rate_hz = 1000"):
-        full_vehicle_loop(FullVehicle(), SUV_DEFAULT, CornerSkyHook(), lambda t: jnp.zeros(4),
-                          duration_s=0.1, observer=obs)
+        full_vehicle_loop(
+            FullVehicle(),
+            SUV_DEFAULT,
+            CornerSkyHook(),
+            lambda t: jnp.zeros(4),
+            duration_s=0.1,
+            observer=obs,
+        )
     with pytest.raises(ParameterError, match="differs from sensor"):
-        full_vehicle_loop(FullVehicle(), SUV_DEFAULT, CornerSkyHook(), lambda t: jnp.zeros(4),
-                          duration_s=0.1, observer=SensorObserver(SensorSpec(rate_hz=800.0)))
+        full_vehicle_loop(
+            FullVehicle(),
+            SUV_DEFAULT,
+            CornerSkyHook(),
+            lambda t: jnp.zeros(4),
+            duration_s=0.1,
+            observer=SensorObserver(SensorSpec(rate_hz=800.0)),
+        )
     with pytest.raises(ParameterError, match="Nyquist"):
         SensorSpec(rate_hz=150.0, lowpass_hz=100.0)
 
@@ -177,8 +195,16 @@ def test_sensor_rate_above_control_rate_holds_the_command(key):
     p = SUV_DEFAULT
     obs = SensorObserver(SensorSpec(rate_hz=800.0), PaperEstimator(rate_hz=800.0))
     road = lambda t: 0.02 * jnp.sin(2 * jnp.pi * 1.3 * t) * jnp.array([1.0, -1.0, 1.0, -1.0])  # noqa: E731
-    traj = full_vehicle_loop(FullVehicle.for_params(p), p, CornerSkyHook(), road,
-                             duration_s=1.0, observer=obs, integration_rate_hz=2400.0, key=key)
+    traj = full_vehicle_loop(
+        FullVehicle.for_params(p),
+        p,
+        CornerSkyHook(),
+        road,
+        duration_s=1.0,
+        observer=obs,
+        integration_rate_hz=2400.0,
+        key=key,
+    )
     u = np.asarray(traj.commands)
     assert u.shape == (800, 4)
     assert_allclose(u[1::2], u[0::2], rtol=0)  # command changes only every second sample

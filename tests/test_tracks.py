@@ -91,16 +91,23 @@ def test_belgian_block_lengths_heights_and_seeds():
 
 
 def test_cobblestone_domes_within_height_range():
-    _, x, left, _ = raw("cobblestone", base_road_class="none", stone_height_min_m=0.01,
-                        stone_height_max_m=0.02)
+    _, x, left, _ = raw(
+        "cobblestone", base_road_class="none", stone_height_min_m=0.01, stone_height_max_m=0.02
+    )
     paved = left[x > 5.0]
     rng_ = paved.max() - paved.min()
     assert 0.009 < rng_ < 0.021
 
 
 def test_iso8608_track_psd_and_left_right_coherence():
-    tr = make_track("iso8608", road_class="B", lr_coherence=1.0, contact_length_m=0.0,
-                    length_m=2000.0, dx_m=0.02)
+    tr = make_track(
+        "iso8608",
+        road_class="B",
+        lr_coherence=1.0,
+        contact_length_m=0.0,
+        length_m=2000.0,
+        dx_m=0.02,
+    )
     x = tr.grid(L)
     left, right = tr.profiles(x, L, seed=5)
     assert_allclose(left, right, rtol=0)

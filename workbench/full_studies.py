@@ -89,13 +89,30 @@ def _floor(metric: str) -> float:
         return NOT_EXCITED["deg"]
     return NOT_EXCITED["travel"] if "travel" in metric else NOT_EXCITED["load"]
 
+
 # Tables 6-10: rows (label, metric, passive, sky-hook, combined, Gamma_sky [%], Gamma_comb [%]).
 PAPER_TABLES: dict[str, dict[str, Any]] = {
     "6": {
         "track": "same_sine",
         "rows": [
-            ("RMS vertical acceleration (m/s^2)", "rms_body_acc", 3.3075, 1.6949, 1.5261, 48.96, 53.86),
-            ("Peak vertical acceleration (m/s^2)", "peak_body_acc", 8.4968, 4.3689, 3.8288, 49.58, 53.94),
+            (
+                "RMS vertical acceleration (m/s^2)",
+                "rms_body_acc",
+                3.3075,
+                1.6949,
+                1.5261,
+                48.96,
+                53.86,
+            ),
+            (
+                "Peak vertical acceleration (m/s^2)",
+                "peak_body_acc",
+                8.4968,
+                4.3689,
+                3.8288,
+                49.58,
+                53.94,
+            ),
         ],
     },
     "7": {
@@ -108,10 +125,26 @@ PAPER_TABLES: dict[str, dict[str, Any]] = {
     "8": {
         "track": "torture_pits",
         "rows": [
-            ("RMS body vertical acceleration (m/s^2)", "rms_body_acc", 0.8918, 0.5576, 0.4669, 37.47, 47.65),
+            (
+                "RMS body vertical acceleration (m/s^2)",
+                "rms_body_acc",
+                0.8918,
+                0.5576,
+                0.4669,
+                37.47,
+                47.65,
+            ),
             ("RMS pitch angle (deg)", "rms_pitch_deg", 0.7826, 0.4428, 0.3849, 43.42, 50.82),
             ("RMS roll angle (deg)", "rms_roll_deg", 0.6591, 0.4312, 0.3997, 34.58, 39.36),
-            ("Peak body vertical acceleration (m/s^2)", "peak_body_acc", 4.6760, 3.1542, 2.5070, 32.54, 46.38),
+            (
+                "Peak body vertical acceleration (m/s^2)",
+                "peak_body_acc",
+                4.6760,
+                3.1542,
+                2.5070,
+                32.54,
+                46.38,
+            ),
             ("Peak pitch angle (deg)", "peak_pitch_deg", 3.3583, 2.5350, 2.1280, 24.52, 36.63),
             ("Peak roll angle (deg)", "peak_roll_deg", 2.8935, 1.8587, 1.7169, 36.80, 40.66),
         ],
@@ -119,19 +152,51 @@ PAPER_TABLES: dict[str, dict[str, Any]] = {
     "9": {
         "track": "impact_bump",
         "rows": [
-            ("RMS body vertical acceleration (m/s^2)", "rms_body_acc", 1.7179, 1.2855, 1.1007, 25.17, 35.93),
+            (
+                "RMS body vertical acceleration (m/s^2)",
+                "rms_body_acc",
+                1.7179,
+                1.2855,
+                1.1007,
+                25.17,
+                35.93,
+            ),
             ("RMS pitch angle (deg)", "rms_pitch_deg", 1.2484, 1.0082, 0.9213, 19.24, 26.20),
-            ("Peak body vertical acceleration (m/s^2)", "peak_body_acc", 6.8667, 4.8167, 3.9020, 29.85, 43.18),
+            (
+                "Peak body vertical acceleration (m/s^2)",
+                "peak_body_acc",
+                6.8667,
+                4.8167,
+                3.9020,
+                29.85,
+                43.18,
+            ),
             ("Peak pitch angle (deg)", "peak_pitch_deg", 3.1782, 2.7381, 2.3354, 13.85, 26.52),
         ],
     },
     "10": {
         "track": "random_mix",
         "rows": [
-            ("RMS body vertical acceleration (m/s^2)", "rms_body_acc", 0.1847, 0.1480, 0.1326, 19.87, 28.21),
+            (
+                "RMS body vertical acceleration (m/s^2)",
+                "rms_body_acc",
+                0.1847,
+                0.1480,
+                0.1326,
+                19.87,
+                28.21,
+            ),
             ("RMS pitch angle (deg)", "rms_pitch_deg", 0.0932, 0.0669, 0.0544, 28.22, 41.63),
             ("RMS roll angle (deg)", "rms_roll_deg", 0.1730, 0.1033, 0.0892, 40.29, 48.44),
-            ("Peak body vertical acceleration (m/s^2)", "peak_body_acc", 0.8187, 0.7288, 0.5555, 10.98, 32.15),
+            (
+                "Peak body vertical acceleration (m/s^2)",
+                "peak_body_acc",
+                0.8187,
+                0.7288,
+                0.5555,
+                10.98,
+                32.15,
+            ),
             ("Peak pitch angle (deg)", "peak_pitch_deg", 0.4181, 0.2724, 0.2499, 34.85, 40.23),
             ("Peak roll angle (deg)", "peak_roll_deg", 0.4922, 0.3756, 0.2806, 23.69, 42.99),
         ],
@@ -184,18 +249,33 @@ _VEHICLE_KEYS = {
 
 def _vehicle_schema() -> dict:
     s = {
-        "damper": Field((str,), default="section22_linear", choices=damper_set_names(),
-                        doc="MR damper parameter set"),
+        "damper": Field(
+            (str,),
+            default="section22_linear",
+            choices=damper_set_names(),
+            doc="MR damper parameter set",
+        ),
         "alpha_n": Field((float,), default=None, doc="override of the hysteretic force alpha [N]"),
-        "tau_coil_s": Field((float,), default=None, lo=0.0, lo_open=True,
-                            doc="override of the coil time constant [s]"),
-        "passive_c_ns_per_m": Field((float,), default=1800.0, lo=0.0,
-                                    doc="original passive damper (section 2.2) [N s/m]"),
+        "tau_coil_s": Field(
+            (float,),
+            default=None,
+            lo=0.0,
+            lo_open=True,
+            doc="override of the coil time constant [s]",
+        ),
+        "passive_c_ns_per_m": Field(
+            (float,), default=1800.0, lo=0.0, doc="original passive damper (section 2.2) [N s/m]"
+        ),
         "tyre_liftoff": Field((bool,), default=True, doc="tyres cannot pull"),
     }
     for key in _VEHICLE_KEYS:
-        s[key] = Field((float,), default=None, lo=0.0, lo_open=True,
-                       doc="override of the calibrated SUV value (SI)")
+        s[key] = Field(
+            (float,),
+            default=None,
+            lo=0.0,
+            lo_open=True,
+            doc="override of the calibrated SUV value (SI)",
+        )
     return s
 
 
@@ -243,8 +323,13 @@ _SENSOR_SCHEMA = {
     "imu_acc_bias_ms2": Field((float,), default=0.0, doc="IMU acceleration bias"),
     "angle_noise_deg": Field((float,), default=0.02, lo=0.0, doc="IMU angle noise std"),
     "angle_bias_deg": Field((float,), default=0.0, doc="IMU angle bias"),
-    "integrator_highpass_hz": Field((float,), default=0.1, lo=0.0, lo_open=True,
-                                    doc="cut-off of the estimator's band-limited integrator"),
+    "integrator_highpass_hz": Field(
+        (float,),
+        default=0.1,
+        lo=0.0,
+        lo_open=True,
+        doc="cut-off of the estimator's band-limited integrator",
+    ),
 }
 
 _SIM_SCHEMA = {
@@ -410,8 +495,9 @@ ROAD_TEST_SCHEMA = {
     "speed_kmh": Field((float,), default=None, doc="vehicle speed; default Table 5"),
     "repetitions": Field((int,), default=5, lo=1, hi=64, doc="road/noise realisations"),
     "seed": Field((int,), default=0, lo=0, doc="base seed"),
-    "paper_table": Field((str,), default="none", choices=("none", *PAPER_TABLES),
-                         doc="Table 6-10 to compare with"),
+    "paper_table": Field(
+        (str,), default="none", choices=("none", *PAPER_TABLES), doc="Table 6-10 to compare with"
+    ),
     "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True, doc="road sampling step"),
     "vehicle": _vehicle_schema(),
     "controller": _CONTROLLER_SCHEMA,
@@ -444,7 +530,11 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     try:
         roads = [
             four_wheel_road(
-                track, float(veh.wheelbase), speed, cfg["duration_s"], cfg["road_dt_s"],
+                track,
+                float(veh.wheelbase),
+                speed,
+                cfg["duration_s"],
+                cfg["road_dt_s"],
                 seed=cfg["seed"] + r,
             )
             for r in range(n_rep)
@@ -463,8 +553,15 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             r_list.append(roads[r])
             k_list.append(jax.random.PRNGKey(cfg["seed"] * 1000 + r))
     sig = run_batch(
-        plant, p_list, c_list, r_list, k_list, observer, cfg["duration_s"],
-        sim["control_rate_hz"], sim["integration_rate_hz"],
+        plant,
+        p_list,
+        c_list,
+        r_list,
+        k_list,
+        observer,
+        cfg["duration_s"],
+        sim["control_rate_hz"],
+        sim["integration_rate_hz"],
     )
     per_rep = {
         name: [trajectory_metrics(sig, i * n_rep + r) for r in range(n_rep)]
@@ -478,9 +575,15 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     write_json(out_dir / "repetitions.json", per_rep)
     write_json(
         out_dir / "setup.json",
-        {"track": track.name, "speed_kmh": speed, "dims": track.dims,
-         "wheelbase_m": float(veh.wheelbase), "repetitions": n_rep,
-         "damper": cfg["vehicle"]["damper"], "sensors": cfg["sensors"]["enabled"]},
+        {
+            "track": track.name,
+            "speed_kmh": speed,
+            "dims": track.dims,
+            "wheelbase_m": float(veh.wheelbase),
+            "repetitions": n_rep,
+            "damper": cfg["vehicle"]["damper"],
+            "sensors": cfg["sensors"]["enabled"],
+        },
     )
     _road_plots(out_dir, sig, n_rep, cfg, track.name)
     report = _road_report(cfg, track, speed, metrics, per_rep)
@@ -519,14 +622,18 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
         f"sensors + paper estimator: {cfg['sensors']['enabled']}. Reduction ratio eq. (13), "
         "mean ± std over repetitions (positive = better than passive)."
     )
-    lines += ["", "| metric | passive | sky-hook | combined | Γ sky-hook [%] | Γ combined [%] |",
-              "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| metric | passive | sky-hook | combined | Γ sky-hook [%] | Γ combined [%] |",
+        "|---|---|---|---|---|---|",
+    ]
     for m in METRIC_NAMES:
         gs, gc = _gamma(metrics, "skyhook", m), _gamma(metrics, "combined", m)
+        fs = _fmt_gamma(gs, _gamma_reps(per_rep, "skyhook", m))
+        fc = _fmt_gamma(gc, _gamma_reps(per_rep, "combined", m))
         lines.append(
             f"| {m} | {metrics['passive'][m]:.4g} | {metrics['skyhook'][m]:.4g} | "
-            f"{metrics['combined'][m]:.4g} | {_fmt_gamma(gs, _gamma_reps(per_rep, 'skyhook', m))} | "
-            f"{_fmt_gamma(gc, _gamma_reps(per_rep, 'combined', m))} |"
+            f"{metrics['combined'][m]:.4g} | {fs} | {fc} |"
         )
     modes = TABLE5_TARGET_MODES.get(track.name)
     if modes:
@@ -544,10 +651,14 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
     table = cfg["paper_table"]
     if table != "none":
         t = PAPER_TABLES[table]
-        lines += ["", f"Table {table} of the paper beside ours (Γ in %):", "",
-                  "| row | paper passive | ours passive | paper Γ sky | ours Γ sky | "
-                  "paper Γ comb | ours Γ comb | sign agrees | combined vs sky-hook (paper / ours) |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"Table {table} of the paper beside ours (Γ in %):",
+            "",
+            "| row | paper passive | ours passive | paper Γ sky | ours Γ sky | "
+            "paper Γ comb | ours Γ comb | sign agrees | combined vs sky-hook (paper / ours) |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for label, m, p0, _ps, _pc, gs_p, gc_p in t["rows"]:
             gs, gc = _gamma(metrics, "skyhook", m), _gamma(metrics, "combined", m)
             agree = all(np.sign(a) == np.sign(b) for a, b in ((gs_p, gs), (gc_p, gc)))
@@ -560,12 +671,15 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
                 f"{'yes' if agree else '**NO**'} | {better_p} / {better_o} |"
             )
         if any(
-            np.sign(_gamma(metrics, c, r[1])) != 1
+            np.sign(_gamma(metrics, c, r[1])) != np.sign(r[5 if c == "skyhook" else 6])
             for r in t["rows"]
             for c in ("skyhook", "combined")
         ):
-            lines += ["", "Where a sign disagrees, docs/full-vehicle.md (section 'Where we "
-                      "disagree with the paper') explains why."]
+            lines += [
+                "",
+                "Where a sign disagrees, docs/full-vehicle.md (section 'Where we "
+                "disagree with the paper') explains why.",
+            ]
     lines += ["", "Plots: `time_history.png`, `psd.png`, `error_bars.png`.", ""]
     return "\n".join(lines)
 
@@ -576,13 +690,19 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fs = cfg["sensors"]["rate_hz"] if cfg["sensors"]["enabled"] else cfg["simulation"][
-        "control_rate_hz"]
+    fs = (
+        cfg["sensors"]["rate_hz"]
+        if cfg["sensors"]["enabled"]
+        else cfg["simulation"]["control_rate_hz"]
+    )
     n = sig["body_acc"].shape[1]
     t = np.arange(n) / fs
     colours = {"passive": "0.4", "skyhook": "tab:blue", "combined": "tab:red"}
-    panels = [("body_acc", "body acc. [m/s²]", 1.0), ("pitch", "pitch [deg]", 180 / np.pi),
-              ("roll", "roll [deg]", 180 / np.pi)]
+    panels = [
+        ("body_acc", "body acc. [m/s²]", 1.0),
+        ("pitch", "pitch [deg]", 180 / np.pi),
+        ("roll", "roll [deg]", 180 / np.pi),
+    ]
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for ax, (key, lab, scale) in zip(axes, panels, strict=True):
         for i, name in enumerate(CONTROLLERS):
@@ -614,11 +734,16 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    vals = [[rms(sig["body_acc"][i * n_rep + r]) for r in range(n_rep)]
-            for i in range(len(CONTROLLERS))]
-    ax.bar(CONTROLLERS, [np.mean(v) for v in vals],
-           yerr=[np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals],
-           color=[colours[c] for c in CONTROLLERS], capsize=6)
+    vals = [
+        [rms(sig["body_acc"][i * n_rep + r]) for r in range(n_rep)] for i in range(len(CONTROLLERS))
+    ]
+    ax.bar(
+        CONTROLLERS,
+        [np.mean(v) for v in vals],
+        yerr=[np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals],
+        color=[colours[c] for c in CONTROLLERS],
+        capsize=6,
+    )
     ax.set_ylabel("RMS body acc. [m/s²]")
     ax.set_title(f"{track_name}: mean ± std over {n_rep} repetition(s)", fontsize=9)
     fig.tight_layout()
@@ -656,8 +781,12 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     try:
         roads = [
             white_noise_road(
-                cfg["seed"] + s, cfg["duration_s"], cfg["road_dt_s"], f_lo_hz=cfg["f_lo_hz"],
-                f_hi_hz=cfg["f_hi_hz"], rms_m=cfg["rms_mm"] * 1e-3,
+                cfg["seed"] + s,
+                cfg["duration_s"],
+                cfg["road_dt_s"],
+                f_lo_hz=cfg["f_lo_hz"],
+                f_hi_hz=cfg["f_hi_hz"],
+                rms_m=cfg["rms_mm"] * 1e-3,
                 independent=cfg["independent_wheels"],
             )
             for s in range(cfg["seeds"])
@@ -667,18 +796,22 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     plant = FullVehicle.for_params(veh, signal_set="body_acc")
     base = _controllers(veh, c)["combined"]
     grid_ctrls = [
-        eqx.tree_at(lambda m: (m.rho, m.mu), base, (float(r), float(u)))
-        for r in rhos
-        for u in mus
+        eqx.tree_at(lambda m: (m.rho, m.mu), base, (float(r), float(u))) for r in rhos for u in mus
     ]
     peaks = np.zeros((cfg["seeds"], len(rhos), len(mus)))
     rmss = np.zeros_like(peaks)
     for s, road in enumerate(roads):
         n = len(grid_ctrls)
         sig = run_batch(
-            plant, [veh] * n, grid_ctrls, [road] * n,
-            [jax.random.PRNGKey(cfg["seed"] * 1000 + s)] * n, observer, cfg["duration_s"],
-            sim["control_rate_hz"], sim["integration_rate_hz"],
+            plant,
+            [veh] * n,
+            grid_ctrls,
+            [road] * n,
+            [jax.random.PRNGKey(cfg["seed"] * 1000 + s)] * n,
+            observer,
+            cfg["duration_s"],
+            sim["control_rate_hz"],
+            sim["integration_rate_hz"],
         )
         acc = sig["body_acc"]
         peaks[s] = np.max(np.abs(acc), axis=1).reshape(len(rhos), len(mus))
@@ -688,59 +821,74 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     ip, jp = int(np.argmin(np.abs(rhos - 0.70))), int(np.argmin(np.abs(mus - 0.10)))
     metrics = {
         f"argmin_rho{rhos[i]:.2f}_mu{mus[j]:.2f}": {
-            "peak_body_acc": float(mean_peak[i, j]), "rms_body_acc": float(rmss.mean(0)[i, j]),
+            "peak_body_acc": float(mean_peak[i, j]),
+            "rms_body_acc": float(rmss.mean(0)[i, j]),
         },
         f"paper_rho{rhos[ip]:.2f}_mu{mus[jp]:.2f}": {
             "peak_body_acc": float(mean_peak[ip, jp]),
             "rms_body_acc": float(rmss.mean(0)[ip, jp]),
         },
         "skyhook_rho1.00_mu0.00": {
-            "peak_body_acc": float(mean_peak[-1, 0]), "rms_body_acc": float(rmss.mean(0)[-1, 0]),
+            "peak_body_acc": float(mean_peak[-1, 0]),
+            "rms_body_acc": float(rmss.mean(0)[-1, 0]),
         },
     }
     write_json(out_dir / "metrics.json", metrics)
-    write_json(out_dir / "grid.json", {
-        "rho": rhos, "mu": mus, "mean_peak_body_acc": mean_peak,
-        "std_peak_body_acc": peaks.std(axis=0, ddof=1) if cfg["seeds"] > 1 else 0 * mean_peak,
-        "mean_rms_body_acc": rmss.mean(axis=0), "argmin": {"rho": rhos[i], "mu": mus[j]},
-    })
+    write_json(
+        out_dir / "grid.json",
+        {
+            "rho": rhos,
+            "mu": mus,
+            "mean_peak_body_acc": mean_peak,
+            "std_peak_body_acc": peaks.std(axis=0, ddof=1) if cfg["seeds"] > 1 else 0 * mean_peak,
+            "mean_rms_body_acc": rmss.mean(axis=0),
+            "argmin": {"rho": rhos[i], "mu": mus[j]},
+        },
+    )
     _heat_map(out_dir, rhos, mus, mean_peak, (i, j), (ip, jp))
     spread = (mean_peak.max() - mean_peak.min()) / mean_peak.min() * 100
     se = peaks.std(axis=0, ddof=1).mean() / math.sqrt(cfg["seeds"]) if cfg["seeds"] > 1 else 0.0
-    report = "\n".join([
-        f"## {cfg['title'] or 'Appendix D: rho/mu grid'}",
-        "",
-        f"{len(rhos)} x {len(mus)} grid of the mixed rule, {cfg['f_lo_hz']:g}-"
-        f"{cfg['f_hi_hz']:g} Hz white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
-        f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
-        f"{cfg['duration_s']:g} s, {cfg['seeds']} seed(s); index = peak body acceleration "
-        "at the centre of mass (mean over seeds). Heat map: `heat_map.png`.",
-        "",
-        "| | rho | mu | peak body acc. [m/s²] | RMS body acc. [m/s²] |",
-        "|---|---|---|---|---|",
-        f"| our argmin | {rhos[i]:.2f} | {mus[j]:.2f} | {mean_peak[i, j]:.4f} | "
-        f"{rmss.mean(0)[i, j]:.4f} |",
-        f"| paper (Appendix D) | 0.70 | 0.10 | {mean_peak[ip, jp]:.4f} | "
-        f"{rmss.mean(0)[ip, jp]:.4f} |",
-        f"| sky-hook (rho 1, mu 0) | 1.00 | 0.00 | {mean_peak[-1, 0]:.4f} | "
-        f"{rmss.mean(0)[-1, 0]:.4f} |",
-        "",
-        f"Spread of the index over the grid: {spread:.1f} %; mean standard error of one "
-        f"grid value over seeds: {se:.4f} m/s².",
-        "",
-        _modal_table(veh),
-        "",
-    ])
+    report = "\n".join(
+        [
+            f"## {cfg['title'] or 'Appendix D: rho/mu grid'}",
+            "",
+            f"{len(rhos)} x {len(mus)} grid of the mixed rule, {cfg['f_lo_hz']:g}-"
+            f"{cfg['f_hi_hz']:g} Hz white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
+            f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
+            f"{cfg['duration_s']:g} s, {cfg['seeds']} seed(s); index = peak body acceleration "
+            "at the centre of mass (mean over seeds). Heat map: `heat_map.png`.",
+            "",
+            "| | rho | mu | peak body acc. [m/s²] | RMS body acc. [m/s²] |",
+            "|---|---|---|---|---|",
+            f"| our argmin | {rhos[i]:.2f} | {mus[j]:.2f} | {mean_peak[i, j]:.4f} | "
+            f"{rmss.mean(0)[i, j]:.4f} |",
+            f"| paper (Appendix D) | 0.70 | 0.10 | {mean_peak[ip, jp]:.4f} | "
+            f"{rmss.mean(0)[ip, jp]:.4f} |",
+            f"| sky-hook (rho 1, mu 0) | 1.00 | 0.00 | {mean_peak[-1, 0]:.4f} | "
+            f"{rmss.mean(0)[-1, 0]:.4f} |",
+            "",
+            f"Spread of the index over the grid: {spread:.1f} %; mean standard error of one "
+            f"grid value over seeds: {se:.4f} m/s².",
+            "",
+            _modal_table(veh),
+            "",
+        ]
+    )
     return ExperimentResult(cfg["name"], report, metrics)
 
 
 def _modal_table(veh: FullVehicleParams) -> str:
     """The vehicle's undamped modes beside Appendix A."""
     modes = modal_analysis(veh)
-    rows = ["Vehicle model (calibrated SUV set): undamped modes beside Appendix A.", "",
-            "| mode | Appendix A [Hz] | model [Hz] | error [%] |", "|---|---|---|---|"]
-    for lab, t, f in zip(modes.labels, APPENDIX_A_FREQUENCIES_HZ,
-                         np.asarray(modes.frequencies_hz), strict=True):
+    rows = [
+        "Vehicle model (calibrated SUV set): undamped modes beside Appendix A.",
+        "",
+        "| mode | Appendix A [Hz] | model [Hz] | error [%] |",
+        "|---|---|---|---|",
+    ]
+    for lab, t, f in zip(
+        modes.labels, APPENDIX_A_FREQUENCIES_HZ, np.asarray(modes.frequencies_hz), strict=True
+    ):
         rows.append(f"| {lab} | {t:.2f} | {f:.3f} | {100 * (f / t - 1):+.2f} |")
     return "\n".join(rows)
 
@@ -752,8 +900,13 @@ def _heat_map(out_dir, rhos, mus, z, best, paper) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.6, 4.6))
-    im = ax.imshow(z, origin="lower", aspect="auto", cmap="viridis",
-                   extent=(mus[0], mus[-1], rhos[0], rhos[-1]))
+    im = ax.imshow(
+        z,
+        origin="lower",
+        aspect="auto",
+        cmap="viridis",
+        extent=(mus[0], mus[-1], rhos[0], rhos[-1]),
+    )
     fig.colorbar(im, ax=ax, label="peak body acceleration [m/s²]")
     ax.plot(mus[best[1]], rhos[best[0]], "w*", ms=14, label="our argmin")
     ax.plot(mus[paper[1]], rhos[paper[0]], "rx", ms=10, mew=2, label="paper 0.70/0.10")
@@ -764,4 +917,3 @@ def _heat_map(out_dir, rhos, mus, z, best, paper) -> None:
     fig.tight_layout()
     fig.savefig(out_dir / "heat_map.png", dpi=110)
     plt.close(fig)
-

@@ -257,9 +257,7 @@ def state_space(p: FullVehicleParams, c_lin=0.0):
     m_inv = 1.0 / p.mass_vector
     k = stiffness_matrix(p)
     c = damping_matrix(p, c_lin)
-    a = jnp.block(
-        [[jnp.zeros((7, 7)), jnp.eye(7)], [-m_inv[:, None] * k, -m_inv[:, None] * c]]
-    )
+    a = jnp.block([[jnp.zeros((7, 7)), jnp.eye(7)], [-m_inv[:, None] * k, -m_inv[:, None] * c]])
     road_in = jnp.zeros((7, 4)).at[3:, :].set(jnp.diag(p.k_t))
     force_in = -_corner_gradients(p).T
     b2 = m_inv[:, None] * jnp.concatenate([road_in, force_in], axis=1)

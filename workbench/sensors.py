@@ -374,4 +374,3 @@ def full_vehicle_loop(
         observer=observer,
         key=key,
     )
-

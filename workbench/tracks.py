@@ -177,7 +177,7 @@ class Track:
         left = np.where(x < 0.0, 0.0, left)
         right = np.where(x < 0.0, 0.0, right)
         dx = float(x[1] - x[0]) if len(x) > 1 else 1.0
-        n = int(round(float(self.dims["contact_length_m"]) / dx))
+        n = round(float(self.dims["contact_length_m"]) / dx)
         return _moving_average(left, n), _moving_average(right, n)
 
 
@@ -224,7 +224,9 @@ def _torture(track, x, wheelbase, seed):
         left -= depth * pit
         right -= depth * pit
     for k in range(int(d["n_alternating"])):
-        pit = depth * _box(x, float(d["alternating_start_m"]) + k * float(d["alternating_spacing_m"]), plen)
+        pit = depth * _box(
+            x, float(d["alternating_start_m"]) + k * float(d["alternating_spacing_m"]), plen
+        )
         if k % 2 == 0:
             left -= pit
         else:
@@ -255,10 +257,12 @@ def _belgian_side(d, x, rng):
     start, end = float(d["start_m"]), float(x[-1])
     lmin, lmax = float(d["block_length_min_m"]), float(d["block_length_max_m"])
     if lmin > lmax:
-        raise ParameterError(
-            f"block_length_min_m = {lmin} exceeds block_length_max_m = {lmax}"
-        )
-    jw, jd, sd = float(d["joint_width_m"]), float(d["joint_depth_m"]), float(d["block_height_std_m"])
+        raise ParameterError(f"block_length_min_m = {lmin} exceeds block_length_max_m = {lmax}")
+    jw, jd, sd = (
+        float(d["joint_width_m"]),
+        float(d["joint_depth_m"]),
+        float(d["block_height_std_m"]),
+    )
     edges, heights = [start], []
     while edges[-1] < end:
         edges.append(edges[-1] + jw + rng.uniform(lmin, lmax))
@@ -336,7 +340,9 @@ def _random_mix(track, x, wheelbase, seed):
 
 def _washboard(track, x, wheelbase, seed):
     s = x - float(track.dims["start_m"])
-    z = float(track.dims["amplitude_m"]) * np.sin(2.0 * np.pi * s / float(track.dims["wavelength_m"]))
+    z = float(track.dims["amplitude_m"]) * np.sin(
+        2.0 * np.pi * s / float(track.dims["wavelength_m"])
+    )
     z = np.where(s >= 0.0, z, 0.0)
     return z, z
 
@@ -394,8 +400,10 @@ def make_track(name: str, **dims: Any) -> Track:
                     f"{', '.join(_CHOICES[key])}"
                 )
             value = value.upper() if key.endswith("road_class") and value != "none" else value
-        elif key in _INTEGERS and value is not None and (
-            isinstance(value, bool) or int(value) != value
+        elif (
+            key in _INTEGERS
+            and value is not None
+            and (isinstance(value, bool) or int(value) != value)
         ):
             raise ParameterError(f"track {name!r}: {key} = {value!r} must be an integer")
         if value is not None and lo is not None:
@@ -441,7 +449,7 @@ def four_wheel_road(
         )
     x = track.grid(wheelbase)
     left, right = track.profiles(x, wheelbase, seed)
-    n = int(math.ceil(duration_s / dt_s - 1e-9)) + 1
+    n = math.ceil(duration_s / dt_s - 1e-9) + 1
     s_front = np.arange(n) * dt_s * v
     s_rear = s_front - wheelbase
     vals = np.stack(
@@ -481,7 +489,7 @@ def white_noise_road(
         raise ParameterError(f"rms_m = {rms_m!r} must be >= 0")
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ParameterError(f"duration_s = {duration_s!r} must be > 0")
-    n = int(math.ceil(duration_s / dt_s - 1e-9)) + 1
+    n = math.ceil(duration_s / dt_s - 1e-9) + 1
     rng = np.random.default_rng(seed)
     k = 4 if independent else 1
     spec = np.fft.rfft(rng.standard_normal((n, k)), axis=0)

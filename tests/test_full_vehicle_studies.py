@@ -1,0 +1,178 @@
+"""Full-vehicle experiment kinds: config errors, a short road test and a small Appendix D grid."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import pytest
+
+from workbench.cli import main, parse_config, run_config
+from workbench.config import ConfigError
+from workbench.full_studies import METRIC_NAMES, PAPER_TABLES, damper_set, damper_set_names
+from workbench.registry import load_plugins
+
+ROAD = """
+kind = "full_vehicle_road_test"
+duration_s = {duration}
+repetitions = 2
+speed_kmh = {speed}
+paper_table = "{table}"
+{extra}
+[track]
+name = "{track}"
+{track_extra}
+"""
+
+
+def write(
+    tmp_path,
+    name="exp",
+    duration=1.0,
+    speed=10.0,
+    table="none",
+    track="torture_pits",
+    extra="",
+    track_extra="",
+):
+    p = tmp_path / f"{name}.toml"
+    p.write_text(
+        textwrap.dedent(
+            ROAD.format(
+                duration=duration,
+                speed=speed,
+                table=table,
+                track=track,
+                extra=extra,
+                track_extra=track_extra,
+            )
+        )
+    )
+    return p
+
+
+def test_kinds_are_registered():
+    load_plugins()
+    from workbench.registry import runners
+
+    assert {"full_vehicle_road_test", "full_vehicle_appendix_d"} <= set(runners())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"track": "moon_surface"}, r"track\.name' = 'moon_surface' is not allowed; allowed: "),
+        ({"speed": 0.0}, r"speed_kmh' = 0.0 must be a number > 0"),
+        ({"speed": -3.0}, r"speed_kmh' = -3.0 must be a number > 0"),
+        (
+            {"duration": 60.0, "track": "impact_bump", "speed": 7.0},
+            r"track 'impact_bump' is 45 m long \(length_m\) but a 60 s run at 7 km/h needs 116.7 m",
+        ),
+        (
+            {"extra": "[sensors]\nrate_hz = 500.0\n"},
+            r"sensor_rate_hz = 500 is not an integer multiple of control_rate_hz = 400",
+        ),
+        (
+            {"extra": "[vehicle]\ni_xx_kgm2 = -800.0\n"},
+            r"key 'vehicle\.i_xx_kgm2' = -800.0 is out of range",
+        ),
+        ({"extra": '[vehicle]\ndamper = "unobtainium"\n'}, r"vehicle\.damper"),
+        (
+            {"track_extra": "pit_depth_m = 0.05\n", "track": "same_sine", "speed": 14.0},
+            r"'track\.pit_depth_m' does not apply to track 'same_sine'",
+        ),
+    ],
+)
+def test_bad_configs_give_clear_errors(tmp_path, kwargs, message):
+    path = write(tmp_path, **kwargs)
+    with pytest.raises(ConfigError, match=message) as info:
+        run_config(path, tmp_path / "out")
+    assert str(path) in str(info.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_reports_config_error_with_exit_code(tmp_path, capsys):
+    path = write(tmp_path, track="moon_surface")
+    assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert "moon_surface" in capsys.readouterr().err
+
+
+def test_short_road_test_writes_the_output_contract(tmp_path):
+    path = write(tmp_path, name="pits", duration=2.0, table="8")
+    res = run_config(path, tmp_path / "out")
+    folder = tmp_path / "out" / "pits"
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert set(metrics) == {"passive", "skyhook", "combined"}
+    for ctrl in metrics.values():
+        assert set(ctrl) == set(METRIC_NAMES)
+        assert all(isinstance(v, float) for v in ctrl.values())
+    for png in ("time_history.png", "psd.png", "error_bars.png"):
+        assert (folder / png).stat().st_size > 1000
+    reps = json.loads((folder / "repetitions.json").read_text())
+    assert len(reps["skyhook"]) == 2
+    # one report row per row of Table 8
+    lines = res.report_md.splitlines()
+    for label, *_ in PAPER_TABLES["8"]["rows"]:
+        assert sum(ln.startswith(f"| {label} |") for ln in lines) == 1, label
+    # the first pit reaches the front axle after 1.8 s: passive body motion is excited
+    assert metrics["passive"]["peak_body_acc"] > 1.0
+    assert (tmp_path / "out" / "report.md").exists()
+
+
+def test_appendix_d_grid_runs_batched(tmp_path):
+    p = tmp_path / "d.toml"
+    p.write_text(
+        textwrap.dedent("""
+        kind = "full_vehicle_appendix_d"
+        duration_s = 1.0
+        n_rho = 3
+        n_mu = 2
+        seeds = 1
+        """)
+    )
+    run_config(p, tmp_path / "out")
+    folder = tmp_path / "out" / "d"
+    grid = json.loads((folder / "grid.json").read_text())
+    assert len(grid["rho"]) == 3 and len(grid["mu"]) == 2
+    assert len(grid["mean_peak_body_acc"]) == 3 and len(grid["mean_peak_body_acc"][0]) == 2
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert any(k.startswith("argmin_rho") for k in metrics)
+    assert (folder / "heat_map.png").stat().st_size > 1000
+
+
+def test_damper_sets_by_name_and_alpha_override():
+    names = damper_set_names()
+    assert {"table1_printed", "table1_corrected", "section22_linear"} <= set(names)
+    d = damper_set("table1_corrected", alpha_n=200.0)
+    assert float(d.alpha) == 200.0 and float(d.A) > 0
+    assert float(damper_set("section22_linear").c0) == 1200.0
+
+
+def test_experiment_configs_parse():
+    from pathlib import Path
+
+    load_plugins()
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    for path in [*sorted(root.glob("road_*.toml")), root / "appendix_d.toml"]:
+        cfg, _ = parse_config(path)
+        assert cfg["kind"].startswith("full_vehicle_")
+
+
+def test_paper_reduction_ratios_recomputed_from_its_own_values():
+    """Eq. (13) on the printed values of Tables 6-10; the rows where the printed ratio
+    differs by more than 0.02 points are listed in docs/seed-notes-fullvehicle.md."""
+    off = set()
+    for table, spec in PAPER_TABLES.items():
+        for label, _m, p0, ps, pc, gs, gc in spec["rows"]:
+            if abs(100 * (p0 - ps) / p0 - gs) > 0.02:
+                off.add((table, label, "sky"))
+            if abs(100 * (p0 - pc) / p0 - gc) > 0.02:
+                off.add((table, label, "comb"))
+    assert off == {
+        ("6", "RMS vertical acceleration (m/s^2)", "sky"),
+        ("6", "Peak vertical acceleration (m/s^2)", "sky"),
+        ("6", "Peak vertical acceleration (m/s^2)", "comb"),
+        ("7", "RMS roll angle (deg)", "sky"),
+        ("7", "RMS roll angle (deg)", "comb"),
+        ("8", "Peak roll angle (deg)", "sky"),
+    }
