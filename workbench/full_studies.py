@@ -847,7 +847,12 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     )
     _heat_map(out_dir, rhos, mus, mean_peak, (i, j), (ip, jp))
     spread = (mean_peak.max() - mean_peak.min()) / mean_peak.min() * 100
-    se = peaks.std(axis=0, ddof=1).mean() / math.sqrt(cfg["seeds"]) if cfg["seeds"] > 1 else 0.0
+    n_s = cfg["seeds"]
+    se = peaks.std(axis=0, ddof=1).mean() / math.sqrt(n_s) if n_s > 1 else 0.0
+    # common random numbers: every grid point sees the same roads, so the paired
+    # difference to the paper's point is much less noisy than each value
+    diff = peaks[:, i, j] - peaks[:, ip, jp]
+    diff_se = diff.std(ddof=1) / math.sqrt(n_s) if n_s > 1 else float("nan")
     report = "\n".join(
         [
             f"## {cfg['title'] or 'Appendix D: rho/mu grid'}",
@@ -869,6 +874,8 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "",
             f"Spread of the index over the grid: {spread:.1f} %; mean standard error of one "
             f"grid value over seeds: {se:.4f} m/s².",
+            f"Paired difference argmin - paper over the {n_s} seeds (same roads): "
+            f"{diff.mean():+.4f} ± {diff_se:.4f} m/s² (mean ± standard error).",
             "",
             _modal_table(veh),
             "",
@@ -900,12 +907,13 @@ def _heat_map(out_dir, rhos, mus, z, best, paper) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.6, 4.6))
+    dm, dr = (mus[1] - mus[0]) / 2, (rhos[1] - rhos[0]) / 2
     im = ax.imshow(
         z,
         origin="lower",
         aspect="auto",
         cmap="viridis",
-        extent=(mus[0], mus[-1], rhos[0], rhos[-1]),
+        extent=(mus[0] - dm, mus[-1] + dm, rhos[0] - dr, rhos[-1] + dr),
     )
     fig.colorbar(im, ax=ax, label="peak body acceleration [m/s²]")
     ax.plot(mus[best[1]], rhos[best[0]], "w*", ms=14, label="our argmin")
