@@ -19,6 +19,7 @@ COMMON = {
     "name": Field((str,), doc="experiment name (default: file stem)"),
     "title": Field((str,), default="", doc="heading in report.md"),
     "reproduce": Field((bool,), default=True, doc="part of `workbench reproduce`"),
+    "order": Field((int,), default=100, doc="position in `workbench reproduce` and report.md"),
 }
 
 
@@ -47,6 +48,7 @@ def run_configs(paths: list[Path], out: Path, *, report_title: str) -> list[Expe
     """
     load_plugins()
     parsed = [parse_config(p) for p in paths]  # validate everything before running anything
+    parsed.sort(key=lambda cs: (cs[0]["order"], cs[0]["name"]))
     created = not out.exists()
     results: list[ExperimentResult] = []
     try:
