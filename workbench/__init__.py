@@ -1,5 +1,7 @@
 """MR-suspension workbench: damper and vehicle models, roads, controllers, simulation."""
 
+# First, before anything can start a JAX backend: XLA reads its flags only then.
+import workbench._xla_flags  # noqa: F401
 from workbench._validate import ParameterError
 from workbench.controllers import (
     ADD,

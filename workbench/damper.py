@@ -12,6 +12,7 @@ The coil is a first-order lag ``dI/dt = (I_cmd - I) / tau_coil``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -107,12 +108,31 @@ TABLE1_PRINTED = MRDamperParams()
 TABLE1_CORRECTED = MRDamperParams(A=1187.3)
 
 
+@jax.custom_jvp
+def _pos_pow(a: jax.Array, n: jax.Array) -> jax.Array:
+    """``a^n`` for ``a > 0``; the default exponent n = 1 branches past the power function.
+
+    ``pow`` is about half the cost of a quarter-car RK4 stage, and a branch (not a
+    ``where``, which would evaluate both sides) is what lets compiled loops skip it.
+    """
+    return jax.lax.cond(n == 1.0, lambda a, n: a, lambda a, n: a**n, a, n)
+
+
+@_pos_pow.defjvp
+def _pos_pow_jvp(primals, tangents):
+    # d(a^n) = n a^(n-1) da + a^n ln(a) dn; the branch must not hide the dn term at n = 1.
+    a, n = primals
+    da, dn = tangents
+    p = _pos_pow(a, n)
+    return p, n * (p / a) * da + p * jnp.log(a) * dn
+
+
 def _signed_pow(z: jax.Array, n: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Return ``(|z|^n, z |z|^(n-1))`` with finite gradients at ``z = 0``."""
     a = jnp.abs(z)
     nz = a > 0.0
     a_safe = jnp.where(nz, a, 1.0)
-    p = jnp.where(nz, a_safe**n, 0.0)
+    p = jnp.where(nz, _pos_pow(a_safe, jnp.asarray(n, a_safe.dtype)), 0.0)
     return p, jnp.sign(z) * p
 
 
@@ -174,8 +194,14 @@ def sinusoid_loop(
 
     ``z`` is integrated by RK4 from rest; the last cycle is returned, which is
     the steady loop for the default three cycles (section 2.2 protocol:
-    30 mm at 4.0 and 5.5 Hz, 0-3 A).
+    30 mm at 4.0 and 5.5 Hz, 0-3 A). Compiled once per ``(n_cycles,
+    samples_per_cycle)``; amplitude, frequency, current and parameters are traced.
     """
+    return _sinusoid_loop(params, amplitude, frequency, current, n_cycles, samples_per_cycle)
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _sinusoid_loop(params, amplitude, frequency, current, n_cycles, samples_per_cycle):
     w = 2.0 * jnp.pi * frequency
     h = 1.0 / (frequency * samples_per_cycle)
 

@@ -4,6 +4,13 @@ The controller runs every ``dt_control`` seconds (400 Hz default) and its
 current command is held (zero-order hold) while the plant is integrated with
 ``n_substeps`` fixed RK4 steps (5 -> 2 kHz default). The same pure function is
 ``vmap``-able over roads, parameters and controller gains.
+
+Speed: the road is evaluated once per period at all RK4 stage times (one
+vectorised call), the named output signals are computed after the scan from
+the stored states (vectorised over time, not inside the loop), and the
+divergence check runs inside the compiled function so that only one integer
+comes back to the host. Together with the XLA setting of
+:mod:`workbench._xla_flags` the loop body compiles to a single kernel.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import workbench._xla_flags  # noqa: F401  (must precede the first JAX computation)
 from workbench._validate import ParameterError
 
 __all__ = [
@@ -53,14 +61,29 @@ class TrueStateObserver(eqx.Module):
         return state, plant.observe(x, xdot)
 
 
-def rk4_step(rhs, x, u, road, params, t, h):
-    """One classical Runge-Kutta step of ``x' = rhs(x, u, road(t), params)``."""
-    r0, r1, r2 = road(t), road(t + 0.5 * h), road(t + h)
+def _rk4(rhs, x, u, r0, r1, r2, params, h):
+    """Classical RK4 step with the road already sampled at t, t + h/2 and t + h."""
     k1 = rhs(x, u, r0, params)
     k2 = rhs(x + 0.5 * h * k1, u, r1, params)
     k3 = rhs(x + 0.5 * h * k2, u, r1, params)
     k4 = rhs(x + h * k3, u, r2, params)
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def rk4_step(rhs, x, u, road, params, t, h):
+    """One classical Runge-Kutta step of ``x' = rhs(x, u, road(t), params)``."""
+    return _rk4(rhs, x, u, road(t), road(t + 0.5 * h), road(t + h), params, h)
+
+
+def _stage_times(t: jax.Array, dt_control: float, n_substeps: int) -> jax.Array:
+    """Road sample times of the RK4 stages of one period, shape ``(n_substeps, 3)`` [s].
+
+    Row ``j`` is ``(t_j, t_j + h/2, t_j + h)`` with ``t_j = t + j h``, rounded exactly
+    as :func:`rk4_step` rounds them, so both paths see identical road values.
+    """
+    h = dt_control / n_substeps
+    t_j = t + jnp.asarray([j * h for j in range(n_substeps)])
+    return jnp.stack([t_j, t_j + 0.5 * h, t_j + h], axis=-1)
 
 
 def closed_loop(
@@ -81,31 +104,48 @@ def closed_loop(
     key = jax.random.PRNGKey(0) if key is None else key
     x0 = plant.initial_state(params) if x0 is None else x0
     h = dt_control / n_substeps
+    road_at = jax.vmap(road)
 
     def period(carry, k):
         x, u_prev, c_state, o_state = carry
         t = k * dt_control
-        r = road(t)
+        rs = road_at(_stage_times(t, dt_control, n_substeps).reshape(-1))
+        r = rs[0]  # road at t (stage 1 of the first substep)
         xdot = plant.rhs(x, u_prev, r, params)
         o_state, obs = observer.step(o_state, plant, x, xdot, r, t, jax.random.fold_in(key, k))
         c_state, u = controller.step(c_state, obs)
         u = jnp.asarray(u, dtype=x.dtype)
-        sig = plant.signals(x, xdot, r, params)
         xn = x
         for j in range(n_substeps):
-            xn = rk4_step(plant.rhs, xn, u, road, params, t + j * h, h)
-        return (xn, u, c_state, o_state), (x, u, sig)
+            xn = _rk4(plant.rhs, xn, u, rs[3 * j], rs[3 * j + 1], rs[3 * j + 2], params, h)
+        return (xn, u, c_state, o_state), (x, u)
 
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
     carry0 = (x0, u0, controller.init(), observer.init(plant, params))
-    _, (xs, us, sigs) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
+    _, (xs, us) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
     t = jnp.arange(n_steps) * dt_control
+    # Signals need no loop: x, the command held before each instant and the road
+    # there determine them (the same rhs call the observer saw).
+    r_t = road_at(t)
+    u_prev = jnp.concatenate([u0[None], us[:-1]])
+    xdots = jax.vmap(plant.rhs, in_axes=(0, 0, 0, None))(xs, u_prev, r_t, params)
+    sigs = jax.vmap(plant.signals, in_axes=(0, 0, 0, None))(xs, xdots, r_t, params)
     return Trajectory(t, xs, us, sigs)
+
+
+def first_bad_step(traj: Trajectory, limit: float = STATE_LIMIT) -> jax.Array:
+    """Index of the first control step with a non-finite or huge state or signal, else -1."""
+    n = traj.states.shape[0]
+    flat = traj.states.reshape(n, -1)
+    bad = ~jnp.all(jnp.isfinite(flat), axis=1) | jnp.any(~(jnp.abs(flat) <= limit), axis=1)
+    for s in traj.signals.values():
+        bad = bad | ~jnp.all(jnp.isfinite(s.reshape(n, -1)), axis=1)
+    return jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
 
 
 @eqx.filter_jit
 def _jitted_loop(plant, params, controller, road, x0, observer, key, n_steps, dt_control, n_sub):
-    return closed_loop(
+    traj = closed_loop(
         plant,
         params,
         controller,
@@ -117,32 +157,31 @@ def _jitted_loop(plant, params, controller, road, x0, observer, key, n_steps, dt
         observer=observer,
         key=key,
     )
+    return traj, first_bad_step(traj)
 
 
 def _as_arrays(tree):
-    """Turn Python-float leaves into arrays so values are traced, not baked in."""
+    """Turn Python-number leaves into arrays so values are traced, not baked in."""
     return jax.tree_util.tree_map(
         lambda v: jnp.asarray(v) if isinstance(v, float | int | np.ndarray) else v, tree
     )
 
 
+def _raise_diverged(traj: Trajectory, i: int) -> None:
+    flat = np.asarray(traj.states).reshape(traj.states.shape[0], -1)
+    t = float(np.asarray(traj.t)[i])
+    raise SimulationDiverged(
+        f"simulation diverged at t = {t:.6g} s (control step {i}); state = "
+        f"{np.array2string(flat[i], precision=4)}; previous state = "
+        f"{np.array2string(flat[max(i - 1, 0)], precision=4)}"
+    )
+
+
 def check_finite(traj: Trajectory, limit: float = STATE_LIMIT) -> None:
     """Raise :class:`SimulationDiverged` at the first non-finite or huge state."""
-    xs = np.asarray(traj.states)
-    flat = xs.reshape(xs.shape[0], -1)
-    bad = ~np.isfinite(flat).all(axis=1) | (np.abs(np.nan_to_num(flat, nan=np.inf)) > limit).any(
-        axis=1
-    )
-    for s in traj.signals.values():
-        bad |= ~np.isfinite(np.asarray(s).reshape(xs.shape[0], -1)).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        t = float(np.asarray(traj.t)[i])
-        raise SimulationDiverged(
-            f"simulation diverged at t = {t:.6g} s (control step {i}); state = "
-            f"{np.array2string(flat[i], precision=4)}; previous state = "
-            f"{np.array2string(flat[max(i - 1, 0)], precision=4)}"
-        )
+    i = int(first_bad_step(traj, limit))
+    if i >= 0:
+        _raise_diverged(traj, i)
 
 
 def simulate(
@@ -176,13 +215,18 @@ def simulate(
     """
     if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
         raise ParameterError(f"duration = {duration!r} s must be > 0")
-    if not (dt_control > 0 and math.isfinite(dt_control)):
+    if not (isinstance(dt_control, int | float) and math.isfinite(dt_control) and dt_control > 0):
         raise ParameterError(f"dt_control = {dt_control!r} s must be > 0")
-    if not (isinstance(n_substeps, int) and n_substeps >= 1):
+    if not (isinstance(n_substeps, int) and not isinstance(n_substeps, bool) and n_substeps >= 1):
         raise ParameterError(f"n_substeps = {n_substeps!r} must be an integer >= 1")
     n_steps = round(duration / dt_control)
+    if n_steps < 1:
+        raise ParameterError(
+            f"duration = {duration!r} s is shorter than one control period dt_control = "
+            f"{dt_control!r} s"
+        )
     key = jax.random.PRNGKey(0) if key is None else key
-    traj = _jitted_loop(
+    traj, bad = _jitted_loop(
         plant,
         _as_arrays(params),
         _as_arrays(controller),
@@ -194,5 +238,7 @@ def simulate(
         float(dt_control),
         n_substeps,
     )
-    check_finite(traj)
+    i = int(bad)
+    if i >= 0:
+        _raise_diverged(traj, i)
     return traj
