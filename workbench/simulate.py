@@ -36,6 +36,7 @@ __all__ = [
 ]
 
 STATE_LIMIT = 1e3  # |state| beyond this is taken as divergence (m, m/s, A)
+SUBSTEP_UNROLL = 1  # unrolling substeps: no faster, reverse mode compiles ~10x slower
 
 
 class SimulationDiverged(RuntimeError):
@@ -109,15 +110,18 @@ def closed_loop(
     def period(carry, k):
         x, u_prev, c_state, o_state = carry
         t = k * dt_control
-        rs = road_at(_stage_times(t, dt_control, n_substeps).reshape(-1))
-        r = rs[0]  # road at t (stage 1 of the first substep)
+        rs = jax.vmap(road_at)(_stage_times(t, dt_control, n_substeps))  # (n_substeps, 3, ...)
+        r = rs[0, 0]  # road at t (first stage of the first substep)
         xdot = plant.rhs(x, u_prev, r, params)
         o_state, obs = observer.step(o_state, plant, x, xdot, r, t, jax.random.fold_in(key, k))
         c_state, u = controller.step(c_state, obs)
         u = jnp.asarray(u, dtype=x.dtype)
-        xn = x
-        for j in range(n_substeps):
-            xn = _rk4(plant.rhs, xn, u, rs[3 * j], rs[3 * j + 1], rs[3 * j + 2], params, h)
+
+        def substep(xj, r3):
+            return _rk4(plant.rhs, xj, u, r3[0], r3[1], r3[2], params, h), None
+
+        # A loop, not an unrolled body: compile time stays flat in n_substeps.
+        xn, _ = jax.lax.scan(substep, x, rs, unroll=min(n_substeps, SUBSTEP_UNROLL))
         return (xn, u, c_state, o_state), (x, u)
 
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
