@@ -20,6 +20,7 @@ user already put in ``XLA_FLAGS`` is never overridden.
 from __future__ import annotations
 
 import os
+import warnings
 
 __all__ = ["SMALL_LOOP_OPTION", "small_loop_flag_status"]
 
@@ -46,6 +47,14 @@ def _configure() -> str:
         from jax._src import xla_bridge
 
         if xla_bridge.backends_are_initialized():
+            warnings.warn(
+                "workbench was imported after a JAX computation had started the backend, so "
+                f"XLA_FLAGS could not get {SMALL_LOOP_OPTION}; closed loops will run several "
+                "times slower. Import workbench before running JAX code, or set the flag in "
+                "XLA_FLAGS yourself (see workbench/_xla_flags.py).",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             return "too late (a JAX backend was already running)"
     except (ImportError, AttributeError):  # pragma: no cover - private API moved
         pass

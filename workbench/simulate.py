@@ -6,15 +6,17 @@ current command is held (zero-order hold) while the plant is integrated with
 ``vmap``-able over roads, parameters and controller gains.
 
 Speed: the road is evaluated once per period at all RK4 stage times (one
-vectorised call), the named output signals are computed after the scan from
-the stored states (vectorised over time, not inside the loop), and the
-divergence check runs inside the compiled function so that only one integer
-comes back to the host. Together with the XLA setting of
-:mod:`workbench._xla_flags` the loop body compiles to a single kernel.
+vectorised call), the substeps are an inner loop (flat compile time), the named
+output signals are computed after the scan from the stored states (vectorised
+over time, not inside the loop), and the divergence check runs inside the
+compiled function so that only one integer comes back to the host. With the
+XLA setting of :mod:`workbench._xla_flags` the loop compiles to one kernel
+instead of ~50 runtime dispatches per control period.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -147,8 +149,9 @@ def first_bad_step(traj: Trajectory, limit: float = STATE_LIMIT) -> jax.Array:
     return jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
 
 
-@eqx.filter_jit
-def _jitted_loop(plant, params, controller, road, x0, observer, key, n_steps, dt_control, n_sub):
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _jitted_loop(dynamic, static, n_steps, dt_control, n_sub):
+    plant, params, controller, road, x0, observer, key = eqx.combine(dynamic, static)
     traj = closed_loop(
         plant,
         params,
@@ -162,13 +165,6 @@ def _jitted_loop(plant, params, controller, road, x0, observer, key, n_steps, dt
         key=key,
     )
     return traj, first_bad_step(traj)
-
-
-def _as_arrays(tree):
-    """Turn Python-number leaves into arrays so values are traced, not baked in."""
-    return jax.tree_util.tree_map(
-        lambda v: jnp.asarray(v) if isinstance(v, float | int | np.ndarray) else v, tree
-    )
 
 
 def _raise_diverged(traj: Trajectory, i: int) -> None:
@@ -229,19 +225,13 @@ def simulate(
             f"duration = {duration!r} s is shorter than one control period dt_control = "
             f"{dt_control!r} s"
         )
-    key = jax.random.PRNGKey(0) if key is None else key
-    traj, bad = _jitted_loop(
-        plant,
-        _as_arrays(params),
-        _as_arrays(controller),
-        _as_arrays(road),
-        x0,
-        observer,
-        key,
-        n_steps,
-        float(dt_control),
-        n_substeps,
+    # Numbers (Python or array) are traced, so new values reuse the compiled loop; anything
+    # else (static fields, callables) is part of the cache key. jax.jit converts Python
+    # scalars itself, far faster than converting every leaf here.
+    dynamic, static = eqx.partition(
+        (plant, params, controller, road, x0, observer, key), eqx.is_array_like
     )
+    traj, bad = _jitted_loop(dynamic, static, n_steps, float(dt_control), n_substeps)
     i = int(bad)
     if i >= 0:
         _raise_diverged(traj, i)
