@@ -11,8 +11,8 @@ Measured in one process, each fast case as the median of repeats after
 * one 20 s loop through ``simulate`` (with its divergence check) and through a
   bare ``jax.jit(closed_loop)``,
 * a batch of 1024 runs on different road seeds returning each run's RMS body
-  acceleration, both as one ``jax.vmap`` over all runs and as ``jax.lax.map`` over
-  chunks of 32 vmapped runs (each chunk a one-kernel loop),
+  acceleration, as one ``jax.vmap`` over all runs (the target) and, for comparison,
+  as ``jax.lax.map`` over chunks of 32 vmapped runs (each chunk a one-kernel loop),
 * the same closed loop with ``scipy.integrate.solve_ivp``: numpy right-hand side,
   the current held per control period, one RK45 solve per period
   (rtol 1e-6, atol 1e-9), restarted from the state at the end of the last one.
@@ -235,17 +235,22 @@ def main() -> None:
         ("one 20 s loop, jit(closed_loop) (median)", f"{1e3 * bare_med:.2f} ms", "", None),
         ("  (min)", f"{1e3 * bare_min:.2f} ms", "", None),
         (
+            f"{args.batch} runs, jax.vmap (median)",
+            f"{vmap_med:.2f} s",
+            f"<= {TARGETS['batch_s']:.0f} s",
+            vmap_med <= TARGETS["batch_s"],
+        ),
+        ("  (min)", f"{vmap_min:.2f} s", "", None),
+        ("  per run", f"{1e3 * vmap_med / args.batch:.2f} ms", "", None),
+        ("  first call (compile + run)", f"{vmap_first:.2f} s", "", None),
+        (
             f"{args.batch} runs, lax.map of vmap x{args.chunk} (median)",
             f"{chunk_med:.2f} s",
-            f"<= {TARGETS['batch_s']:.0f} s",
-            chunk_med <= TARGETS["batch_s"],
+            "",
+            None,
         ),
         ("  (min)", f"{chunk_min:.2f} s", "", None),
-        ("  per run", f"{1e3 * chunk_med / args.batch:.2f} ms", "", None),
         ("  first call (compile + run)", f"{chunk_first:.2f} s", "", None),
-        (f"{args.batch} runs, one vmap (median)", f"{vmap_med:.2f} s", "", None),
-        ("  (min)", f"{vmap_min:.2f} s", "", None),
-        ("  first call (compile + run)", f"{vmap_first:.2f} s", "", None),
         ("scipy solve_ivp RK45 per period (1 run)", f"{scipy_s:.2f} s", "", None),
         (
             "speed-up solve_ivp / simulate()",
@@ -254,8 +259,8 @@ def main() -> None:
             scipy_s / sim_med >= TARGETS["speedup"],
         ),
         (
-            "speed-up solve_ivp / batched per run",
-            f"{scipy_s / (chunk_med / args.batch):.0f}x",
+            "speed-up solve_ivp / vmapped per run",
+            f"{scipy_s / (vmap_med / args.batch):.0f}x",
             "",
             None,
         ),

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax._src import dispatch
 
 from tests.conftest import assert_allclose
 from workbench import ParameterError
@@ -21,6 +20,7 @@ from workbench.roads import SampledRoad, SineRoad, iso8608_gd, iso8608_white_noi
 from workbench.simulate import STATE_LIMIT, SimulationDiverged, closed_loop, rk4_step, simulate
 
 PLANT = QuarterCar()
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # jax.monitoring event
 PARAMS = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
 X0_COIL = jnp.zeros(6).at[5].set(1.5)  # coil already at the passive current
 
@@ -110,7 +110,7 @@ def test_closed_loop_compiles_once():
     compiles: list[str] = []
 
     def listener(event, duration, **kw):
-        if event == dispatch.BACKEND_COMPILE_EVENT:
+        if event == BACKEND_COMPILE_EVENT:
             compiles.append(kw.get("fun_name", ""))
 
     v = kmh_to_ms(20.0)
