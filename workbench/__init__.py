@@ -59,6 +59,9 @@ from workbench.geometry import (
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_response, wk_weighted_rms
 from workbench.quarter_car import (
+    CALIBRATED,
+    CALIBRATED_DAMPER,
+    CALIBRATED_GD,
     SECTION41_PRINTED,
     SECTION41_SWAPPED,
     QuarterCar,
@@ -100,6 +103,9 @@ __version__ = "0.1.0"
 __all__ = [
     "ADD",
     "APPENDIX_A_FREQUENCIES_HZ",
+    "CALIBRATED",
+    "CALIBRATED_DAMPER",
+    "CALIBRATED_GD",
     "PASSIVE_DAMPER_1800",
     "SECTION22_LINEAR",
     "SECTION41_PRINTED",
