@@ -1,0 +1,37 @@
+"""``workbench identify CONFIG.toml [CONFIG ...] --out DIR``: run identification configs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from workbench.config import ConfigError, load_toml
+from workbench.registry import register_command
+
+__all__ = ["add_identify_command", "identify"]
+
+
+def identify(args: argparse.Namespace) -> int:
+    """Run the given identification configs into ``args.out`` (atomic per experiment)."""
+    from identification.experiments import IDENTIFY_KINDS
+    from workbench.cli import run_configs
+
+    for path in args.config:
+        kind = load_toml(path).get("kind")
+        if kind not in IDENTIFY_KINDS:
+            raise ConfigError(
+                f"{path}: key 'kind' = {kind!r} is not an identification kind; allowed: "
+                f"{', '.join(IDENTIFY_KINDS)} (use `workbench run` for other kinds)"
+            )
+    run_configs(list(args.config), args.out, report_title="Identification report")
+    print(f"[workbench] report written to {args.out / 'report.md'}")
+    return 0
+
+
+@register_command("identify")
+def add_identify_command(subparsers) -> None:
+    """Add the ``identify`` sub-command to the workbench CLI."""
+    p = subparsers.add_parser("identify", help="fit damper / benchmark models to data")
+    p.add_argument("config", type=Path, nargs="+", help="identification config file(s)")
+    p.add_argument("--out", type=Path, default=Path("results"), help="results folder")
+    p.set_defaults(func=identify)

@@ -1,0 +1,3 @@
+"""Plugin entry point: importing it registers the identification kinds and CLI command."""
+
+from identification import cli, experiments  # noqa: F401  (decorators register on import)
