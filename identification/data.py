@@ -260,6 +260,13 @@ def _build(
     return Dataset(fs=fs, name=name, meta={"source": source}, **data)
 
 
+def _existing(path: str | Path) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: data file not found")
+    return path
+
+
 def load_npz(
     path: str | Path,
     columns: Mapping[str, str] | None = None,
@@ -279,12 +286,9 @@ def load_npz(
     fs
         Sampling rate [Hz]; taken from a scalar ``fs`` array in the file when omitted.
     """
-    path = Path(path)
-    try:
-        with np.load(path) as npz:
-            raw = {k: np.asarray(npz[k]) for k in npz.files}
-    except FileNotFoundError as exc:
-        raise DataError(f"{path}: data file not found") from exc
+    path = _existing(path)
+    with np.load(path) as npz:
+        raw = {k: np.asarray(npz[k]) for k in npz.files}
     if columns is None:
         columns = {c: c for c in SI_UNITS if c in raw}
     if fs is None and "fs" in raw and np.asarray(raw["fs"]).size == 1:
@@ -301,11 +305,8 @@ def load_mat(
     name: str | None = None,
 ) -> Dataset:
     """Load a MATLAB ``.mat`` file (arguments as :func:`load_npz`)."""
-    path = Path(path)
-    try:
-        mat = scipy.io.loadmat(path)
-    except FileNotFoundError as exc:
-        raise DataError(f"{path}: data file not found") from exc
+    path = _existing(path)
+    mat = scipy.io.loadmat(path)
     raw = {k: np.asarray(v) for k, v in mat.items() if not k.startswith("__")}
     if columns is None:
         columns = {c: c for c in SI_UNITS if c in raw}
@@ -331,12 +332,9 @@ def load_csv(
     Header names may carry their unit in brackets (``x [mm]``); explicit
     ``units`` take precedence. Other arguments as :func:`load_npz`.
     """
-    path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh, delimiter=delimiter))
-    except FileNotFoundError as exc:
-        raise DataError(f"{path}: data file not found") from exc
+    path = _existing(path)
+    with path.open(newline="") as fh:
+        rows = list(csv.reader(fh, delimiter=delimiter))
     if len(rows) < 2:
         raise DataError(f"{path}: a CSV needs a header row and at least one data row")
     header, body = rows[0], [r for r in rows[1:] if r]

@@ -38,7 +38,7 @@ from identification.models import (
     PaperBoucWen,
     SpencerBoucWen,
 )
-from identification.params import BoundsError, ParameterSpace
+from identification.params import BoundsError, ParameterSpace, check_bounds
 from identification.protocol import RigProtocol, generate_rig_data, steady_cycle
 from identification.report import (
     TABLE2_MAPE,
@@ -131,15 +131,29 @@ def _bounds_from_cfg(bounds: dict, source: str) -> dict[str, tuple[float, float]
     return out
 
 
-def _run_fit(
-    model, datasets, fcfg: dict, source: str, init: dict[str, float]
-) -> tuple[FitResult, FitProblem]:
+def _check_fit_cfg(model, fcfg: dict, source: str) -> None:
+    """Reject unknown parameter names and inconsistent bounds before any computation."""
     unknown = [f for f in fcfg["free"] if f not in model.param_names]
     if unknown:
         raise ConfigError(
             f"{source}: key 'fit.free' names unknown parameter(s) {unknown}; model "
             f"{model.name!r} has: {', '.join(model.param_names)}"
         )
+    if not fcfg["free"]:
+        raise ConfigError(f"{source}: key 'fit.free' is empty; name at least one parameter")
+    for k in fcfg["start"]:
+        if k not in model.param_names:
+            raise ConfigError(f"{source}: key 'fit.start.{k}' is not a parameter of {model.name!r}")
+    try:
+        check_bounds(_bounds_from_cfg(fcfg["bounds"], source), model.param_names)
+    except BoundsError as exc:
+        raise ConfigError(f"{source}: [fit.bounds]: {exc}") from exc
+
+
+def _run_fit(
+    model, datasets, fcfg: dict, source: str, init: dict[str, float]
+) -> tuple[FitResult, FitProblem]:
+    _check_fit_cfg(model, fcfg, source)
     try:
         return fit(
             model,
@@ -169,8 +183,6 @@ def _start_values(model, truth: dict, fcfg: dict, offset_pct: float, source: str
         sign = 1.0 if i % 2 == 0 else -1.0
         init[name] = truth[name] * (1.0 + sign * offset_pct / 100.0)
     for k, v in fcfg["start"].items():
-        if k not in model.param_names:
-            raise ConfigError(f"{source}: key 'fit.start.{k}' is not a parameter of {model.name!r}")
         init[k] = float(v)
     return init
 
@@ -262,6 +274,7 @@ def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
     _enable_x64()
     t_start = time.perf_counter()
     model = PaperBoucWen(substeps=cfg["substeps"])
+    _check_fit_cfg(model, cfg["fit"], source)
     truth = {k: float(cfg["truth"][k]) for k in PAPER_PARAMS}
     try:
         truth_obj = model.make_params(truth)
@@ -491,6 +504,7 @@ def estimate_boucwen_benchmark(
 ) -> tuple[FitResult, FitProblem, BoucWenOscillator, dict]:
     """Fit the oscillator on the benchmark's estimation record only (no test file is read)."""
     model = BoucWenOscillator(upsample=cfg["upsample"], interpolation=cfg["interpolation"])
+    _check_fit_cfg(model, cfg["fit"], source)
     est = load_boucwen_estimation(folder)
     if cfg["max_samples"]:
         est = est.slice(0, cfg["max_samples"])
@@ -680,6 +694,7 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
         if not p.is_file():
             raise ConfigError(f"{source}: key '{key}': file {p} not found")
     model = SpencerBoucWen(substeps=cfg["substeps"], command=cfg["command"])
+    _check_fit_cfg(model, cfg["fit"], source)
     try:
         est = _load_measured(p_est, cfg["format"])
     except DataError as exc:
@@ -709,11 +724,27 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
     margin = rows["identified"]["validation"] - rows["published"]["validation"]
     ok = margin >= cfg["target_margin_points"]
     # Share of the published model's validation error energy after the clean window.
-    tail_share = None
+    tail_share = ceiling = None
     if cfg["validation_clean_until_s"] > 0:
         e = val.force - preds[("published", "validation")]
         m = val.t >= cfg["validation_clean_until_s"]
         tail_share = float(np.sum(e[m] ** 2) / np.sum(e**2))
+        exact_before = np.where(m, preds[("identified", "validation")], val.force)
+        ceiling = fit_percent(val.force, exact_before)
+        t_end = cfg["validation_clean_until_s"]
+        plot_timeseries(
+            val.t,
+            {
+                "measured": val.force,
+                "identified": preds[("identified", "validation")],
+                "published (Spencer 1997)": preds[("published", "validation")],
+                "displacement x 2e5 (m)": 2e5 * val.x,
+            },
+            out_dir / "force_validation_end.png",
+            ylabel="force (N)",
+            window=(t_end - 0.3, float(val.t[-1])),
+            title=f"{val.name}: end of the record (t > {t_end:g} s excluded from the clean fit %)",
+        )
 
     for ds_label, ds in (("estimation", est), ("validation", val)):
         t0 = 2.0
@@ -744,6 +775,7 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
         "target_margin_points": cfg["target_margin_points"],
         "meets_target": ok,
         "published_error_share_after_clean_window": tail_share,
+        "validation_fit_ceiling_exact_before_clean_window": ceiling,
         "published_params": published,
         "fit": res.summary(),
         "time_s": time.perf_counter() - t_start,
@@ -776,9 +808,11 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
         md.append(
             f"{100 * tail_share:.0f} % of the published model's squared validation error lies "
             f"after t = {cfg['validation_clean_until_s']:g} s, where the displacement runs to a "
-            "+11 mm plateau with near-zero measured velocity while the force reaches the load "
-            "cell's 4545 N limit; no damper model driven by the recorded x, v and voltage can "
-            "produce that force (docs/seed-notes-identification.md).\n"
+            "+11 mm plateau with near-zero measured velocity while the measured force swings "
+            "between -2.7 kN and the load cell's 4545 N limit; both parameter sets predict "
+            "little force there. Even an exact prediction before that time, with the identified "
+            f"model after it, gives only {ceiling:.1f} % on the whole file "
+            "(docs/seed-notes-identification.md).\n"
         )
     md.append(
         param_table_md(
@@ -788,9 +822,12 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
             stderr=res.stderr,
             reference=published,
             reference_label="published",
+            at_bound=res.at_bound,
         )
     )
     md.append("\n![estimation](force_estimation.png)\n\n![validation](force_validation.png)\n")
+    if tail_share is not None:
+        md.append("\n![validation end](force_validation_end.png)\n")
     return ExperimentResult(cfg["name"], "\n".join(md), metrics)
 
 

@@ -418,6 +418,7 @@ class FitResult:
     best_start: int
     covariance: Covariance | None
     history: list[float]
+    at_bound: tuple[str, ...] = ()
 
     def summary(self) -> dict:
         """JSON-ready summary (no arrays larger than p x p)."""
@@ -436,6 +437,7 @@ class FitResult:
             "start_costs": self.start_costs,
             "best_start": self.best_start,
             "stderr": self.stderr,
+            "at_bound": list(self.at_bound),
             "cost_history": self.history,
         }
         if cov is not None:
@@ -566,6 +568,12 @@ def fit(
     theta = np.asarray(space.from_u(jnp.asarray(res.u)))
     params = {k: float(v) for k, v in space.assemble(jnp.asarray(theta)).items()}
     params = {k: params[k] for k in model.param_names}
+    at_bound = tuple(
+        f
+        for f, th, lo, hi in zip(space.free, theta, space.lo, space.hi, strict=True)
+        if min(abs(th - lo), abs(hi - th)) <= 1e-6 * max(abs(th), abs(lo), abs(hi), 1e-300)
+        or (math.isfinite(lo) and abs(th - lo) < 1e-9 * space.scale[space.free.index(f)])
+    )
     cov = covariance(problem, theta) if with_covariance else None
     stderr = (
         {n: float(s) for n, s in zip(space.free, cov.stderr, strict=True)}
@@ -590,5 +598,6 @@ def fit(
         best_start=best,
         covariance=cov,
         history=res.history,
+        at_bound=at_bound,
     )
     return result, problem

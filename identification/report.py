@@ -66,8 +66,12 @@ def param_table_md(
     reference: Mapping[str, float] | None = None,
     reference_label: str = "true",
     start: Mapping[str, float] | None = None,
+    at_bound: Sequence[str] = (),
 ) -> str:
-    """Markdown table: parameter, unit, estimate, standard error, reference and error."""
+    """Markdown table: parameter, unit, estimate, standard error, reference and error.
+
+    Parameters in ``at_bound`` converged onto a bound: their standard error is not a
+    Gauss-Newton error and is shown as "at bound"."""
     head = ["parameter", "unit"]
     if start is not None:
         head.append("start")
@@ -81,7 +85,9 @@ def param_table_md(
         if start is not None:
             row.append(fmt(start[nm]))
         row.append(fmt(v))
-        if stderr is not None and nm in stderr:
+        if nm in at_bound:
+            row += ["at bound", "-"]
+        elif stderr is not None and nm in stderr:
             se = float(stderr[nm])
             row += [fmt(se, 3), fmt(100.0 * se / abs(v), 3) if v != 0 else "-"]
         else:
