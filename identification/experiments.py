@@ -433,7 +433,13 @@ def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
     md.append("Identified parameters (Table 1 layout; A fixed as the scale of z):\n")
     md.append(
         param_table_md(
-            PAPER_PARAMS, res.params, units, stderr=res.stderr, reference=truth, start=init
+            PAPER_PARAMS,
+            res.params,
+            units,
+            stderr=res.stderr,
+            reference=truth,
+            start=init,
+            at_bound=res.at_bound,
         )
     )
     md.append(
@@ -650,6 +656,7 @@ def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
             stderr=res.stderr,
             reference=truth,
             start=init,
+            at_bound=res.at_bound,
         )
     )
     if ident is not None:

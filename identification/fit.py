@@ -154,6 +154,8 @@ class FitProblem:
             return 0.5 * jnp.sum(r**2)
 
         self._cost_grad_u = jax.jit(jax.value_and_grad(cost_u))
+        self._cost_u = cost_u
+        self._adam_runs: dict[tuple[int, float], Callable] = {}
 
         def cost_theta(theta, data):
             r = resid_theta(theta, data)
@@ -185,6 +187,42 @@ class FitProblem:
         """``0.5 |r|^2`` and its gradient w.r.t. ``u`` (reverse mode)."""
         c, g = self._cost_grad_u(jnp.asarray(u), self._data)
         return float(c), np.asarray(g)
+
+    def adam(self, u0: np.ndarray, *, steps: int, learning_rate: float) -> LMResult:
+        """Adam (optax), ``steps`` steps compiled as one ``lax.scan``; keeps the best iterate."""
+        key = (int(steps), float(learning_rate))
+        if key not in self._adam_runs:
+            opt = optax.adam(learning_rate)
+            vg = jax.value_and_grad(self._cost_u)
+
+            def run(u0, data):
+                def body(carry, _):
+                    u, st, best_u, best_c = carry
+                    c, g = vg(u, data)
+                    better = jnp.isfinite(c) & (c < best_c)
+                    best_u = jnp.where(better, u, best_u)
+                    best_c = jnp.where(better, c, best_c)
+                    g = jnp.where(jnp.isfinite(g), g, 0.0)
+                    upd, st = opt.update(g, st, u)
+                    return (optax.apply_updates(u, upd), st, best_u, best_c), c
+
+                init = (u0, opt.init(u0), u0, jnp.asarray(jnp.inf, u0.dtype))
+                (u, _, best_u, best_c), costs = jax.lax.scan(body, init, None, length=steps)
+                c_last = self._cost_u(u, data)
+                better = jnp.isfinite(c_last) & (c_last < best_c)
+                return jnp.where(better, u, best_u), jnp.where(better, c_last, best_c), costs
+
+            self._adam_runs[key] = jax.jit(run)
+        u, c, costs = self._adam_runs[key](jnp.asarray(u0, dtype=float), self._data)
+        return LMResult(
+            np.asarray(u),
+            float(c),
+            steps,
+            steps + 1,
+            steps + 1,
+            "Adam steps done",
+            [float(x) for x in np.asarray(costs)],
+        )
 
     def cost_theta(self, theta: np.ndarray) -> float:
         """``0.5 |r|^2`` at physical values."""
@@ -304,7 +342,11 @@ def adam(
     steps: int = 500,
     learning_rate: float = 0.02,
 ) -> LMResult:
-    """Minimise a cost by Adam (optax) from ``u0``; keeps the best iterate."""
+    """Minimise a cost by Adam (optax) from ``u0``; keeps the best iterate.
+
+    Generic host loop for any ``cost_and_grad``; :meth:`FitProblem.adam` is the compiled
+    version that :func:`fit` uses.
+    """
     opt = optax.adam(learning_rate)
     u = jnp.asarray(u0, dtype=float)
     state = opt.init(u)
@@ -537,7 +579,7 @@ def fit(
     for th in multistart_points(space, theta0, n_starts, start_spread, seed):
         u0 = space.to_u(th)
         if method in ("adam", "adam+lm"):
-            res = adam(problem.cost_and_grad, u0, steps=adam_steps, learning_rate=learning_rate)
+            res = problem.adam(u0, steps=adam_steps, learning_rate=learning_rate)
             if method == "adam+lm":
                 hist = res.history
                 res = levenberg_marquardt(
@@ -568,11 +610,14 @@ def fit(
     theta = np.asarray(space.from_u(jnp.asarray(res.u)))
     params = {k: float(v) for k, v in space.assemble(jnp.asarray(theta)).items()}
     params = {k: params[k] for k in model.param_names}
+    # On a bound (within 1e-4 of the start value's magnitude): no Gauss-Newton error there.
     at_bound = tuple(
         f
-        for f, th, lo, hi in zip(space.free, theta, space.lo, space.hi, strict=True)
-        if min(abs(th - lo), abs(hi - th)) <= 1e-6 * max(abs(th), abs(lo), abs(hi), 1e-300)
-        or (math.isfinite(lo) and abs(th - lo) < 1e-9 * space.scale[space.free.index(f)])
+        for f, th, lo, hi, sc in zip(
+            space.free, theta, space.lo, space.hi, space.scale, strict=True
+        )
+        if (math.isfinite(lo) and th - lo <= 1e-4 * sc)
+        or (math.isfinite(hi) and hi - th <= 1e-4 * sc)
     )
     cov = covariance(problem, theta) if with_covariance else None
     stderr = (

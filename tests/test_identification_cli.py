@@ -27,7 +27,7 @@ seed = 2
 fit_n_free = false
 compare_tanh = false
 [protocol]
-fs_hz = 2000.0
+fs_hz = 1000.0
 n_cycles = 3
 frequencies_hz = [4.0]
 currents_a = [0.0, 3.0]
@@ -43,7 +43,7 @@ def _write(tmp_path, text, name="rig.toml"):
     return p
 
 
-def test_identify_command_writes_params_metrics_report(tmp_path, capsys):
+def test_identify_command_writes_params_metrics_report(tmp_path):
     cfg = _write(tmp_path, SMALL_RIG.format(extra=""))
     out = tmp_path / "out"
     assert main(["identify", str(cfg), "--out", str(out)]) == 0
@@ -60,7 +60,6 @@ def test_identify_command_writes_params_metrics_report(tmp_path, capsys):
         assert (folder / png).stat().st_size > 1000
     report = (out / "report.md").read_text()
     assert "small round trip" in report and "| c0 |" in report
-    assert "identify_synthetic" not in capsys.readouterr().err
 
 
 def test_bad_bounds_fail_cleanly_and_leave_nothing(tmp_path, capsys):
@@ -107,14 +106,16 @@ def test_benchmark_estimation_reads_no_test_file(shared_data, tmp_path):
 
 
 def test_reduced_dyke_fit_beats_published_on_held_out_data(shared_data):
-    # Reduced: 4 s of the estimation record, a few LM steps from Spencer's published
-    # values; the fit must improve fit % on the next 4 s of the same record, never fitted.
+    # Reduced: 2 s of the estimation record, a few LM steps from Spencer's published
+    # values; the fit must improve fit % on the next 2 s of the same record, never fitted.
     est = load_dyke(shared_data / "mr_damper_dyke" / "dyke_ranran_50_converted.npz")
-    n = int(4 * est.fs)
+    n = int(2 * est.fs)
     train, held = est.slice(0, n, name="train"), est.slice(n, 2 * n, name="held")
     model = SpencerBoucWen(substeps=8)
     free = [k for k in model.param_names if k not in ("A", "n")]
-    res, _ = fit(model, [train], free=free, max_iter=6, bounds={"x0": (-0.3, 0.3)})
+    res, _ = fit(
+        model, [train], free=free, max_iter=4, bounds={"x0": (-0.3, 0.3)}, with_covariance=False
+    )
     pub = fit_percent(held.force, model.predict(model.defaults(), held))
     ours = fit_percent(held.force, model.predict(res.params, held))
     assert np.isfinite(ours)

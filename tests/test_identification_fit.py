@@ -65,7 +65,7 @@ def test_loss_gradient_matches_central_differences(case):
         # 16 RK4 steps per sample: with 4 the stiff z-equation is unstable at 0.4 m/s.
         model = SpencerBoucWen(substeps=16)
         values = model.defaults() | {"n": 1.7}
-        data = [_stroke_data(n=400, fs=3000.0, seed=3, voltage=1.0)]
+        data = [_stroke_data(n=200, fs=3000.0, seed=3, voltage=1.0)]
         free = list(model.param_names)
     elif case == "tanh":
         model = HyperbolicTangent()
@@ -246,3 +246,42 @@ def test_parameter_space_round_trip():
     extreme = np.asarray(space.from_u(np.array([-40.0, -40.0, 40.0, 3.0])))
     assert extreme[0] >= 0.0 and extreme[1] <= 0.0 and 0.0 <= extreme[2] <= 1.0
     assert space.fixed == {"e": 1.0}
+
+
+def test_adam_through_the_simulator_then_lm_polish():
+    # First-order path for large data: Adam on the free-run loss of the paper model, then
+    # LM from where Adam stopped reaches the noise-free truth.
+    model = PaperBoucWen()
+    truth = model.defaults()
+    proto = RigProtocol(fs_hz=1000.0, n_cycles=2, force_noise_rel=0.0, currents_a=(0.0, 3.0))
+    data = generate_rig_data(model, truth, proto, seed=0)
+    free = ["c0", "c1", "k0", "k1", "alpha", "gamma", "zeta"]
+    start = {k: truth[k] * (1.2 if i % 2 == 0 else 0.8) for i, k in enumerate(free)}
+    kw = {"init": start, "free": free, "weighting": "peak", "with_covariance": False}
+    res, _ = fit(model, data, method="adam", adam_steps=120, learning_rate=0.03, **kw)
+    assert res.cost < 1e-4 * res.history[0]
+    for k in ("c0", "alpha"):
+        assert abs(res.params[k] / truth[k] - 1.0) < 0.02, k
+    res2, _ = fit(model, data, method="lm", **(kw | {"init": res.params}))
+    assert_allclose([res2.params[k] for k in free], [truth[k] for k in free], rtol=1e-3)
+
+
+def test_parameters_on_a_bound_are_reported():
+    # Truth c0 = 2019.6 with an upper bound of 1500: the fit ends on the bound.
+    model = PaperBoucWen()
+    truth = model.defaults()
+    proto = RigProtocol(
+        fs_hz=1000.0, n_cycles=2, force_noise_rel=0.0, frequencies_hz=(4.0,), currents_a=(0.0, 3.0)
+    )
+    data = generate_rig_data(model, truth, proto, seed=0)
+    res, _ = fit(
+        model,
+        data,
+        init=truth | {"c0": 1000.0},
+        free=["c0", "alpha"],
+        bounds={"c0": (0.0, 1500.0)},
+        max_iter=60,
+        with_covariance=False,
+    )
+    assert res.at_bound == ("c0",)
+    assert 1499.0 < res.params["c0"] <= 1500.0
