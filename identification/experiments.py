@@ -13,6 +13,7 @@ markdown block for ``report.md``.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -75,9 +76,16 @@ BENCHMARK_PUBLISHED = {
 }
 
 
-def _enable_x64() -> None:
-    # Identification compares errors of 1e-7 m on 1e-3 m signals: 64-bit throughout.
-    jax.config.update("jax_enable_x64", True)
+def _in_x64(runner):
+    """Run ``runner`` with 64-bit JAX (errors of 1e-7 m on 1e-3 m signals need it),
+    restoring the caller's precision setting afterwards."""
+
+    @functools.wraps(runner)
+    def wrapped(*args, **kwargs):
+        with jax.enable_x64(True):
+            return runner(*args, **kwargs)
+
+    return wrapped
 
 
 def shared_data_root(source: str) -> Path:
@@ -269,9 +277,9 @@ def _loop_metrics(ds: Dataset, yhat: np.ndarray, thr: float) -> dict[str, float]
 
 
 @register_kind("identify_rig_synthetic", RIG_SCHEMA)
+@_in_x64
 def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Round trip on the section 2.2 protocol with a known dissipative parameter set."""
-    _enable_x64()
     t_start = time.perf_counter()
     model = PaperBoucWen(substeps=cfg["substeps"])
     _check_fit_cfg(model, cfg["fit"], source)
@@ -505,6 +513,7 @@ BENCH_SCHEMA = {
 }
 
 
+@_in_x64
 def estimate_boucwen_benchmark(
     folder: Path, cfg: dict, source: str = "config"
 ) -> tuple[FitResult, FitProblem, BoucWenOscillator, dict]:
@@ -529,6 +538,7 @@ def _multisine_steady(
     return model.predict(values, long)[-n:]
 
 
+@_in_x64
 def evaluate_boucwen_benchmark(
     folder: Path, model: BoucWenOscillator, values: dict, warmup: int
 ) -> dict[str, Any]:
@@ -544,9 +554,9 @@ def evaluate_boucwen_benchmark(
 
 
 @register_kind("identify_boucwen_benchmark", BENCH_SCHEMA)
+@_in_x64
 def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Grey-box Bouc-Wen fit on the benchmark's estimation data, free-run test errors."""
-    _enable_x64()
     t_start = time.perf_counter()
     folder = _data_path(source, cfg["data_dir"])
     if not (folder / "dynonet_train_multisine.npz").is_file():
@@ -691,9 +701,9 @@ def _load_measured(path: Path, fmt_name: str) -> Dataset:
 
 
 @register_kind("identify_damper_measured", MEASURED_SCHEMA)
+@_in_x64
 def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Spencer model on a measured damper record, validated on a second record."""
-    _enable_x64()
     t_start = time.perf_counter()
     p_est = _data_path(source, cfg["estimation"])
     p_val = _data_path(source, cfg["validation"])

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import shutil
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -46,7 +48,10 @@ def _write(tmp_path, text, name="rig.toml"):
 def test_identify_command_writes_params_metrics_report(tmp_path):
     cfg = _write(tmp_path, SMALL_RIG.format(extra=""))
     out = tmp_path / "out"
-    assert main(["identify", str(cfg), "--out", str(out)]) == 0
+    # The runner switches to 64-bit JAX for itself only.
+    with jax.enable_x64(False):
+        assert main(["identify", str(cfg), "--out", str(out)]) == 0
+        assert jnp.zeros(1).dtype == jnp.float32
     folder = out / "rig"
     params = json.loads((folder / "params.json").read_text())
     metrics = json.loads((folder / "metrics.json").read_text())
