@@ -1,3 +1,3 @@
-"""Imported by the ``workbench`` CLI: registers identification kinds and commands."""
+"""Plugin entry point: importing it registers the identification kinds and CLI command."""
 
-from identification import table3  # noqa: F401
+from identification import cli, experiments, table3  # noqa: F401  (decorators register on import)
