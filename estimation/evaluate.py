@@ -1,0 +1,175 @@
+"""Running observers in and after the closed loop, and their estimation errors.
+
+:func:`replay_observer` re-runs an observer over a recorded trajectory with the
+keys :func:`workbench.simulate.closed_loop` used, so it reproduces the estimates
+the controller saw (or what another estimator would have seen on the same motion
+and the same sensor noise).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from workbench._validate import ParameterError
+from workbench.metrics import rms
+from workbench.quarter_car import QuarterCar, QuarterCarParams
+from workbench.roads import SampledRoad
+from workbench.simulate import Trajectory, check_finite, closed_loop
+
+__all__ = [
+    "check_observer_rate",
+    "estimation_errors",
+    "replay_observer",
+    "run_observed_batch",
+    "true_quarter_car_signals",
+]
+
+
+def check_observer_rate(observer, control_rate_hz: float) -> None:
+    """Raise :class:`ParameterError` if the observer's sensor rate is not the control rate."""
+    rate = getattr(observer, "rate_hz", None)
+    if rate is None:
+        return
+    if abs(float(rate) - float(control_rate_hz)) > 1e-9 * float(control_rate_hz):
+        raise ParameterError(
+            f"observer sensor rate {float(rate):g} Hz does not match control_rate_hz = "
+            f"{float(control_rate_hz):g} Hz (the observer is sampled once per control period); "
+            f"allowed: {float(control_rate_hz):g} Hz"
+        )
+
+
+@eqx.filter_jit
+def _replay(observer, plant, params, states, commands, road, key, dt_control):
+    u0 = jnp.asarray(plant.initial_command(params), dtype=states.dtype)
+    u_prev = jnp.concatenate([u0[None], commands[:-1]])
+    detail = hasattr(observer, "step_detail")
+
+    def step(o_state, inp):
+        k, x, u = inp
+        t = k * dt_control
+        r = road(t)
+        xdot = plant.rhs(x, u, r, params)
+        sub = jax.random.fold_in(key, k)
+        if detail:
+            o_state, obs, info = observer.step_detail(o_state, plant, x, xdot, r, t, sub)
+        else:
+            o_state, obs = observer.step(o_state, plant, x, xdot, r, t, sub)
+            info = {}
+        return o_state, (obs, info)
+
+    o0 = observer.init(plant, params)
+    ks = jnp.arange(states.shape[0])
+    _, (obs, info) = jax.lax.scan(step, o0, (ks, states, u_prev))
+    return obs, info
+
+
+def replay_observer(observer, plant, params, traj: Trajectory, road, key, dt_control: float):
+    """Observer outputs along a recorded (single) trajectory: ``(obs, info)`` stacked in time.
+
+    ``key`` and ``dt_control`` must be those of the closed loop that made ``traj``.
+    """
+    check_observer_rate(observer, 1.0 / dt_control)
+    return _replay(
+        observer, plant, params, traj.states, traj.commands, road, key, float(dt_control)
+    )
+
+
+@eqx.filter_jit
+def _observed_batch(plant, params, controller, observer, values, dt_road, seeds, n_steps, dt, nsub):
+    def one(v, seed):
+        road = SampledRoad(v, dt_road)
+        obs = None if observer is None else observer.with_seed(seed)
+        x0 = plant.initial_state(params).at[0].set(v[0]).at[1].set(v[0])
+        return closed_loop(
+            plant,
+            params,
+            controller,
+            road,
+            n_steps=n_steps,
+            dt_control=dt,
+            n_substeps=nsub,
+            x0=x0,
+            observer=obs,
+            key=jax.random.PRNGKey(0),
+        )
+
+    return jax.vmap(one)(values, seeds)
+
+
+def run_observed_batch(
+    params: QuarterCarParams,
+    controller,
+    roads: SampledRoad,
+    sensor_seeds,
+    duration: float,
+    *,
+    observer=None,
+    control_rate_hz: float = 400.0,
+    substeps: int = 5,
+) -> Trajectory:
+    """Quarter-car closed loops over a batch of roads, each with its own sensor noise.
+
+    Run ``i`` uses ``observer.with_seed(sensor_seeds[i])`` and the loop key
+    ``PRNGKey(0)``. The car starts at rest on each road's first height; ``observer``
+    ``None`` feeds the controller the true states. Raises :class:`ParameterError` when the
+    observer's sensor rate is not ``control_rate_hz`` and
+    :class:`workbench.simulate.SimulationDiverged` when a run blows up.
+    """
+    if observer is not None:
+        check_observer_rate(observer, control_rate_hz)
+    dt = 1.0 / control_rate_hz
+    n_steps = round(duration / dt)
+    to_arr = lambda t: jax.tree_util.tree_map(  # noqa: E731
+        lambda v: jnp.asarray(v) if isinstance(v, float | int) else v, t
+    )
+    traj = _observed_batch(
+        QuarterCar(),
+        to_arr(params),
+        to_arr(controller),
+        observer,
+        roads.values,
+        roads.dt,
+        jnp.asarray(sensor_seeds, dtype=jnp.uint32),
+        n_steps,
+        dt,
+        substeps,
+    )
+    for i in range(roads.values.shape[0]):
+        check_finite(jax.tree_util.tree_map(lambda a, i=i: a[i], traj))
+    return traj
+
+
+def true_quarter_car_signals(states) -> dict[str, np.ndarray]:
+    """The estimated quantities' true values from plant states ``(..., 6)``."""
+    s = np.asarray(states)
+    return {
+        "relative_velocity": s[..., 2] - s[..., 3],
+        "body_velocity": s[..., 2],
+        "wheel_velocity": s[..., 3],
+        "suspension_travel": s[..., 0] - s[..., 1],
+    }
+
+
+def estimation_errors(obs, states, *, skip: int = 0) -> dict[str, float]:
+    """RMS errors [SI] of an observer's outputs against the truth, after ``skip`` samples.
+
+    Also the truth's RMS (``rms_true_*``) and the error relative to it (``rel_err_*``).
+    """
+    truth = true_quarter_car_signals(states)
+    est = {
+        "relative_velocity": np.asarray(obs.v_s) - np.asarray(obs.v_u),
+        "body_velocity": np.asarray(obs.v_s),
+        "wheel_velocity": np.asarray(obs.v_u),
+        "suspension_travel": np.asarray(obs.x_rel),
+    }
+    out = {}
+    for name, true in truth.items():
+        e = (est[name] - true)[..., skip:]
+        tr = true[..., skip:]
+        out[f"rms_err_{name}"] = rms(e)
+        out[f"rms_true_{name}"] = rms(tr)
+        out[f"rel_err_{name}"] = rms(e) / rms(tr)
+    return out
