@@ -42,7 +42,7 @@ __all__ = [
     "QuarterCarBaselineState",
 ]
 
-BASELINE_CORNER_HZ = 0.3  # default high-pass and leak corner [Hz] (docs/estimation.md)
+BASELINE_CORNER_HZ = 0.1  # default high-pass and leak corner [Hz] (docs/estimation.md)
 
 
 class IntegratorState(NamedTuple):
@@ -64,8 +64,8 @@ class BandLimitedIntegrator(eqx.Module):
         Sample rate [Hz].
     """
 
-    highpass_hz: float
-    leak_hz: float
+    highpass_hz: jax.Array = eqx.field(converter=jnp.asarray)
+    leak_hz: jax.Array = eqx.field(converter=jnp.asarray)
     rate_hz: float = eqx.field(static=True)
 
     def __check_init__(self) -> None:

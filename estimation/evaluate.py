@@ -22,6 +22,7 @@ from workbench.simulate import Trajectory, check_finite, closed_loop
 __all__ = [
     "check_observer_rate",
     "estimation_errors",
+    "replay_batch",
     "replay_observer",
     "run_observed_batch",
     "true_quarter_car_signals",
@@ -41,8 +42,7 @@ def check_observer_rate(observer, control_rate_hz: float) -> None:
         )
 
 
-@eqx.filter_jit
-def _replay(observer, plant, params, states, commands, road, key, dt_control):
+def _replay_impl(observer, plant, params, states, commands, road, key, dt_control):
     u0 = jnp.asarray(plant.initial_command(params), dtype=states.dtype)
     u_prev = jnp.concatenate([u0[None], commands[:-1]])
     detail = hasattr(observer, "step_detail")
@@ -66,6 +66,9 @@ def _replay(observer, plant, params, states, commands, road, key, dt_control):
     return obs, info
 
 
+_replay = eqx.filter_jit(_replay_impl)
+
+
 def replay_observer(observer, plant, params, traj: Trajectory, road, key, dt_control: float):
     """Observer outputs along a recorded (single) trajectory: ``(obs, info)`` stacked in time.
 
@@ -74,6 +77,53 @@ def replay_observer(observer, plant, params, traj: Trajectory, road, key, dt_con
     check_observer_rate(observer, 1.0 / dt_control)
     return _replay(
         observer, plant, params, traj.states, traj.commands, road, key, float(dt_control)
+    )
+
+
+@eqx.filter_jit
+def _replay_batch(observer, plant, params, states, commands, values, dt_road, seeds, dt_control):
+    def one(x, u, v, seed):
+        return _replay_impl(
+            observer.with_seed(seed),
+            plant,
+            params,
+            x,
+            u,
+            SampledRoad(v, dt_road),
+            jax.random.PRNGKey(0),
+            dt_control,
+        )
+
+    return jax.vmap(one)(states, commands, values, seeds)
+
+
+def replay_batch(
+    observer,
+    params,
+    traj: Trajectory,
+    roads: SampledRoad,
+    sensor_seeds,
+    control_rate_hz: float = 400.0,
+):
+    """:func:`replay_observer` over a batch made by :func:`run_observed_batch`.
+
+    Run ``i`` replays ``observer.with_seed(sensor_seeds[i])`` on road ``i``; returns
+    ``(obs, info)`` with leading axes (batch, time).
+    """
+    check_observer_rate(observer, control_rate_hz)
+    to_arr = lambda t: jax.tree_util.tree_map(  # noqa: E731
+        lambda v: jnp.asarray(v) if isinstance(v, float | int) else v, t
+    )
+    return _replay_batch(
+        observer,
+        QuarterCar(),
+        to_arr(params),
+        traj.states,
+        traj.commands,
+        roads.values,
+        roads.dt,
+        jnp.asarray(sensor_seeds, dtype=jnp.uint32),
+        1.0 / control_rate_hz,
     )
 
 
