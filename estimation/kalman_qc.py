@@ -46,7 +46,13 @@ from estimation.kalman import (
     steady_state_gain,
     steady_step_matrix,
 )
-from estimation.linear import DiscreteModel, LinearGaussianModel, check_covariance, discretize
+from estimation.linear import (
+    DiscreteModel,
+    LinearGaussianModel,
+    check_covariance,
+    discretize,
+    small_matvec,
+)
 from estimation.sensors_qc import QuarterCarSensors
 from workbench._validate import ParameterError, check_nonnegative, check_positive, check_range
 from workbench.damper import MRDamperParams, bouc_wen_force, bouc_wen_zdot
@@ -267,7 +273,7 @@ class QuarterCarKalman(eqx.Module):
 
     def observation(self, s: jax.Array, du: jax.Array) -> QuarterCarObs:
         """Controller signals from the estimate; ``a_s`` from the model's accelerations."""
-        a_s = self.acc_rows[0] @ s + self.acc_input[0] * du
+        a_s = jnp.sum(self.acc_rows[0] * s) + self.acc_input[0] * du
         return QuarterCarObs(v_s=s[VS], v_u=s[VU], a_s=a_s, x_rel=s[XS])
 
     def step_detail(self, state, plant, x, xdot, road_value, t, key):
@@ -278,7 +284,7 @@ class QuarterCarKalman(eqx.Module):
             post = kf_update(self.model, state.kf, y)
         else:
             check_measurement("QuarterCarKalman.step", y, self.model.dim_z)
-            both = self.step_matrix @ jnp.concatenate([state.kf.x, y])
+            both = small_matvec(self.step_matrix, jnp.concatenate([state.kf.x, y]))
             post = KalmanState(both[:n], state.kf.P)
         du = self.force_deviation(post.x, state.z_bw, current)
         obs = self.observation(post.x, du)

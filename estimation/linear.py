@@ -33,6 +33,7 @@ __all__ = [
     "LinearGaussianModel",
     "check_covariance",
     "discretize",
+    "small_matvec",
     "van_loan",
     "zoh",
 ]
@@ -167,6 +168,17 @@ class DiscreteModel(eqx.Module):
     @property
     def dim_z(self) -> int:
         return int(np.shape(self.H)[0])
+
+
+def small_matvec(m: jax.Array, v: jax.Array) -> jax.Array:
+    """``m @ v`` over the last axes as multiply-and-sum, for matrices of a few dozen entries.
+
+    Inside the jitted closed loop on CPU every ``dot`` is a separate kernel with a
+    fixed cost of the order of a microsecond, as much as several plant evaluations;
+    written elementwise, XLA fuses the product with its neighbours. ``v`` may carry
+    leading batch axes: ``(..., k) -> (..., n)`` for ``m`` of shape ``(n, k)``.
+    """
+    return jnp.sum(m * v[..., None, :], axis=-1)
 
 
 def zoh(a: jax.Array, b: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:

@@ -9,9 +9,15 @@ with ``b`` a constant bias and ``Q_lsb`` rounding to the ADC step. The low-pass 
 Butterworth filter (100 Hz, section 5.1; order a parameter) realised as a cascade
 of sections whose states are the filtered signal and its derivative over the
 cut-off angular frequency, so every state is in m/s^2. The chain is sampled at
-the sensor rate (400 Hz, section 5.1); between samples the true acceleration is
-interpolated linearly (first-order hold) and the filter is propagated exactly,
-with the noise it integrates drawn from its exact covariance (Van Loan).
+the sensor rate (400 Hz, section 5.1) and sees the plant only there. Between two
+samples the filter's input is the cubic that matches the accelerations at both
+samples and the velocity and displacement increments of the measuring point over
+the period (the exact first and second integrals of the acceleration), and the
+filter is propagated exactly for it, with the noise it integrates drawn from its
+exact covariance (Van Loan). On a rough road the unsprung acceleration is
+broadband (the tyre passes the road's roughness on); linear interpolation of it
+(first-order hold) errs by 4 % of the filtered signal at 400 Hz, the cubic by
+0.1 % (tests/test_estimation_linear.py).
 
 Defaults (the paper gives only range, sensitivity, bandwidth, cut-off and rate):
 
@@ -38,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from estimation.linear import van_loan
+from estimation.linear import small_matvec, van_loan
 from workbench._validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
@@ -132,10 +138,10 @@ class AccelerometerSpec(eqx.Module):
 
 
 class ChainState(NamedTuple):
-    """Low-pass states ``q`` (channels, order) and the last true input ``a_prev``."""
+    """Low-pass states ``q`` (channels, order); last kinematics (channels, 3): a, v, z."""
 
     q: jax.Array
-    a_prev: jax.Array
+    kin_prev: jax.Array
 
 
 class AccelerometerChain(eqx.Module):
@@ -155,8 +161,8 @@ class AccelerometerChain(eqx.Module):
     lp_c: jax.Array
     lp_dc: jax.Array
     phi: jax.Array
-    gamma0: jax.Array
-    gamma1: jax.Array
+    gamma: jax.Array
+    step_matrix: jax.Array
     noise_chol: jax.Array
     stationary_chol: jax.Array
 
@@ -186,25 +192,16 @@ class AccelerometerChain(eqx.Module):
         self.lowpass_hz = float(lowpass_hz)
         self.lowpass_order = int(lowpass_order)
         a, b, c = butterworth_lowpass(self.lowpass_order, self.lowpass_hz)
-        n = a.shape[0]
         dt = 1.0 / self.rate_hz
-        # FOH: z = [q, u, slope*dt] with u' = slope, so e^{M dt} gives q_k from q_{k-1},
-        # a_{k-1} and a_k - a_{k-1}.
-        m = np.zeros((n + 2, n + 2))
-        m[:n, :n] = a
-        m[:n, n] = b
-        m[n, n + 1] = 1.0 / dt
-        e = scipy.linalg.expm(m * dt)
         self.lp_a, self.lp_b, self.lp_c = jnp.asarray(a), jnp.asarray(b), jnp.asarray(c)
         self.lp_dc = jnp.asarray(-np.linalg.solve(a, b))  # state at rest for a unit input
-        self.phi = jnp.asarray(e[:n, :n])
-        self.gamma0 = jnp.asarray(e[:n, n])
-        self.gamma1 = jnp.asarray(e[:n, n + 1])
+        self.phi, self.gamma = (jnp.asarray(m) for m in _cubic_input_response(a, b, dt))
         w = np.outer(b, b) * self.spec.noise_intensity
         qd = np.asarray(van_loan(jnp.asarray(a), jnp.asarray(w), dt))
         p_inf = scipy.linalg.solve_continuous_lyapunov(a, -w)
         self.noise_chol = jnp.asarray(_chol(qd))
         self.stationary_chol = jnp.asarray(_chol(0.5 * (p_inf + p_inf.T)))
+        self.step_matrix = jnp.concatenate([self.phi, self.gamma, self.noise_chol], axis=1)
 
     @property
     def n_channels(self) -> int:
@@ -216,39 +213,37 @@ class AccelerometerChain(eqx.Module):
 
     def init(self) -> ChainState:
         k, n = self.n_channels, self.lowpass_order
-        return ChainState(jnp.zeros((k, n)), jnp.zeros(k))
+        return ChainState(jnp.zeros((k, n)), jnp.zeros((k, 3)))
 
     @property
     def n_noise(self) -> int:
         """Standard normal draws per sample, ``(n_channels, lowpass_order)``."""
         return self.n_channels * self.lowpass_order
 
-    def sample(self, state: ChainState, a: jax.Array, eps: jax.Array, first: jax.Array):
-        """Advance to the next sample given the true accelerations ``a`` (n_channels,).
+    def sample(self, state: ChainState, kin: jax.Array, eps: jax.Array, first: jax.Array):
+        """Advance to the next sample given the true kinematics of each measuring point.
 
-        ``eps`` (n_channels, lowpass_order) are standard normal draws for the noise the
-        filter integrates over the period. On the ``first`` sample the filter starts at
-        rest on ``a`` (DC gain 1) with its noise states from their stationary
-        distribution. (The flag comes from the loop's time: a boolean carried in the
-        loop state makes XLA's CPU loop several times slower.) Returns ``(state, y)``
-        [m/s^2].
+        ``kin`` (n_channels, 3) holds acceleration [m/s^2], velocity [m/s] and
+        displacement [m] now; ``eps`` (n_channels, lowpass_order) are standard normal
+        draws for the noise the filter integrates over the period. On the ``first``
+        sample the filter starts at rest on the acceleration (DC gain 1) with its noise
+        states from their stationary distribution. (The flag comes from the loop's
+        time: a boolean carried in the loop state makes XLA's CPU loop several times
+        slower.) Returns ``(state, y)`` [m/s^2].
         """
-        q_ss = a[:, None] * self.lp_dc[None, :]
-        q_start = q_ss + eps @ self.stationary_chol.T
-        q_run = (
-            state.q @ self.phi.T
-            + state.a_prev[:, None] * self.gamma0[None, :]
-            + (a - state.a_prev)[:, None] * self.gamma1[None, :]
-            + eps @ self.noise_chol.T
-        )
+        q_ss = kin[:, 0:1] * self.lp_dc[None, :]
+        q_start = q_ss + small_matvec(self.stationary_chol, eps)
+        # one fused product: [q, kin_prev, kin, eps] @ [Phi, Gamma, L]^T per channel
+        v = jnp.concatenate([state.q, state.kin_prev, kin, eps], axis=1)
+        q_run = small_matvec(self.step_matrix, v)
         q = jnp.where(first, q_start, q_run)
-        y = q @ self.lp_c + self.bias
+        y = jnp.sum(q * self.lp_c[None, :], axis=1) + self.bias
         fs = self.spec.full_scale
         y = jnp.clip(y, -fs, fs)
         lsb = self.spec.adc_lsb
         if float(lsb) > 0.0:
             y = lsb * jnp.round(y / lsb)
-        return ChainState(q, a), y
+        return ChainState(q, kin), y
 
 
 def _fmix32(h: jax.Array) -> jax.Array:
@@ -281,6 +276,39 @@ def counter_normals(seed: jax.Array, k: jax.Array, n: int, dtype=float) -> jax.A
     r = jnp.sqrt(-2.0 * jnp.log(u[:half]))
     th = 2.0 * jnp.pi * u[half:]
     return jnp.concatenate([r * jnp.cos(th), r * jnp.sin(th)])[:n]
+
+
+def _cubic_input_response(a: np.ndarray, b: np.ndarray, dt: float):
+    """``(Phi, Gamma)``: ``q(dt) = Phi q(0) + Gamma [a0, v0, z0, a1, v1, z1]``.
+
+    The input ``u(t) = a0 + d1 t + d2 t^2 / 2 + d3 t^3 / 6`` takes the values ``a0``,
+    ``a1`` at the ends and integrates to ``v1 - v0`` and, once more, to
+    ``z1 - z0 - v0 dt``; ``e^{M dt}`` of the filter driven by the polynomial's
+    derivative chain gives its response.
+    """
+    n = a.shape[0]
+    m = np.zeros((n + 4, n + 4))
+    m[:n, :n] = a
+    m[:n, n] = b
+    m[n, n + 1] = m[n + 1, n + 2] = m[n + 2, n + 3] = 1.0
+    e = scipy.linalg.expm(m * dt)
+    phi, g_poly = e[:n, :n], e[:n, n : n + 4]  # responses to a0, d1, d2, d3
+    t = dt
+    # In scaled coefficients c_j = d_j t^j the conditions are well conditioned:
+    # [a1 - a0, ((v1 - v0) - a0 t) / t, ((z1 - z0 - v0 t) - a0 t^2/2) / t^2] = Mc c
+    mc = np.array([[1.0, 1 / 2, 1 / 6], [1 / 2, 1 / 6, 1 / 24], [1 / 6, 1 / 24, 1 / 120]])
+    # rows of that vector in terms of [a0, v0, z0, a1, v1, z1]
+    r = np.array(
+        [
+            [-1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+            [-1.0, -1.0 / t, 0.0, 0.0, 1.0 / t, 0.0],
+            [-0.5, -1.0 / t, -1.0 / t**2, 0.0, 0.0, 1.0 / t**2],
+        ]
+    )
+    c = np.linalg.solve(mc, r)  # (3, 6)
+    g_scaled = g_poly[:, 1:] / np.array([t, t**2, t**3])[None, :]
+    gamma = np.outer(g_poly[:, 0], [1.0, 0, 0, 0, 0, 0]) + g_scaled @ c
+    return phi, gamma
 
 
 def _chol(m: np.ndarray) -> np.ndarray:

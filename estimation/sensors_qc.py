@@ -107,9 +107,10 @@ class QuarterCarSensors(eqx.Module):
         n_acc = self.accel.n_noise
         k = jnp.round(t * self.rate_hz).astype(jnp.int32)
         eps = counter_normals(self.seed, k, n_acc + (1 if self.travel_sensor else 0), x.dtype)
-        a_true = jnp.stack([xdot[2], xdot[3]])
+        # kinematics of the sprung and unsprung measuring points: a, v, z
+        kin = jnp.stack([jnp.stack([xdot[2], x[2], x[0]]), jnp.stack([xdot[3], x[3], x[1]])])
         acc_state, y = self.accel.sample(
-            state.accel, a_true, eps[:n_acc].reshape(self.accel.n_channels, -1), k == 0
+            state.accel, kin, eps[:n_acc].reshape(self.accel.n_channels, -1), k == 0
         )
         if self.travel_sensor:
             x_rel = x[0] - x[1] + self.travel_noise * eps[n_acc]
