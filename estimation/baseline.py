@@ -144,11 +144,13 @@ class QuarterCarBaseline(eqx.Module):
         return self.sensors.rate_hz
 
     def init(self, plant=None, params=None) -> QuarterCarBaselineState:
+        """Sensors and integrators at rest (the baseline uses no plant parameters)."""
         return QuarterCarBaselineState(
             self.sensors.init(), self.integrator.init(2), self.integrator.init(1)
         )
 
     def step_detail(self, state, plant, x, xdot, road_value, t, key):
+        """:meth:`step` plus a dict of the measurement and the coil current."""
         sensor, y, current = self.sensors.measure(state.sensor, x, xdot, t, key)
         first = jnp.round(t * self.rate_hz) == 0
         integ, a_hp, v = self.integrator.step(state.integ, y[:2], first)
@@ -160,5 +162,6 @@ class QuarterCarBaseline(eqx.Module):
         return QuarterCarBaselineState(sensor, integ, xs), obs, {"y": y, "current": current}
 
     def step(self, state, plant, x, xdot, road_value, t, key):
+        """Observer hook: sample the sensors at ``t`` [s], return ``(state, QuarterCarObs)``."""
         state, obs, _ = self.step_detail(state, plant, x, xdot, road_value, t, key)
         return state, obs

@@ -253,6 +253,7 @@ class QuarterCarKalman(eqx.Module):
         return (self.model.dim_x - 6) // 2
 
     def init(self, plant=None, params=None) -> QuarterCarKalmanState:
+        """Prior at the first sample; the filter keeps the parameters it was built for."""
         return QuarterCarKalmanState(
             self.sensors.init(), KalmanState(self.x0, self.P0), jnp.zeros((), self.x0.dtype)
         )
@@ -299,6 +300,7 @@ class QuarterCarKalman(eqx.Module):
         return QuarterCarKalmanState(sensor, prior, z_next), obs, info
 
     def step(self, state, plant, x, xdot, road_value, t, key):
+        """Observer hook: sample the sensors at ``t`` [s], return ``(state, QuarterCarObs)``."""
         state, obs, _ = self.step_detail(state, plant, x, xdot, road_value, t, key)
         return state, obs
 
