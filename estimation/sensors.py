@@ -118,7 +118,8 @@ class AccelerometerSpec(eqx.Module):
     """
 
     noise_density: float = 100e-6 * G0
-    adc_lsb: float = ADC_LSB_DEFAULT
+    # static: whether to quantise at all is decided when the loop is traced
+    adc_lsb: float = eqx.field(static=True, default=ADC_LSB_DEFAULT)
     full_scale: float = 10.0 * G0
 
     def __check_init__(self) -> None:

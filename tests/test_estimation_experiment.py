@@ -76,7 +76,7 @@ def test_run_writes_the_output_contract(tmp_path):
         ),
         (
             ("noise_density_ug_per_sqrt_hz = 100.0", "noise_density_ug_per_sqrt_hz = -1.0"),
-            ["'sensors.noise_density_ug_per_sqrt_hz' = -1.0", "[0.0, inf]"],
+            ["'sensors.noise_density_ug_per_sqrt_hz' = -1.0", "[0.0, inf)"],
         ),
     ],
 )
