@@ -80,7 +80,7 @@ def time_single(params, road, ctrl, repeats: int):
     return compile_s, statistics.median(walls), min(walls), statistics.median(cpus), np.asarray(out)
 
 
-def time_batch(params, road, ctrl, n: int):
+def time_batch(params, road, ctrl, n: int, repeats: int = 3):
     plant = FullVehicle.for_params(params, signal_set="body_acc")
     obs = SensorObserver(SensorSpec(), PaperEstimator())
     rhos = jnp.linspace(0.5, 1.0, n)
@@ -106,9 +106,13 @@ def time_batch(params, road, ctrl, n: int):
     t0 = time.perf_counter()
     jax.block_until_ready(run(rhos, keys))
     compile_s = time.perf_counter() - t0
-    t0, c0 = time.perf_counter(), time.process_time()
-    out = jax.block_until_ready(run(rhos, keys))
-    return compile_s, time.perf_counter() - t0, time.process_time() - c0, np.asarray(out)
+    walls, cpus = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = jax.block_until_ready(run(rhos, keys))
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return compile_s, statistics.median(walls), statistics.median(cpus), np.asarray(out)
 
 
 class NumpyLoop:
@@ -207,6 +211,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--batch-repeats", type=int, default=3)
     ap.add_argument("--ivp-duration", type=float, default=DURATION)
     args = ap.parse_args()
     params, road, ctrl = setup()
@@ -225,15 +230,17 @@ def main() -> None:
         f"single 20-s loop: compile {c1:.2f} s; run median {1e3 * med:.1f} ms wall "
         f"(best {1e3 * best:.1f} ms, CPU {1e3 * cpu:.1f} ms) [target <= 50 ms]"
     )
-    c2, tb, tcpu, _ = time_batch(params, road, ctrl, args.batch)
+    c2, tb, tcpu, _ = time_batch(params, road, ctrl, args.batch, args.batch_repeats)
     print(
-        f"{args.batch} vmapped 20-s loops: compile {c2:.2f} s; run {tb:.2f} s wall, "
+        f"{args.batch} vmapped 20-s loops: compile {c2:.2f} s; run median of "
+        f"{args.batch_repeats} {tb:.2f} s wall, "
         f"{tcpu:.2f} s CPU ({1e3 * tb / args.batch:.1f} ms per run) [target <= 10 s]"
     )
+    # the same draws as SensorObserver.with_noise
     noise = np.asarray(
-        jax.random.normal(
-            jax.random.fold_in(jax.random.PRNGKey(0), 0x5E45), (round(DURATION * 400), N_CHANNELS)
-        )
+        SensorObserver()
+        .with_noise(jax.random.fold_in(jax.random.PRNGKey(0), 0x5E45), round(DURATION * 400))
+        .noise
     )
     loop = NumpyLoop(params, road, ctrl, noise)
     t0 = time.perf_counter()

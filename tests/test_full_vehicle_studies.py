@@ -5,11 +5,18 @@ from __future__ import annotations
 import json
 import textwrap
 
+import numpy as np
 import pytest
 
 from workbench.cli import main, parse_config, run_config
 from workbench.config import ConfigError
-from workbench.full_studies import METRIC_NAMES, PAPER_TABLES, damper_set, damper_set_names
+from workbench.full_studies import (
+    METRIC_NAMES,
+    PAPER_TABLES,
+    band_rms,
+    damper_set,
+    damper_set_names,
+)
 from workbench.registry import load_plugins
 
 ROAD = """
@@ -117,6 +124,27 @@ def test_short_road_test_writes_the_output_contract(tmp_path):
     # the first pit reaches the front axle after 1.8 s: passive body motion is excited
     assert metrics["passive"]["peak_body_acc"] > 1.0
     assert (tmp_path / "out" / "report.md").exists()
+    # the band split of the body acceleration is in the report and adds up to the RMS
+    bands = json.loads((folder / "acc_bands.json").read_text())
+    for name in ("passive", "skyhook", "combined"):
+        total = np.mean([r["rms_body_acc"] ** 2 for r in reps[name]])
+        assert np.sum(np.square(bands[name])) == pytest.approx(total, rel=1e-9)
+    assert sum("RMS body acceleration by band" in ln for ln in lines) == 1
+
+
+def test_band_rms_is_a_parseval_split():
+    # Parseval: the band mean squares partition mean(x^2); a sinusoid of amplitude A
+    # on a whole number of periods has RMS A/sqrt(2), all in the band holding its frequency
+    rate, n = 400.0, 8000
+    t = np.arange(n) / rate
+    x = 2.0 * np.sin(2 * np.pi * 1.2 * t) + 0.5 * np.sin(2 * np.pi * 6.5 * t) + 0.1
+    b = band_rms(x, rate)
+    assert b[0] == pytest.approx(np.sqrt(2.0**2 / 2 + 0.1**2), rel=1e-12)
+    assert b[1] == pytest.approx(0.5 / np.sqrt(2), rel=1e-12)
+    assert b[2] == pytest.approx(0.0, abs=1e-12)
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(3, 1001))  # odd length: no Nyquist bin
+    assert np.sum(band_rms(y, rate) ** 2, axis=-1) == pytest.approx(np.mean(y**2, axis=-1))
 
 
 def test_appendix_d_grid_runs_batched(tmp_path):

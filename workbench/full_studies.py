@@ -54,9 +54,11 @@ from workbench.tracks import (
 )
 
 __all__ = [
+    "ACC_BANDS_HZ",
     "CONTROLLERS",
     "METRIC_NAMES",
     "PAPER_TABLES",
+    "band_rms",
     "damper_set",
     "damper_set_names",
     "run_appendix_d",
@@ -473,6 +475,31 @@ def trajectory_metrics(sig: dict[str, np.ndarray], index: int | None = None) -> 
     }
 
 
+# Body modes (heave, pitch, roll: 1.15-1.39 Hz), wheel modes (6.3-6.8 Hz) and above
+# (switching harmonics), Appendix A frequencies [Hz].
+ACC_BANDS_HZ = ((0.0, 3.0), (3.0, 10.0), (10.0, math.inf))
+
+
+def band_rms(x: np.ndarray, rate_hz: float, bands=ACC_BANDS_HZ) -> np.ndarray:
+    """RMS of ``x`` in each frequency band [same unit as ``x``] (Parseval split).
+
+    The bands must partition ``[0, inf)``; the squares of the result then add up to
+    ``mean(x**2)`` exactly.
+    """
+    x = np.asarray(x, dtype=float)
+    n = x.shape[-1]
+    spec = np.abs(np.fft.rfft(x, axis=-1)) ** 2
+    w = np.full(spec.shape[-1], 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    f = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    power = spec * w / n**2
+    return np.stack(
+        [np.sqrt(np.sum(power[..., (f >= lo) & (f < hi)], axis=-1)) for lo, hi in bands], axis=-1
+    )
+
+
 def _controllers(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
     common = dict(
         theta_threshold=math.radians(c["theta_threshold_deg"]),
@@ -586,7 +613,16 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         },
     )
     _road_plots(out_dir, sig, n_rep, cfg, track.name)
-    report = _road_report(cfg, track, speed, metrics, per_rep)
+    rate = cfg["sensors"]["rate_hz"] if cfg["sensors"]["enabled"] else sim["control_rate_hz"]
+    bands = {
+        name: np.sqrt(np.mean(band_rms(sig["body_acc"][i * n_rep : (i + 1) * n_rep], rate) ** 2, 0))
+        for i, name in enumerate(CONTROLLERS)
+    }
+    write_json(
+        out_dir / "acc_bands.json",
+        {"bands_hz": [list(b) for b in ACC_BANDS_HZ], **{k: v for k, v in bands.items()}},
+    )
+    report = _road_report(cfg, track, speed, metrics, per_rep, bands)
     return ExperimentResult(cfg["name"], report, metrics)
 
 
@@ -613,7 +649,24 @@ def _fmt_gamma(g, reps):
     return f"{g:+.1f}"
 
 
-def _road_report(cfg, track, speed, metrics, per_rep) -> str:
+def _band_lines(bands) -> list[str]:
+    heads = [
+        f"{lo:g}-{hi:g} Hz" if math.isfinite(hi) else f"> {lo:g} Hz" for lo, hi in ACC_BANDS_HZ
+    ]
+    lines = [
+        "",
+        "RMS body acceleration by band [m/s²] (body modes, wheel modes, switching "
+        "harmonics; pooled over repetitions; the squares add up to the mean square):",
+        "",
+        "| controller | " + " | ".join(heads) + " |",
+        "|---" * (len(heads) + 1) + "|",
+    ]
+    for name in CONTROLLERS:
+        lines.append(f"| {name} | " + " | ".join(f"{v:.4g}" for v in bands[name]) + " |")
+    return lines
+
+
+def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
     title = cfg["title"] or f"Full vehicle on {track.name}"
     lines = [f"## {title}", ""]
     lines.append(
@@ -635,6 +688,8 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
             f"| {m} | {metrics['passive'][m]:.4g} | {metrics['skyhook'][m]:.4g} | "
             f"{metrics['combined'][m]:.4g} | {fs} | {fc} |"
         )
+    if bands is not None:
+        lines += _band_lines(bands)
     modes = TABLE5_TARGET_MODES.get(track.name)
     if modes:
         lines += ["", "Targeted modes of Table 5 (RMS, better than passive?):", ""]
@@ -670,6 +725,19 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
                 f"{_fmt_gamma(gc, _gamma_reps(per_rep, 'combined', m))} | "
                 f"{'yes' if agree else '**NO**'} | {better_p} / {better_o} |"
             )
+        worse = [
+            label
+            for label, m, *_r, gs_p, gc_p in t["rows"]
+            if gc_p > gs_p and not _gamma(metrics, "combined", m) > _gamma(metrics, "skyhook", m)
+        ]
+        if worse:
+            lines += [
+                "",
+                "The paper's combined controller beats sky-hook on every row; ours does not "
+                f"on: {'; '.join(worse)}. docs/full-vehicle.md (section 'Where we disagree "
+                "with the paper') gives the ablations (mixed-rule cases, thresholds, eq. (7) "
+                "reading, true states).",
+            ]
         if any(
             np.sign(_gamma(metrics, c, r[1])) != np.sign(r[5 if c == "skyhook" else 6])
             for r in t["rows"]
