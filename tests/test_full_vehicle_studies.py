@@ -8,6 +8,8 @@ import textwrap
 import numpy as np
 import pytest
 
+from workbench._validate import ParameterError
+from workbench.attitude import MixedController
 from workbench.cli import main, parse_config, run_config
 from workbench.config import ConfigError
 from workbench.full_studies import (
@@ -16,6 +18,7 @@ from workbench.full_studies import (
     band_rms,
     damper_set,
     damper_set_names,
+    simulate_road_test,
 )
 from workbench.registry import load_plugins
 
@@ -204,3 +207,25 @@ def test_paper_reduction_ratios_recomputed_from_its_own_values():
         ("7", "RMS roll angle (deg)", "comb"),
         ("8", "Peak roll angle (deg)", "sky"),
     }
+
+
+def test_constant_current_equal_to_passive_rate_reproduces_passive(tmp_path):
+    # section 2.2 damper c = 1200 + 500 I: 1.2 A is the 1800 N s/m passive damper, so
+    # the extra-controller run must equal the passive run (same road and noise)
+    load_plugins()
+    cfg, src = parse_config(write(tmp_path, duration=2.0))
+    cfg["repetitions"] = 1
+
+    def extra(veh):
+        return {"1.2 A": MixedController.for_vehicle(veh, rho=1.0, mu=1.0, i_min=1.2, i_max=1.2)}
+
+    res = simulate_road_test(cfg, src, extra)
+    assert res["names"] == ["passive", "skyhook", "combined", "1.2 A"]
+    acc = res["signals"]["body_acc"]
+    assert np.max(np.abs(acc[0])) > 0.5  # the first pit is reached
+    assert np.max(np.abs(acc[3] - acc[0])) <= 1e-9 * np.max(np.abs(acc[0]))
+    # halving every damper force changes the passive run
+    half = simulate_road_test(cfg, src, damper_scale=0.5)["signals"]["body_acc"][0]
+    assert np.max(np.abs(half - acc[0])) > 0.01 * np.max(np.abs(acc[0]))
+    with pytest.raises(ParameterError, match="damper_scale"):
+        simulate_road_test(cfg, src, damper_scale=0.0)

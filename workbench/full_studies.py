@@ -16,6 +16,7 @@ seeds), batched by ``vmap``; heat map and argmin beside the paper's 0.70/0.10.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,7 @@ __all__ = [
     "damper_set_names",
     "run_appendix_d",
     "run_road_test",
+    "simulate_road_test",
     "trajectory_metrics",
 ]
 
@@ -545,12 +547,36 @@ def _speed(cfg: dict, name: str, source: str) -> float:
     return float(speed)
 
 
-@register_kind("full_vehicle_road_test", ROAD_TEST_SCHEMA)
-def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
-    """Passive, sky-hook and combined controller on one track (Tables 5-10)."""
+def _scaled_force(d: MRDamperParams, g: float) -> MRDamperParams:
+    """The damper with its force (eq. 2: viscous, stiffness and hysteretic terms) times ``g``."""
+    return d.replace(c0=d.c0 * g, c1=d.c1 * g, k0=d.k0 * g, k1=d.k1 * g, alpha=d.alpha * g)
+
+
+def simulate_road_test(
+    cfg: dict,
+    source: str,
+    extra_controllers: Callable[[FullVehicleParams], dict[str, Any]] | None = None,
+    damper_scale: float = 1.0,
+) -> dict[str, Any]:
+    """Run a validated road-test config; the engine of :func:`run_road_test`.
+
+    ``extra_controllers(vehicle)`` returns named controllers run on the semi-active
+    vehicle beside passive, sky-hook and combined, on the same roads and noise
+    (sensitivity studies);
+    ``damper_scale`` multiplies every force term of both the MR and the passive
+    damper (a force ratio between damper and wheel, as ``lambda / cos(beta)`` of
+    eq. 9 at the damper's own velocity). Returns a dict with
+    ``track``, ``speed``, ``vehicle``, ``names``, ``signals`` (numpy, run
+    ``i * repetitions + r``), ``per_rep`` and ``metrics`` (means over repetitions).
+    """
     track = _build_track(cfg["track"], source)
     speed = _speed(cfg, track.name, source)
     veh, passive = _build_vehicle(cfg, source)
+    if not (math.isfinite(damper_scale) and damper_scale > 0):
+        raise ParameterError(f"damper_scale = {damper_scale!r} must be > 0")
+    if damper_scale != 1.0:
+        veh = veh.replace(damper=_scaled_force(veh.damper, damper_scale))
+        passive = passive.replace(damper=_scaled_force(passive.damper, damper_scale))
     observer, _ = _observer(cfg, source)
     sim = cfg["simulation"]
     n_rep = cfg["repetitions"]
@@ -569,14 +595,17 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     except ParameterError as exc:
         raise ConfigError(f"{source}: [track]/duration_s/speed_kmh: {exc}") from exc
     ctrls = _controllers(veh, cfg["controller"])
+    runs = {name: (passive if name == "passive" else veh, ctrls[name]) for name in CONTROLLERS}
+    if extra_controllers is not None:
+        runs.update({k: (veh, c) for k, c in extra_controllers(veh).items()})
     plant = FullVehicle.for_params(veh, signal_set="full")
     if FullVehicle.for_params(passive).bw_n != plant.bw_n:
         plant = FullVehicle(signal_set="full")
     p_list, c_list, r_list, k_list = [], [], [], []
-    for name in CONTROLLERS:
+    for vehicle, ctrl in runs.values():
         for r in range(n_rep):
-            p_list.append(passive if name == "passive" else veh)
-            c_list.append(ctrls[name])
+            p_list.append(vehicle)
+            c_list.append(ctrl)
             r_list.append(roads[r])
             k_list.append(jax.random.PRNGKey(cfg["seed"] * 1000 + r))
     sig = run_batch(
@@ -592,12 +621,31 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     )
     per_rep = {
         name: [trajectory_metrics(sig, i * n_rep + r) for r in range(n_rep)]
-        for i, name in enumerate(CONTROLLERS)
+        for i, name in enumerate(runs)
     }
     metrics = {
         name: {m: float(np.mean([row[m] for row in rows])) for m in METRIC_NAMES}
         for name, rows in per_rep.items()
     }
+    return {
+        "track": track,
+        "speed": speed,
+        "vehicle": veh,
+        "names": list(runs),
+        "signals": sig,
+        "per_rep": per_rep,
+        "metrics": metrics,
+    }
+
+
+@register_kind("full_vehicle_road_test", ROAD_TEST_SCHEMA)
+def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """Passive, sky-hook and combined controller on one track (Tables 5-10)."""
+    res = simulate_road_test(cfg, source)
+    track, speed, veh, sig = res["track"], res["speed"], res["vehicle"], res["signals"]
+    per_rep, metrics = res["per_rep"], res["metrics"]
+    sim = cfg["simulation"]
+    n_rep = cfg["repetitions"]
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "repetitions.json", per_rep)
     write_json(
