@@ -5,11 +5,21 @@ from __future__ import annotations
 import json
 import textwrap
 
+import numpy as np
 import pytest
 
+from workbench._validate import ParameterError
+from workbench.attitude import MixedController
 from workbench.cli import main, parse_config, run_config
 from workbench.config import ConfigError
-from workbench.full_studies import METRIC_NAMES, PAPER_TABLES, damper_set, damper_set_names
+from workbench.full_studies import (
+    METRIC_NAMES,
+    PAPER_TABLES,
+    band_rms,
+    damper_set,
+    damper_set_names,
+    simulate_road_test,
+)
 from workbench.registry import load_plugins
 
 ROAD = """
@@ -117,6 +127,27 @@ def test_short_road_test_writes_the_output_contract(tmp_path):
     # the first pit reaches the front axle after 1.8 s: passive body motion is excited
     assert metrics["passive"]["peak_body_acc"] > 1.0
     assert (tmp_path / "out" / "report.md").exists()
+    # the band split of the body acceleration is in the report and adds up to the RMS
+    bands = json.loads((folder / "acc_bands.json").read_text())
+    for name in ("passive", "skyhook", "combined"):
+        total = np.mean([r["rms_body_acc"] ** 2 for r in reps[name]])
+        assert np.sum(np.square(bands[name])) == pytest.approx(total, rel=1e-9)
+    assert sum("RMS body acceleration by band" in ln for ln in lines) == 1
+
+
+def test_band_rms_is_a_parseval_split():
+    # Parseval: the band mean squares partition mean(x^2); a sinusoid of amplitude A
+    # on a whole number of periods has RMS A/sqrt(2), all in the band holding its frequency
+    rate, n = 400.0, 8000
+    t = np.arange(n) / rate
+    x = 2.0 * np.sin(2 * np.pi * 1.2 * t) + 0.5 * np.sin(2 * np.pi * 6.5 * t) + 0.1
+    b = band_rms(x, rate)
+    assert b[0] == pytest.approx(np.sqrt(2.0**2 / 2 + 0.1**2), rel=1e-12)
+    assert b[1] == pytest.approx(0.5 / np.sqrt(2), rel=1e-12)
+    assert b[2] == pytest.approx(0.0, abs=1e-12)
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(3, 1001))  # odd length: no Nyquist bin
+    assert np.sum(band_rms(y, rate) ** 2, axis=-1) == pytest.approx(np.mean(y**2, axis=-1))
 
 
 def test_appendix_d_grid_runs_batched(tmp_path):
@@ -176,3 +207,25 @@ def test_paper_reduction_ratios_recomputed_from_its_own_values():
         ("7", "RMS roll angle (deg)", "comb"),
         ("8", "Peak roll angle (deg)", "sky"),
     }
+
+
+def test_constant_current_equal_to_passive_rate_reproduces_passive(tmp_path):
+    # section 2.2 damper c = 1200 + 500 I: 1.2 A is the 1800 N s/m passive damper, so
+    # the extra-controller run must equal the passive run (same road and noise)
+    load_plugins()
+    cfg, src = parse_config(write(tmp_path, duration=2.0))
+    cfg["repetitions"] = 1
+
+    def extra(veh):
+        return {"1.2 A": MixedController.for_vehicle(veh, rho=1.0, mu=1.0, i_min=1.2, i_max=1.2)}
+
+    res = simulate_road_test(cfg, src, extra)
+    assert res["names"] == ["passive", "skyhook", "combined", "1.2 A"]
+    acc = res["signals"]["body_acc"]
+    assert np.max(np.abs(acc[0])) > 0.5  # the first pit is reached
+    assert np.max(np.abs(acc[3] - acc[0])) <= 1e-9 * np.max(np.abs(acc[0]))
+    # halving every damper force changes the passive run
+    half = simulate_road_test(cfg, src, damper_scale=0.5)["signals"]["body_acc"][0]
+    assert np.max(np.abs(half - acc[0])) > 0.01 * np.max(np.abs(acc[0]))
+    with pytest.raises(ParameterError, match="damper_scale"):
+        simulate_road_test(cfg, src, damper_scale=0.0)

@@ -16,6 +16,7 @@ seeds), batched by ``vmap``; heat map and argmin beside the paper's 0.70/0.10.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,13 +55,16 @@ from workbench.tracks import (
 )
 
 __all__ = [
+    "ACC_BANDS_HZ",
     "CONTROLLERS",
     "METRIC_NAMES",
     "PAPER_TABLES",
+    "band_rms",
     "damper_set",
     "damper_set_names",
     "run_appendix_d",
     "run_road_test",
+    "simulate_road_test",
     "trajectory_metrics",
 ]
 
@@ -473,6 +477,31 @@ def trajectory_metrics(sig: dict[str, np.ndarray], index: int | None = None) -> 
     }
 
 
+# Body modes (heave, pitch, roll: 1.15-1.39 Hz), wheel modes (6.3-6.8 Hz) and above
+# (switching harmonics), Appendix A frequencies [Hz].
+ACC_BANDS_HZ = ((0.0, 3.0), (3.0, 10.0), (10.0, math.inf))
+
+
+def band_rms(x: np.ndarray, rate_hz: float, bands=ACC_BANDS_HZ) -> np.ndarray:
+    """RMS of ``x`` in each frequency band [same unit as ``x``] (Parseval split).
+
+    The bands must partition ``[0, inf)``; the squares of the result then add up to
+    ``mean(x**2)`` exactly.
+    """
+    x = np.asarray(x, dtype=float)
+    n = x.shape[-1]
+    spec = np.abs(np.fft.rfft(x, axis=-1)) ** 2
+    w = np.full(spec.shape[-1], 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    f = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    power = spec * w / n**2
+    return np.stack(
+        [np.sqrt(np.sum(power[..., (f >= lo) & (f < hi)], axis=-1)) for lo, hi in bands], axis=-1
+    )
+
+
 def _controllers(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
     common = dict(
         theta_threshold=math.radians(c["theta_threshold_deg"]),
@@ -518,12 +547,36 @@ def _speed(cfg: dict, name: str, source: str) -> float:
     return float(speed)
 
 
-@register_kind("full_vehicle_road_test", ROAD_TEST_SCHEMA)
-def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
-    """Passive, sky-hook and combined controller on one track (Tables 5-10)."""
+def _scaled_force(d: MRDamperParams, g: float) -> MRDamperParams:
+    """The damper with its force (eq. 2: viscous, stiffness and hysteretic terms) times ``g``."""
+    return d.replace(c0=d.c0 * g, c1=d.c1 * g, k0=d.k0 * g, k1=d.k1 * g, alpha=d.alpha * g)
+
+
+def simulate_road_test(
+    cfg: dict,
+    source: str,
+    extra_controllers: Callable[[FullVehicleParams], dict[str, Any]] | None = None,
+    damper_scale: float = 1.0,
+) -> dict[str, Any]:
+    """Run a validated road-test config; the engine of :func:`run_road_test`.
+
+    ``extra_controllers(vehicle)`` returns named controllers run on the semi-active
+    vehicle beside passive, sky-hook and combined, on the same roads and noise
+    (sensitivity studies);
+    ``damper_scale`` multiplies every force term of both the MR and the passive
+    damper (a force ratio between damper and wheel, as ``lambda / cos(beta)`` of
+    eq. 9 at the damper's own velocity). Returns a dict with
+    ``track``, ``speed``, ``vehicle``, ``names``, ``signals`` (numpy, run
+    ``i * repetitions + r``), ``per_rep`` and ``metrics`` (means over repetitions).
+    """
     track = _build_track(cfg["track"], source)
     speed = _speed(cfg, track.name, source)
     veh, passive = _build_vehicle(cfg, source)
+    if not (math.isfinite(damper_scale) and damper_scale > 0):
+        raise ParameterError(f"damper_scale = {damper_scale!r} must be > 0")
+    if damper_scale != 1.0:
+        veh = veh.replace(damper=_scaled_force(veh.damper, damper_scale))
+        passive = passive.replace(damper=_scaled_force(passive.damper, damper_scale))
     observer, _ = _observer(cfg, source)
     sim = cfg["simulation"]
     n_rep = cfg["repetitions"]
@@ -542,14 +595,17 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     except ParameterError as exc:
         raise ConfigError(f"{source}: [track]/duration_s/speed_kmh: {exc}") from exc
     ctrls = _controllers(veh, cfg["controller"])
+    runs = {name: (passive if name == "passive" else veh, ctrls[name]) for name in CONTROLLERS}
+    if extra_controllers is not None:
+        runs.update({k: (veh, c) for k, c in extra_controllers(veh).items()})
     plant = FullVehicle.for_params(veh, signal_set="full")
     if FullVehicle.for_params(passive).bw_n != plant.bw_n:
         plant = FullVehicle(signal_set="full")
     p_list, c_list, r_list, k_list = [], [], [], []
-    for name in CONTROLLERS:
+    for vehicle, ctrl in runs.values():
         for r in range(n_rep):
-            p_list.append(passive if name == "passive" else veh)
-            c_list.append(ctrls[name])
+            p_list.append(vehicle)
+            c_list.append(ctrl)
             r_list.append(roads[r])
             k_list.append(jax.random.PRNGKey(cfg["seed"] * 1000 + r))
     sig = run_batch(
@@ -565,12 +621,31 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     )
     per_rep = {
         name: [trajectory_metrics(sig, i * n_rep + r) for r in range(n_rep)]
-        for i, name in enumerate(CONTROLLERS)
+        for i, name in enumerate(runs)
     }
     metrics = {
         name: {m: float(np.mean([row[m] for row in rows])) for m in METRIC_NAMES}
         for name, rows in per_rep.items()
     }
+    return {
+        "track": track,
+        "speed": speed,
+        "vehicle": veh,
+        "names": list(runs),
+        "signals": sig,
+        "per_rep": per_rep,
+        "metrics": metrics,
+    }
+
+
+@register_kind("full_vehicle_road_test", ROAD_TEST_SCHEMA)
+def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """Passive, sky-hook and combined controller on one track (Tables 5-10)."""
+    res = simulate_road_test(cfg, source)
+    track, speed, veh, sig = res["track"], res["speed"], res["vehicle"], res["signals"]
+    per_rep, metrics = res["per_rep"], res["metrics"]
+    sim = cfg["simulation"]
+    n_rep = cfg["repetitions"]
     write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "repetitions.json", per_rep)
     write_json(
@@ -586,7 +661,16 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         },
     )
     _road_plots(out_dir, sig, n_rep, cfg, track.name)
-    report = _road_report(cfg, track, speed, metrics, per_rep)
+    rate = cfg["sensors"]["rate_hz"] if cfg["sensors"]["enabled"] else sim["control_rate_hz"]
+    bands = {
+        name: np.sqrt(np.mean(band_rms(sig["body_acc"][i * n_rep : (i + 1) * n_rep], rate) ** 2, 0))
+        for i, name in enumerate(CONTROLLERS)
+    }
+    write_json(
+        out_dir / "acc_bands.json",
+        {"bands_hz": [list(b) for b in ACC_BANDS_HZ], **{k: v for k, v in bands.items()}},
+    )
+    report = _road_report(cfg, track, speed, metrics, per_rep, bands)
     return ExperimentResult(cfg["name"], report, metrics)
 
 
@@ -613,7 +697,24 @@ def _fmt_gamma(g, reps):
     return f"{g:+.1f}"
 
 
-def _road_report(cfg, track, speed, metrics, per_rep) -> str:
+def _band_lines(bands) -> list[str]:
+    heads = [
+        f"{lo:g}-{hi:g} Hz" if math.isfinite(hi) else f"> {lo:g} Hz" for lo, hi in ACC_BANDS_HZ
+    ]
+    lines = [
+        "",
+        "RMS body acceleration by band [m/s²] (body modes, wheel modes, switching "
+        "harmonics; pooled over repetitions; the squares add up to the mean square):",
+        "",
+        "| controller | " + " | ".join(heads) + " |",
+        "|---" * (len(heads) + 1) + "|",
+    ]
+    for name in CONTROLLERS:
+        lines.append(f"| {name} | " + " | ".join(f"{v:.4g}" for v in bands[name]) + " |")
+    return lines
+
+
+def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
     title = cfg["title"] or f"Full vehicle on {track.name}"
     lines = [f"## {title}", ""]
     lines.append(
@@ -635,6 +736,8 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
             f"| {m} | {metrics['passive'][m]:.4g} | {metrics['skyhook'][m]:.4g} | "
             f"{metrics['combined'][m]:.4g} | {fs} | {fc} |"
         )
+    if bands is not None:
+        lines += _band_lines(bands)
     modes = TABLE5_TARGET_MODES.get(track.name)
     if modes:
         lines += ["", "Targeted modes of Table 5 (RMS, better than passive?):", ""]
@@ -670,6 +773,19 @@ def _road_report(cfg, track, speed, metrics, per_rep) -> str:
                 f"{_fmt_gamma(gc, _gamma_reps(per_rep, 'combined', m))} | "
                 f"{'yes' if agree else '**NO**'} | {better_p} / {better_o} |"
             )
+        worse = [
+            label
+            for label, m, *_r, gs_p, gc_p in t["rows"]
+            if gc_p > gs_p and not _gamma(metrics, "combined", m) > _gamma(metrics, "skyhook", m)
+        ]
+        if worse:
+            lines += [
+                "",
+                "The paper's combined controller beats sky-hook on every row; ours does not "
+                f"on: {'; '.join(worse)}. docs/full-vehicle.md (section 'Where we disagree "
+                "with the paper') gives the ablations (mixed-rule cases, thresholds, eq. (7) "
+                "reading, true states).",
+            ]
         if any(
             np.sign(_gamma(metrics, c, r[1])) != np.sign(r[5 if c == "skyhook" else 6])
             for r in t["rows"]
