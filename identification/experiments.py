@@ -829,7 +829,7 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
             "between -2.7 kN and the load cell's 4545 N limit; both parameter sets predict "
             "little force there. Even an exact prediction before that time, with the identified "
             f"model after it, gives only {ceiling:.1f} % on the whole file "
-            "(docs/seed-notes-identification.md).\n"
+            "(docs/seed-notes.md).\n"
         )
     md.append(
         param_table_md(

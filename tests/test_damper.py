@@ -113,7 +113,7 @@ def test_loop_peak_reaches_envelope():
 
 def test_dissipation_check_rejects_table1_as_printed():
     """Table 1 printed (alpha > 0, A < 0): the hysteretic force opposes the velocity and the
-    loop injects energy (docs/seed-notes-core.md); the corrected sign dissipates everywhere."""
+    loop injects energy (docs/seed-notes.md); the corrected sign dissipates everywhere."""
     printed = dissipation_check(TABLE1_PRINTED)
     corrected = dissipation_check(TABLE1_CORRECTED)
     assert not printed.ok

@@ -160,7 +160,7 @@ def test_pure_heave_input_excites_no_pitch_or_roll_on_symmetric_vehicle():
 
 
 def test_appendix_a_entry_by_entry():
-    """Our A_2, B_2 agree with Appendix A except b3 and c5 (docs/seed-notes-fullvehicle.md)."""
+    """Our A_2, B_2 agree with Appendix A except b3 and c5 (docs/seed-notes.md)."""
     p = asymmetric()
     a, b, c, d = (np.asarray(v) for v in state_space(p))
     a2, b2 = a[7:, :7], b[7:, :]

@@ -191,7 +191,7 @@ def test_experiment_configs_parse():
 
 def test_paper_reduction_ratios_recomputed_from_its_own_values():
     """Eq. (13) on the printed values of Tables 6-10; the rows where the printed ratio
-    differs by more than 0.02 points are listed in docs/seed-notes-fullvehicle.md."""
+    differs by more than 0.02 points are listed in docs/seed-notes.md."""
     off = set()
     for table, spec in PAPER_TABLES.items():
         for label, _m, p0, ps, pc, gs, gc in spec["rows"]:

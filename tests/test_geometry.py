@@ -32,7 +32,7 @@ def test_angles_match_appendix_b_text():
 
 
 def test_printed_equations_b2_b3_do_not_give_the_quoted_angles():
-    """Documents the trap (docs/seed-notes-core.md): eq. (B-2) with the printed l_MN = N_y - M_y
+    """Documents the trap (docs/seed-notes.md): eq. (B-2) with the printed l_MN = N_y - M_y
     gives arccos(1) = 0, and eq. (B-3) on the segment O-P gives 3.09 deg, not 6.10 deg."""
     g = TABLE_B1
     assert math.degrees(math.acos(min(1.0, (g.n_y - g.m_y) / g.l_mn))) == 0.0

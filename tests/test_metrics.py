@@ -29,7 +29,7 @@ CONSISTENT_ROWS = [
     ("10", "peak roll, proposed", 0.4922, 0.2806, 42.99),
 ]
 
-# Rows whose printed ratio does not follow from the printed values (docs/seed-notes-core.md):
+# Rows whose printed ratio does not follow from the printed values (docs/seed-notes.md):
 # (table, row, passive, semi-active, printed ratio, eq. (13) to two decimals).
 MISPRINTED_ROWS = [
     ("6", "RMS, sky-hook", 3.3075, 1.6949, 48.96, 48.76),
