@@ -134,10 +134,8 @@ class SensorSpec(eqx.Module):
         a_s = plant.sprung_acc(xdot, params)
         return jnp.concatenate([a_s, xdot[10:14], jnp.stack([xdot[7], x[1], x[2]])])
 
-    def step(
-        self, state, plant, x, xdot, params, key, normal=None
-    ) -> tuple[jax.Array, Measurements]:
-        """Sample, add noise and bias, low-pass; returns ``(state, measurements)``.
+    def sample(self, plant, x, xdot, params, key, normal=None) -> jax.Array:
+        """The 11 channels as sampled, with noise and bias, before the low-pass.
 
         ``normal`` (11,) are the standard normal draws for this sample; when absent
         they are drawn from ``key``.
@@ -172,7 +170,17 @@ class SensorSpec(eqx.Module):
         raw = self.true_channels(plant, x, xdot, params)
         if normal is None:
             normal = jax.random.normal(key, (N_CHANNELS,), dtype=raw.dtype)
-        raw = raw + bias + std * normal
+        return raw + bias + std * normal
+
+    def step(
+        self, state, plant, x, xdot, params, key, normal=None
+    ) -> tuple[jax.Array, Measurements]:
+        """Sample, add noise and bias, low-pass; returns ``(state, measurements)``.
+
+        ``normal`` (11,) are the standard normal draws for this sample; when absent
+        they are drawn from ``key``.
+        """
+        raw = self.sample(plant, x, xdot, params, key, normal)
         b, a = _butter(self.lowpass_order, float(self.lowpass_hz), float(self.rate_hz))
         state, y = _iir_step(b, a, state, raw)
         return state, Measurements(y[0:4], y[4:8], y[8], y[9], y[10])

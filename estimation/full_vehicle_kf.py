@@ -1,0 +1,739 @@
+"""Kalman estimation of the 7-DOF full vehicle from 8 accelerometers and the IMU.
+
+Three layers:
+
+- A linear Kalman filter as pure functions (:func:`kf_predict`, :func:`kf_update`,
+  :func:`riccati_gains`) on :class:`KalmanMatrices`: the JAX twin of
+  ``filterpy.kalman.KalmanFilter`` (same equations, same order of operations: prior
+  ``x = F x + B u``, ``P = F P F' + Q``; update with ``K = P H' inv(H P H' + R)`` and the
+  Joseph form). :func:`filterpy_filter` builds the reference filter from the same
+  matrices, :func:`steady_state_gain` the gain of ``scipy.linalg.solve_discrete_are``.
+- The full-vehicle model (:func:`full_vehicle_kalman`): state ``[q (7), q' (7), road
+  (4), accelerometer biases (9), IMU angle biases (2)]`` (29), measurement ``[a_s (4),
+  a_u (4), a_g, theta, phi]`` (11). Process model from :func:`workbench.full_vehicle.
+  state_space` with a nominal damping inside ``A`` and the rest of the damper force as a
+  known input computed from the coil currents and the estimate; roads as eq. (12)
+  (first-order filtered white noise, ISO 8608 class and speed); biases as random walks;
+  all discretised exactly at the sensor rate (matrix exponential, Van Loan for ``Q``).
+  Accelerometers measure rows of ``A x + B u``, the IMU angles measure ``theta``, ``phi``.
+- :class:`FullVehicleKalman` (``init(plant, params)`` / ``step(state, y, current)``),
+  the estimator that runs inside the jitted closed loop, and :class:`KalmanObserver`,
+  the simulator's observer hook (a :class:`workbench.sensors.SensorObserver` whose
+  estimator is the Kalman filter). Gains come from a table computed once by the
+  Riccati recursion (time-varying for ``gain_schedule_s``, then the steady-state gain),
+  so each step costs two matrix-vector products.
+
+Offline: :func:`rts_smooth` (filterpy's RTS smoother, with the known inputs handled by
+superposition) for analysis plots. docs/estimation-full-vehicle.md states the model,
+the tuning method and the measured accuracy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from workbench._validate import ParameterError, check_nonnegative, check_positive
+from workbench.damper import MRDamperParams
+from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, state_space
+from workbench.roads import N0, iso8608_gd, kmh_to_ms
+from workbench.sensors import SensorObserver, SensorSpec
+
+__all__ = [
+    "MEAS_NAMES",
+    "STATE_NAMES",
+    "FullVehicleKalman",
+    "KalmanMatrices",
+    "KalmanObserver",
+    "check_covariance",
+    "coil_currents",
+    "discretise",
+    "filter_inputs",
+    "filterpy_filter",
+    "full_vehicle_kalman",
+    "kf_predict",
+    "kf_update",
+    "measurement_noise_std",
+    "riccati_gains",
+    "rts_smooth",
+    "run_filterpy",
+    "run_scheduled",
+    "run_twin",
+    "scheduled_gain_error",
+    "steady_state_gain",
+]
+
+CORNERS = ("LF", "RF", "LR", "RR")
+STATE_NAMES = (
+    "z_g",
+    "theta",
+    "phi",
+    *(f"z_u_{c}" for c in CORNERS),
+    "v_g",
+    "theta_rate",
+    "phi_rate",
+    *(f"v_u_{c}" for c in CORNERS),
+    *(f"road_{c}" for c in CORNERS),
+    *(f"bias_a_s_{c}" for c in CORNERS),
+    *(f"bias_a_u_{c}" for c in CORNERS),
+    "bias_a_g",
+    "bias_theta",
+    "bias_phi",
+)
+MEAS_NAMES = (
+    *(f"a_s_{c}" for c in CORNERS),
+    *(f"a_u_{c}" for c in CORNERS),
+    "a_g",
+    "theta",
+    "phi",
+)
+N_X = len(STATE_NAMES)  # 29
+N_Z = len(MEAS_NAMES)  # 11
+N_U = 4  # damper force beyond the nominal damping, per corner [N]
+I_ROAD = slice(14, 18)
+I_BIAS_ACC = slice(18, 27)
+I_BIAS_ANGLE = slice(27, 29)
+
+
+# -- validation ------------------------------------------------------------------------
+def _concrete(m) -> np.ndarray | None:
+    try:
+        return np.asarray(m, dtype=float)
+    except (TypeError, jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def check_covariance(owner: str, name: str, m, *, rtol: float = 1e-9) -> None:
+    """Raise :class:`ParameterError` unless ``m`` is a finite, symmetric, positive
+    semi-definite square matrix (relative tolerance ``rtol`` of its largest entry).
+
+    Traced values are not checked.
+    """
+    a = _concrete(m)
+    if a is None:
+        return
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ParameterError(f"{owner}.{name} must be a square matrix; got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"{owner}.{name} has non-finite entries")
+    scale = max(float(np.max(np.abs(a))), np.finfo(float).tiny)
+    asym = float(np.max(np.abs(a - a.T)))
+    if asym > rtol * scale:
+        i, j = np.unravel_index(np.argmax(np.abs(a - a.T)), a.shape)
+        raise ParameterError(
+            f"{owner}.{name} is not symmetric: entry ({i}, {j}) = {a[i, j]:.6g} but "
+            f"({j}, {i}) = {a[j, i]:.6g} (max asymmetry {asym:.3g}, allowed "
+            f"{rtol:g} x max |entry| = {rtol * scale:.3g})"
+        )
+    w = np.linalg.eigvalsh(0.5 * (a + a.T))
+    if w[0] < -rtol * scale * a.shape[0]:
+        raise ParameterError(
+            f"{owner}.{name} is not positive semi-definite: smallest eigenvalue {w[0]:.6g} "
+            f"< 0 (allowed >= {-rtol * scale * a.shape[0]:.3g})"
+        )
+
+
+class KalmanMatrices(eqx.Module):
+    """A discrete linear model with known input for the Kalman filter.
+
+    ``x_{k+1} = F x_k + B u_k + w_k``, ``z_k = H x_k + D u_k + v_k``,
+    ``w ~ N(0, Q)``, ``v ~ N(0, R)``, ``x_0 ~ N(x0, P0)``. Shapes are checked, and
+    ``Q``, ``R`` and ``P0`` must be symmetric positive semi-definite (``R`` definite).
+    """
+
+    F: jax.Array
+    B: jax.Array
+    H: jax.Array
+    D: jax.Array
+    Q: jax.Array
+    R: jax.Array
+    x0: jax.Array
+    P0: jax.Array
+
+    def __check_init__(self) -> None:
+        o = "KalmanMatrices"
+        n = self.F.shape[0]
+        p = self.H.shape[0]
+        m = self.B.shape[1] if self.B.ndim == 2 else -1
+        want = {
+            "F": (n, n),
+            "B": (n, m),
+            "H": (p, n),
+            "D": (p, m),
+            "Q": (n, n),
+            "R": (p, p),
+            "x0": (n,),
+            "P0": (n, n),
+        }
+        for name, shape in want.items():
+            got = tuple(getattr(self, name).shape)
+            if got != shape:
+                raise ParameterError(
+                    f"{o}.{name} has shape {got}; expected {shape} (n = {n} states, "
+                    f"p = {p} measurements, m = {m} inputs)"
+                )
+        for name in ("Q", "R", "P0"):
+            check_covariance(o, name, getattr(self, name))
+        r = _concrete(self.R)
+        if r is not None and np.linalg.eigvalsh(0.5 * (r + r.T))[0] <= 0.0:
+            raise ParameterError(f"{o}.R must be positive definite (the innovation is inverted)")
+
+    @property
+    def n(self) -> int:
+        return int(self.F.shape[0])
+
+    @property
+    def p(self) -> int:
+        return int(self.H.shape[0])
+
+
+def _check_z(z: jax.Array, p: int, where: str) -> None:
+    if tuple(z.shape) != (p,):
+        raise ParameterError(
+            f"{where}: measurement vector has shape {tuple(z.shape)}; the filter expects "
+            f"({p},)" + (f" = [{', '.join(MEAS_NAMES)}]" if p == N_Z else "")
+        )
+
+
+# -- the JAX twin of filterpy.kalman.KalmanFilter --------------------------------------
+def kf_predict(x, P, F, B, u, Q):
+    """Prior: ``x = F x + B u``, ``P = F P F' + Q`` (filterpy ``predict``)."""
+    return F @ x + B @ u, (F @ P) @ F.T + Q
+
+
+def kf_update(x, P, z, H, R):
+    """Posterior (filterpy ``update``): ``K = P H' inv(H P H' + R)``, Joseph form for ``P``.
+
+    Returns ``(x, P, K)``.
+    """
+    _check_z(z, H.shape[0], "kf_update")
+    y = z - H @ x
+    pht = P @ H.T
+    s = H @ pht + R
+    k = pht @ jnp.linalg.inv(s)
+    x = x + k @ y
+    i_kh = jnp.eye(P.shape[0], dtype=P.dtype) - k @ H
+    P = (i_kh @ P) @ i_kh.T + (k @ R) @ k.T
+    return x, P, k
+
+
+def riccati_gains(mats: KalmanMatrices, n_steps: int) -> tuple[jax.Array, jax.Array]:
+    """Gains ``K_0 .. K_{n-1}`` of the time-varying filter and the prior covariance that
+    follows the last step.
+
+    Step 0 updates the prior ``(x0, P0)``; every later step predicts first, as
+    :func:`run_twin` and :func:`run_filterpy` do. The gains do not depend on the data.
+    """
+    if not (isinstance(n_steps, int) and n_steps >= 1):
+        raise ParameterError(f"riccati_gains: n_steps = {n_steps!r} must be an integer >= 1")
+    zeros = jnp.zeros(mats.p)
+
+    def step(p_prior, _):
+        _, p_post, k = kf_update(jnp.zeros(mats.n), p_prior, zeros, mats.H, mats.R)
+        return (mats.F @ p_post) @ mats.F.T + mats.Q, k
+
+    p_next, ks = jax.lax.scan(step, mats.P0, None, length=n_steps)
+    return ks, p_next
+
+
+def steady_state_gain(mats: KalmanMatrices) -> tuple[np.ndarray, np.ndarray]:
+    """Steady-state gain and prior covariance from ``scipy.linalg.solve_discrete_are``.
+
+    The filter Riccati equation is the control one of the dual pair ``(F', H')``.
+    """
+    F, H, Q, R = (np.asarray(m, dtype=float) for m in (mats.F, mats.H, mats.Q, mats.R))
+    P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, R)
+    P = 0.5 * (P + P.T)
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    return K, P
+
+
+def filterpy_filter(mats: KalmanMatrices):
+    """A ``filterpy.kalman.KalmanFilter`` holding the same matrices (1-D state)."""
+    from filterpy.kalman import KalmanFilter
+
+    kf = KalmanFilter(dim_x=mats.n, dim_z=mats.p, dim_u=int(mats.B.shape[1]))
+    kf.F = np.array(mats.F, dtype=float)
+    kf.B = np.array(mats.B, dtype=float)
+    kf.H = np.array(mats.H, dtype=float)
+    kf.Q = np.array(mats.Q, dtype=float)
+    kf.R = np.array(mats.R, dtype=float)
+    kf.x = np.array(mats.x0, dtype=float)
+    kf.P = np.array(mats.P0, dtype=float)
+    return kf
+
+
+# -- discretisation ----------------------------------------------------------------------
+def discretise(a: np.ndarray, b: np.ndarray, w: np.ndarray, dt: float):
+    """Exact discretisation at step ``dt``: ``F = e^{A dt}``, zero-order-hold input
+    ``B_d = int_0^dt e^{A s} ds B``, and (Van Loan, 1978) the process noise
+    ``Q = int_0^dt e^{A s} W e^{A' s} ds`` of a continuous white noise with intensity
+    ``W`` (already mapped onto the states).
+    """
+    a, b, w = (np.asarray(m, dtype=float) for m in (a, b, w))
+    n, m = b.shape
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n] = a
+    aug[:n, n:] = b
+    e = scipy.linalg.expm(aug * dt)
+    f, bd = e[:n, :n], e[:n, n:]
+    vl = np.zeros((2 * n, 2 * n))
+    vl[:n, :n] = -a
+    vl[:n, n:] = w
+    vl[n:, n:] = a.T
+    ev = scipy.linalg.expm(vl * dt)
+    q = ev[n:, n:].T @ ev[:n, n:]
+    return f, bd, 0.5 * (q + q.T)
+
+
+def measurement_noise_std(sensors: SensorSpec) -> np.ndarray:
+    """Noise std of the 11 channels ``[a_s (4), a_u (4), a_g, theta, phi]`` (SI)."""
+    acc = np.broadcast_to(np.asarray(sensors.acc_noise_std, dtype=float), (4,))
+    return np.concatenate(
+        [
+            acc,
+            acc,
+            [
+                float(sensors.imu_acc_noise_std),
+                float(sensors.angle_noise_std),
+                float(sensors.angle_noise_std),
+            ],
+        ]
+    )
+
+
+def _corner_gradients(p: FullVehicleParams) -> np.ndarray:
+    a, b = np.asarray(p.pitch_levers), np.asarray(p.roll_levers)
+    return np.concatenate([np.stack([np.ones(4), a, b], axis=1), -np.eye(4)], axis=1)
+
+
+def _vehicle_model(p: FullVehicleParams, c_nom: float, road_pole: float):
+    """Continuous ``A`` (29 x 29), force input ``B`` (29 x 4) and the 11 x 29 / 11 x 4
+    measurement matrices of accelerations and angles."""
+    a14, b14, _, _ = (np.asarray(m, dtype=float) for m in state_space(p, c_nom))
+    a = np.zeros((N_X, N_X))
+    a[:14, :14] = a14
+    a[:14, I_ROAD] = b14[:, :4]  # road displacement through the tyre stiffness
+    a[I_ROAD, I_ROAD] = -road_pole * np.eye(4)
+    b = np.zeros((N_X, N_U))
+    b[:14] = b14[:, 4:]
+    body = np.stack([np.ones(4), np.asarray(p.pitch_levers), np.asarray(p.roll_levers)], axis=1)
+    acc_of_qdd = np.zeros((9, 7))
+    acc_of_qdd[0:4, 0:3] = body  # a_si = z_g'' + a_i theta'' + b_i phi''
+    acc_of_qdd[4:8, 3:7] = np.eye(4)  # a_ui = z_ui''
+    acc_of_qdd[8, 0] = 1.0  # IMU a_g = z_g''
+    h = np.zeros((N_Z, N_X))
+    d = np.zeros((N_Z, N_U))
+    h[:9] = acc_of_qdd @ a[7:14]
+    d[:9] = acc_of_qdd @ b[7:14]
+    h[9, 1] = h[10, 2] = 1.0
+    h[:9, I_BIAS_ACC] = np.eye(9)
+    h[9:11, I_BIAS_ANGLE] = np.eye(2)
+    return a, b, h, d
+
+
+# -- the full-vehicle estimator ------------------------------------------------------
+class FullVehicleKalman(eqx.Module):
+    """Kalman filter of the full vehicle, stepping inside the jitted closed loop.
+
+    State ``init(plant, params) -> (x_post, current_prev, k)``; ``step(state, y,
+    current)`` takes the 11 measurements ``y`` and the four coil currents [A] and
+    returns the estimate as :class:`workbench.full_vehicle.FullVehicleObs` (body
+    velocities above the dampers, wheel velocities, angles; bias-corrected
+    accelerations). Build it with :func:`full_vehicle_kalman`.
+
+    Attributes
+    ----------
+    mats : the discrete model (:class:`KalmanMatrices`).
+    gains : (n_schedule + 1, 29, 11) gains of steps ``0..n_schedule-1`` of the
+        time-varying filter, then the steady-state gain (used from step
+        ``n_schedule`` on).
+    damper : the damper parameters of the known input.
+    c_nom : nominal damping inside ``F`` [N s/m].
+    corner_grad : (4, 7) ``d(z_si - z_ui)/dq``; body_levers (4, 3) ``[1, a_i, b_i]``.
+    rate_hz : sensor (and filter) rate [Hz].
+    """
+
+    mats: KalmanMatrices
+    gains: jax.Array
+    damper: MRDamperParams
+    c_nom: jax.Array
+    corner_grad: jax.Array
+    body_levers: jax.Array
+    rate_hz: float = eqx.field(static=True, default=400.0)
+
+    def __check_init__(self) -> None:
+        check_positive("FullVehicleKalman", "rate_hz", self.rate_hz)
+        if tuple(self.gains.shape[1:]) != (self.mats.n, self.mats.p):
+            raise ParameterError(
+                f"FullVehicleKalman.gains has shape {tuple(self.gains.shape)}; expected "
+                f"(n_schedule + 1, {self.mats.n}, {self.mats.p})"
+            )
+
+    @property
+    def n_schedule(self) -> int:
+        """Number of time-varying steps before the steady-state gain."""
+        return int(self.gains.shape[0]) - 1
+
+    def known_input(self, x: jax.Array, current: jax.Array) -> jax.Array:
+        """Damper force beyond the nominal damping at each corner [N], eq. (2)-(3):
+        ``(c(I) - c_nom) v + k(I) x`` at the estimated deflection and rate."""
+        d = self.damper
+        defl = self.corner_grad @ x[0:7]
+        v_rel = self.corner_grad @ x[7:14]
+        c = d.c1 * current + d.c0
+        k = d.k1 * current + d.k0
+        return (c - self.c_nom) * v_rel + k * defl
+
+    def init(self, plant, params):
+        x0 = jnp.asarray(self.mats.x0)
+        return x0, jnp.zeros(4, dtype=x0.dtype), jnp.zeros((), dtype=jnp.int32)
+
+    def predict_update(self, state, y: jax.Array, current: jax.Array):
+        """One filter step with the scheduled gain; returns ``(state, x_post)``."""
+        _check_z(y, N_Z, "FullVehicleKalman.step")
+        x, i_prev, k = state
+        m = self.mats
+        # The coil current changes during the sample (first-order lag): its mean over
+        # the period is taken as the trapezoid of the two ends.
+        u = self.known_input(x, 0.5 * (i_prev + current))
+        x_pred = jnp.where(k == 0, x, m.F @ x + m.B @ u)
+        z = y - m.D @ self.known_input(x_pred, current)
+        gain = self.gains[jnp.minimum(k, self.n_schedule)]
+        x_post = x_pred + gain @ (z - m.H @ x_pred)
+        return (x_post, current, k + 1), x_post
+
+    def observation(self, x: jax.Array, y: jax.Array) -> FullVehicleObs:
+        """Controller inputs from a state estimate and the measurements."""
+        bias = x[I_BIAS_ACC]
+        return FullVehicleObs(
+            v_s=self.body_levers @ x[7:10],
+            v_u=x[10:14],
+            a_s=y[0:4] - bias[0:4],
+            theta=x[1],
+            phi=x[2],
+            a_g=y[8] - bias[8],
+        )
+
+    def step(self, state, y: jax.Array, current: jax.Array):
+        state, x = self.predict_update(state, y, current)
+        return state, self.observation(x, y)
+
+
+def full_vehicle_kalman(
+    params: FullVehicleParams,
+    sensors: SensorSpec | None = None,
+    *,
+    speed_kmh: float,
+    road_class: str = "B",
+    n1_per_m: float = 0.011,
+    force_noise_n: float = 20.0,
+    force_corr_s: float = 0.005,
+    acc_bias_prior_ms2: float = 0.05,
+    acc_bias_walk_ms2_per_sqrt_s: float = 1e-4,
+    angle_bias_prior_deg: float = 0.05,
+    angle_bias_walk_deg_per_sqrt_s: float = 1e-4,
+    acc_bias_corr_s: float | None = None,
+    angle_bias_corr_s: float | None = None,
+    i_nominal_a: float | None = None,
+    gain_schedule_s: float = 20.0,
+) -> FullVehicleKalman:
+    """Build the full-vehicle Kalman filter from the vehicle and the sensor spec.
+
+    Tuning from physical specs (docs/estimation-full-vehicle.md):
+
+    - ``R``: the sensors' white-noise variances (``sensors``), per sample.
+    - Road: eq. (12) at the vehicle speed, ``z_r' = -2 pi n1 v z_r + w`` with
+      intensity ``(2 pi n0)^2 G_d(n0) v / 2`` (ISO 8608 class ``road_class``,
+      one-sided PSD, the convention of :func:`workbench.roads.iso8608_white_noise`).
+    - Damper-force model error: white force noise at each corner with std
+      ``force_noise_n`` over a correlation time ``force_corr_s`` (intensity
+      ``force_noise_n^2 force_corr_s``).
+    - Biases: random walks, initial std from the prior, rate from the walk; or, with
+      ``acc_bias_corr_s`` / ``angle_bias_corr_s``, first-order Gauss-Markov processes
+      with that correlation time and the prior as stationary std.
+    - ``i_nominal_a``: current of the nominal damping in ``F`` (default: the middle of
+      the damper's current range).
+    - ``gain_schedule_s``: time-varying gains for this long, then the steady state.
+
+    Raises
+    ------
+    ParameterError
+        For a damper with a hysteretic force (``alpha != 0``; the filter's damper
+        model is eq. (2)-(3) without the Bouc-Wen state) or a value out of range.
+    """
+    o = "full_vehicle_kalman"
+    sensors = SensorSpec() if sensors is None else sensors
+    v = kmh_to_ms(speed_kmh)
+    gd = iso8608_gd(road_class)
+    for name, val in (
+        ("n1_per_m", n1_per_m),
+        ("force_corr_s", force_corr_s),
+    ):
+        check_positive(o, name, val)
+    for name, val in (
+        ("force_noise_n", force_noise_n),
+        ("acc_bias_prior_ms2", acc_bias_prior_ms2),
+        ("acc_bias_walk_ms2_per_sqrt_s", acc_bias_walk_ms2_per_sqrt_s),
+        ("angle_bias_prior_deg", angle_bias_prior_deg),
+        ("angle_bias_walk_deg_per_sqrt_s", angle_bias_walk_deg_per_sqrt_s),
+        ("gain_schedule_s", gain_schedule_s),
+    ):
+        check_nonnegative(o, name, val)
+    damper = params.damper
+    if np.any(np.asarray(damper.alpha, dtype=float) != 0.0):
+        raise ParameterError(
+            f"{o}: damper alpha = {np.asarray(damper.alpha)} N; the Kalman filter models "
+            "the damper by eq. (2)-(3) only (alpha = 0, e.g. 'section22_linear')"
+        )
+    i_lo, i_hi = float(np.min(damper.i_min)), float(np.max(damper.i_max))
+    i_nom = 0.5 * (i_lo + i_hi) if i_nominal_a is None else float(i_nominal_a)
+    if not (i_lo <= i_nom <= i_hi):
+        raise ParameterError(f"{o}: i_nominal_a = {i_nom} A is outside [{i_lo}, {i_hi}]")
+    c_nom = float(np.mean(np.asarray(damper.c0, float) + np.asarray(damper.c1, float) * i_nom))
+    rate = float(sensors.rate_hz)
+    dt = 1.0 / rate
+    road_pole = 2.0 * math.pi * n1_per_m * v
+    q_road = (2.0 * math.pi * N0) ** 2 * gd * v / 2.0
+    a, b, h, d = _vehicle_model(params, c_nom, road_pole)
+    # continuous noise intensities mapped onto the states
+    w = np.zeros((N_X, N_X))
+    w[I_ROAD, I_ROAD] = q_road * np.eye(4)
+    w += (force_noise_n**2 * force_corr_s) * (b @ b.T)
+    angle_prior = math.radians(angle_bias_prior_deg)
+    angle_walk = math.radians(angle_bias_walk_deg_per_sqrt_s)
+    for idx, prior, walk, corr in (
+        (I_BIAS_ACC, acc_bias_prior_ms2, acc_bias_walk_ms2_per_sqrt_s, acc_bias_corr_s),
+        (I_BIAS_ANGLE, angle_prior, angle_walk, angle_bias_corr_s),
+    ):
+        k = idx.stop - idx.start
+        if corr is None:
+            w[idx, idx] += walk**2 * np.eye(k)
+        else:
+            check_positive(o, "bias correlation time", corr)
+            a[idx, idx] = -np.eye(k) / corr
+            w[idx, idx] += 2.0 * prior**2 / corr * np.eye(k)
+    f, bd, q = discretise(a, b, w, dt)
+    std = measurement_noise_std(sensors)
+    r = np.diag(std**2)
+    p0 = np.zeros((N_X, N_X))
+    # The plant starts at rest in static equilibrium: small position/rate uncertainty.
+    p0[:7, :7] = (1e-3) ** 2 * np.eye(7)
+    p0[7:14, 7:14] = (1e-2) ** 2 * np.eye(7)
+    p0[I_ROAD, I_ROAD] = (q_road / (2.0 * road_pole)) * np.eye(4)  # stationary road
+    p0[I_BIAS_ACC, I_BIAS_ACC] = acc_bias_prior_ms2**2 * np.eye(9)
+    p0[I_BIAS_ANGLE, I_BIAS_ANGLE] = math.radians(angle_bias_prior_deg) ** 2 * np.eye(2)
+    mats = KalmanMatrices(
+        F=jnp.asarray(f),
+        B=jnp.asarray(bd),
+        H=jnp.asarray(h),
+        D=jnp.asarray(d),
+        Q=jnp.asarray(q),
+        R=jnp.asarray(r),
+        x0=jnp.zeros(N_X),
+        P0=jnp.asarray(p0),
+    )
+    n_sched = round(gain_schedule_s * rate)
+    k_ss, _ = steady_state_gain(mats)
+    if n_sched > 0:
+        ks, _ = jax.jit(riccati_gains, static_argnums=1)(mats, n_sched)
+        gains = jnp.concatenate([ks, jnp.asarray(k_ss)[None]], axis=0)
+    else:
+        gains = jnp.asarray(k_ss)[None]
+    levers = (np.asarray(params.pitch_levers), np.asarray(params.roll_levers))
+    body = np.stack([np.ones(4), *levers], axis=1)
+    return FullVehicleKalman(
+        mats=mats,
+        gains=gains,
+        damper=damper,
+        c_nom=jnp.asarray(c_nom),
+        corner_grad=jnp.asarray(_corner_gradients(params)),
+        body_levers=jnp.asarray(body),
+        rate_hz=rate,
+    )
+
+
+# -- observer hook ---------------------------------------------------------------------
+INPUTS = ("raw", "lowpass")
+
+
+def coil_currents(plant, x: jax.Array) -> jax.Array:
+    """The four coil currents of the full-vehicle state [A] (the current drivers'
+    feedback; equal to the commands passed through the known coil lag)."""
+    return x[18:22]
+
+
+class KalmanObserver(SensorObserver):
+    """Sensors, then the Kalman filter, behind the simulator's observer hook.
+
+    ``input = "raw"`` (default) feeds the filter the samples before the 100 Hz
+    low-pass (the filter is its own noise filter and replaces the low-pass of the
+    paper's chain, section 3.1); ``"lowpass"`` feeds it the low-passed signals the
+    paper's estimator sees (the filter's model ignores the low-pass's lag).
+    """
+
+    input: str = eqx.field(static=True, default="raw")
+
+    def __check_init__(self) -> None:
+        if not isinstance(self.estimator, FullVehicleKalman):
+            raise ParameterError(
+                f"KalmanObserver.estimator must be a FullVehicleKalman, got "
+                f"{type(self.estimator).__name__}"
+            )
+        if self.input not in INPUTS:
+            raise ParameterError(f"KalmanObserver.input = {self.input!r}; allowed: raw, lowpass")
+        if float(self.estimator.rate_hz) != float(self.sensors.rate_hz):
+            raise ParameterError(
+                f"KalmanObserver: the filter is discretised at rate_hz = "
+                f"{self.estimator.rate_hz:g} Hz but the sensors sample at rate_hz = "
+                f"{self.sensors.rate_hz:g} Hz; build the filter from the same SensorSpec"
+            )
+
+    def with_noise(self, key: jax.Array, n_samples: int) -> KalmanObserver:
+        table = jax.random.normal(key, (n_samples, 11))
+        return dataclasses.replace(self, noise=table)
+
+    def step(self, state, plant, x, xdot, road_value, t, key):
+        params, s_state, e_state = state
+        normal = None
+        if self.noise is not None:
+            k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
+            normal = self.noise[jnp.clip(k, 0, self.noise.shape[0] - 1)]
+        if self.input == "raw":
+            y = self.sensors.sample(plant, x, xdot, params, key, normal)
+        else:
+            s_state, meas = self.sensors.step(s_state, plant, x, xdot, params, key, normal)
+            y = jnp.concatenate([meas.a_s, meas.a_u, jnp.stack([meas.a_g, meas.theta, meas.phi])])
+        e_state, obs = self.estimator.step(e_state, y, coil_currents(plant, x))
+        return (params, s_state, e_state), obs
+
+
+# -- reference runs (filterpy) and the twin (full covariance) ---------------------------
+def _check_run(est: FullVehicleKalman, ys, currents) -> tuple[np.ndarray, np.ndarray]:
+    ys = np.asarray(ys, dtype=float)
+    currents = np.asarray(currents, dtype=float)
+    if ys.ndim != 2 or ys.shape[1] != N_Z:
+        raise ParameterError(
+            f"measurements have shape {ys.shape}; expected (n_samples, {N_Z}) = "
+            f"[{', '.join(MEAS_NAMES)}] per sample"
+        )
+    if currents.shape != (ys.shape[0], 4):
+        raise ParameterError(
+            f"currents have shape {currents.shape}; expected ({ys.shape[0]}, 4) (one row "
+            "per measurement sample)"
+        )
+    return ys, currents
+
+
+def run_filterpy(est: FullVehicleKalman, ys, currents) -> tuple[np.ndarray, np.ndarray]:
+    """Reference: the same filter run by ``filterpy.kalman.KalmanFilter``.
+
+    Returns the posterior states ``(n, 29)`` and covariances ``(n, 29, 29)``.
+    """
+    ys, currents = _check_run(est, ys, currents)
+    kf = filterpy_filter(est.mats)
+    d = np.asarray(est.mats.D)
+    c0, c1 = np.asarray(est.damper.c0, float), np.asarray(est.damper.c1, float)
+    k0, k1 = np.asarray(est.damper.k0, float), np.asarray(est.damper.k1, float)
+    g, c_nom = np.asarray(est.corner_grad), float(est.c_nom)
+
+    def known(x, i):
+        return (c1 * i + c0 - c_nom) * (g @ x[7:14]) + (k1 * i + k0) * (g @ x[0:7])
+
+    xs = np.zeros((len(ys), est.mats.n))
+    ps = np.zeros((len(ys), est.mats.n, est.mats.n))
+    i_prev = np.zeros(4)
+    for k, (y, i) in enumerate(zip(ys, currents, strict=True)):
+        if k > 0:
+            kf.predict(u=known(kf.x, 0.5 * (i_prev + i)))
+        kf.update(y - d @ known(kf.x, i))
+        xs[k], ps[k] = kf.x, kf.P
+        i_prev = i
+    return xs, ps
+
+
+def run_twin(est: FullVehicleKalman, ys, currents) -> tuple[jax.Array, jax.Array]:
+    """The JAX twin with full covariance propagation (:func:`kf_predict`,
+    :func:`kf_update`); returns posterior states and covariances."""
+    ys, currents = _check_run(est, ys, currents)
+    m = est.mats
+
+    def step(carry, yi):
+        x, P, i_prev, k = carry
+        y, i = yi
+        xp, Pp = kf_predict(x, P, m.F, m.B, est.known_input(x, 0.5 * (i_prev + i)), m.Q)
+        xp = jnp.where(k == 0, x, xp)
+        Pp = jnp.where(k == 0, P, Pp)
+        x, P, _ = kf_update(xp, Pp, y - m.D @ est.known_input(xp, i), m.H, m.R)
+        return (x, P, i, k + 1), (x, P)
+
+    carry0 = (m.x0, m.P0, jnp.zeros(4), jnp.zeros((), jnp.int32))
+    _, (xs, ps) = jax.lax.scan(step, carry0, (jnp.asarray(ys), jnp.asarray(currents)))
+    return xs, ps
+
+
+def run_scheduled(est: FullVehicleKalman, ys, currents) -> jax.Array:
+    """The in-loop filter (scheduled gains) over recorded data; posterior states."""
+    ys, currents = _check_run(est, ys, currents)
+
+    def step(state, yi):
+        return est.predict_update(state, yi[0], yi[1])
+
+    _, xs = jax.lax.scan(step, est.init(None, None), (jnp.asarray(ys), jnp.asarray(currents)))
+    return xs
+
+
+def filter_inputs(est: FullVehicleKalman, xs, currents) -> np.ndarray:
+    """The known inputs the filter applied: row ``k`` drives the prediction from sample
+    ``k`` to ``k + 1`` (computed from the posterior ``xs[k]``, as in the filter)."""
+    xs = np.asarray(xs, dtype=float)
+    currents = np.asarray(currents, dtype=float)
+    c0, c1 = np.asarray(est.damper.c0, float), np.asarray(est.damper.c1, float)
+    k0, k1 = np.asarray(est.damper.k0, float), np.asarray(est.damper.k1, float)
+    g, c_nom = np.asarray(est.corner_grad), float(est.c_nom)
+    i_mid = 0.5 * (currents[:-1] + currents[1:])
+    x = xs[:-1]
+    u = (c1 * i_mid + c0 - c_nom) * (x[:, 7:14] @ g.T) + (k1 * i_mid + k0) * (x[:, 0:7] @ g.T)
+    return np.concatenate([u, np.zeros((1, u.shape[1]))], axis=0)
+
+
+def rts_smooth(mats: KalmanMatrices, xs, ps, us) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel smoother (``filterpy.kalman.KalmanFilter.rts_smoother``).
+
+    ``xs``, ``ps``: filtered posteriors; ``us[k]``: the known input of the prediction
+    from ``k`` to ``k + 1``. filterpy's smoother has no input term, so the input is
+    removed by superposition: the deterministic response ``x_u`` (``x_u,k+1 = F x_u,k +
+    B u_k``, ``x_u,0 = 0``) is subtracted, the remainder smoothed, ``x_u`` added back.
+    """
+    from filterpy.kalman import KalmanFilter
+
+    xs, ps, us = (np.asarray(v, dtype=float) for v in (xs, ps, us))
+    F, B, Q = (np.asarray(v, dtype=float) for v in (mats.F, mats.B, mats.Q))
+    n = len(xs)
+    if ps.shape != (n, mats.n, mats.n) or us.shape != (n, B.shape[1]):
+        raise ParameterError(
+            f"rts_smooth: xs {xs.shape}, ps {ps.shape}, us {us.shape} do not match "
+            f"(n, {mats.n}), (n, {mats.n}, {mats.n}), (n, {B.shape[1]})"
+        )
+    x_u = np.zeros_like(xs)
+    for k in range(1, n):
+        x_u[k] = F @ x_u[k - 1] + B @ us[k - 1]
+    kf = KalmanFilter(dim_x=mats.n, dim_z=mats.p)
+    fs = np.broadcast_to(F, (n, mats.n, mats.n))
+    qs = np.broadcast_to(Q, (n, mats.n, mats.n))
+    x_s, p_s, _, _ = kf.rts_smoother(xs - x_u, ps, Fs=fs, Qs=qs)
+    return x_s + x_u, p_s
+
+
+def scheduled_gain_error(est: FullVehicleKalman) -> float:
+    """Relative jump of the gain when the schedule hands over to the steady state."""
+    if est.n_schedule == 0:
+        return 0.0
+    last, ss = np.asarray(est.gains[-2]), np.asarray(est.gains[-1])
+    return float(np.linalg.norm(last - ss) / np.linalg.norm(ss))
