@@ -95,7 +95,10 @@ MEAS_NAMES = (
 )
 N_X = len(STATE_NAMES)  # 29
 N_Z = len(MEAS_NAMES)  # 11
-N_U = 4  # damper force beyond the nominal damping, per corner [N]
+# Known inputs: damper force beyond the nominal damping at each corner [N], then the
+# front road estimate one wheelbase back, at the rear left and right wheels [m].
+N_U = 6
+I_REAR_ROAD = slice(16, 18)
 I_ROAD = slice(14, 18)
 I_BIAS_ACC = slice(18, 27)
 I_BIAS_ANGLE = slice(27, 29)
@@ -313,16 +316,24 @@ def _corner_gradients(p: FullVehicleParams) -> np.ndarray:
     return np.concatenate([np.stack([np.ones(4), a, b], axis=1), -np.eye(4)], axis=1)
 
 
-def _vehicle_model(p: FullVehicleParams, c_nom: float, road_pole: float):
-    """Continuous ``A`` (29 x 29), force input ``B`` (29 x 4) and the 11 x 29 / 11 x 4
-    measurement matrices of accelerations and angles."""
+def _vehicle_model(p: FullVehicleParams, c_nom: float, road_pole: float, preview_pole):
+    """Continuous ``A`` (29 x 29), input ``B`` (29 x 6) and the 11 x 29 / 11 x 6
+    measurement matrices of accelerations and angles.
+
+    With ``preview_pole`` (1/s) the rear road states are the deviation of the rear road
+    from the delayed front road estimate (inputs 4, 5), a first-order process with
+    that pole; without it (``None``) they are roads like the front ones.
+    """
     a14, b14, _, _ = (np.asarray(m, dtype=float) for m in state_space(p, c_nom))
     a = np.zeros((N_X, N_X))
     a[:14, :14] = a14
     a[:14, I_ROAD] = b14[:, :4]  # road displacement through the tyre stiffness
     a[I_ROAD, I_ROAD] = -road_pole * np.eye(4)
     b = np.zeros((N_X, N_U))
-    b[:14] = b14[:, 4:]
+    b[:14, :4] = b14[:, 4:]
+    if preview_pole is not None:
+        b[:14, 4:6] = b14[:, 2:4]  # rear road = delayed front estimate + deviation
+        a[I_REAR_ROAD, I_REAR_ROAD] = -preview_pole * np.eye(2)
     body = np.stack([np.ones(4), np.asarray(p.pitch_levers), np.asarray(p.roll_levers)], axis=1)
     acc_of_qdd = np.zeros((9, 7))
     acc_of_qdd[0:4, 0:3] = body  # a_si = z_g'' + a_i theta'' + b_i phi''
@@ -338,15 +349,40 @@ def _vehicle_model(p: FullVehicleParams, c_nom: float, road_pole: float):
     return a, b, h, d
 
 
+def _delayed(history, t):
+    """Linear interpolation of ``history`` (rows = samples 0, 1, ...) at the fractional
+    sample time ``t``; zero before sample 0 (the road is flat behind the start).
+
+    ``history`` may be a ring buffer (JAX) indexed modulo its length; the rows read
+    are ``floor(t)`` and ``floor(t) + 1``.
+    """
+    i0 = jnp.floor(t).astype(jnp.int32)
+    w = t - i0
+    n = history.shape[0]
+    v0 = jnp.where(i0 >= 0, history[i0 % n], 0.0)
+    v1 = jnp.where(i0 + 1 >= 0, history[(i0 + 1) % n], 0.0)
+    return v0 + w * (v1 - v0)
+
+
+def _delayed_np(history: np.ndarray, t: float) -> np.ndarray:
+    i0 = math.floor(t)
+    w = t - i0
+    v0 = history[i0] if i0 >= 0 else np.zeros(history.shape[1])
+    v1 = history[i0 + 1] if i0 + 1 >= 0 else np.zeros(history.shape[1])
+    return v0 + w * (v1 - v0)
+
+
 # -- the full-vehicle estimator ------------------------------------------------------
 class FullVehicleKalman(eqx.Module):
     """Kalman filter of the full vehicle, stepping inside the jitted closed loop.
 
-    State ``init(plant, params) -> (x_post, current_prev, k)``; ``step(state, y,
-    current)`` takes the 11 measurements ``y`` and the four coil currents [A] and
-    returns the estimate as :class:`workbench.full_vehicle.FullVehicleObs` (body
-    velocities above the dampers, wheel velocities, angles; bias-corrected
-    accelerations). Build it with :func:`full_vehicle_kalman`.
+    State ``init(plant, params) -> (x_post, current_prev, k, front)``: the posterior,
+    the previous coil currents, the step count and a ring buffer of the front road
+    estimates (wheelbase preview). ``step(state, y, current)`` takes the 11
+    measurements ``y`` and the four coil currents [A] and returns the estimate as
+    :class:`workbench.full_vehicle.FullVehicleObs` (body velocities above the dampers,
+    wheel velocities, angles; bias-corrected accelerations). Build it with
+    :func:`full_vehicle_kalman`.
 
     Attributes
     ----------
@@ -357,7 +393,9 @@ class FullVehicleKalman(eqx.Module):
     damper : the damper parameters of the known input.
     c_nom : nominal damping inside ``F`` [N s/m].
     corner_grad : (4, 7) ``d(z_si - z_ui)/dq``; body_levers (4, 3) ``[1, a_i, b_i]``.
+    delay_samples : wheelbase / speed in samples (the rear wheels' lag behind the front).
     rate_hz : sensor (and filter) rate [Hz].
+    n_buffer : length of the front-road ring buffer (0: no preview).
     """
 
     mats: KalmanMatrices
@@ -366,7 +404,9 @@ class FullVehicleKalman(eqx.Module):
     c_nom: jax.Array
     corner_grad: jax.Array
     body_levers: jax.Array
+    delay_samples: jax.Array
     rate_hz: float = eqx.field(static=True, default=400.0)
+    n_buffer: int = eqx.field(static=True, default=0)
 
     def __check_init__(self) -> None:
         check_positive("FullVehicleKalman", "rate_hz", self.rate_hz)
@@ -381,7 +421,11 @@ class FullVehicleKalman(eqx.Module):
         """Number of time-varying steps before the steady-state gain."""
         return int(self.gains.shape[0]) - 1
 
-    def known_input(self, x: jax.Array, current: jax.Array) -> jax.Array:
+    @property
+    def preview(self) -> bool:
+        return self.n_buffer > 0
+
+    def damper_input(self, x: jax.Array, current: jax.Array) -> jax.Array:
         """Damper force beyond the nominal damping at each corner [N], eq. (2)-(3):
         ``(c(I) - c_nom) v + k(I) x`` at the estimated deflection and rate."""
         d = self.damper
@@ -391,23 +435,48 @@ class FullVehicleKalman(eqx.Module):
         k = d.k1 * current + d.k0
         return (c - self.c_nom) * v_rel + k * defl
 
+    def known_input(self, x: jax.Array, current: jax.Array, rear_road=None) -> jax.Array:
+        """The six known inputs: damper forces (4) and the previewed rear road (2)."""
+        rear = jnp.zeros(2, dtype=x.dtype) if rear_road is None else rear_road
+        return jnp.concatenate([self.damper_input(x, current), rear])
+
     def init(self, plant, params):
         x0 = jnp.asarray(self.mats.x0)
-        return x0, jnp.zeros(4, dtype=x0.dtype), jnp.zeros((), dtype=jnp.int32)
+        front = jnp.zeros((max(self.n_buffer, 1), 2), dtype=x0.dtype)
+        return x0, jnp.zeros(4, dtype=x0.dtype), jnp.zeros((), dtype=jnp.int32), front
+
+    def inputs(self, state, x_pred, current):
+        """Known inputs of the prediction into step ``k`` and of its measurement."""
+        x, i_prev, k, front = state
+        if self.preview:
+            kf = k.astype(x.dtype)
+            mid = _delayed(front, kf - 0.5 - self.delay_samples)
+            now = _delayed(front, kf - self.delay_samples)
+        else:
+            mid = now = None
+        # The coil current changes during the sample (first-order lag): its mean over
+        # the period is taken as the trapezoid of the two ends.
+        u_pred = self.known_input(x, 0.5 * (i_prev + current), mid)
+        u_meas = None if x_pred is None else self.known_input(x_pred, current, now)
+        return u_pred, u_meas
+
+    def _advance(self, state, x_post, current):
+        _, _, k, front = state
+        if self.preview:
+            front = front.at[k % self.n_buffer].set(x_post[14:16])
+        return (x_post, current, k + 1, front)
 
     def predict_update(self, state, y: jax.Array, current: jax.Array):
         """One filter step with the scheduled gain; returns ``(state, x_post)``."""
         _check_z(y, N_Z, "FullVehicleKalman.step")
-        x, i_prev, k = state
+        x, _, k, _ = state
         m = self.mats
-        # The coil current changes during the sample (first-order lag): its mean over
-        # the period is taken as the trapezoid of the two ends.
-        u = self.known_input(x, 0.5 * (i_prev + current))
-        x_pred = jnp.where(k == 0, x, m.F @ x + m.B @ u)
-        z = y - m.D @ self.known_input(x_pred, current)
+        u_pred, _ = self.inputs(state, None, current)
+        x_pred = jnp.where(k == 0, x, m.F @ x + m.B @ u_pred)
+        _, u_meas = self.inputs(state, x_pred, current)
         gain = self.gains[jnp.minimum(k, self.n_schedule)]
-        x_post = x_pred + gain @ (z - m.H @ x_pred)
-        return (x_post, current, k + 1), x_post
+        x_post = x_pred + gain @ (y - m.D @ u_meas - m.H @ x_pred)
+        return self._advance(state, x_post, current), x_post
 
     def observation(self, x: jax.Array, y: jax.Array) -> FullVehicleObs:
         """Controller inputs from a state estimate and the measurements."""
@@ -443,6 +512,8 @@ def full_vehicle_kalman(
     angle_bias_corr_s: float | None = None,
     i_nominal_a: float | None = None,
     gain_schedule_s: float = 20.0,
+    wheelbase_preview: bool = True,
+    preview_corner_hz: float = 1.0,
 ) -> FullVehicleKalman:
     """Build the full-vehicle Kalman filter from the vehicle and the sensor spec.
 
@@ -461,6 +532,10 @@ def full_vehicle_kalman(
     - ``i_nominal_a``: current of the nominal damping in ``F`` (default: the middle of
       the damper's current range).
     - ``gain_schedule_s``: time-varying gains for this long, then the steady state.
+    - ``wheelbase_preview``: the rear wheels run in the front wheels' tracks
+      ``wheelbase / v`` later; the rear road is modelled as the filter's own front road
+      estimate of that time (a known input) plus a deviation, a first-order process
+      with corner ``preview_corner_hz`` and the road's intensity.
 
     Raises
     ------
@@ -501,11 +576,21 @@ def full_vehicle_kalman(
     dt = 1.0 / rate
     road_pole = 2.0 * math.pi * n1_per_m * v
     q_road = (2.0 * math.pi * N0) ** 2 * gd * v / 2.0
-    a, b, h, d = _vehicle_model(params, c_nom, road_pole)
+    delay = float(params.wheelbase) / v * rate
+    preview_pole = None
+    if wheelbase_preview:
+        check_positive(o, "preview_corner_hz", preview_corner_hz)
+        preview_pole = 2.0 * math.pi * preview_corner_hz
+        if delay < 2.0:
+            raise ParameterError(
+                f"{o}: wheelbase preview needs the rear wheels at least 2 samples behind the "
+                f"front ones; wheelbase / speed = {delay:.3g} samples at {speed_kmh:g} km/h"
+            )
+    a, b, h, d = _vehicle_model(params, c_nom, road_pole, preview_pole)
     # continuous noise intensities mapped onto the states
     w = np.zeros((N_X, N_X))
     w[I_ROAD, I_ROAD] = q_road * np.eye(4)
-    w += (force_noise_n**2 * force_corr_s) * (b @ b.T)
+    w += (force_noise_n**2 * force_corr_s) * (b[:, :4] @ b[:, :4].T)
     angle_prior = math.radians(angle_bias_prior_deg)
     angle_walk = math.radians(angle_bias_walk_deg_per_sqrt_s)
     for idx, prior, walk, corr in (
@@ -527,6 +612,8 @@ def full_vehicle_kalman(
     p0[:7, :7] = (1e-3) ** 2 * np.eye(7)
     p0[7:14, 7:14] = (1e-2) ** 2 * np.eye(7)
     p0[I_ROAD, I_ROAD] = (q_road / (2.0 * road_pole)) * np.eye(4)  # stationary road
+    if preview_pole is not None:
+        p0[I_REAR_ROAD, I_REAR_ROAD] = (q_road / (2.0 * preview_pole)) * np.eye(2)
     p0[I_BIAS_ACC, I_BIAS_ACC] = acc_bias_prior_ms2**2 * np.eye(9)
     p0[I_BIAS_ANGLE, I_BIAS_ANGLE] = math.radians(angle_bias_prior_deg) ** 2 * np.eye(2)
     mats = KalmanMatrices(
@@ -555,7 +642,9 @@ def full_vehicle_kalman(
         c_nom=jnp.asarray(c_nom),
         corner_grad=jnp.asarray(_corner_gradients(params)),
         body_levers=jnp.asarray(body),
+        delay_samples=jnp.asarray(delay),
         rate_hz=rate,
+        n_buffer=math.ceil(delay) + 3 if wheelbase_preview else 0,
     )
 
 
@@ -631,6 +720,23 @@ def _check_run(est: FullVehicleKalman, ys, currents) -> tuple[np.ndarray, np.nda
     return ys, currents
 
 
+def _numpy_inputs(est: FullVehicleKalman, history: np.ndarray):
+    """numpy twin of :meth:`FullVehicleKalman.inputs`: ``u(x, current, t)`` with the
+    damper part at ``x`` and the previewed rear road at sample time ``t`` read from
+    ``history`` (posterior front road estimates, rows = samples)."""
+    c0, c1 = np.asarray(est.damper.c0, float), np.asarray(est.damper.c1, float)
+    k0, k1 = np.asarray(est.damper.k0, float), np.asarray(est.damper.k1, float)
+    g, c_nom = np.asarray(est.corner_grad), float(est.c_nom)
+    delay = float(est.delay_samples)
+
+    def known(x, current, k, offset):
+        force = (c1 * current + c0 - c_nom) * (g @ x[7:14]) + (k1 * current + k0) * (g @ x[0:7])
+        rear = _delayed_np(history, k - offset - delay) if est.preview else np.zeros(2)
+        return np.concatenate([force, rear])
+
+    return known
+
+
 def run_filterpy(est: FullVehicleKalman, ys, currents) -> tuple[np.ndarray, np.ndarray]:
     """Reference: the same filter run by ``filterpy.kalman.KalmanFilter``.
 
@@ -639,20 +745,15 @@ def run_filterpy(est: FullVehicleKalman, ys, currents) -> tuple[np.ndarray, np.n
     ys, currents = _check_run(est, ys, currents)
     kf = filterpy_filter(est.mats)
     d = np.asarray(est.mats.D)
-    c0, c1 = np.asarray(est.damper.c0, float), np.asarray(est.damper.c1, float)
-    k0, k1 = np.asarray(est.damper.k0, float), np.asarray(est.damper.k1, float)
-    g, c_nom = np.asarray(est.corner_grad), float(est.c_nom)
-
-    def known(x, i):
-        return (c1 * i + c0 - c_nom) * (g @ x[7:14]) + (k1 * i + k0) * (g @ x[0:7])
-
     xs = np.zeros((len(ys), est.mats.n))
     ps = np.zeros((len(ys), est.mats.n, est.mats.n))
+    front = xs[:, 14:16]  # a view: the history grows as the posteriors are stored
+    known = _numpy_inputs(est, front)
     i_prev = np.zeros(4)
     for k, (y, i) in enumerate(zip(ys, currents, strict=True)):
         if k > 0:
-            kf.predict(u=known(kf.x, 0.5 * (i_prev + i)))
-        kf.update(y - d @ known(kf.x, i))
+            kf.predict(u=known(kf.x, 0.5 * (i_prev + i), k, 0.5))
+        kf.update(y - d @ known(kf.x, i, k, 0.0))
         xs[k], ps[k] = kf.x, kf.P
         i_prev = i
     return xs, ps
@@ -665,15 +766,18 @@ def run_twin(est: FullVehicleKalman, ys, currents) -> tuple[jax.Array, jax.Array
     m = est.mats
 
     def step(carry, yi):
-        x, P, i_prev, k = carry
+        state, P = carry
         y, i = yi
-        xp, Pp = kf_predict(x, P, m.F, m.B, est.known_input(x, 0.5 * (i_prev + i)), m.Q)
+        x, _, k, _ = state
+        u_pred, _ = est.inputs(state, None, i)
+        xp, Pp = kf_predict(x, P, m.F, m.B, u_pred, m.Q)
         xp = jnp.where(k == 0, x, xp)
         Pp = jnp.where(k == 0, P, Pp)
-        x, P, _ = kf_update(xp, Pp, y - m.D @ est.known_input(xp, i), m.H, m.R)
-        return (x, P, i, k + 1), (x, P)
+        _, u_meas = est.inputs(state, xp, i)
+        x, P, _ = kf_update(xp, Pp, y - m.D @ u_meas, m.H, m.R)
+        return (est._advance(state, x, i), P), (x, P)
 
-    carry0 = (m.x0, m.P0, jnp.zeros(4), jnp.zeros((), jnp.int32))
+    carry0 = (est.init(None, None), m.P0)
     _, (xs, ps) = jax.lax.scan(step, carry0, (jnp.asarray(ys), jnp.asarray(currents)))
     return xs, ps
 
@@ -691,16 +795,14 @@ def run_scheduled(est: FullVehicleKalman, ys, currents) -> jax.Array:
 
 def filter_inputs(est: FullVehicleKalman, xs, currents) -> np.ndarray:
     """The known inputs the filter applied: row ``k`` drives the prediction from sample
-    ``k`` to ``k + 1`` (computed from the posterior ``xs[k]``, as in the filter)."""
+    ``k`` to ``k + 1`` (computed from the posteriors, as in the filter)."""
     xs = np.asarray(xs, dtype=float)
     currents = np.asarray(currents, dtype=float)
-    c0, c1 = np.asarray(est.damper.c0, float), np.asarray(est.damper.c1, float)
-    k0, k1 = np.asarray(est.damper.k0, float), np.asarray(est.damper.k1, float)
-    g, c_nom = np.asarray(est.corner_grad), float(est.c_nom)
-    i_mid = 0.5 * (currents[:-1] + currents[1:])
-    x = xs[:-1]
-    u = (c1 * i_mid + c0 - c_nom) * (x[:, 7:14] @ g.T) + (k1 * i_mid + k0) * (x[:, 0:7] @ g.T)
-    return np.concatenate([u, np.zeros((1, u.shape[1]))], axis=0)
+    known = _numpy_inputs(est, xs[:, 14:16])
+    us = np.zeros((len(xs), N_U))
+    for k in range(len(xs) - 1):
+        us[k] = known(xs[k], 0.5 * (currents[k] + currents[k + 1]), k + 1, 0.5)
+    return us
 
 
 def rts_smooth(mats: KalmanMatrices, xs, ps, us) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,7 @@ from estimation.full_vehicle_kf import (
     I_BIAS_ANGLE,
     I_ROAD,
     MEAS_NAMES,
+    N_U,
     N_X,
     N_Z,
     KalmanMatrices,
@@ -125,7 +126,11 @@ def test_discretisation_against_scipy_and_the_ou_variance(kalman):
     q_road = (2 * math.pi * 0.1) ** 2 * 64e-6 * v / 2
     dt = 1 / 400
     expect = q_road * (1 - math.exp(-2 * pole * dt)) / (2 * pole)
-    assert_allclose(np.diag(np.asarray(kalman.mats.Q)[I_ROAD, I_ROAD]), expect, rtol=1e-9)
+    q_diag = np.diag(np.asarray(kalman.mats.Q)[I_ROAD, I_ROAD])
+    assert_allclose(q_diag[:2], expect, rtol=1e-9)
+    # rear: deviation from the previewed front road, same intensity, 1 Hz corner
+    pole = 2 * math.pi * 1.0
+    assert_allclose(q_diag[2:], q_road * (1 - math.exp(-2 * pole * dt)) / (2 * pole), rtol=1e-9)
 
 
 def _plant_state(rng, current):
@@ -219,7 +224,7 @@ def test_filterpy_gain_converges_to_the_dare_gain():
     P_next = F @ (P_dare - P_dare @ H.T @ np.linalg.solve(H @ P_dare @ H.T + R, H @ P_dare)) @ F.T
     assert_allclose(P_next + Q, P_dare, rtol=1e-8, atol=1e-10 * np.abs(P_dare).max())
     kf = filterpy_filter(est.mats)
-    z, u = np.zeros(N_Z), np.zeros(4)
+    z, u = np.zeros(N_Z), np.zeros(N_U)
     kf.update(z)
     for _ in range(12000):
         kf.predict(u=u)
