@@ -405,6 +405,8 @@ class FullVehicleKalman(eqx.Module):
     corner_grad: jax.Array
     body_levers: jax.Array
     delay_samples: jax.Array
+    fb: jax.Array  # [F B], one matrix-vector product per prediction
+    hd: jax.Array  # [H D], one per measurement
     rate_hz: float = eqx.field(static=True, default=400.0)
     n_buffer: int = eqx.field(static=True, default=0)
 
@@ -429,8 +431,10 @@ class FullVehicleKalman(eqx.Module):
         """Damper force beyond the nominal damping at each corner [N], eq. (2)-(3):
         ``(c(I) - c_nom) v + k(I) x`` at the estimated deflection and rate."""
         d = self.damper
-        defl = self.corner_grad @ x[0:7]
-        v_rel = self.corner_grad @ x[7:14]
+        a, b = self.body_levers[:, 1], self.body_levers[:, 2]
+        # elementwise (fused in the loop), not a product with corner_grad
+        defl = x[0] + a * x[1] + b * x[2] - x[3:7]
+        v_rel = x[7] + a * x[8] + b * x[9] - x[10:14]
         c = d.c1 * current + d.c0
         k = d.k1 * current + d.k0
         return (c - self.c_nom) * v_rel + k * defl
@@ -470,19 +474,19 @@ class FullVehicleKalman(eqx.Module):
         """One filter step with the scheduled gain; returns ``(state, x_post)``."""
         _check_z(y, N_Z, "FullVehicleKalman.step")
         x, _, k, _ = state
-        m = self.mats
         u_pred, _ = self.inputs(state, None, current)
-        x_pred = jnp.where(k == 0, x, m.F @ x + m.B @ u_pred)
+        x_pred = jnp.where(k == 0, x, self.fb @ jnp.concatenate([x, u_pred]))
         _, u_meas = self.inputs(state, x_pred, current)
         gain = self.gains[jnp.minimum(k, self.n_schedule)]
-        x_post = x_pred + gain @ (y - m.D @ u_meas - m.H @ x_pred)
+        x_post = x_pred + gain @ (y - self.hd @ jnp.concatenate([x_pred, u_meas]))
         return self._advance(state, x_post, current), x_post
 
     def observation(self, x: jax.Array, y: jax.Array) -> FullVehicleObs:
         """Controller inputs from a state estimate and the measurements."""
         bias = x[I_BIAS_ACC]
+        a, b = self.body_levers[:, 1], self.body_levers[:, 2]
         return FullVehicleObs(
-            v_s=self.body_levers @ x[7:10],
+            v_s=x[7] + a * x[8] + b * x[9],
             v_u=x[10:14],
             a_s=y[0:4] - bias[0:4],
             theta=x[1],
@@ -643,6 +647,8 @@ def full_vehicle_kalman(
         corner_grad=jnp.asarray(_corner_gradients(params)),
         body_levers=jnp.asarray(body),
         delay_samples=jnp.asarray(delay),
+        fb=jnp.concatenate([mats.F, mats.B], axis=1),
+        hd=jnp.concatenate([mats.H, mats.D], axis=1),
         rate_hz=rate,
         n_buffer=math.ceil(delay) + 3 if wheelbase_preview else 0,
     )
