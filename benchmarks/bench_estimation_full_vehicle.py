@@ -81,7 +81,7 @@ def main() -> None:
     plant = FullVehicle.for_params(params, signal_set="metrics")
     spec = SensorSpec(acc_bias=0.03, imu_acc_bias=0.02)
     t0 = time.perf_counter()
-    kalman = full_vehicle_kalman(params, spec, speed_kmh=SPEED_KMH, gain_schedule_s=float(os.environ.get("GS", DURATION)), wheelbase_preview=os.environ.get("PV", "1") == "1")
+    kalman = full_vehicle_kalman(params, spec, speed_kmh=SPEED_KMH, gain_schedule_s=DURATION)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     full_vehicle_kalman(params, spec, speed_kmh=SPEED_KMH, gain_schedule_s=DURATION)

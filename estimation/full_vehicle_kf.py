@@ -102,6 +102,7 @@ I_REAR_ROAD = slice(16, 18)
 I_ROAD = slice(14, 18)
 I_BIAS_ACC = slice(18, 27)
 I_BIAS_ANGLE = slice(27, 29)
+N_DYN = 18  # mechanics (14) and roads (4); the 11 biases follow, one per measurement
 
 
 # -- validation ------------------------------------------------------------------------
@@ -354,7 +355,8 @@ def _delayed(history, t):
     sample time ``t``; zero before sample 0 (the road is flat behind the start).
 
     ``history`` may be a ring buffer (JAX) indexed modulo its length; the rows read
-    are ``floor(t)`` and ``floor(t) + 1``.
+    are ``floor(t)`` and ``floor(t) + 1``. (A ring buffer, not a shift register: in a
+    ``vmap``-ed batch the shift copies the whole buffer every step, 14 % slower.)
     """
     i0 = jnp.floor(t).astype(jnp.int32)
     w = t - i0
@@ -362,6 +364,20 @@ def _delayed(history, t):
     v0 = jnp.where(i0 >= 0, history[i0 % n], 0.0)
     v1 = jnp.where(i0 + 1 >= 0, history[(i0 + 1) % n], 0.0)
     return v0 + w * (v1 - v0)
+
+
+def _check_block_structure(f: np.ndarray, bd: np.ndarray, h: np.ndarray) -> None:
+    """The biases evolve on their own (diagonal block of ``F``, no input) and each adds to
+    one measurement; the in-loop step relies on it (exact zeros, by construction)."""
+    tail = f[N_DYN:, N_DYN:]
+    if (
+        np.any(f[N_DYN:, :N_DYN] != 0.0)
+        or np.any(f[:N_DYN, N_DYN:] != 0.0)
+        or np.any(tail != np.diag(np.diag(tail)))
+        or np.any(bd[N_DYN:] != 0.0)
+        or np.any(h[:, N_DYN:] != np.eye(N_X - N_DYN))
+    ):
+        raise AssertionError("full_vehicle_kalman: the bias block of the model is coupled")
 
 
 def _delayed_np(history: np.ndarray, t: float) -> np.ndarray:
@@ -393,6 +409,11 @@ class FullVehicleKalman(eqx.Module):
     damper : the damper parameters of the known input.
     c_nom : nominal damping inside ``F`` [N s/m].
     corner_grad : (4, 7) ``d(z_si - z_ui)/dq``; body_levers (4, 3) ``[1, a_i, b_i]``.
+    fb, f_tail, hd : the discrete model split by its block structure (checked when
+        built): the mechanics and roads (the first :data:`N_DYN` states) evolve by
+        ``fb @ [x_dyn, u]``, the biases by the diagonal ``f_tail``, and the
+        measurements are ``hd @ [x_dyn, u]`` plus one bias each. The same arithmetic
+        as ``F x + B u`` and ``H x + D u`` without the products with exact zeros.
     delay_samples : wheelbase / speed in samples (the rear wheels' lag behind the front).
     rate_hz : sensor (and filter) rate [Hz].
     n_buffer : length of the front-road ring buffer (0: no preview).
@@ -404,9 +425,10 @@ class FullVehicleKalman(eqx.Module):
     c_nom: jax.Array
     corner_grad: jax.Array
     body_levers: jax.Array
-    delay_samples: jax.Array
-    fb: jax.Array  # [F B], one matrix-vector product per prediction
-    hd: jax.Array  # [H D], one per measurement
+    fb: jax.Array
+    f_tail: jax.Array
+    hd: jax.Array
+    delay_samples: float = eqx.field(static=True, default=0.0)
     rate_hz: float = eqx.field(static=True, default=400.0)
     n_buffer: int = eqx.field(static=True, default=0)
 
@@ -475,10 +497,14 @@ class FullVehicleKalman(eqx.Module):
         _check_z(y, N_Z, "FullVehicleKalman.step")
         x, _, k, _ = state
         u_pred, _ = self.inputs(state, None, current)
-        x_pred = jnp.where(k == 0, x, self.fb @ jnp.concatenate([x, u_pred]))
+        prior = jnp.concatenate(
+            [self.fb @ jnp.concatenate([x[:N_DYN], u_pred]), self.f_tail * x[N_DYN:]]
+        )
+        x_pred = jnp.where(k == 0, x, prior)
         _, u_meas = self.inputs(state, x_pred, current)
         gain = self.gains[jnp.minimum(k, self.n_schedule)]
-        x_post = x_pred + gain @ (y - self.hd @ jnp.concatenate([x_pred, u_meas]))
+        y_pred = self.hd @ jnp.concatenate([x_pred[:N_DYN], u_meas]) + x_pred[N_DYN:]
+        x_post = x_pred + gain @ (y - y_pred)
         return self._advance(state, x_post, current), x_post
 
     def observation(self, x: jax.Array, y: jax.Array) -> FullVehicleObs:
@@ -609,6 +635,7 @@ def full_vehicle_kalman(
             a[idx, idx] = -np.eye(k) / corr
             w[idx, idx] += 2.0 * prior**2 / corr * np.eye(k)
     f, bd, q = discretise(a, b, w, dt)
+    _check_block_structure(f, bd, h)
     std = measurement_noise_std(sensors)
     r = np.diag(std**2)
     p0 = np.zeros((N_X, N_X))
@@ -646,9 +673,10 @@ def full_vehicle_kalman(
         c_nom=jnp.asarray(c_nom),
         corner_grad=jnp.asarray(_corner_gradients(params)),
         body_levers=jnp.asarray(body),
-        delay_samples=jnp.asarray(delay),
-        fb=jnp.concatenate([mats.F, mats.B], axis=1),
-        hd=jnp.concatenate([mats.H, mats.D], axis=1),
+        fb=jnp.asarray(np.concatenate([f[:N_DYN, :N_DYN], bd[:N_DYN]], axis=1)),
+        f_tail=jnp.asarray(np.diag(f[N_DYN:, N_DYN:]).copy()),
+        hd=jnp.asarray(np.concatenate([h[:, :N_DYN], d], axis=1)),
+        delay_samples=delay,
         rate_hz=rate,
         n_buffer=math.ceil(delay) + 3 if wheelbase_preview else 0,
     )
@@ -691,7 +719,9 @@ class KalmanObserver(SensorObserver):
             )
 
     def with_noise(self, key: jax.Array, n_samples: int) -> KalmanObserver:
-        table = jax.random.normal(key, (n_samples, 11))
+        """A copy with the noise draws of :meth:`SensorObserver.with_noise` (the same
+        draws for the same key, so both observers see the same sensor noise)."""
+        table = SensorObserver.with_noise(self, key, n_samples).noise
         return dataclasses.replace(self, noise=table)
 
     def step(self, state, plant, x, xdot, road_value, t, key):

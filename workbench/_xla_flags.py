@@ -6,9 +6,13 @@ runtime "thunk" (of the order of 0.1 us each). A quarter-car control period
 dispatch, not the arithmetic, sets the speed. XLA hoists a loop into a single
 kernel when the bytes its body touches per iteration are below
 ``xla_cpu_small_while_loop_byte_threshold`` (1 KiB by default, too small for
-one RK4 step). Raising it to 1 MiB makes a 20 s quarter-car loop about four
-times faster; batched (``vmap``) loops stay above the threshold and keep the
-multi-threaded thunk path, where per-operation overhead is amortised.
+one RK4 step). The bytes counted include every array the body reads, such as
+the sampled road and the table of sensor-noise draws of the whole run. 32 MiB
+covers one full-vehicle run of 20 s with its sensors and the Kalman filter's gain
+table (1 MiB did not: the road of four wheels alone is 1.3 MB), which makes a
+single 20 s quarter-car loop about four times faster and a full-vehicle loop
+about 2.7 times; large batched (``vmap``) loops stay above the threshold and
+keep the multi-threaded thunk path, where per-operation overhead is amortised.
 
 XLA reads ``XLA_FLAGS`` once, when the first JAX backend starts, so this module
 must be imported before any JAX computation runs (``workbench`` imports it
@@ -25,7 +29,7 @@ import warnings
 __all__ = ["SMALL_LOOP_OPTION", "small_loop_flag_status"]
 
 SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
-DEFAULT_SMALL_LOOP_BYTES = 1 << 20
+DEFAULT_SMALL_LOOP_BYTES = 32 << 20
 
 
 def _configure() -> str:
