@@ -94,7 +94,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     )
     for name, t in times.items():
         print(f"  {name:28s} {t * 1e3:8.1f} ms   x{t / ref:5.2f}   (+{(t / ref - 1) * 100:5.1f} %)")
-    print(f"Kalman adds {(times['kalman'] / ref - 1) * 100:.1f} % (target <= 30 %)")
+    print(
+        f"Kalman adds {(times['kalman'] / times['baseline'] - 1) * 100:+.1f} % to the loop with "
+        "the paper's baseline estimator it replaces (same sensors; target <= 30 %), "
+        f"{(times['kalman'] / ref - 1) * 100:+.1f} % to the true-state loop (no sensors)"
+    )
     return times
 
 

@@ -463,7 +463,9 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
 
 
 def _pct(new: float, old: float) -> str:
-    return f"{100.0 * (1.0 - new / old):+.0f} %"
+    """Change of an error against the paper's estimator, in words (no sign to misread)."""
+    red = 100.0 * (1.0 - new / old)
+    return f"{abs(red):.0f} % {'lower' if red >= 0 else 'higher'}"
 
 
 def _report(cfg: dict, per_case: dict) -> str:
@@ -525,7 +527,8 @@ def _report(cfg: dict, per_case: dict) -> str:
             for k, b in zip(c["estimation"]["kalman"], c["estimation"]["baseline"], strict=True)
         ]
         verdicts.append(
-            f"- {cid}: v_rel error {red:+.0f} % lower than the paper's estimator (per seed "
+            f"- {cid}: v_rel error {abs(red):.0f} % {'lower' if red >= 0 else 'higher'} than "
+            "the paper's estimator (reduction per seed "
             f"{', '.join(f'{x:.0f}' for x in seeds_red)} %; target >= 50 %: "
             f"{'yes' if min(seeds_red) >= 50 else ('mean only' if red >= 50 else 'NO')}); "
             f"pitch and roll within the IMU's own error: {'yes' if ang_ok else 'NO'}"
