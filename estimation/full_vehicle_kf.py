@@ -350,20 +350,30 @@ def _vehicle_model(p: FullVehicleParams, c_nom: float, road_pole: float, preview
     return a, b, h, d
 
 
-def _delayed(history, t):
-    """Linear interpolation of ``history`` (rows = samples 0, 1, ...) at the fractional
-    sample time ``t``; zero before sample 0 (the road is flat behind the start).
+def _preview_taps(delay: float) -> tuple[tuple[int, ...], tuple[float, float]]:
+    """Rows and weights of the two rear-road reads of step ``k``, relative to ``k``.
 
-    ``history`` may be a ring buffer (JAX) indexed modulo its length; the rows read
-    are ``floor(t)`` and ``floor(t) + 1``. (A ring buffer, not a shift register: in a
-    ``vmap``-ed batch the shift copies the whole buffer every step, 14 % slower.)
+    The prediction into step ``k`` needs the front road at sample ``k - 0.5 - delay``
+    (mid-period), the measurement at ``k - delay``; both lie at a fixed distance
+    behind ``k``, so the rows read are ``k + offsets`` and the interpolation weights
+    are constants: ``(i0, i0 + 1, j0, j0 + 1)`` and ``(w_mid, w_now)``.
     """
-    i0 = jnp.floor(t).astype(jnp.int32)
-    w = t - i0
-    n = history.shape[0]
-    v0 = jnp.where(i0 >= 0, history[i0 % n], 0.0)
-    v1 = jnp.where(i0 + 1 >= 0, history[(i0 + 1) % n], 0.0)
-    return v0 + w * (v1 - v0)
+    t_mid, t_now = -0.5 - delay, -delay
+    i0, j0 = math.floor(t_mid), math.floor(t_now)
+    return (i0, i0 + 1, j0, j0 + 1), (t_mid - i0, t_now - j0)
+
+
+def _delayed_pair(ring, k, taps):
+    """The two rear-road reads of :func:`_preview_taps` from a ring buffer (one gather).
+
+    Rows ``k + offset`` with a negative index wrap to rows not yet written (the buffer
+    is longer than the delay), which hold zero: the road is flat behind the start.
+    (A ring buffer, not a shift register: in a ``vmap``-ed batch a shift copies the
+    whole buffer every step, 14 % slower.)
+    """
+    offsets, (w_mid, w_now) = taps
+    rows = ring[(k + jnp.asarray(offsets, dtype=k.dtype)) % ring.shape[0]]
+    return rows[0] + w_mid * (rows[1] - rows[0]), rows[2] + w_now * (rows[3] - rows[2])
 
 
 def _check_block_structure(f: np.ndarray, bd: np.ndarray, h: np.ndarray) -> None:
@@ -475,9 +485,7 @@ class FullVehicleKalman(eqx.Module):
         """Known inputs of the prediction into step ``k`` and of its measurement."""
         x, i_prev, k, front = state
         if self.preview:
-            kf = k.astype(x.dtype)
-            mid = _delayed(front, kf - 0.5 - self.delay_samples)
-            now = _delayed(front, kf - self.delay_samples)
+            mid, now = _delayed_pair(front, k, _preview_taps(self.delay_samples))
         else:
             mid = now = None
         # The coil current changes during the sample (first-order lag): its mean over
