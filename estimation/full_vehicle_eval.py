@@ -561,6 +561,28 @@ def _report(cfg: dict, per_case: dict) -> str:
                 f"{scale * lm['combined_kalman'][m]:.4g} | {g_t:+.1f} % | {g_b:+.1f} % | "
                 f"{g_k:+.1f} % | {kept_b} | {kept_k} |"
             )
+    lines.append("")
+    for cid, c in per_case.items():
+        lm = {v: _mean(rows) for v, rows in c["closed_loop"].items()}
+        g_t, g_b, g_k = _kept(lm, "rms_body_acc")
+        truth = lm["combined_truth"]["rms_body_acc"]
+        d_b = 100.0 * (lm["combined_baseline"]["rms_body_acc"] / truth - 1.0)
+        d_k = 100.0 * (lm["combined_kalman"]["rms_body_acc"] / truth - 1.0)
+        if g_t > 2.0:
+            verdict = (
+                f"the Kalman-fed loop keeps {100 * g_k / g_t:.0f} % of the true-state "
+                f"reduction of RMS body acceleration (target >= 95 %: "
+                f"{'yes' if g_k >= 0.95 * g_t else 'NO'}), the paper's estimator "
+                f"{100 * g_b / g_t:.0f} %"
+            )
+        else:
+            verdict = (
+                f"on true states the combined controller does not reduce the RMS body "
+                f"acceleration (Γ = {g_t:+.1f} %), so a kept fraction is not defined; the "
+                "loops' RMS body acceleration differs from the true-state loop's by "
+                f"{d_k:+.2f} % (Kalman) and {d_b:+.2f} % (paper's estimator)"
+            )
+        lines.append(f"- {cid}: {verdict}")
     lines += [
         "",
         "Plots: `estimation_time_history.png`, `estimation_errors.png`, `closed_loop.png`.",
