@@ -3,6 +3,8 @@
 Generic machinery (:mod:`estimation.linear`, :mod:`estimation.kalman`,
 :mod:`estimation.sensors`) and its quarter-car instance (:mod:`estimation.sensors_qc`,
 :mod:`estimation.kalman_qc`, :mod:`estimation.baseline`); see ``docs/estimation.md``.
+The full-vehicle filter: :mod:`estimation.full_vehicle_kf`
+(``docs/estimation-full-vehicle.md``).
 """
 
 from estimation.baseline import (
@@ -16,6 +18,11 @@ from estimation.evaluate import (
     replay_batch,
     replay_observer,
     run_observed_batch,
+)
+from estimation.full_vehicle_kf import (
+    FullVehicleKalman,
+    KalmanObserver,
+    full_vehicle_kalman,
 )
 from estimation.kalman import (
     KalmanState,
@@ -55,6 +62,8 @@ __all__ = [
     "AccelerometerSpec",
     "BandLimitedIntegrator",
     "DiscreteModel",
+    "FullVehicleKalman",
+    "KalmanObserver",
     "KalmanState",
     "LinearGaussianModel",
     "QuarterCarBaseline",
@@ -68,6 +77,7 @@ __all__ = [
     "discretize",
     "estimation_errors",
     "filterpy_reference_run",
+    "full_vehicle_kalman",
     "kf_predict",
     "kf_update",
     "quarter_car_kalman",

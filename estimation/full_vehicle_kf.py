@@ -24,7 +24,13 @@ Three layers:
   so each step costs two matrix-vector products.
 
 Offline: :func:`rts_smooth` (filterpy's RTS smoother, with the known inputs handled by
-superposition) for analysis plots. docs/estimation-full-vehicle.md states the model,
+superposition) for analysis plots.
+
+The generic machinery of :mod:`estimation.kalman` works on models without input
+feedthrough (its quarter-car filter models the low-pass so that its measurements are
+strictly proper); accelerometers on the full vehicle measure ``A x + B u`` directly,
+so this module carries the feedthrough ``D`` in :class:`KalmanMatrices` and has its
+own predict/update on plain matrices. docs/estimation-full-vehicle.md states the model,
 the tuning method and the measured accuracy.
 """
 
@@ -734,10 +740,7 @@ class KalmanObserver(SensorObserver):
 
     def step(self, state, plant, x, xdot, road_value, t, key):
         params, s_state, e_state = state
-        normal = None
-        if self.noise is not None:
-            k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
-            normal = self.noise[jnp.clip(k, 0, self.noise.shape[0] - 1)]
+        normal = self.normals(t)
         if self.input == "raw":
             y = self.sensors.sample(plant, x, xdot, params, key, normal)
         else:

@@ -35,3 +35,15 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"third-party data folder {SHARED_DATA} not found")
     return SHARED_DATA
+
+
+def edited_config(source: Path, dest_dir: Path, edits) -> Path:
+    """A copy of the config ``source`` in ``dest_dir`` with each ``(old, new)`` text
+    replacement applied; every ``old`` must occur (a test must not silently miss)."""
+    text = source.read_text()
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = dest_dir / source.name
+    path.write_text(text)
+    return path

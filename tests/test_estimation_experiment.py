@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import edited_config
 from workbench.cli import parse_config, run_config
 from workbench.config import ConfigError
 from workbench.registry import load_plugins
@@ -19,19 +20,17 @@ CONFIG = ROOT / "experiments" / "estimation_quarter_car.toml"
 
 
 def _short(tmp_path: Path, *edits: tuple[str, str]) -> Path:
-    text = CONFIG.read_text()
-    for old, new in (
-        ("duration_s = 20.0", "duration_s = 2.0"),
-        ("seeds = [0, 1, 2, 3]", "seeds = [0]"),
-        ("settle_s = 2.0", "settle_s = 0.5"),
-        ("corner_sweep_hz = [0.05, 0.1, 0.2, 0.5, 1.0]", "corner_sweep_hz = [0.2]"),
-        *edits,
-    ):
-        assert old in text, old
-        text = text.replace(old, new)
-    p = tmp_path / "estimation_quarter_car.toml"
-    p.write_text(text)
-    return p
+    return edited_config(
+        CONFIG,
+        tmp_path,
+        (
+            ("duration_s = 20.0", "duration_s = 2.0"),
+            ("seeds = [0, 1, 2, 3]", "seeds = [0]"),
+            ("settle_s = 2.0", "settle_s = 0.5"),
+            ("corner_sweep_hz = [0.05, 0.1, 0.2, 0.5, 1.0]", "corner_sweep_hz = [0.2]"),
+            *edits,
+        ),
+    )
 
 
 def test_shipped_config_is_valid():

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import edited_config
 from workbench.cli import parse_config, run_config
 from workbench.config import ConfigError
 from workbench.registry import load_plugins
@@ -20,19 +21,17 @@ CONFIG = ROOT / "experiments" / "estimation_full_vehicle.toml"
 
 
 def _short(tmp_path: Path, *edits: tuple[str, str]) -> Path:
-    text = CONFIG.read_text()
-    for old, new in (
-        ("duration_s = 20.0", "duration_s = 3.0"),
-        ("seeds = 3", "seeds = 1"),
-        ("settle_s = 2.0", "settle_s = 0.5"),
-        ("smoother = true", "smoother = false"),
-        *edits,
-    ):
-        assert old in text, old
-        text = text.replace(old, new)
-    p = tmp_path / "estimation_full_vehicle.toml"
-    p.write_text(text)
-    return p
+    return edited_config(
+        CONFIG,
+        tmp_path,
+        (
+            ("duration_s = 20.0", "duration_s = 3.0"),
+            ("seeds = 3", "seeds = 1"),
+            ("settle_s = 2.0", "settle_s = 0.5"),
+            ("smoother = true", "smoother = false"),
+            *edits,
+        ),
+    )
 
 
 def test_shipped_config_is_valid():

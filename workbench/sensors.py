@@ -266,12 +266,17 @@ class SensorObserver(eqx.Module):
     def init(self, plant, params):
         return params, self.sensors.init(), self.estimator.init(plant, params)
 
+    def normals(self, t) -> jax.Array | None:
+        """The standard normal draws of the sample at time ``t`` [s] from the noise
+        table, or ``None`` without one (the sensors then draw from the step's key)."""
+        if self.noise is None:
+            return None
+        k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
+        return self.noise[jnp.clip(k, 0, self.noise.shape[0] - 1)]
+
     def step(self, state, plant, x, xdot, road_value, t, key):
         params, s_state, e_state = state
-        normal = None
-        if self.noise is not None:
-            k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
-            normal = self.noise[jnp.clip(k, 0, self.noise.shape[0] - 1)]
+        normal = self.normals(t)
         s_state, meas = self.sensors.step(s_state, plant, x, xdot, params, key, normal)
         e_state, obs = self.estimator.step(e_state, meas)
         return (params, s_state, e_state), obs
