@@ -47,3 +47,18 @@ def edited_config(source: Path, dest_dir: Path, edits) -> Path:
     path = dest_dir / source.name
     path.write_text(text)
     return path
+
+
+def assert_config_rejected(path: Path, out_dir: Path, fragments) -> None:
+    """Running the config at ``path`` raises a ``ConfigError`` whose message names the
+    file and holds every fragment, and leaves no results folder behind."""
+    from workbench.cli import run_config
+    from workbench.config import ConfigError
+
+    with pytest.raises(ConfigError) as exc:
+        run_config(path, out_dir)
+    msg = str(exc.value)
+    assert str(path) in msg
+    for frag in fragments:
+        assert frag in msg, (frag, msg)
+    assert not out_dir.exists()

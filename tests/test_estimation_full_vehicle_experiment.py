@@ -9,9 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import edited_config
+from tests.conftest import assert_config_rejected, edited_config
 from workbench.cli import parse_config, run_config
-from workbench.config import ConfigError
 from workbench.registry import load_plugins
 
 load_plugins()
@@ -85,11 +84,4 @@ def test_run_writes_the_output_contract(tmp_path):
     ],
 )
 def test_bad_config_names_the_key(tmp_path, edit, fragments):
-    path = _short(tmp_path, edit)
-    with pytest.raises(ConfigError) as exc:
-        run_config(path, tmp_path / "out")
-    msg = str(exc.value)
-    assert str(path) in msg
-    for frag in fragments:
-        assert frag in msg, (frag, msg)
-    assert not (tmp_path / "out").exists()
+    assert_config_rejected(_short(tmp_path, edit), tmp_path / "out", fragments)
