@@ -21,6 +21,7 @@ Targets: synthetic <= 30 s, benchmark <= 120 s on 2 cores.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -90,10 +91,38 @@ def _run(label, model, datasets, truth, free, weighting, ftol, scipy_too, max_nf
         )
     )
     if scipy_too:
+        calls = {"n": 0, "best": math.inf}
+
+        def residual(u):
+            r = np.asarray(prob.residual(u))
+            calls["n"] += 1
+            if np.all(np.isfinite(r)):
+                calls["best"] = min(calls["best"], 0.5 * float(r @ r))
+            return r
+
         t0 = time.perf_counter()
-        sol = scipy.optimize.least_squares(
-            prob.residual, u0, jac="2-point", method="trf", max_nfev=max_nfev
-        )
+        try:
+            sol = scipy.optimize.least_squares(
+                residual, u0, jac="2-point", method="trf", max_nfev=max_nfev
+            )
+        except ValueError as err:
+            # A finite-difference step into parameters where the free-run simulation
+            # diverges gives a non-finite Jacobian, which scipy refuses.
+            dt = time.perf_counter() - t0
+            rows.append(
+                (
+                    label,
+                    f"scipy trf, 2-point FD Jacobian (FAILED: {str(err)[:40]})",
+                    dt,
+                    0.0,
+                    calls["best"],
+                    math.nan,
+                    calls["n"],
+                    math.nan,
+                    math.nan,
+                )
+            )
+            return rows
         dt = time.perf_counter() - t0
         n_fd = sol.njev * len(free)
         rows.append(
