@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from estimation.linear import check_covariance
 from workbench._validate import ParameterError, check_nonnegative, check_positive
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, state_space
@@ -57,7 +58,6 @@ __all__ = [
     "FullVehicleKalman",
     "KalmanMatrices",
     "KalmanObserver",
-    "check_covariance",
     "coil_currents",
     "discretise",
     "filter_inputs",
@@ -119,36 +119,6 @@ def _concrete(m) -> np.ndarray | None:
         return None
 
 
-def check_covariance(owner: str, name: str, m, *, rtol: float = 1e-9) -> None:
-    """Raise :class:`ParameterError` unless ``m`` is a finite, symmetric, positive
-    semi-definite square matrix (relative tolerance ``rtol`` of its largest entry).
-
-    Traced values are not checked.
-    """
-    a = _concrete(m)
-    if a is None:
-        return
-    if a.ndim != 2 or a.shape[0] != a.shape[1]:
-        raise ParameterError(f"{owner}.{name} must be a square matrix; got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ParameterError(f"{owner}.{name} has non-finite entries")
-    scale = max(float(np.max(np.abs(a))), np.finfo(float).tiny)
-    asym = float(np.max(np.abs(a - a.T)))
-    if asym > rtol * scale:
-        i, j = np.unravel_index(np.argmax(np.abs(a - a.T)), a.shape)
-        raise ParameterError(
-            f"{owner}.{name} is not symmetric: entry ({i}, {j}) = {a[i, j]:.6g} but "
-            f"({j}, {i}) = {a[j, i]:.6g} (max asymmetry {asym:.3g}, allowed "
-            f"{rtol:g} x max |entry| = {rtol * scale:.3g})"
-        )
-    w = np.linalg.eigvalsh(0.5 * (a + a.T))
-    if w[0] < -rtol * scale * a.shape[0]:
-        raise ParameterError(
-            f"{owner}.{name} is not positive semi-definite: smallest eigenvalue {w[0]:.6g} "
-            f"< 0 (allowed >= {-rtol * scale * a.shape[0]:.3g})"
-        )
-
-
 class KalmanMatrices(eqx.Module):
     """A discrete linear model with known input for the Kalman filter.
 
@@ -189,7 +159,7 @@ class KalmanMatrices(eqx.Module):
                     f"p = {p} measurements, m = {m} inputs)"
                 )
         for name in ("Q", "R", "P0"):
-            check_covariance(o, name, getattr(self, name))
+            check_covariance(o, name, getattr(self, name), want[name][0])
         r = _concrete(self.R)
         if r is not None and np.linalg.eigvalsh(0.5 * (r + r.T))[0] <= 0.0:
             raise ParameterError(f"{o}.R must be positive definite (the innovation is inverted)")

@@ -60,8 +60,10 @@ def check_covariance(owner: str, name: str, value, n: int) -> None:
     scale = max(float(np.max(np.abs(m))), np.finfo(float).tiny)
     asym = float(np.max(np.abs(m - m.T)))
     if asym > SYMMETRY_RTOL * scale:
+        i, j = np.unravel_index(np.argmax(np.abs(m - m.T)), m.shape)
         raise ParameterError(
-            f"{owner}.{name} is not symmetric: max |M - M^T| = {asym:.3g} "
+            f"{owner}.{name} is not symmetric: entry ({i}, {j}) = {m[i, j]:.6g} but "
+            f"({j}, {i}) = {m[j, i]:.6g}; max |M - M^T| = {asym:.3g} "
             f"(allowed <= {SYMMETRY_RTOL * scale:.3g}, i.e. {SYMMETRY_RTOL:g} x max |M|)"
         )
     eig = np.linalg.eigvalsh(0.5 * (m + m.T))
