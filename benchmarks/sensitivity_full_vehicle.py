@@ -1,6 +1,6 @@
 """Sensitivity of the road-test disagreements with the paper (docs/full-vehicle.md, section 8).
 
-Four studies, each on the shipped configs with one thing changed, printed as markdown:
+Five studies, each on the shipped configs with one thing changed, printed as markdown:
 
 1. ``random_mix``: constant currents (0, 1.2, 3 A) beside passive, sky-hook and the
    combined controller, with the sensor chain and with true states; RMS body
@@ -14,9 +14,13 @@ Four studies, each on the shipped configs with one thing changed, printed as mar
    swapped ``rho``/``mu``, thresholds 0 and 0.5 deg, true states.
 4. Damper-to-wheel force ratio ``lambda / cos(beta)`` = 0.557 of the quarter car
    (eq. 9) applied to the full vehicle's dampers.
+5. The whole ``rho``/``mu`` grid (11 x 11, Appendix D's) on every track where the paper
+   reports the combined controller ahead of sky-hook in an RMS angle (Tables 7-10):
+   per track the best margin over sky-hook, and whether any single pair is ahead on
+   all of them.
 
 Usage: ``python benchmarks/sensitivity_full_vehicle.py [--out DIR] [--quick]``
-(about 3 minutes on two cores; ``--quick`` uses fewer repetitions).
+(about 2 minutes on two cores; ``--quick`` uses fewer repetitions).
 """
 
 from __future__ import annotations
@@ -188,6 +192,70 @@ def study_linkage(reps_random: int) -> str:
     return "\n".join(lines)
 
 
+# Tables 7-10: the RMS angles in which the paper's combined controller beats sky-hook.
+PAPER_ANGLE_WINS = {
+    "opposite_sine": ("rms_roll_deg",),
+    "torture_pits": ("rms_pitch_deg", "rms_roll_deg"),
+    "impact_bump": ("rms_pitch_deg",),
+    "random_mix": ("rms_pitch_deg", "rms_roll_deg"),
+}
+
+
+def study_rho_mu_grid(reps_random: int, n: int = 11) -> str:
+    """Margin of the mixed rule over sky-hook, ``100 (sky - comb) / sky`` [%], on the grid.
+
+    A track counts as won by a pair when the pair's RMS value is below sky-hook's in at
+    least one of the angles the paper reports as won there (``PAPER_ANGLE_WINS``).
+    """
+    grid = [(float(r), float(m)) for r in np.linspace(0, 1, n) for m in np.linspace(0, 1, n)]
+    margins = {}  # track -> (n*n,) best margin over the track's angles
+    lines = [
+        f"### 5. The whole ρ/μ grid ({n} x {n}) against sky-hook, on the tracks of Tables 7-10",
+        "",
+        "Margin = `100 (sky-hook - mixed) / sky-hook` in the RMS angle(s) the paper reports "
+        "as won (best of them); positive = mixed rule ahead.",
+        "",
+        "| track | angles | paper's ρ 0.7, μ 0.1 | best pair | its margin | pairs ahead |",
+        "|---|---|---|---|---|---|",
+    ]
+    for track, keys in PAPER_ANGLE_WINS.items():
+        cfg, src = config(track, reps_random if track == "random_mix" else 1)
+
+        c = cfg["controller"]
+        thr = dict(
+            theta_threshold=math.radians(c["theta_threshold_deg"]),
+            phi_threshold=math.radians(c["phi_threshold_deg"]),
+            eq7=c["eq7"],
+        )
+
+        def extra(veh, thr=thr):
+            return {f"{r:.1f}/{m:.1f}": mixed(veh, rho=r, mu=m, **thr) for r, m in grid}
+
+        met = simulate_road_test(cfg, src, extra)["metrics"]
+        sky = met["skyhook"]
+
+        def margin(name, sky=sky, met=met, keys=keys):
+            return max(100.0 * (sky[k] - met[name][k]) / sky[k] for k in keys)
+
+        m = np.array([margin(f"{r:.1f}/{mu:.1f}") for r, mu in grid])
+        margins[track] = m
+        best = int(np.argmax(m))
+        lines.append(
+            f"| {track} | {', '.join(k[4:-4] for k in keys)} | {margin('combined'):+.2f} "
+            f"| ρ {grid[best][0]:.1f}, μ {grid[best][1]:.1f} | {m[best]:+.2f} "
+            f"| {int(np.sum(m > 0))} of {len(grid)} |"
+        )
+    worst = np.min(np.stack(list(margins.values())), axis=0)
+    best = int(np.argmax(worst))
+    lines += [
+        "",
+        f"Pairs ahead of sky-hook on all {len(margins)} tracks: {int(np.sum(worst > 0))} of "
+        f"{len(grid)}; the best worst-track margin is {worst[best]:+.2f} % "
+        f"(ρ {grid[best][0]:.1f}, μ {grid[best][1]:.1f}).",
+    ]
+    return "\n".join(lines)
+
+
 def figure(out: Path, bands: dict, rows: list) -> None:
     import matplotlib
 
@@ -239,6 +307,7 @@ def main() -> None:
     print(text2, "\n", flush=True)
     print(study_mixed_rule(reps), "\n", flush=True)
     print(study_linkage(reps), "\n", flush=True)
+    print(study_rho_mu_grid(reps), "\n", flush=True)
     figure(args.out, bands, rows)
     print(f"[sensitivity] done in {time.perf_counter() - t0:.0f} s; figure in {args.out}")
 
