@@ -1,6 +1,6 @@
 """Sensitivity of the road-test disagreements with the paper (docs/full-vehicle.md, section 8).
 
-Five studies, each on the shipped configs with one thing changed, printed as markdown:
+Six studies, each on the shipped configs with one thing changed, printed as markdown:
 
 1. ``random_mix``: constant currents (0, 1.2, 3 A) beside passive, sky-hook and the
    combined controller, with the sensor chain and with true states; RMS body
@@ -18,6 +18,9 @@ Five studies, each on the shipped configs with one thing changed, printed as mar
    reports the combined controller ahead of sky-hook in an RMS angle (Tables 7-10):
    per track the best margin over sky-hook, and whether any single pair is ahead on
    all of them.
+6. Section 2.2's damping range carried partly by a yield force (``[vehicle]
+   yield_share``, :func:`workbench.section22_damper`): shares 0, 0.25, 0.5, 1 at the same
+   equivalent damping on the section 2.2 test (30 mm, 4 Hz).
 
 Usage: ``python benchmarks/sensitivity_full_vehicle.py [--out DIR] [--quick]``
 (about 2 minutes on two cores; ``--quick`` uses fewer repetitions).
@@ -256,6 +259,34 @@ def study_rho_mu_grid(reps_random: int, n: int = 11) -> str:
     return "\n".join(lines)
 
 
+def study_yield_share(reps_random: int) -> str:
+    lines = [
+        "### 6. Field-dependent yield force at the same section 2.2 damping (Γ sky / comb [%])",
+        "",
+        "| yield share | track | acc | pitch | roll | combined ahead of sky-hook in |",
+        "|---|---|---|---|---|---|",
+    ]
+    for share in (0.0, 0.25, 0.5, 1.0):
+        for track in ("same_sine", *PAPER_ANGLE_WINS):
+            cfg, src = config(track, reps_random if track == "random_mix" else 1)
+            cfg["vehicle"]["yield_share"] = share
+            met = simulate_road_test(cfg, src)["metrics"]
+            cells = [
+                f"{gamma(met, 'skyhook', k):+.1f} / {gamma(met, 'combined', k):+.1f}"
+                if met["passive"][k] > 0.01
+                else "-"
+                for k in KEYS
+            ]
+            wins = [
+                k[4:-4]
+                for k in PAPER_ANGLE_WINS.get(track, ())
+                if met["combined"][k] < met["skyhook"][k]
+            ]
+            note = ", ".join(wins) if wins else ("-" if track == "same_sine" else "none")
+            lines.append(f"| {share:g} | {track} | " + " | ".join(cells) + f" | {note} |")
+    return "\n".join(lines)
+
+
 def figure(out: Path, bands: dict, rows: list) -> None:
     import matplotlib
 
@@ -308,6 +339,7 @@ def main() -> None:
     print(study_mixed_rule(reps), "\n", flush=True)
     print(study_linkage(reps), "\n", flush=True)
     print(study_rho_mu_grid(reps), "\n", flush=True)
+    print(study_yield_share(reps), "\n", flush=True)
     figure(args.out, bands, rows)
     print(f"[sensitivity] done in {time.perf_counter() - t0:.0f} s; figure in {args.out}")
 

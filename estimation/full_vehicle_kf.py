@@ -576,11 +576,13 @@ def full_vehicle_kalman(
     ):
         check_nonnegative(o, name, val)
     damper = params.damper
-    if np.any(np.asarray(damper.alpha, dtype=float) != 0.0):
-        raise ParameterError(
-            f"{o}: damper alpha = {np.asarray(damper.alpha)} N; the Kalman filter models "
-            "the damper by eq. (2)-(3) only (alpha = 0, e.g. 'section22_linear')"
-        )
+    for name in ("alpha", "alpha1"):
+        if np.any(np.asarray(getattr(damper, name), dtype=float) != 0.0):
+            raise ParameterError(
+                f"{o}: damper {name} = {np.asarray(getattr(damper, name))}; the Kalman filter "
+                "models the damper by eq. (2)-(3) only (alpha = alpha1 = 0, e.g. "
+                "'section22_linear')"
+            )
     i_lo, i_hi = float(np.min(damper.i_min)), float(np.max(damper.i_max))
     i_nom = 0.5 * (i_lo + i_hi) if i_nominal_a is None else float(i_nominal_a)
     if not (i_lo <= i_nom <= i_hi):

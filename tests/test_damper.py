@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
+import scipy.optimize
 
 from tests.conftest import assert_allclose
 from workbench import ParameterError
@@ -20,9 +21,11 @@ from workbench.damper import (
     coil_current_rate,
     dissipation_check,
     energy_per_cycle,
+    equivalent_damping,
     hysteretic_envelope,
     sinusoid_loop,
 )
+from workbench.full_vehicle import SECTION22_LINEAR, section22_damper
 
 
 def test_force_is_eq_1_to_3():
@@ -132,6 +135,55 @@ def test_viscous_energy_per_cycle(amplitude, frequency, current):
     c = 329.5 * current + 2019.6
     e = energy_per_cycle(sinusoid_loop(p, amplitude, frequency, current))
     assert_allclose(e, math.pi * c * 2.0 * math.pi * frequency * amplitude**2, rtol=1e-10)
+
+
+def test_current_dependent_yield_force():
+    """F = c v + k x + (alpha + alpha1 I) z (Spencer et al. 1997's alpha_a + alpha_b u)."""
+    p = TABLE1_CORRECTED.replace(alpha1=250.0)
+    x, v, z, i = 0.012, -0.3, 0.4, 1.7
+    expected = (329.5 * i + 2019.6) * v + (962.1 * i + 1876.1) * x + (1327.9 + 250.0 * i) * z
+    assert_allclose(bouc_wen_force(p, x, v, z, i), expected, rtol=1e-14)
+
+
+def _closed_form_unit_hysteresis_damping(a: float, amplitude: float, frequency: float) -> float:
+    """Equivalent damping [N s/m] of the force ``1 * z``, Bouc-Wen n = 1, gamma = zeta = a/2.
+
+    Over a half stroke s in [0, 2X] from the reversal value -z_r: dz/ds = a while z < 0,
+    then dz/ds = a (1 - z); so the integral of z ds is 2X - 2 z_r / a - z_r^2 / (2 a),
+    with z_r = 1 - exp(-a (2X - z_r / a)) (steady loop).
+    """
+    x2 = 2.0 * amplitude
+    z_r = scipy.optimize.brentq(lambda z: 1.0 - math.exp(-a * (x2 - z / a)) - z, 0.1, 1.0)
+    energy = 2.0 * (x2 - 2.0 * z_r / a - z_r**2 / (2.0 * a))
+    return energy / (math.pi * 2.0 * math.pi * frequency * amplitude**2)
+
+
+@pytest.mark.parametrize("share", [0.25, 1.0])
+@pytest.mark.parametrize("gain", [200.0, 500.0, 2000.0])
+def test_section22_yield_damper(share, gain):
+    """Section 2.2's range with a share of it as a yield force: its yield slope against the
+    closed-form loop, 1200 + 500 I N s/m on the section 2.2 test (30 mm, 4 Hz), and a
+    hysteretic part that is rate independent (its equivalent damping scales as 1/f)."""
+    d = section22_damper(share, gain)
+    unit = _closed_form_unit_hysteresis_damping(gain, 0.03, 4.0)
+    assert_allclose(d.alpha1, 500.0 * share / unit, rtol=1e-5)
+    assert_allclose(d.c1, 500.0 * (1.0 - share), rtol=1e-14)
+    for i in (0.0, 1.5, 3.0):
+        assert_allclose(equivalent_damping(d, i), 1200.0 + 500.0 * i, rtol=1e-5)
+        hyst_55 = equivalent_damping(d, i, frequency=5.5) - 1200.0 - float(d.c1) * i
+        assert_allclose(hyst_55, 500.0 * share * i * 4.0 / 5.5, rtol=1e-4, atol=1e-6)
+    assert dissipation_check(d).ok
+
+
+def test_section22_viscous_default_and_bad_share():
+    d = section22_damper(0.0)
+    for name in ("c0", "c1", "k0", "k1", "alpha", "alpha1", "gamma", "zeta", "A"):
+        assert float(getattr(d, name)) == float(getattr(SECTION22_LINEAR, name)), name
+    assert (float(d.c0), float(d.c1), float(d.alpha1)) == (1200.0, 500.0, 0.0)
+    with pytest.raises(ParameterError, match=r"yield_share"):
+        section22_damper(1.5)
+    with pytest.raises(ParameterError, match=r"yield_gain_per_m"):
+        section22_damper(0.5, 0.0)
 
 
 def test_coil_lag_clips_the_command():

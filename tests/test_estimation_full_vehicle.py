@@ -42,7 +42,13 @@ from tests.conftest import assert_allclose
 from workbench._validate import ParameterError
 from workbench.attitude import MixedController
 from workbench.damper import TABLE1_CORRECTED
-from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle, true_observer
+from workbench.full_vehicle import (
+    SECTION22_LINEAR,
+    SUV_DEFAULT,
+    FullVehicle,
+    section22_damper,
+    true_observer,
+)
 from workbench.sensors import (
     Measurements,
     PaperEstimator,
@@ -408,8 +414,10 @@ def test_sensor_rate_must_match_the_filter(kalman):
 
 
 def test_builder_rejects_bad_settings():
-    with pytest.raises(ParameterError, match="alpha"):
+    with pytest.raises(ParameterError, match="damper alpha = "):
         full_vehicle_kalman(SUV_DEFAULT.with_damper(TABLE1_CORRECTED), SPEC, speed_kmh=20.0)
+    with pytest.raises(ParameterError, match="damper alpha1 = "):
+        full_vehicle_kalman(SUV_DEFAULT.with_damper(section22_damper(0.5)), SPEC, speed_kmh=20.0)
     with pytest.raises(ParameterError, match="force_noise_n"):
         full_vehicle_kalman(VEH, SPEC, speed_kmh=20.0, force_noise_n=-1.0)
     with pytest.raises(ParameterError, match="road_class"):

@@ -88,6 +88,14 @@ def test_kinds_are_registered():
         ),
         ({"extra": '[vehicle]\ndamper = "unobtainium"\n'}, r"vehicle\.damper"),
         (
+            {"extra": "[vehicle]\nyield_share = 1.5\n"},
+            r"key 'vehicle\.yield_share' = 1.5 is out of range",
+        ),
+        (
+            {"extra": '[vehicle]\ndamper = "table1_corrected"\nyield_share = 0.5\n'},
+            r"key 'yield_share' = 0.5 applies to damper = 'section22_linear' only",
+        ),
+        (
             {"track_extra": "pit_depth_m = 0.05\n", "track": "same_sine", "speed": 14.0},
             r"'track\.pit_depth_m' does not apply to track 'same_sine'",
         ),

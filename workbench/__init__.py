@@ -29,6 +29,7 @@ from workbench.damper import (
     bouc_wen_zdot,
     dissipation_check,
     energy_per_cycle,
+    equivalent_damping,
     hysteretic_envelope,
     sinusoid_loop,
 )
@@ -45,6 +46,7 @@ from workbench.full_vehicle import (
     modal_analysis,
     modal_frequencies,
     passive_damper,
+    section22_damper,
     static_equilibrium,
     true_observer,
 )
@@ -158,6 +160,7 @@ __all__ = [
     "damper_dip_angle",
     "dissipation_check",
     "energy_per_cycle",
+    "equivalent_damping",
     "four_wheel_road",
     "full_vehicle_loop",
     "hysteretic_envelope",
@@ -179,6 +182,7 @@ __all__ = [
     "psd",
     "reduction_ratio",
     "rms",
+    "section22_damper",
     "simulate",
     "sinusoid_loop",
     "static_equilibrium",

@@ -33,6 +33,7 @@ __all__ = [
     "coil_current_rate",
     "dissipation_check",
     "energy_per_cycle",
+    "equivalent_damping",
     "hysteretic_envelope",
     "sinusoid_loop",
 ]
@@ -48,7 +49,12 @@ class MRDamperParams(eqx.Module):
     k0, k1 : float
         Stiffness ``k = k1 I + k0`` [N/m, N/(m A)], eq. (3).
     alpha : float
-        Hysteretic force scale [N].
+        Hysteretic force scale [N] at zero current.
+    alpha1 : float
+        Current slope of the hysteretic force scale [N/A]: the force is
+        ``(alpha + alpha1 I) z``. The paper's eq. (1)-(3) keep ``alpha`` constant
+        (``alpha1 = 0``, the default); a field-dependent yield force is the form of
+        Spencer et al. (1997), ``alpha_a + alpha_b u``.
     gamma, zeta : float
         Loop shape [1/m^n] (paper's gamma and zeta, eq. 1).
     A : float
@@ -73,6 +79,7 @@ class MRDamperParams(eqx.Module):
     i_min: float | jax.Array = 0.0
     i_max: float | jax.Array = 3.0
     tau_coil: float | jax.Array = 0.01
+    alpha1: float | jax.Array = 0.0
 
     def __check_init__(self) -> None:
         o = "MRDamperParams"
@@ -81,7 +88,7 @@ class MRDamperParams(eqx.Module):
         check_range(o, "i_min", self.i_min, 0.0, 3.0)
         check_range(o, "i_max", self.i_max, 0.0, 3.0)
         check_positive(o, "tau_coil", self.tau_coil)
-        for name in ("c1", "k0", "k1", "alpha", "gamma", "zeta", "A"):
+        for name in ("c1", "k0", "k1", "alpha", "alpha1", "gamma", "zeta", "A"):
             check_range(o, name, getattr(self, name))
         try:
             lo, hi = float(self.i_min), float(self.i_max)
@@ -148,7 +155,7 @@ def bouc_wen_force(
     """Damper force [N], eq. (1)-(3), positive when it resists extension."""
     c = params.c1 * current + params.c0
     k = params.k1 * current + params.k0
-    return c * v + k * x + params.alpha * z
+    return c * v + k * x + (params.alpha + params.alpha1 * current) * z
 
 
 def coil_current_rate(params: MRDamperParams, current: jax.Array, command: jax.Array) -> jax.Array:
@@ -232,6 +239,20 @@ def energy_per_cycle(loop: LoopData) -> jax.Array:
     """Energy the damper absorbs over one cycle, ``closed integral F dx`` [J] (trapezoid)."""
     p = loop.force * loop.v
     return jnp.sum(0.5 * (p[1:] + p[:-1]) * jnp.diff(loop.t))
+
+
+def equivalent_damping(
+    params: MRDamperParams, current: float, amplitude: float = 0.03, frequency: float = 4.0
+) -> float:
+    """Viscous coefficient that absorbs the same energy per cycle [N s/m].
+
+    ``c_eq = E / (pi omega X^2)`` for ``x = X sin(omega t)``; the defaults are the
+    section 2.2 test (30 mm at 4.0 Hz), the condition a damper's quoted damping
+    coefficient refers to.
+    """
+    w = 2.0 * np.pi * frequency
+    e = float(energy_per_cycle(sinusoid_loop(params, amplitude, frequency, current)))
+    return e / (np.pi * w * amplitude**2)
 
 
 class DissipationReport(NamedTuple):

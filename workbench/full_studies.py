@@ -38,6 +38,7 @@ from workbench.full_vehicle import (
     FullVehicleParams,
     modal_analysis,
     passive_damper,
+    section22_damper,
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
 from workbench.registry import register_kind
@@ -260,6 +261,14 @@ def _vehicle_schema() -> dict:
             doc="MR damper parameter set",
         ),
         "alpha_n": Field((float,), default=None, doc="override of the hysteretic force alpha [N]"),
+        "yield_share": Field(
+            (float,),
+            default=0.0,
+            lo=0.0,
+            hi=1.0,
+            doc="share of section 2.2's field-dependent damping carried by a yield force "
+            "(section22_linear only; workbench.section22_damper)",
+        ),
         "tau_coil_s": Field(
             (float,),
             default=None,
@@ -297,8 +306,17 @@ def _build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehic
             arr = np.asarray(changes.get(field, getattr(base, field)), dtype=float).copy()
             arr[[0, 1] if axle == "front" else [2, 3]] = v[key]
             changes[field] = arr
+    if v["yield_share"] > 0.0 and v["damper"] != "section22_linear":
+        raise ConfigError(
+            f"{source}: [vehicle] key 'yield_share' = {v['yield_share']!r} applies to "
+            f"damper = 'section22_linear' only, not {v['damper']!r}"
+        )
     try:
         mr = damper_set(v["damper"], v["alpha_n"])
+        if v["yield_share"] > 0.0:
+            mr = section22_damper(v["yield_share"])
+            if v["alpha_n"] is not None:
+                mr = mr.replace(alpha=float(v["alpha_n"]))
         if v["tau_coil_s"] is not None:
             mr = mr.replace(tau_coil=v["tau_coil_s"])
         veh = base.replace(**changes, damper=mr, tyre_liftoff=v["tyre_liftoff"])
@@ -549,7 +567,9 @@ def _speed(cfg: dict, name: str, source: str) -> float:
 
 def _scaled_force(d: MRDamperParams, g: float) -> MRDamperParams:
     """The damper with its force (eq. 2: viscous, stiffness and hysteretic terms) times ``g``."""
-    return d.replace(c0=d.c0 * g, c1=d.c1 * g, k0=d.k0 * g, k1=d.k1 * g, alpha=d.alpha * g)
+    return d.replace(
+        c0=d.c0 * g, c1=d.c1 * g, k0=d.k0 * g, k1=d.k1 * g, alpha=d.alpha * g, alpha1=d.alpha1 * g
+    )
 
 
 def simulate_road_test(
@@ -657,6 +677,7 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "wheelbase_m": float(veh.wheelbase),
             "repetitions": n_rep,
             "damper": cfg["vehicle"]["damper"],
+            "yield_share": cfg["vehicle"]["yield_share"],
             "sensors": cfg["sensors"]["enabled"],
         },
     )
@@ -719,7 +740,13 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
     lines = [f"## {title}", ""]
     lines.append(
         f"Track `{track.name}` at {speed:g} km/h, {cfg['duration_s']:g} s, "
-        f"{cfg['repetitions']} repetition(s); damper `{cfg['vehicle']['damper']}`; "
+        f"{cfg['repetitions']} repetition(s); damper `{cfg['vehicle']['damper']}`"
+        + (
+            f" with yield share {cfg['vehicle']['yield_share']:g}"
+            if cfg["vehicle"]["yield_share"] > 0
+            else ""
+        )
+        + "; "
         f"sensors + paper estimator: {cfg['sensors']['enabled']}. Reduction ratio eq. (13), "
         "mean ± std over repetitions (positive = better than passive)."
     )

@@ -38,6 +38,7 @@ from workbench.damper import (
     bouc_wen_force,
     bouc_wen_zdot,
     coil_current_rate,
+    equivalent_damping,
 )
 
 __all__ = [
@@ -57,6 +58,7 @@ __all__ = [
     "modal_analysis",
     "modal_frequencies",
     "passive_damper",
+    "section22_damper",
     "state_space",
     "static_equilibrium",
     "stiffness_matrix",
@@ -83,13 +85,43 @@ def passive_damper(c: float = 1800.0) -> MRDamperParams:
 
 PASSIVE_DAMPER_1800 = passive_damper(1800.0)
 
-# Section 2.2: the MR damper spans 1200 N s/m at zero field to 2700 N s/m at 3 A.
-# A viscous damper with that range (c = 1200 + 500 I, no hysteresis) is the default
-# of the full-vehicle studies; Table 1 sets (with a calibrated alpha) are a config
-# choice (docs/full-vehicle.md).
-SECTION22_LINEAR = MRDamperParams(
-    c0=1200.0, c1=500.0, k0=0.0, k1=0.0, alpha=0.0, gamma=0.0, zeta=0.0, A=0.0
-)
+
+def section22_damper(yield_share: float = 0.0, yield_gain_per_m: float = 500.0) -> MRDamperParams:
+    """The MR damper of section 2.2: 1200 N s/m at zero field, 2700 N s/m at 3 A.
+
+    Section 2.2 quotes damping coefficients only. With ``yield_share = 0`` they are
+    taken as a viscous law ``c = 1200 + 500 I`` (no hysteresis, the default of the
+    full-vehicle studies). With ``yield_share = s`` in ``(0, 1]`` the share ``s`` of the
+    field-dependent part is a yield force ``alpha1 I z`` instead (Bouc-Wen with
+    ``gamma = zeta = A / 2``, so ``|z| <= 1`` and the force reaches 63 % of its yield
+    value after ``1 / A`` of stroke), sized so that the damper absorbs the energy of
+    ``1200 + 500 I`` N s/m per cycle on the section 2.2 test (30 mm at 4.0 Hz) at
+    every current; ``c1 = 500 (1 - s)``.
+
+    Parameters
+    ----------
+    yield_share : float
+        Share of the field-dependent damping carried by the yield force, ``[0, 1]``.
+    yield_gain_per_m : float
+        Bouc-Wen ``A`` [1/m], the inverse of the yield stroke (default: 2 mm).
+    """
+    check_range("section22_damper", "yield_share", yield_share, 0.0, 1.0)
+    check_positive("section22_damper", "yield_gain_per_m", yield_gain_per_m)
+    s = float(yield_share)
+    if s == 0.0:
+        return MRDamperParams(
+            c0=1200.0, c1=500.0, k0=0.0, k1=0.0, alpha=0.0, gamma=0.0, zeta=0.0, A=0.0
+        )
+    a = float(yield_gain_per_m)
+    shape = dict(k0=0.0, k1=0.0, alpha=0.0, gamma=a / 2, zeta=a / 2, A=a)
+    # z does not depend on the current, so a unit yield force fixes alpha1 exactly.
+    unit = equivalent_damping(MRDamperParams(c0=0.0, c1=0.0, **{**shape, "alpha": 1.0}), 0.0)
+    return MRDamperParams(c0=1200.0, c1=500.0 * (1.0 - s), alpha1=500.0 * s / unit, **shape)
+
+
+# The default of the full-vehicle studies; Table 1 sets (with a calibrated alpha) and
+# the yield-force variants of section22_damper are config choices (docs/full-vehicle.md).
+SECTION22_LINEAR = section22_damper(0.0)
 
 
 def _corner4(owner: str, name: str, value) -> jax.Array:
