@@ -811,7 +811,8 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
                 "The paper's combined controller beats sky-hook on every row; ours does not "
                 f"on: {'; '.join(worse)}. docs/full-vehicle.md (section 'Where we disagree "
                 "with the paper') gives the ablations (mixed-rule cases, thresholds, eq. (7) "
-                "reading, true states) and the whole rho/mu grid against sky-hook.",
+                "reading, true states), the whole rho/mu grid against sky-hook and the "
+                "damper force law (viscous or yield, 'yield_share').",
             ]
         if any(
             np.sign(_gamma(metrics, c, r[1])) != np.sign(r[5 if c == "skyhook" else 6])
