@@ -312,11 +312,12 @@ def _build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehic
             f"damper = 'section22_linear' only, not {v['damper']!r}"
         )
     try:
-        mr = damper_set(v["damper"], v["alpha_n"])
         if v["yield_share"] > 0.0:
             mr = section22_damper(v["yield_share"])
             if v["alpha_n"] is not None:
                 mr = mr.replace(alpha=float(v["alpha_n"]))
+        else:
+            mr = damper_set(v["damper"], v["alpha_n"])
         if v["tau_coil_s"] is not None:
             mr = mr.replace(tau_coil=v["tau_coil_s"])
         veh = base.replace(**changes, damper=mr, tyre_liftoff=v["tyre_liftoff"])
