@@ -187,6 +187,22 @@ def test_damper_sets_by_name_and_alpha_override():
     assert float(damper_set("section22_linear").c0) == 1200.0
 
 
+def test_yield_share_builds_the_section22_yield_damper(tmp_path):
+    """``[vehicle] yield_share`` gives the MR vehicle section22_damper(share); the passive
+    vehicle keeps the original 1800 N s/m damper."""
+    from workbench.full_studies import _build_vehicle
+    from workbench.full_vehicle import section22_damper
+
+    load_plugins()
+    cfg, src = parse_config(write(tmp_path, extra="[vehicle]\nyield_share = 0.5\n"))
+    veh, passive = _build_vehicle(cfg, src)
+    ref = section22_damper(0.5)
+    for name in ("c0", "c1", "alpha", "alpha1", "gamma", "zeta", "A"):
+        assert float(getattr(veh.damper, name)) == float(getattr(ref, name)), name
+    assert float(ref.alpha1) > 0.0
+    assert (float(passive.damper.c0), float(passive.damper.alpha1)) == (1800.0, 0.0)
+
+
 def test_experiment_configs_parse():
     from pathlib import Path
 
