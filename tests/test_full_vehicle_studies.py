@@ -141,6 +141,10 @@ def test_short_road_test_writes_the_output_contract(tmp_path):
         total = np.mean([r["rms_body_acc"] ** 2 for r in reps[name]])
         assert np.sum(np.square(bands[name])) == pytest.approx(total, rel=1e-9)
     assert sum("RMS body acceleration by band" in ln for ln in lines) == 1
+    # the vertical mode is also judged on the body-mode band alone, from the same split
+    (mode_line,) = [ln for ln in lines if ln.startswith("- vertical, body-mode band 0-3 Hz")]
+    g_sky = 100.0 * (bands["passive"][0] - bands["skyhook"][0]) / bands["passive"][0]
+    assert f"skyhook {'yes' if g_sky > 0 else 'NO'} ({g_sky:+.1f} %)" in mode_line
 
 
 def test_band_rms_is_a_parseval_split():
