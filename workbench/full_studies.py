@@ -783,11 +783,10 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
                 # The body modes alone (heave 1.15, pitch 1.21, roll 1.39 Hz, Appendix A),
                 # without the wheel-hop band that dominates the rough tracks.
                 p0 = bands["passive"][0]
-                cells = [
-                    f"{ctrl} {'yes' if b < p0 else 'NO'} ({100.0 * (p0 - b) / p0:+.1f} %)"
-                    for ctrl in ("skyhook", "combined")
-                    for b in (bands[ctrl][0],)
-                ]
+                cells = []
+                for ctrl in ("skyhook", "combined"):
+                    g = 100.0 * (p0 - bands[ctrl][0]) / p0
+                    cells.append(f"{ctrl} {'yes' if g > 0 else 'NO'} ({g:+.1f} %)")
                 lines.append("- vertical, body-mode band 0-3 Hz only: " + ", ".join(cells))
     table = cfg["paper_table"]
     if table != "none":
