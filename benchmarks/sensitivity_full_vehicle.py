@@ -223,7 +223,6 @@ def study_rho_mu_grid(reps_random: int, n: int = 11) -> str:
     ]
     for track, keys in PAPER_ANGLE_WINS.items():
         cfg, src = config(track, reps_random if track == "random_mix" else 1)
-
         c = cfg["controller"]
         thr = dict(
             theta_threshold=math.radians(c["theta_threshold_deg"]),

@@ -113,10 +113,12 @@ def section22_damper(yield_share: float = 0.0, yield_gain_per_m: float = 500.0) 
             c0=1200.0, c1=500.0, k0=0.0, k1=0.0, alpha=0.0, gamma=0.0, zeta=0.0, A=0.0
         )
     a = float(yield_gain_per_m)
-    shape = dict(k0=0.0, k1=0.0, alpha=0.0, gamma=a / 2, zeta=a / 2, A=a)
+    shape = dict(k0=0.0, k1=0.0, gamma=a / 2, zeta=a / 2, A=a)
     # z does not depend on the current, so a unit yield force fixes alpha1 exactly.
-    unit = equivalent_damping(MRDamperParams(c0=0.0, c1=0.0, **{**shape, "alpha": 1.0}), 0.0)
-    return MRDamperParams(c0=1200.0, c1=500.0 * (1.0 - s), alpha1=500.0 * s / unit, **shape)
+    unit = equivalent_damping(MRDamperParams(c0=0.0, c1=0.0, alpha=1.0, **shape), 0.0)
+    return MRDamperParams(
+        c0=1200.0, c1=500.0 * (1.0 - s), alpha=0.0, alpha1=500.0 * s / unit, **shape
+    )
 
 
 # The default of the full-vehicle studies; Table 1 sets (with a calibrated alpha) and
