@@ -42,10 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from experiments.cli import parse_config  # noqa: E402
+from experiments.full_vehicle import PAPER_TABLES, band_rms, simulate_road_test  # noqa: E402
+from experiments.registry import load_kinds  # noqa: E402
 from workbench.attitude import MixedController  # noqa: E402
-from workbench.cli import parse_config  # noqa: E402
-from workbench.full_studies import PAPER_TABLES, band_rms, simulate_road_test  # noqa: E402
-from workbench.registry import load_plugins  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = ("rms_body_acc", "rms_pitch_deg", "rms_roll_deg")
@@ -327,7 +327,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("."))
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     args = ap.parse_args()
-    load_plugins()
+    load_kinds()
     args.out.mkdir(parents=True, exist_ok=True)
     reps = 2 if args.quick else 5
     t0 = time.perf_counter()

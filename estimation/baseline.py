@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from estimation.sensors_qc import QuarterCarSensors
-from workbench._validate import ParameterError, check_positive
 from workbench.quarter_car import QuarterCarObs
+from workbench.validate import ParameterError, check_positive
 
 __all__ = [
     "BASELINE_CORNER_HZ",

@@ -13,11 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import ParameterError
 from workbench.metrics import rms
 from workbench.quarter_car import QuarterCar, QuarterCarParams
 from workbench.roads import SampledRoad
 from workbench.simulate import Trajectory, check_finite, closed_loop
+from workbench.validate import ParameterError
 
 __all__ = [
     "check_observer_rate",

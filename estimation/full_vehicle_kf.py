@@ -46,11 +46,11 @@ import numpy as np
 import scipy.linalg
 
 from estimation.linear import check_covariance
-from workbench._validate import ParameterError, check_nonnegative, check_positive
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, state_space
 from workbench.roads import N0, iso8608_gd, kmh_to_ms
 from workbench.sensors import SensorObserver, SensorSpec
+from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
     "MEAS_NAMES",

@@ -17,7 +17,7 @@ import scipy.linalg
 from filterpy.kalman import KalmanFilter
 
 from estimation.linear import DiscreteModel, check_covariance
-from workbench._validate import ParameterError
+from workbench.validate import ParameterError
 
 __all__ = [
     "KalmanState",

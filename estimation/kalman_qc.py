@@ -54,10 +54,10 @@ from estimation.linear import (
     small_matvec,
 )
 from estimation.sensors_qc import QuarterCarSensors
-from workbench._validate import ParameterError, check_nonnegative, check_positive, check_range
 from workbench.damper import MRDamperParams, bouc_wen_force, bouc_wen_zdot
 from workbench.quarter_car import QuarterCarObs, QuarterCarParams, linear_state_space
 from workbench.roads import N0
+from workbench.validate import ParameterError, check_nonnegative, check_positive, check_range
 
 __all__ = [
     "BIAS_DRIFT_DEFAULT",

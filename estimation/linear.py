@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from workbench._validate import ParameterError, is_concrete
+from workbench.validate import ParameterError, is_concrete
 
 __all__ = [
     "DiscreteModel",

@@ -45,7 +45,7 @@ import numpy as np
 import scipy.linalg
 
 from estimation.linear import small_matvec, van_loan
-from workbench._validate import ParameterError, check_nonnegative, check_positive
+from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
     "ADC_LSB_DEFAULT",

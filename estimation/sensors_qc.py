@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from estimation.sensors import AccelerometerChain, AccelerometerSpec, ChainState, counter_normals
-from workbench._validate import ParameterError, check_nonnegative
+from workbench.validate import ParameterError, check_nonnegative
 
 __all__ = [
     "QC_BIAS_DEFAULT",

@@ -28,7 +28,6 @@ import numpy as np
 import optax
 import scipy.optimize
 
-from workbench._validate import ParameterError
 from workbench.damper import TABLE1_CORRECTED, MRDamperParams
 from workbench.full_vehicle import (
     APPENDIX_A_FREQUENCIES_HZ,
@@ -37,6 +36,7 @@ from workbench.full_vehicle import (
     modal_frequencies,
     stiffness_matrix,
 )
+from workbench.validate import ParameterError
 
 __all__ = [
     "CALIBRATED_NAMES",

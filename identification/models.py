@@ -28,8 +28,8 @@ import numpy as np
 import scipy.signal
 
 from identification.data import DataError, Dataset
-from workbench._validate import check_nonnegative, check_positive, check_range
 from workbench.damper import TABLE1_CORRECTED, MRDamperParams, bouc_wen_force, bouc_wen_zdot
+from workbench.validate import check_nonnegative, check_positive, check_range
 
 __all__ = [
     "BOUCWEN_BENCHMARK_TRUE",

@@ -22,7 +22,7 @@ import numpy as np
 
 from identification.data import Dataset
 from identification.models import IdentModel
-from workbench._validate import ParameterError, check_nonnegative, check_positive
+from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = ["RigProtocol", "generate_rig_data", "steady_cycle"]
 

@@ -52,8 +52,8 @@ def edited_config(source: Path, dest_dir: Path, edits) -> Path:
 def assert_config_rejected(path: Path, out_dir: Path, fragments) -> None:
     """Running the config at ``path`` raises a ``ConfigError`` whose message names the
     file and holds every fragment, and leaves no results folder behind."""
-    from workbench.cli import run_config
-    from workbench.config import ConfigError
+    from experiments.cli import run_config
+    from experiments.config import ConfigError
 
     with pytest.raises(ConfigError) as exc:
         run_config(path, out_dir)

@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from workbench._validate import ParameterError
 from workbench.attitude import (
     AttitudeCompensation,
     CornerSkyHook,
@@ -25,6 +24,7 @@ from workbench.attitude import (
     mixed_current,
 )
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicleObs
+from workbench.validate import ParameterError
 
 # Geometry chosen so that the arc-length equalities are exact in binary floating point:
 # front |l_f theta| = |b_f/2 phi| for |theta| = |phi|; rear |l_r theta| = |b_r/2 phi|

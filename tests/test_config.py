@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from workbench.cli import main, parse_config, run_config
-from workbench.config import ConfigError
-from workbench.registry import load_plugins
+from experiments.cli import main, parse_config, run_config
+from experiments.config import ConfigError
+from experiments.registry import load_kinds
 from workbench.simulate import SimulationDiverged
 
-load_plugins()
+load_kinds()
 
 BASE = """
 kind = "quarter_car"
@@ -111,7 +111,7 @@ def test_damper_override_checked_by_model(tmp_path):
         ),
     )
     cfg, source = parse_config(path)
-    from workbench.studies import build_quarter_car_params
+    from experiments.quarter_car import build_quarter_car_params
 
     with pytest.raises(ConfigError, match=r"key 'damper'.*MRDamperParams.n = 50"):
         build_quarter_car_params(cfg, source)

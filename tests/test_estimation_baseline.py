@@ -17,7 +17,7 @@ import scipy.signal
 from estimation.baseline import BandLimitedIntegrator, QuarterCarBaseline
 from estimation.sensors_qc import QuarterCarSensors
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
+from workbench.validate import ParameterError
 
 RATE = 400.0
 

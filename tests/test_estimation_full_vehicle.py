@@ -39,7 +39,6 @@ from estimation.full_vehicle_kf import (
     steady_state_gain,
 )
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.attitude import MixedController
 from workbench.damper import TABLE1_CORRECTED
 from workbench.full_vehicle import (
@@ -57,6 +56,7 @@ from workbench.sensors import (
     full_vehicle_loop,
 )
 from workbench.tracks import four_wheel_road, make_track
+from workbench.validate import ParameterError
 
 VEH = SUV_DEFAULT.with_damper(SECTION22_LINEAR)
 SPEC = SensorSpec()

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from experiments.cli import parse_config, run_config
+from experiments.registry import load_kinds
 from tests.conftest import assert_config_rejected, edited_config
-from workbench.cli import parse_config, run_config
-from workbench.registry import load_plugins
 
-load_plugins()
+load_kinds()
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "experiments" / "estimation_full_vehicle.toml"

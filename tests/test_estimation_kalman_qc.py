@@ -28,11 +28,11 @@ from estimation.kalman_qc import (
 )
 from estimation.sensors_qc import QuarterCarSensors
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.controllers import SkyHook
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar
 from workbench.roads import SampledRoad, iso8608_white_noise
 from workbench.simulate import simulate
+from workbench.validate import ParameterError
 
 SPEED = 20.0 / 3.6  # m/s, B-level road at 20 km/h (section 4.4)
 

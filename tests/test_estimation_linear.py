@@ -27,11 +27,11 @@ from estimation.sensors import (
     counter_normals,
 )
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.controllers import Passive
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar
 from workbench.roads import iso8608_white_noise
 from workbench.simulate import simulate
+from workbench.validate import ParameterError
 
 
 def _random_stable(rng, n, m):

@@ -15,7 +15,7 @@ import pytest
 from estimation.kalman import ReferenceKalman, rts_smooth
 from estimation.linear import LinearGaussianModel, discretize
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
+from workbench.validate import ParameterError
 
 
 def _model():

@@ -10,7 +10,6 @@ import scipy.integrate
 import scipy.linalg
 
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.damper import TABLE1_CORRECTED, MRDamperParams, bouc_wen_zdot
 from workbench.full_vehicle import (
     PASSIVE_DAMPER_1800,
@@ -28,6 +27,7 @@ from workbench.full_vehicle import (
     true_observer,
 )
 from workbench.simulate import closed_loop, simulate
+from workbench.validate import ParameterError
 
 ZERO_DAMPER = MRDamperParams(
     c0=0.0, c1=0.0, k0=0.0, k1=0.0, alpha=0.0, gamma=0.0, zeta=0.0, A=0.0, i_max=0.0

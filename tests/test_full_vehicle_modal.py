@@ -18,7 +18,6 @@ from identification.modal import (
     report,
 )
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.full_vehicle import (
     APPENDIX_A_FREQUENCIES_HZ,
     SUV_DEFAULT,
@@ -26,6 +25,7 @@ from workbench.full_vehicle import (
     modal_analysis,
     modal_frequencies,
 )
+from workbench.validate import ParameterError
 
 
 def _default_vector() -> np.ndarray:

@@ -8,11 +8,9 @@ import textwrap
 import numpy as np
 import pytest
 
-from workbench._validate import ParameterError
-from workbench.attitude import MixedController
-from workbench.cli import main, parse_config, run_config
-from workbench.config import ConfigError
-from workbench.full_studies import (
+from experiments.cli import main, parse_config, run_config
+from experiments.config import ConfigError
+from experiments.full_vehicle import (
     METRIC_NAMES,
     PAPER_TABLES,
     band_rms,
@@ -20,7 +18,9 @@ from workbench.full_studies import (
     damper_set_names,
     simulate_road_test,
 )
-from workbench.registry import load_plugins
+from experiments.registry import load_kinds
+from workbench.attitude import MixedController
+from workbench.validate import ParameterError
 
 ROAD = """
 kind = "full_vehicle_road_test"
@@ -62,8 +62,8 @@ def write(
 
 
 def test_kinds_are_registered():
-    load_plugins()
-    from workbench.registry import runners
+    load_kinds()
+    from experiments.registry import runners
 
     assert {"full_vehicle_road_test", "full_vehicle_appendix_d"} <= set(runners())
 
@@ -194,10 +194,10 @@ def test_damper_sets_by_name_and_alpha_override():
 def test_yield_share_builds_the_section22_yield_damper(tmp_path):
     """``[vehicle] yield_share`` gives the MR vehicle section22_damper(share); the passive
     vehicle keeps the original 1800 N s/m damper."""
-    from workbench.full_studies import _build_vehicle
+    from experiments.full_vehicle import _build_vehicle
     from workbench.full_vehicle import section22_damper
 
-    load_plugins()
+    load_kinds()
     cfg, src = parse_config(write(tmp_path, extra="[vehicle]\nyield_share = 0.5\n"))
     veh, passive = _build_vehicle(cfg, src)
     ref = section22_damper(0.5)
@@ -210,7 +210,7 @@ def test_yield_share_builds_the_section22_yield_damper(tmp_path):
 def test_experiment_configs_parse():
     from pathlib import Path
 
-    load_plugins()
+    load_kinds()
     root = Path(__file__).resolve().parents[1] / "experiments"
     for path in [*sorted(root.glob("road_*.toml")), root / "appendix_d.toml"]:
         cfg, _ = parse_config(path)
@@ -240,7 +240,7 @@ def test_paper_reduction_ratios_recomputed_from_its_own_values():
 def test_constant_current_equal_to_passive_rate_reproduces_passive(tmp_path):
     # section 2.2 damper c = 1200 + 500 I: 1.2 A is the 1800 N s/m passive damper, so
     # the extra-controller run must equal the passive run (same road and noise)
-    load_plugins()
+    load_kinds()
     cfg, src = parse_config(write(tmp_path, duration=2.0))
     cfg["repetitions"] = 1
 

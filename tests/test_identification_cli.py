@@ -10,17 +10,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from identification.data import DataError, load_boucwen_test, load_dyke
-from identification.experiments import (
+from experiments.cli import main
+from experiments.config import validate
+from experiments.identify import (
     BENCH_SCHEMA,
     estimate_boucwen_benchmark,
     evaluate_boucwen_benchmark,
 )
+from identification.data import DataError, load_boucwen_test, load_dyke
 from identification.fit import fit
 from identification.metrics import fit_percent
 from identification.models import SpencerBoucWen
-from workbench.cli import main
-from workbench.config import validate
 
 SMALL_RIG = """
 kind = "identify_rig_synthetic"

@@ -9,8 +9,8 @@ from identification.metrics import fit_percent, mape, mape_mask, nrmse, rmse
 from identification.models import PaperBoucWen, SpencerBoucWen
 from identification.protocol import RigProtocol, generate_rig_data, steady_cycle
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.damper import TABLE1_CORRECTED, sinusoid_loop
+from workbench.validate import ParameterError
 
 
 def test_protocol_defaults_are_section_2_2():

@@ -11,7 +11,6 @@ import pytest
 import scipy.signal
 
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.attitude import CornerSkyHook, MixedController
 from workbench.full_vehicle import PASSIVE_DAMPER_1800, SUV_DEFAULT, FullVehicle
 from workbench.sensors import (
@@ -26,6 +25,7 @@ from workbench.sensors import (
     check_rates,
     full_vehicle_loop,
 )
+from workbench.validate import ParameterError
 
 
 def _filter(b, a, x):

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from conftest import assert_allclose
 
-from identification.table3 import ASSIGNMENTS, Bounds, _unit_roads, table3_residuals
+from experiments.quarter_car import ROAD_SCHEMA, batch_metrics, make_roads, run_quarter_car_batch
+from experiments.table3 import ASSIGNMENTS, Bounds, _unit_roads, table3_residuals
 from workbench.controllers import Passive, SkyHook
 from workbench.damper import dissipation_check
 from workbench.metrics import reduction_ratio
 from workbench.paper import TABLE3, TABLE3_REDUCTION
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD
-from workbench.studies import ROAD_SCHEMA, batch_metrics, make_roads, run_quarter_car_batch
 
 ROAD = {k: f.default for k, f in ROAD_SCHEMA.items()}
 BOUNDS = Bounds(jnp.array([4e-6, 0.0, 0.002]), jnp.array([256e-6, 1327.9, 0.05]))

@@ -7,7 +7,6 @@ import pytest
 import scipy.signal
 
 from tests.conftest import assert_allclose
-from workbench._validate import ParameterError
 from workbench.roads import iso8608_gd
 from workbench.tracks import (
     TABLE5_SPEEDS_KMH,
@@ -16,6 +15,7 @@ from workbench.tracks import (
     make_track,
     white_noise_road,
 )
+from workbench.validate import ParameterError
 
 L = 2.8  # wheelbase [m]
 

@@ -2,7 +2,6 @@
 
 # First, before anything can start a JAX backend: XLA reads its flags only then.
 import workbench._xla_flags  # noqa: F401
-from workbench._validate import ParameterError
 from workbench.attitude import (
     AttitudeCompensation,
     CornerSkyHook,
@@ -99,6 +98,7 @@ from workbench.tracks import (
     make_track,
     white_noise_road,
 )
+from workbench.validate import ParameterError
 
 __version__ = "0.1.0"
 

@@ -35,9 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import ParameterError, check_nonnegative, check_positive, check_range
 from workbench.controllers import Controller, skyhook_on
 from workbench.full_vehicle import FullVehicleParams
+from workbench.validate import ParameterError, check_nonnegative, check_positive, check_range
 
 __all__ = [
     "AttitudeCompensation",

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import ParameterError, check_positive, check_range
+from workbench.validate import ParameterError, check_positive, check_range
 
 __all__ = [
     "ADD",

@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import ParameterError, check_positive, check_range
 from workbench.damper import (
     TABLE1_CORRECTED,
     MRDamperParams,
@@ -40,6 +39,7 @@ from workbench.damper import (
     coil_current_rate,
     equivalent_damping,
 )
+from workbench.validate import ParameterError, check_positive, check_range
 
 __all__ = [
     "APPENDIX_A_FREQUENCIES_HZ",

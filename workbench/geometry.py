@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import check_positive, check_range
+from workbench.validate import check_positive, check_range
 
 __all__ = [
     "TABLE_B1",

@@ -15,7 +15,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from workbench._validate import check_positive
 from workbench.damper import (
     TABLE1_CORRECTED,
     TABLE1_PRINTED,
@@ -30,6 +29,7 @@ from workbench.geometry import (
     damper_dip_angle,
     lambda_closed_form,
 )
+from workbench.validate import check_positive
 
 __all__ = [
     "CALIBRATED",
@@ -92,7 +92,7 @@ SECTION41_PRINTED = QuarterCarParams()
 SECTION41_SWAPPED = QuarterCarParams(k_s=110e3, k_t=278e3)
 
 # Embedded defaults: the values that ``experiments/quarter_car_table3.toml``
-# (identification.table3) calibrates against Table 3; that experiment recomputes
+# (experiments.table3) calibrates against Table 3; that experiment recomputes
 # them on every reproduction and reports any drift from these numbers.
 # Both alpha and tau_coil end on a bound of the search box (0 N and 50 ms).
 CALIBRATED_DAMPER = TABLE1_CORRECTED.replace(alpha=0.0, tau_coil=0.05)

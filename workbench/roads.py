@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import ParameterError
+from workbench.validate import ParameterError
 
 __all__ = [
     "ISO8608_CLASSES",

@@ -30,9 +30,9 @@ import jax
 import jax.numpy as jnp
 import scipy.signal
 
-from workbench._validate import ParameterError, check_nonnegative, check_positive
 from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, true_observer
 from workbench.simulate import closed_loop
+from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
     "HeldController",

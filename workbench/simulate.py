@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import workbench._xla_flags  # noqa: F401  (must precede the first JAX computation)
-from workbench._validate import ParameterError
+from workbench.validate import ParameterError
 
 __all__ = [
     "SimulationDiverged",

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench._validate import ParameterError
 from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise, kmh_to_ms
+from workbench.validate import ParameterError
 
 __all__ = [
     "TABLE5_SPEEDS_KMH",

@@ -25,7 +25,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench.config import ConfigError, Field
+from experiments.config import ConfigError, Field
+from experiments.quarter_car import (
+    METRIC_NAMES,
+    ROAD_SCHEMA,
+    SIM_SCHEMA,
+    batch_metrics,
+    comparison_table,
+    make_roads,
+    plot_quarter_car,
+    run_quarter_car_batch,
+)
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
 from workbench.controllers import Passive, SkyHook, SmoothSkyHook
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED, dissipation_check
 from workbench.metrics import reduction_ratio
@@ -38,20 +50,8 @@ from workbench.quarter_car import (
     QuarterCar,
     QuarterCarParams,
 )
-from workbench.registry import register_kind
-from workbench.results import ExperimentResult, write_json
 from workbench.roads import SampledRoad, iso8608_gd
 from workbench.simulate import SimulationDiverged, closed_loop
-from workbench.studies import (
-    METRIC_NAMES,
-    ROAD_SCHEMA,
-    SIM_SCHEMA,
-    batch_metrics,
-    comparison_table,
-    make_roads,
-    plot_quarter_car,
-    run_quarter_car_batch,
-)
 
 __all__ = ["TABLE3_SCHEMA", "Table3Fit", "calibrate_table3", "table3_residuals"]
 

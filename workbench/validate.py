@@ -12,6 +12,8 @@ from typing import Any
 import jax
 import numpy as np
 
+__all__ = ["ParameterError", "check_nonnegative", "check_positive", "check_range", "is_concrete"]
+
 
 class ParameterError(ValueError):
     """A parameter, config key or input is outside its allowed range."""

@@ -20,7 +20,9 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from workbench.config import ConfigError, Field
+from experiments.config import ConfigError, Field
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
 from workbench.controllers import (
     ADD,
     FuzzyController,
@@ -41,8 +43,6 @@ from workbench.quarter_car import (
     QuarterCar,
     QuarterCarParams,
 )
-from workbench.registry import register_kind
-from workbench.results import ExperimentResult, write_json
 from workbench.roads import (
     ISO8608_CLASSES,
     SampledRoad,

@@ -41,9 +41,8 @@ from estimation.full_vehicle_kf import (
     run_filterpy,
     run_scheduled,
 )
-from workbench._validate import ParameterError
-from workbench.config import ConfigError, Field
-from workbench.full_studies import (
+from experiments.config import ConfigError, Field
+from experiments.full_vehicle import (
     _CONTROLLER_SCHEMA,
     _SIM_SCHEMA,
     _build_vehicle,
@@ -51,10 +50,10 @@ from workbench.full_studies import (
     _stack,
     _vehicle_schema,
 )
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
 from workbench.full_vehicle import FullVehicle, FullVehicleParams
 from workbench.metrics import reduction_ratio, rms, wk_weighted_rms
-from workbench.registry import register_kind
-from workbench.results import ExperimentResult, write_json
 from workbench.roads import ISO8608_CLASSES
 from workbench.sensors import (
     Measurements,
@@ -66,6 +65,7 @@ from workbench.sensors import (
     full_vehicle_loop,
 )
 from workbench.tracks import TABLE5_SPEEDS_KMH, TRACK_NAMES, four_wheel_road, make_track
+from workbench.validate import ParameterError
 
 __all__ = ["ESTIMATORS", "VARIANTS", "run_estimation"]
 

@@ -23,6 +23,17 @@ from typing import Any
 import jax
 import numpy as np
 
+from experiments.config import ConfigError, Field
+from experiments.identify_report import (
+    TABLE2_MAPE,
+    mape_table_md,
+    param_table_md,
+    plot_loops,
+    plot_residuals,
+    plot_timeseries,
+)
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
 from identification.data import (
     DataError,
     Dataset,
@@ -41,19 +52,8 @@ from identification.models import (
 )
 from identification.params import BoundsError, ParameterSpace, check_bounds
 from identification.protocol import RigProtocol, generate_rig_data, steady_cycle
-from identification.report import (
-    TABLE2_MAPE,
-    mape_table_md,
-    param_table_md,
-    plot_loops,
-    plot_residuals,
-    plot_timeseries,
-)
-from workbench._validate import ParameterError
-from workbench.config import ConfigError, Field
 from workbench.damper import TABLE1_CORRECTED, dissipation_check
-from workbench.registry import register_kind
-from workbench.results import ExperimentResult, write_json
+from workbench.validate import ParameterError
 
 __all__ = [
     "BENCHMARK_PUBLISHED",

@@ -34,13 +34,8 @@ from estimation.kalman import rts_smooth
 from estimation.kalman_qc import BIAS_DRIFT_DEFAULT, GAIN_MODES, quarter_car_kalman
 from estimation.sensors import G0, AccelerometerSpec
 from estimation.sensors_qc import QC_BIAS_DEFAULT, QC_TRAVEL_NOISE_DEFAULT, QuarterCarSensors
-from workbench.config import ConfigError, Field
-from workbench.metrics import psd, reduction_ratio, rms
-from workbench.quarter_car import QuarterCarObs
-from workbench.registry import register_kind
-from workbench.results import ExperimentResult, write_json
-from workbench.roads import iso8608_gd
-from workbench.studies import (
+from experiments.config import ConfigError, Field
+from experiments.quarter_car import (
     CONTROLLER_SCHEMA,
     DAMPER_SCHEMA,
     ROAD_SCHEMA,
@@ -50,6 +45,11 @@ from workbench.studies import (
     build_quarter_car_params,
     make_roads,
 )
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
+from workbench.metrics import psd, reduction_ratio, rms
+from workbench.quarter_car import QuarterCarObs
+from workbench.roads import iso8608_gd
 
 __all__ = ["ESTIMATION_QC_SCHEMA", "build_sensors", "run_estimation_quarter_car"]
 

@@ -25,10 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.config import ConfigError, Field
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
 from workbench import damper as damper_module
-from workbench._validate import ParameterError
 from workbench.attitude import EQ7_READINGS, MixedController
-from workbench.config import ConfigError, Field
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import (
     APPENDIX_A_FREQUENCIES_HZ,
@@ -41,8 +42,6 @@ from workbench.full_vehicle import (
     section22_damper,
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
-from workbench.registry import register_kind
-from workbench.results import ExperimentResult, write_json
 from workbench.sensors import PaperEstimator, SensorObserver, SensorSpec, check_rates
 from workbench.sensors import full_vehicle_loop as _loop
 from workbench.tracks import (
@@ -54,6 +53,7 @@ from workbench.tracks import (
     make_track,
     white_noise_road,
 )
+from workbench.validate import ParameterError
 
 __all__ = [
     "ACC_BANDS_HZ",

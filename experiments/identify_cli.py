@@ -5,16 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from workbench.config import ConfigError, load_toml
-from workbench.registry import register_command
+from experiments.config import ConfigError, load_toml
+from experiments.registry import register_command
 
 __all__ = ["add_identify_command", "identify"]
 
 
 def identify(args: argparse.Namespace) -> int:
     """Run the given identification configs into ``args.out`` (atomic per experiment)."""
-    from identification.experiments import IDENTIFY_KINDS
-    from workbench.cli import run_configs
+    from experiments.cli import run_configs
+    from experiments.identify import IDENTIFY_KINDS
 
     for path in args.config:
         kind = load_toml(path).get("kind")

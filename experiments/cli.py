@@ -8,9 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-from workbench.config import ConfigError, Field, load_toml, validate
-from workbench.registry import commands, load_plugins, runners
-from workbench.results import ExperimentResult, atomic_write_text, commit_dir, staging_dir
+from experiments.config import ConfigError, Field, load_toml, validate
+from experiments.registry import commands, load_kinds, runners
+from experiments.results import ExperimentResult, atomic_write_text, commit_dir, staging_dir
 
 __all__ = ["main", "run_config", "run_configs"]
 
@@ -46,7 +46,7 @@ def run_configs(paths: list[Path], out: Path, *, report_title: str) -> list[Expe
 
     If ``out`` did not exist and any run fails, nothing is left behind.
     """
-    load_plugins()
+    load_kinds()
     parsed = [parse_config(p) for p in paths]  # validate everything before running anything
     parsed.sort(key=lambda cs: (cs[0]["order"], cs[0]["name"]))
     created = not out.exists()
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # The workbench's references and calibrations are float64 throughout.
     jax.config.update("jax_enable_x64", True)
-    load_plugins()
+    load_kinds()
     ap = argparse.ArgumentParser(prog="workbench", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     p_run = sub.add_parser("run", help="run one config file")

@@ -1,0 +1,66 @@
+"""Experiment kinds and extra CLI sub-commands.
+
+A config file names its ``kind``; the runner registered under that name turns
+the validated config into a results folder. Each kind module of this package
+registers itself with :func:`register_kind` when imported; :func:`load_kinds`
+imports them all by static import (no module names as strings). A new kind is
+one module in ``experiments/`` plus one line in :func:`load_kinds`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["commands", "load_kinds", "register_command", "register_kind", "runners"]
+
+_KINDS: dict[str, tuple[Callable[..., Any], dict]] = {}
+_COMMANDS: dict[str, Callable[[Any], None]] = {}
+
+
+def register_kind(name: str, schema: dict):
+    """Decorator: register ``runner(cfg, source, out_dir) -> ExperimentResult``.
+
+    ``schema`` (see :mod:`experiments.config`) validates every key of a config
+    whose ``kind = name`` besides the common ``kind``, ``name``, ``title``.
+    """
+
+    def deco(fn):
+        _KINDS[name] = (fn, schema)
+        return fn
+
+    return deco
+
+
+def register_command(name: str):
+    """Decorator: register ``add(subparsers)`` that adds a CLI sub-command."""
+
+    def deco(fn):
+        _COMMANDS[name] = fn
+        return fn
+
+    return deco
+
+
+def load_kinds() -> None:
+    """Import every experiment-kind module, which registers its kinds and commands."""
+    # Imported here, not at the top: each of these modules imports this one.
+    from experiments import (  # noqa: F401
+        estimation_full_vehicle,
+        estimation_qc,
+        full_vehicle,
+        identify,
+        identify_cli,
+        quarter_car,
+        table3,
+    )
+
+
+def runners() -> dict[str, tuple[Callable[..., Any], dict]]:
+    """Registered experiment kinds."""
+    return dict(_KINDS)
+
+
+def commands() -> dict[str, Callable[[Any], None]]:
+    """Registered extra CLI sub-commands."""
+    return dict(_COMMANDS)
