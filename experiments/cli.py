@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from experiments.compare import CompareError, add_compare_command
 from experiments.config import ConfigError, Field, load_toml, validate
 from experiments.registry import commands, load_kinds, runners
 from experiments.results import ExperimentResult, atomic_write_text, commit_dir, staging_dir
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     p_rep.add_argument("--experiments", type=Path, default=None, help="folder of configs")
     p_kinds = sub.add_parser("kinds", help="list experiment kinds and their config keys")
     p_kinds.add_argument("kind", nargs="?", default=None)
+    add_compare_command(sub)
     for add in commands().values():
         add(sub)
     args = ap.parse_args(argv)
@@ -141,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                     print("\n".join(describe_schema({**COMMON, **schema})))
         else:
             return int(args.func(args) or 0)
-    except ConfigError as exc:
+    except (ConfigError, CompareError) as exc:
         print(f"workbench: error: {exc}", file=sys.stderr)
         return 2
     return 0
