@@ -128,20 +128,21 @@ def replay_batch(
 
 
 @eqx.filter_jit
-def _observed_batch(plant, params, controller, observer, values, dt_road, seeds, n_steps, dt, nsub):
+def _observed_batch(plant, params, controller, observer, values, dt_road, seeds, sim):
+    duration, control_rate_hz, substeps = sim
+
     def one(v, seed):
         road = SampledRoad(v, dt_road)
         obs = None if observer is None else observer.with_seed(seed)
-        x0 = plant.initial_state(params).at[0].set(v[0]).at[1].set(v[0])
         return closed_loop(
             plant,
             params,
             controller,
             road,
-            n_steps=n_steps,
-            dt_control=dt,
-            n_substeps=nsub,
-            x0=x0,
+            duration_s=duration,
+            control_rate_hz=control_rate_hz,
+            integration_rate_hz=control_rate_hz * substeps,
+            x0=plant.initial_state(params, v[0]),
             observer=obs,
             key=jax.random.PRNGKey(0),
         )
@@ -170,8 +171,6 @@ def run_observed_batch(
     """
     if observer is not None:
         check_observer_rate(observer, control_rate_hz)
-    dt = 1.0 / control_rate_hz
-    n_steps = round(duration / dt)
     to_arr = lambda t: jax.tree_util.tree_map(  # noqa: E731
         lambda v: jnp.asarray(v) if isinstance(v, float | int) else v, t
     )
@@ -183,9 +182,7 @@ def run_observed_batch(
         roads.values,
         roads.dt,
         jnp.asarray(sensor_seeds, dtype=jnp.uint32),
-        n_steps,
-        dt,
-        substeps,
+        (float(duration), float(control_rate_hz), substeps),
     )
     for i in range(roads.values.shape[0]):
         check_finite(jax.tree_util.tree_map(lambda a, i=i: a[i], traj))

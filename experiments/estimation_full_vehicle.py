@@ -59,11 +59,8 @@ from workbench.sensors import (
     Measurements,
     PaperEstimator,
     SensorSpec,
-    _butter,
-    _iir_step,
-    check_rates,
-    full_vehicle_loop,
 )
+from workbench.simulate import check_rates, closed_loop
 from workbench.tracks import TABLE5_SPEEDS_KMH, TRACK_NAMES, four_wheel_road, make_track
 from workbench.validate import ParameterError
 
@@ -150,6 +147,10 @@ class _EvalObserver(eqx.Module):
     source: jax.Array
     kalman_input: str = eqx.field(static=True, default="raw")
 
+    @property
+    def rate_hz(self) -> float:
+        return self.sensors.rate_hz
+
     def init(self, plant, params):
         return (
             params,
@@ -163,13 +164,12 @@ class _EvalObserver(eqx.Module):
         k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
         normal = self.noise[jnp.clip(k, 0, self.noise.shape[0] - 1)]
         raw = self.sensors.sample(plant, x, xdot, params, key, normal)
-        b, a = _butter(self.sensors.lowpass_order, self.sensors.lowpass_hz, self.sensors.rate_hz)
-        s_state, y = _iir_step(b, a, s_state, raw)
+        s_state, y = self.sensors.lowpass(s_state, raw)
         meas = Measurements(y[0:4], y[4:8], y[8], y[9], y[10])
         b_state, o_base = self.baseline.step(b_state, meas)
         yk = raw if self.kalman_input == "raw" else y
         k_state, o_kal = self.kalman.step(k_state, yk, coil_currents(plant, x))
-        o_true = plant.observe(x, xdot, params)
+        o_true = plant.observe(x, xdot, road_value, params)
         obs = jax.tree_util.tree_map(
             lambda t0, t1, t2: jnp.where(self.source == 0, t0, jnp.where(self.source == 1, t1, t2)),
             o_true,
@@ -185,7 +185,7 @@ def _batched(plant, params, ctrls, roads, keys, specs, noises, sources, baseline
 
     def one(p, c, r, k, spec, noise, src):
         obs = _EvalObserver(spec, baseline, kalman, noise, src, kalman_input)
-        traj = full_vehicle_loop(
+        traj = closed_loop(
             plant,
             p,
             c,

@@ -42,8 +42,8 @@ from workbench.full_vehicle import (
     section22_damper,
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
-from workbench.sensors import PaperEstimator, SensorObserver, SensorSpec, check_rates
-from workbench.sensors import full_vehicle_loop as _loop
+from workbench.sensors import PaperEstimator, SensorObserver, SensorSpec
+from workbench.simulate import check_rates, closed_loop
 from workbench.tracks import (
     TABLE5_SPEEDS_KMH,
     TABLE5_TARGET_MODES,
@@ -442,7 +442,7 @@ def _as_leaves(tree):
 @eqx.filter_jit
 def _batched(plant, params, controllers, roads, keys, observer, duration_s, control, integration):
     def one(p, c, r, k):
-        traj = _loop(
+        traj = closed_loop(
             plant,
             p,
             c,

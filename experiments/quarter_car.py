@@ -207,19 +207,18 @@ def make_roads(road: dict, seeds: list[int] | None = None) -> SampledRoad:
 
 
 @eqx.filter_jit
-def _batched_loop(plant, params, controller, roads, n_steps, dt_control, n_substeps):
+def _batched_loop(plant, params, controller, roads, duration, control_rate_hz, integration_rate_hz):
     def one(values):
         road = SampledRoad(values, roads.dt)
-        x0 = plant.initial_state(params).at[0].set(values[0]).at[1].set(values[0])
         return closed_loop(
             plant,
             params,
             controller,
             road,
-            n_steps=n_steps,
-            dt_control=dt_control,
-            n_substeps=n_substeps,
-            x0=x0,
+            duration_s=duration,
+            control_rate_hz=control_rate_hz,
+            integration_rate_hz=integration_rate_hz,
+            x0=plant.initial_state(params, values[0]),
         )
 
     return jax.vmap(one)(roads.values)
@@ -235,11 +234,16 @@ def run_quarter_car_batch(
     substeps: int = 5,
 ):
     """Closed loops over the batch of roads; the car starts at rest on the road's first height."""
-    dt = 1.0 / control_rate_hz
-    n_steps = round(duration / dt)
     to_arr = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    rate = float(control_rate_hz)
     traj = _batched_loop(
-        QuarterCar(), to_arr(params), to_arr(controller), roads, n_steps, dt, substeps
+        QuarterCar(),
+        to_arr(params),
+        to_arr(controller),
+        roads,
+        float(duration),
+        rate,
+        rate * substeps,
     )
     for i in range(roads.values.shape[0]):
         check_finite(jax.tree_util.tree_map(lambda a, i=i: a[i], traj))

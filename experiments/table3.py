@@ -115,23 +115,22 @@ def _params(base: QuarterCarParams, alpha, tau) -> QuarterCarParams:
     return eqx.tree_at(lambda p: p.damper, base, damper)
 
 
-def _rms_batch(params, controller, unit_roads, gd, n_steps, dt, substeps):
+def _rms_batch(params, controller, unit_roads, gd, duration, control_rate_hz, substeps):
     """Mean RMS (acc, travel, tyre) over the roads; roads scale with sqrt(gd)."""
     plant = QuarterCar()
 
     def one(values):
         values = values * jnp.sqrt(gd)
         road = SampledRoad(values, unit_roads.dt)
-        x0 = plant.initial_state(params).at[0].set(values[0]).at[1].set(values[0])
         tr = closed_loop(
             plant,
             params,
             controller,
             road,
-            n_steps=n_steps,
-            dt_control=dt,
-            n_substeps=substeps,
-            x0=x0,
+            duration_s=duration,
+            control_rate_hz=control_rate_hz,
+            integration_rate_hz=control_rate_hz * substeps,
+            x0=plant.initial_state(params, values[0]),
         )
         s = tr.signals
         r = lambda a: jnp.sqrt(jnp.mean(a**2))  # noqa: E731
@@ -140,13 +139,16 @@ def _rms_batch(params, controller, unit_roads, gd, n_steps, dt, substeps):
     return jnp.mean(jax.vmap(one)(unit_roads.values), axis=0)
 
 
-def table3_residuals(theta, base, bounds, unit_roads, n_steps, dt, substeps, width, weights):
+def table3_residuals(
+    theta, base, bounds, unit_roads, duration, control_rate_hz, substeps, width, weights
+):
     """Weighted residuals against Table 3: log-ratios of the passive RMS values and
     the differences of the sky-hook reduction ratios (as fractions)."""
     gd, alpha, tau = bounds.to_params(theta)
     p = _params(base, alpha, tau)
-    passive = _rms_batch(p, Passive(0.0), unit_roads, gd, n_steps, dt, substeps)
-    sky = _rms_batch(p, SmoothSkyHook(width, 0.0, 3.0), unit_roads, gd, n_steps, dt, substeps)
+    sim = (duration, control_rate_hz, substeps)
+    passive = _rms_batch(p, Passive(0.0), unit_roads, gd, *sim)
+    sky = _rms_batch(p, SmoothSkyHook(width, 0.0, 3.0), unit_roads, gd, *sim)
     paper_p = jnp.array([TABLE3["passive"][k] for k in TARGET_KEYS])
     paper_rr = jnp.array([TABLE3_REDUCTION[k] for k in TARGET_KEYS]) / 100.0
     rr = (passive - sky) / passive
@@ -186,13 +188,12 @@ def calibrate_table3(
 ) -> Table3Fit:
     """Levenberg-Marquardt on :func:`table3_residuals` with ``jax.jacfwd`` Jacobians."""
     base = jax.tree_util.tree_map(jnp.asarray, ASSIGNMENTS[assignment])
-    dt = 1.0 / control_rate_hz
-    n_steps = round(duration / dt)
+    sim = (float(duration), float(control_rate_hz), substeps)
 
     @jax.jit
     def res_and_jac(theta):
         f = lambda th: table3_residuals(  # noqa: E731
-            th, base, bounds, unit_roads, n_steps, dt, substeps, width, weights
+            th, base, bounds, unit_roads, *sim, width, weights
         )
         return f(theta), jax.jacfwd(f)(theta)
 

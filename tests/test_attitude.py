@@ -152,12 +152,12 @@ def test_attitude_controller_threshold_and_corners():
         SUV_DEFAULT, theta_threshold=0.01, phi_threshold=0.01, i_min=0.2, i_max=2.5
     )
     v = [0.1, -0.1, 0.2, -0.2]
-    _, u = ctrl.step((), _obs(v, [0.0] * 4, 0.005, -0.009))  # below both thresholds
+    _, u = ctrl.step((), _obs(v, [0.0] * 4, 0.005, -0.009), None)  # below both thresholds
     np.testing.assert_array_equal(np.asarray(u), 0.2)
     # theta = phi = -0.02: LF compressed, RR extended, RF/LR depend on the arc lengths
     # (l_f = 1.317 > b_f/2 = 0.799: RF pitch-dominant -> compressed; l_r = 1.477 >
     # b_r/2 = 0.799: LR pitch-dominant -> extended).
-    _, u = ctrl.step((), _obs(v, [0.0] * 4, -0.02, -0.02))
+    _, u = ctrl.step((), _obs(v, [0.0] * 4, -0.02, -0.02), None)
     # LF compressed, v = +0.1 -> I_min; RF compressed, v = -0.1 -> I_max;
     # LR extended, v = +0.2 -> I_max; RR extended, v = -0.2 -> I_min.
     np.testing.assert_array_equal(np.asarray(u), [0.2, 2.5, 2.5, 0.2])
@@ -179,7 +179,7 @@ def test_corner_skyhook_is_eq4():
     rng = np.random.default_rng(3)
     for _ in range(20):
         v_s, v_u = rng.normal(size=4), rng.normal(size=4)
-        _, u = CornerSkyHook(i_min=0.5, i_max=2.0).step((), _obs(v_s, v_u, 0.0, 0.0))
+        _, u = CornerSkyHook(i_min=0.5, i_max=2.0).step((), _obs(v_s, v_u, 0.0, 0.0), None)
         expected = np.where(v_s * (v_s - v_u) >= 0, 2.0, 0.5)
         np.testing.assert_array_equal(np.asarray(u), expected)
 
@@ -192,9 +192,9 @@ def test_mixed_with_rho1_mu0_equals_skyhook_and_imax0_is_passive():
     for _ in range(50):
         obs = _obs(rng.normal(size=4), rng.normal(size=4), *rng.normal(scale=0.02, size=2))
         np.testing.assert_array_equal(
-            np.asarray(mixed.step((), obs)[1]), np.asarray(sky.step((), obs)[1])
+            np.asarray(mixed.step((), obs, None)[1]), np.asarray(sky.step((), obs, None)[1])
         )
-        np.testing.assert_array_equal(np.asarray(passive.step((), obs)[1]), 0.0)
+        np.testing.assert_array_equal(np.asarray(passive.step((), obs, None)[1]), 0.0)
 
 
 def test_combined_differs_from_skyhook_when_rules_disagree():
@@ -202,7 +202,7 @@ def test_combined_differs_from_skyhook_when_rules_disagree():
     # LF: v_s > 0 and v_rel > 0 -> sky-hook I_max; body theta, phi < 0 compresses LF and
     # v_rel > 0 moves it back -> attitude I_min -> rho I_max.
     obs = _obs([0.2, 0.2, 0.2, 0.2], [0.1, 0.1, 0.1, 0.1], -0.02, -0.02)
-    _, u = ctrl.step((), obs)
+    _, u = ctrl.step((), obs, None)
     np.testing.assert_allclose(float(u[0]), 0.7 * 3.0)
 
 

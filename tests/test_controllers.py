@@ -30,7 +30,7 @@ def _obs(v_s, v_u, a_s=0.0, x_rel=0.0):
 
 
 def _current(ctrl, obs) -> float:
-    _, i = ctrl.step(ctrl.init(), obs)
+    _, i = ctrl.step(ctrl.init(None, None), obs, None)
     return float(i)
 
 

@@ -46,15 +46,14 @@ from workbench.full_vehicle import (
     SUV_DEFAULT,
     FullVehicle,
     section22_damper,
-    true_observer,
 )
 from workbench.sensors import (
     Measurements,
     PaperEstimator,
     SensorSpec,
     _butter,
-    full_vehicle_loop,
 )
+from workbench.simulate import TrueStateObserver, closed_loop
 from workbench.tracks import four_wheel_road, make_track
 from workbench.validate import ParameterError
 
@@ -86,9 +85,7 @@ def run_data():
         make_track("iso8608", road_class="B"), float(VEH.wheelbase), 20.0, DURATION, 5e-4, seed=3
     )
     plant = FullVehicle.for_params(VEH)
-    traj = full_vehicle_loop(
-        plant, VEH, MixedController.for_vehicle(VEH), road, duration_s=DURATION
-    )
+    traj = closed_loop(plant, VEH, MixedController.for_vehicle(VEH), road, duration_s=DURATION)
     sig = {k: np.asarray(v) for k, v in traj.signals.items()}
     true = np.concatenate(
         [
@@ -345,8 +342,8 @@ def test_kalman_observer_in_the_closed_loop(kalman):
     )
     plant = FullVehicle.for_params(VEH)
     ctrl = MixedController.for_vehicle(VEH)
-    traj = full_vehicle_loop(plant, VEH, ctrl, road, duration_s=4.0, observer=obs)
-    truth = full_vehicle_loop(plant, VEH, ctrl, road, duration_s=4.0, observer=true_observer())
+    traj = closed_loop(plant, VEH, ctrl, road, duration_s=4.0, observer=obs)
+    truth = closed_loop(plant, VEH, ctrl, road, duration_s=4.0, observer=TrueStateObserver())
     a = np.asarray(traj.signals["body_acc"])
     a0 = np.asarray(truth.signals["body_acc"])
     assert np.all(np.isfinite(a))
@@ -408,7 +405,7 @@ def test_sensor_rate_must_match_the_filter(kalman):
         make_track("iso8608", road_class="B"), float(VEH.wheelbase), 20.0, 1.0, 5e-4
     )
     with pytest.raises(ParameterError, match="estimator rate_hz = 400 differs from sensor"):
-        full_vehicle_loop(
+        closed_loop(
             FullVehicle(), VEH, MixedController.for_vehicle(VEH), road, duration_s=1.0, observer=obs
         )
 

@@ -98,7 +98,7 @@ def loop10():
 
 def test_replay_reproduces_the_estimates_the_controller_saw(loop10):
     _, tr, obs, _ = loop10
-    _, u = jax.vmap(lambda o: SkyHook().step((), o))(obs)
+    _, u = jax.vmap(lambda o: SkyHook().step((), o, None))(obs)
     assert np.array_equal(np.asarray(u), np.asarray(tr.commands))
     assert 0.2 < float(np.mean(np.asarray(tr.commands) > 0)) < 0.8  # the input dF is exercised
 

@@ -124,7 +124,7 @@ def test_accelerometer_chain_on_the_quarter_car_matches_a_ten_times_finer_chain(
     """On ISO B the 400 Hz chain's output equals a 4 kHz chain's within 0.3 % of its RMS."""
     speed = 20.0 / 3.6
     road = iso8608_white_noise(jax.random.PRNGKey(5), CALIBRATED_GD, speed, 4.01, 1 / 2000)
-    x0 = QuarterCar().initial_state(CALIBRATED).at[0].set(road.values[0]).at[1].set(road.values[0])
+    x0 = QuarterCar().initial_state(CALIBRATED, road.values[0])
     spec = AccelerometerSpec(noise_density=0.0, adc_lsb=0.0)
 
     def outputs(rate, substeps):
@@ -135,8 +135,8 @@ def test_accelerometer_chain_on_the_quarter_car_matches_a_ten_times_finer_chain(
             road,
             4.0,
             x0=x0,
-            dt_control=1 / rate,
-            n_substeps=substeps,
+            control_rate_hz=rate,
+            integration_rate_hz=rate * substeps,
         )
         st, sig = tr.states, tr.signals
         kin = jnp.stack(

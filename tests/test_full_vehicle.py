@@ -24,9 +24,8 @@ from workbench.full_vehicle import (
     state_space,
     static_equilibrium,
     stiffness_matrix,
-    true_observer,
 )
-from workbench.simulate import closed_loop, simulate
+from workbench.simulate import TrueStateObserver, closed_loop, simulate
 from workbench.validate import ParameterError
 
 ZERO_DAMPER = MRDamperParams(
@@ -53,10 +52,10 @@ def asymmetric(**kw) -> FullVehicleParams:
 
 
 class _Zero:
-    def init(self):
+    def init(self, plant, params):
         return ()
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         return state, jnp.zeros(4)
 
 
@@ -90,7 +89,7 @@ def test_energy_conserved_without_damping():
         .set(0.05)
     )
     traj = simulate(
-        FullVehicle(), p, _Zero(), lambda t: jnp.zeros(4), 10.0, x0=x0, observer=true_observer()
+        FullVehicle(), p, _Zero(), lambda t: jnp.zeros(4), 10.0, x0=x0, observer=TrueStateObserver()
     )
     e = np.asarray(energy(traj.states, jnp.zeros(4), p))
     assert e[0] > 1.0
@@ -142,7 +141,7 @@ def test_pure_heave_input_excites_no_pitch_or_roll_on_symmetric_vehicle():
     from workbench.attitude import CornerSkyHook
 
     traj = simulate(
-        FullVehicle(), _sym_vehicle(), CornerSkyHook(), road, 3.0, observer=true_observer()
+        FullVehicle(), _sym_vehicle(), CornerSkyHook(), road, 3.0, observer=TrueStateObserver()
     )
     s = traj.signals
     heave = np.max(np.abs(np.asarray(traj.states)[:, 0]))
@@ -153,7 +152,7 @@ def test_pure_heave_input_excites_no_pitch_or_roll_on_symmetric_vehicle():
     assert 0.8 * np.max(np.abs(np.asarray(s["roll"]))) < 1e-12 * heave
     # the calibrated SUV is left/right symmetric: heave input, no roll (pitch is coupled)
     traj = simulate(
-        FullVehicle(), SUV_DEFAULT, CornerSkyHook(), road, 3.0, observer=true_observer()
+        FullVehicle(), SUV_DEFAULT, CornerSkyHook(), road, 3.0, observer=TrueStateObserver()
     )
     assert np.max(np.abs(np.asarray(traj.signals["roll"]))) < 1e-12 * heave
     assert np.max(np.abs(np.asarray(traj.signals["pitch"]))) > 1e-4
@@ -201,7 +200,7 @@ def test_closed_loop_matches_scipy_solve_ivp_of_state_space():
     amp = jnp.array([0.01, 0.012, 0.008, 0.011])
     freq = jnp.array([1.3, 2.1, 6.5, 0.9])
     road = lambda t: amp * jnp.sin(2 * jnp.pi * freq * t)  # noqa: E731
-    traj = simulate(FullVehicle(), p, _Zero(), road, 2.0, observer=true_observer())
+    traj = simulate(FullVehicle(), p, _Zero(), road, 2.0, observer=TrueStateObserver())
     a, b, _, _ = (np.asarray(v) for v in state_space(p, c_lin=1800.0))
     am, fr = np.asarray(amp), np.asarray(freq)
     sol = scipy.integrate.solve_ivp(
@@ -265,8 +264,8 @@ def test_bad_parameters_are_clear_errors():
         SUV_DEFAULT.replace(k_s=(1.0, 2.0, 3.0))
     with pytest.raises(ParameterError, match="no field"):
         SUV_DEFAULT.replace(mass=1.0)
-    with pytest.raises(ParameterError, match="observer"):
-        FullVehicle().observe(jnp.zeros(22), jnp.zeros(22))
+    with pytest.raises(TypeError, match="params"):
+        FullVehicle().observe(jnp.zeros(22), jnp.zeros(22))  # the corner levers are needed
     with pytest.raises(ParameterError, match="signal_set"):
         FullVehicle(signal_set="everything")
 
@@ -283,10 +282,8 @@ def test_vmap_over_parameters_matches_single_runs():
             p,
             _Zero(),
             road,
-            n_steps=200,
-            dt_control=1 / 400,
-            n_substeps=5,
-            observer=true_observer(),
+            duration_s=0.5,
+            observer=TrueStateObserver(),
         ).signals["body_acc"]
 
     batch = jax.jit(jax.vmap(run))(stacked)

@@ -76,7 +76,7 @@ def _closed_loop_rms(theta):
     """RMS body acceleration of a 2 s passive (1.5 A) run on an ISO B road at 20 km/h."""
     params = SECTION41_SWAPPED.replace(damper=_damper(theta))
     traj = closed_loop(
-        PLANT, params, Passive(1.5), ROAD, n_steps=800, dt_control=0.0025, n_substeps=5
+        PLANT, params, Passive(1.5), ROAD, duration_s=2.0, x0=PLANT.initial_state(params)
     )
     return jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2))
 

@@ -14,7 +14,6 @@ from tests.conftest import assert_allclose
 from workbench.attitude import CornerSkyHook, MixedController
 from workbench.full_vehicle import PASSIVE_DAMPER_1800, SUV_DEFAULT, FullVehicle
 from workbench.sensors import (
-    HeldController,
     Measurements,
     PaperEstimator,
     SensorObserver,
@@ -22,9 +21,8 @@ from workbench.sensors import (
     _band_integrator,
     _butter,
     _iir_step,
-    check_rates,
-    full_vehicle_loop,
 )
+from workbench.simulate import HeldController, check_rates, closed_loop
 from workbench.validate import ParameterError
 
 
@@ -63,10 +61,10 @@ def test_band_integrator_integrates_and_rejects_bias():
 class EchoRelativeVelocity:
     """Puts the estimated damper velocities into the command record (current ignored)."""
 
-    def init(self):
+    def init(self, plant, params):
         return ()
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         return state, obs.v_s - obs.v_u
 
 
@@ -75,7 +73,7 @@ def test_observer_estimates_track_the_true_relative_velocities(key):
     plant = FullVehicle.for_params(p)
     road = lambda t: 0.02 * jnp.sin(2 * jnp.pi * jnp.array([1.2, 1.3, 1.4, 1.0]) * t)  # noqa: E731
     obs = SensorObserver(SensorSpec(acc_noise_std=0.05, imu_acc_noise_std=0.02))
-    traj = full_vehicle_loop(
+    traj = closed_loop(
         plant, p, EchoRelativeVelocity(), road, duration_s=12.0, observer=obs, key=key
     )
     sig = {k: np.asarray(v) for k, v in traj.signals.items()}
@@ -107,8 +105,8 @@ def test_closed_loop_with_sensors_close_to_true_state_loop(key):
     plant = FullVehicle.for_params(p, signal_set="metrics")
     road = lambda t: 0.02 * jnp.sin(2 * jnp.pi * jnp.array([1.2, 1.0, 1.2, 1.0]) * t)  # noqa: E731
     ctrl = MixedController.for_vehicle(p)
-    a = full_vehicle_loop(plant, p, ctrl, road, duration_s=6.0, key=key).signals["body_acc"]
-    b = full_vehicle_loop(
+    a = closed_loop(plant, p, ctrl, road, duration_s=6.0, key=key).signals["body_acc"]
+    b = closed_loop(
         plant, p, ctrl, road, duration_s=6.0, observer=SensorObserver(), key=key
     ).signals["body_acc"]
     rms = lambda v: float(jnp.sqrt(jnp.mean(v[800:] ** 2)))  # noqa: E731
@@ -142,18 +140,18 @@ def test_noise_and_bias_reach_the_measurements(key):
 
 def test_held_controller_runs_every_k_steps():
     class Count:
-        def init(self):
+        def init(self, plant, params):
             return jnp.zeros(())
 
-        def step(self, state, obs):
+        def step(self, state, obs, ctx):
             return state + 1, jnp.full(4, state + 1)
 
     held = HeldController(Count(), hold=3)
-    s = held.init()
+    s = held.init(None, None)
     obs = Measurements(jnp.zeros(4), jnp.zeros(4), 0.0, 0.0, 0.0)
     out = []
     for _ in range(7):
-        s, u = held.step(s, type("O", (), {"v_s": jnp.zeros(4)})())
+        s, u = held.step(s, type("O", (), {"v_s": jnp.zeros(4)})(), None)
         out.append(float(u[0]))
     assert out == [1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0]
     assert obs.a_g == 0.0
@@ -170,7 +168,7 @@ def test_rates_must_be_multiples():
         check_rates(-1.0, 400.0)
     obs = SensorObserver(SensorSpec(rate_hz=1000.0), PaperEstimator(rate_hz=1000.0))
     with pytest.raises(ParameterError, match="sensor_rate_hz = 1000"):
-        full_vehicle_loop(
+        closed_loop(
             FullVehicle(),
             SUV_DEFAULT,
             CornerSkyHook(),
@@ -179,7 +177,7 @@ def test_rates_must_be_multiples():
             observer=obs,
         )
     with pytest.raises(ParameterError, match="differs from sensor"):
-        full_vehicle_loop(
+        closed_loop(
             FullVehicle(),
             SUV_DEFAULT,
             CornerSkyHook(),
@@ -195,7 +193,7 @@ def test_sensor_rate_above_control_rate_holds_the_command(key):
     p = SUV_DEFAULT
     obs = SensorObserver(SensorSpec(rate_hz=800.0), PaperEstimator(rate_hz=800.0))
     road = lambda t: 0.02 * jnp.sin(2 * jnp.pi * 1.3 * t) * jnp.array([1.0, -1.0, 1.0, -1.0])  # noqa: E731
-    traj = full_vehicle_loop(
+    traj = closed_loop(
         FullVehicle.for_params(p),
         p,
         CornerSkyHook(),

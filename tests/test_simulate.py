@@ -36,9 +36,9 @@ def _states(params, n_sub, *, dt, duration=1.0, road=SMOOTH_ROAD):
                 p,
                 Passive(1.5),
                 road,
-                n_steps=round(duration / dt),
-                dt_control=dt,
-                n_substeps=n_sub,
+                duration_s=duration,
+                control_rate_hz=1.0 / dt,
+                integration_rate_hz=n_sub / dt,
                 x0=X0_COIL,
             ).states
         )
@@ -83,19 +83,21 @@ def test_loop_equals_rk4_step_reference():
     road = iso8608_white_noise(jax.random.PRNGKey(2), iso8608_gd("C"), 10.0, 0.3, 1e-3)
     ctrl = SkyHook()
     traj = jax.jit(
-        lambda p: closed_loop(PLANT, p, ctrl, road, n_steps=40, dt_control=0.0025, n_substeps=5)
+        lambda p: closed_loop(
+            PLANT, p, ctrl, road, duration_s=0.1, x0=PLANT.initial_state(PARAMS, road(0.0))
+        )
     )(PARAMS)
 
     @jax.jit
     def period(x, u_prev, t):
         xdot = PLANT.rhs(x, u_prev, road(t), PARAMS)
-        _, u = ctrl.step((), PLANT.observe(x, xdot))
+        _, u = ctrl.step((), PLANT.observe(x, xdot, road(t), PARAMS), None)
         xn = x
         for j in range(5):
             xn = rk4_step(PLANT.rhs, xn, u, road, PARAMS, t + j * 0.0005, 0.0005)
         return xn, u, xdot
 
-    x, u_prev = PLANT.initial_state(PARAMS), PLANT.initial_command(PARAMS)
+    x, u_prev = PLANT.initial_state(PARAMS, road(0.0)), PLANT.initial_command(PARAMS)
     for k in range(40):
         assert_allclose(traj.states[k], x, rtol=1e-12, atol=1e-15)
         xn, u, xdot = period(x, u_prev, k * 0.0025)
@@ -141,9 +143,7 @@ def test_closed_loop_compiles_once():
 )
 def test_loop_body_compiles_to_one_kernel():
     """The XLA setting of workbench._xla_flags took effect: the scan is one hoisted kernel."""
-    f = jax.jit(
-        lambda p, r: closed_loop(PLANT, p, SkyHook(), r, n_steps=8, dt_control=0.0025, n_substeps=5)
-    )
+    f = jax.jit(lambda p, r: closed_loop(PLANT, p, SkyHook(), r, duration_s=0.02))
     road = SampledRoad(jnp.zeros(200), 5e-4)
     assert "xla_cpu_small_call" in f.lower(PARAMS, road).compile().as_text()
 
@@ -153,9 +153,17 @@ def test_blow_up_raises_with_time_and_state():
     interval) grows by |R(-5)| = 13.7 per step until |state| > STATE_LIMIT."""
     road = SineRoad(0.01, 1.0)
     with pytest.raises(SimulationDiverged, match=r"diverged at t = [0-9.]+ s .*state = \[") as exc:
-        simulate(PLANT, PARAMS, Passive(1.5), road, 5.0, dt_control=0.05, n_substeps=1)
+        simulate(
+            PLANT, PARAMS, Passive(1.5), road, 5.0, control_rate_hz=20.0, integration_rate_hz=20.0
+        )
     traj = closed_loop(
-        PLANT, PARAMS, Passive(1.5), road, n_steps=100, dt_control=0.05, n_substeps=1
+        PLANT,
+        PARAMS,
+        Passive(1.5),
+        road,
+        duration_s=5.0,
+        control_rate_hz=20.0,
+        integration_rate_hz=20.0,
     )
     xs = np.asarray(traj.states)
     first = int(np.argmax(~(np.abs(xs) <= STATE_LIMIT).all(axis=1)))
@@ -173,14 +181,14 @@ def test_non_finite_road_raises():
 @pytest.mark.parametrize(
     ("kwargs", "pattern"),
     [
-        ({"duration": 0.0}, "duration"),
-        ({"duration": math.nan}, "duration"),
-        ({"duration": 1e-4}, "shorter than one control period"),
-        ({"duration": 1.0, "dt_control": -0.01}, "dt_control"),
-        ({"duration": 1.0, "dt_control": math.inf}, "dt_control"),
-        ({"duration": 1.0, "n_substeps": 0}, "n_substeps"),
-        ({"duration": 1.0, "n_substeps": 2.5}, "n_substeps"),
-        ({"duration": 1.0, "n_substeps": True}, "n_substeps"),
+        ({"duration_s": 0.0}, r"duration_s = 0\.0 must be a number > 0"),
+        ({"duration_s": math.nan}, "duration_s = nan"),
+        ({"duration_s": 1e-4}, "shorter than one control period"),
+        ({"duration_s": 1.0, "control_rate_hz": -100.0}, "control_rate_hz = -100.0"),
+        ({"duration_s": 1.0, "control_rate_hz": math.inf}, "control_rate_hz = inf"),
+        ({"duration_s": 1.0, "integration_rate_hz": 0}, "integration_rate_hz = 0 must"),
+        ({"duration_s": 1.0, "integration_rate_hz": 1000.0}, "integration_rate_hz = 1000 is"),
+        ({"duration_s": 1.0, "integration_rate_hz": True}, "integration_rate_hz = True"),
     ],
 )
 def test_invalid_inputs_raise_parameter_error(kwargs, pattern):
@@ -193,7 +201,7 @@ N_VMAP = 60  # control periods in the vmap checks
 
 def _run(params, road, ctrl=None):
     ctrl = SkyHook() if ctrl is None else ctrl
-    return closed_loop(PLANT, params, ctrl, road, n_steps=N_VMAP, dt_control=0.0025, n_substeps=5)
+    return closed_loop(PLANT, params, ctrl, road, duration_s=N_VMAP / 400.0)
 
 
 def _assert_traj_close(batched, i, single):
@@ -249,9 +257,8 @@ def _hook_commands(key):
         PARAMS,
         SkyHook(),
         SineRoad(0.01, 1.0),
-        n_steps=80,
-        dt_control=0.0025,
-        n_substeps=2,
+        duration_s=0.2,
+        integration_rate_hz=800.0,
         observer=_DelayedNoisyObserver(),
         key=key,
     )

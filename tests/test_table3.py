@@ -34,7 +34,7 @@ def test_residual_jacobian_matches_central_differences():
     @jax.jit
     def f(th):
         # wide sigmoid so the surrogate is smooth on the scale of the FD step
-        return table3_residuals(th, base, BOUNDS, unit, 200, 1 / 400, 5, 1e-2, (1.0, 1.0, 0.25))
+        return table3_residuals(th, base, BOUNDS, unit, 0.5, 400.0, 5, 1e-2, (1.0, 1.0, 0.25))
 
     theta = BOUNDS.to_theta(4e-5, 200.0, 0.01)
     jac = np.asarray(jax.jit(jax.jacfwd(f))(theta))

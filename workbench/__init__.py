@@ -47,7 +47,6 @@ from workbench.full_vehicle import (
     passive_damper,
     section22_damper,
     static_equilibrium,
-    true_observer,
 )
 from workbench.geometry import (
     TABLE_B1,
@@ -58,7 +57,9 @@ from workbench.geometry import (
     lower_arm_angle,
     upper_arm_angle,
 )
+from workbench.linear import DiscreteLinearModel, LinearModel
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_response, wk_weighted_rms
+from workbench.plant import Plant
 from workbench.quarter_car import (
     CALIBRATED,
     CALIBRATED_DAMPER,
@@ -80,15 +81,23 @@ from workbench.roads import (
     kmh_to_ms,
 )
 from workbench.sensors import (
-    HeldController,
     Measurements,
     PaperEstimator,
     SensorObserver,
     SensorSpec,
-    check_rates,
-    full_vehicle_loop,
 )
-from workbench.simulate import SimulationDiverged, Trajectory, closed_loop, simulate
+from workbench.simulate import (
+    ControlContext,
+    HeldController,
+    Observer,
+    SimulationDiverged,
+    Trajectory,
+    TrueStateObserver,
+    check_rates,
+    closed_loop,
+    loop_timing,
+    simulate,
+)
 from workbench.tracks import (
     TABLE5_SPEEDS_KMH,
     TABLE5_TARGET_MODES,
@@ -121,8 +130,10 @@ __all__ = [
     "TRACK_NAMES",
     # full vehicle
     "AttitudeCompensation",
+    "ControlContext",
     "Controller",
     "CornerSkyHook",
+    "DiscreteLinearModel",
     "DoubleWishboneGeometry",
     "FullVehicle",
     "FullVehicleObs",
@@ -131,13 +142,16 @@ __all__ = [
     "Groundhook",
     "HeldController",
     "HybridSkyGround",
+    "LinearModel",
     "MRDamperParams",
     "Measurements",
     "MixedController",
     "ModalResult",
     "PaperEstimator",
     "ParameterError",
+    "Observer",
     "Passive",
+    "Plant",
     "QuarterCar",
     "QuarterCarObs",
     "QuarterCarParams",
@@ -149,6 +163,7 @@ __all__ = [
     "SkyHook",
     "Track",
     "Trajectory",
+    "TrueStateObserver",
     "appendix_a_printed",
     "attitude_active",
     "attitude_demand",
@@ -162,7 +177,7 @@ __all__ = [
     "energy_per_cycle",
     "equivalent_damping",
     "four_wheel_road",
-    "full_vehicle_loop",
+    "loop_timing",
     "hysteretic_envelope",
     "iso8608_band",
     "iso8608_gd",
@@ -186,7 +201,6 @@ __all__ = [
     "simulate",
     "sinusoid_loop",
     "static_equilibrium",
-    "true_observer",
     "upper_arm_angle",
     "white_noise_road",
     "wk_response",

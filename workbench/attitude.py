@@ -117,7 +117,7 @@ class CornerSkyHook(Controller):
     def __check_init__(self) -> None:
         _check_currents("CornerSkyHook", self.i_min, self.i_max)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         on = skyhook_on(obs.v_s, obs.v_s - obs.v_u)
         return state, jnp.where(on, self.i_max, self.i_min)
 
@@ -172,7 +172,7 @@ class AttitudeCompensation(Controller):
         g = _geometry("AttitudeCompensation", params.l_f, params.l_r, params.b_f, params.b_r)
         return cls(g, **kw)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         a, b = self.geometry.levers()
         v_rel = obs.v_s - obs.v_u
         on = attitude_demand(obs.theta, obs.phi, v_rel, a, b, eq7=self.eq7)
@@ -214,7 +214,7 @@ class MixedController(Controller):
         g = _geometry("MixedController", params.l_f, params.l_r, params.b_f, params.b_r)
         return cls(g, **kw)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         a, b = self.geometry.levers()
         v_rel = obs.v_s - obs.v_u
         vertical = skyhook_on(obs.v_s, v_rel)

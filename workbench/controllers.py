@@ -1,13 +1,14 @@
 """Semi-active control laws as pure ``init``/``step`` functions.
 
-Every controller is an immutable module with ``init() -> state`` and
-``step(state, obs) -> (state, current_command)``; ``obs`` carries measured or
+Every controller is an immutable module with ``init(plant, params) -> state`` and
+``step(state, obs, ctx) -> (state, current_command)``; ``obs`` carries measured or
 estimated signals (``v_s``, ``v_u``, ``a_s`` in SI units). Currents in A.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import abc
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -31,13 +32,25 @@ __all__ = [
 
 
 class Controller(eqx.Module):
-    """Interface: ``init() -> state``, ``step(state, obs) -> (state, current)``."""
+    """Interface of every controller, for both plants.
 
-    def init(self) -> Any:
+    ``init(plant, params) -> state`` and ``step(state, obs, ctx) -> (state, currents)``:
+    ``obs`` is what the observer hands over (true or estimated signals, SI units),
+    ``ctx`` a :class:`workbench.simulate.ControlContext` (time, road preview); the
+    currents [A] are a scalar or one per damper. Per-corner laws read ``obs.v_s``,
+    ``obs.v_u`` and ``obs.a_s``, which are scalars on the quarter car and (4,) arrays
+    on the full vehicle, so the same law runs on both. ``preview_steps`` is the number
+    of road samples ahead the controller wants in ``ctx.preview``.
+    """
+
+    preview_steps: ClassVar[int] = 0
+
+    def init(self, plant: Any, params: Any) -> Any:
         return ()
 
-    def step(self, state: Any, obs: Any):  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def step(self, state: Any, obs: Any, ctx: Any):
+        """One control period: the new state and the current command(s) [A]."""
 
 
 def _check_limits(owner: str, i_min: float, i_max: float) -> None:
@@ -55,7 +68,7 @@ class Passive(Controller):
     def __check_init__(self) -> None:
         check_range("Passive", "current", self.current, 0.0, 3.0)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         return state, jnp.asarray(self.current, dtype=jnp.result_type(obs.v_s))
 
 
@@ -73,7 +86,7 @@ class SkyHook(Controller):
     def __check_init__(self) -> None:
         _check_limits("SkyHook", self.i_min, self.i_max)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         on = skyhook_on(obs.v_s, obs.v_s - obs.v_u)
         return state, jnp.where(on, self.i_max, self.i_min)
 
@@ -94,7 +107,7 @@ class SmoothSkyHook(Controller):
         check_positive("SmoothSkyHook", "width", self.width)
         _check_limits("SmoothSkyHook", self.i_min, self.i_max)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         s = obs.v_s * (obs.v_s - obs.v_u) / self.width
         return state, self.i_min + (self.i_max - self.i_min) * jax.nn.sigmoid(s)
 
@@ -108,7 +121,7 @@ class Groundhook(Controller):
     def __check_init__(self) -> None:
         _check_limits("Groundhook", self.i_min, self.i_max)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         on = -obs.v_u * (obs.v_s - obs.v_u) >= 0.0
         return state, jnp.where(on, self.i_max, self.i_min)
 
@@ -128,7 +141,7 @@ class HybridSkyGround(Controller):
         check_range("HybridSkyGround", "weight", self.weight, 0.0, 1.0)
         _check_limits("HybridSkyGround", self.i_min, self.i_max)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         v_rel = obs.v_s - obs.v_u
         sky = (obs.v_s * v_rel >= 0.0).astype(v_rel.dtype)
         gnd = (-obs.v_u * v_rel >= 0.0).astype(v_rel.dtype)
@@ -145,7 +158,7 @@ class ADD(Controller):
     def __check_init__(self) -> None:
         _check_limits("ADD", self.i_min, self.i_max)
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         on = obs.a_s * (obs.v_s - obs.v_u) > 0.0
         return state, jnp.where(on, self.i_max, self.i_min)
 
@@ -200,7 +213,7 @@ class FuzzyController(Controller):
         """Table C1 as output levels, rows dz_s, columns dz_s - dz_u (NB..PB)."""
         return np.array([[_OUTPUT_LEVEL[c] for c in row] for row in FUZZY_TABLE_C1])
 
-    def step(self, state, obs):
+    def step(self, state, obs, ctx):
         mu_s = _tri_memberships(obs.v_s / self.v_s_scale)
         mu_r = _tri_memberships((obs.v_s - obs.v_u) / self.v_rel_scale)
         w = mu_s[:, None] * mu_r[None, :]

@@ -24,7 +24,7 @@ displacements under the tyres (m).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -39,6 +39,7 @@ from workbench.damper import (
     coil_current_rate,
     equivalent_damping,
 )
+from workbench.plant import Plant
 from workbench.validate import ParameterError, check_positive, check_range
 
 __all__ = [
@@ -62,12 +63,23 @@ __all__ = [
     "state_space",
     "static_equilibrium",
     "stiffness_matrix",
-    "true_observer",
 ]
 
 CORNERS = ("LF", "RF", "LR", "RR")
 N_DOF = 7
 N_STATES = 22
+STATE_NAMES = (
+    "z_g",
+    "theta",
+    "phi",
+    *(f"z_u_{c}" for c in CORNERS),
+    "v_g",
+    "theta_rate",
+    "phi_rate",
+    *(f"v_u_{c}" for c in CORNERS),
+    *(f"z_bw_{c}" for c in CORNERS),
+    *(f"i_coil_{c}" for c in CORNERS),
+)
 
 # Appendix A: heave, pitch, roll, then the four wheel modes [Hz].
 APPENDIX_A_FREQUENCIES_HZ = (1.15, 1.21, 1.39, 6.31, 6.32, 6.78, 6.79)
@@ -491,7 +503,7 @@ SIGNAL_SETS = {
 }
 
 
-class FullVehicle(eqx.Module):
+class FullVehicle(Plant):
     """Nonlinear 7-DOF plant with four Bouc-Wen MR dampers and coil lags.
 
     Attributes
@@ -506,9 +518,13 @@ class FullVehicle(eqx.Module):
         equals it. ``None`` uses the general power. :meth:`for_params` picks it.
     """
 
+    state_names: ClassVar[tuple[str, ...]] = STATE_NAMES
+    n_positions: ClassVar[int] = N_DOF
+    input_names: ClassVar[tuple[str, ...]] = tuple(f"current_{c}" for c in CORNERS)
+    road_names: ClassVar[tuple[str, ...]] = tuple(f"road_{c}" for c in CORNERS)
+
     signal_set: str = eqx.field(static=True, default="full")
     bw_n: int | None = eqx.field(static=True, default=None)
-    n_states: int = eqx.field(static=True, default=N_STATES)
 
     def __check_init__(self) -> None:
         if self.signal_set not in SIGNAL_SETS:
@@ -528,7 +544,7 @@ class FullVehicle(eqx.Module):
         integer = n.size == 1 and float(n[0]).is_integer() and 1 <= n[0] <= 10
         return cls(signal_set=signal_set, bw_n=int(n[0]) if integer else None)
 
-    def initial_state(self, params: FullVehicleParams) -> jax.Array:
+    def rest_state(self, params: FullVehicleParams) -> jax.Array:
         """Static equilibrium, zero Bouc-Wen states, coil currents at ``i_min``."""
         i0 = jnp.broadcast_to(jnp.asarray(params.damper.i_min, dtype=float), (4,))
         x0 = jnp.zeros(N_STATES).at[18:22].set(i0)
@@ -567,15 +583,18 @@ class FullVehicle(eqx.Module):
             f = jnp.maximum(f, -params.tyre_preload)
         return f
 
+    def damper_force(self, x: jax.Array, params: FullVehicleParams) -> jax.Array:
+        """Force of the four dampers (4,) [N], positive when resisting extension."""
+        _, _, defl, v_rel = self.corner_kinematics(x, params)
+        return bouc_wen_force(params.damper, defl, v_rel, x[14:18], x[18:22])
+
     def _forces(self, x, road, params):
         _, v_s, defl, v_rel = self.corner_kinematics(x, params)
         f_damper = bouc_wen_force(params.damper, defl, v_rel, x[14:18], x[18:22])
         f_body = -params.k_s * defl - f_damper  # force on the body at each corner, up
         return v_s, defl, v_rel, f_damper, f_body, self.tyre_force(x, road, params)
 
-    def rhs(self, x: jax.Array, u: jax.Array, road: jax.Array, params: FullVehicleParams):
-        """State derivative: Newton-Euler for the body and the wheels, eq. (A-1) with MR forces."""
-        _, _, v_rel, _, f_body, f_tyre = self._forces(x, road, params)
+    def _accelerations(self, x, f_body, f_tyre, params):
         a, b = params.pitch_levers, params.roll_levers
         # Elementwise sums, not a dot product: a fused multiply-add would leave a
         # rounding residue that excites roll on a symmetric vehicle and road.
@@ -587,6 +606,21 @@ class FullVehicle(eqx.Module):
             ]
         )
         acc_wheel = (f_tyre - f_body) / params.m_u
+        return acc_body, acc_wheel
+
+    def accelerations(self, x, f_damper, road, params: FullVehicleParams) -> jax.Array:
+        """``q''`` (7,) by Newton-Euler, eq. (A-1), with the damper forces given."""
+        _, _, defl, _ = self.corner_kinematics(x, params)
+        f_body = -params.k_s * defl - f_damper
+        acc_body, acc_wheel = self._accelerations(
+            x, f_body, self.tyre_force(x, road, params), params
+        )
+        return jnp.concatenate([acc_body, acc_wheel])
+
+    def rhs(self, x: jax.Array, u: jax.Array, road: jax.Array, params: FullVehicleParams):
+        """State derivative: Newton-Euler for the body and the wheels, eq. (A-1) with MR forces."""
+        _, _, v_rel, _, f_body, f_tyre = self._forces(x, road, params)
+        acc_body, acc_wheel = self._accelerations(x, f_body, f_tyre, params)
         zdot = self._bouc_wen_zdot(params.damper, v_rel, x[14:18])
         cmd = jnp.broadcast_to(u, (4,))
         idot = coil_current_rate(params.damper, x[18:22], cmd)
@@ -596,13 +630,8 @@ class FullVehicle(eqx.Module):
         """Body acceleration above each damper (4,) [m/s^2]."""
         return xdot[7] + params.pitch_levers * xdot[8] + params.roll_levers * xdot[9]
 
-    def observe(self, x: jax.Array, xdot: jax.Array, params: FullVehicleParams | None = None):
-        """True-state observation (needs ``params`` for the corner levers)."""
-        if params is None:
-            raise ParameterError(
-                "FullVehicle.observe needs the vehicle parameters (corner levers); simulate "
-                "with observer=true_observer() or a workbench.sensors.SensorObserver"
-            )
+    def observe(self, x: jax.Array, xdot: jax.Array, road, params: FullVehicleParams):
+        """True-state observation for the controller (corner signals need the levers)."""
         _, v_s, _, _ = self.corner_kinematics(x, params)
         return FullVehicleObs(
             v_s=v_s,
@@ -612,6 +641,23 @@ class FullVehicle(eqx.Module):
             phi=x[2],
             a_g=xdot[7],
         )
+
+    def linear_outputs(self, x, acc, f_damper, road, params: FullVehicleParams) -> dict:
+        """Heave, pitch and roll accelerations (m/s^2, rad/s^2), pitch and roll (rad),
+        suspension travel (4, m), dynamic tyre load (4, N), relative velocity (4, m/s)
+        and damper force (4, N)."""
+        _, _, defl, v_rel = self.corner_kinematics(x, params)
+        return {
+            "body_acc": acc[0],
+            "pitch_acc": acc[1],
+            "roll_acc": acc[2],
+            "pitch": x[1],
+            "roll": x[2],
+            "suspension_travel": defl,
+            "tyre_load": params.k_t * (road - x[3:7]),
+            "relative_velocity": v_rel,
+            "damper_force": f_damper,
+        }
 
     def signals(self, x: jax.Array, xdot: jax.Array, road: jax.Array, params: FullVehicleParams):
         """Named output signals (SI, angles in rad) at one instant."""
@@ -638,21 +684,6 @@ class FullVehicle(eqx.Module):
             "road": lambda: jnp.broadcast_to(road, (4,)),
         }
         return {n: every[n]() for n in names}
-
-
-class _TrueObserver(eqx.Module):
-    """Hands the controller the true full-vehicle signals (needs the parameters)."""
-
-    def init(self, plant, params):
-        return params
-
-    def step(self, state, plant, x, xdot, road_value, t, key):
-        return state, plant.observe(x, xdot, state)
-
-
-def true_observer() -> _TrueObserver:
-    """Observer for :func:`workbench.simulate.closed_loop` that passes the true state."""
-    return _TrueObserver()
 
 
 # Calibrated to the modal frequencies of Appendix A by ``identification.modal.calibrate``

@@ -9,7 +9,7 @@ Bouc-Wen state and the coil current (A). Input ``u``: commanded current (A).
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -29,6 +29,7 @@ from workbench.geometry import (
     damper_dip_angle,
     lambda_closed_form,
 )
+from workbench.plant import Plant
 from workbench.validate import check_positive
 
 __all__ = [
@@ -109,42 +110,63 @@ class QuarterCarObs(NamedTuple):
     x_rel: jax.Array  # suspension deflection z_s - z_u [m]
 
 
-class QuarterCar(eqx.Module):
+class QuarterCar(Plant):
     """Nonlinear quarter-car plant of eq. (9) with the damper's internal states."""
 
-    n_states: int = eqx.field(static=True, default=6)
+    state_names: ClassVar[tuple[str, ...]] = ("z_s", "z_u", "v_s", "v_u", "z_bw", "i_coil")
+    n_positions: ClassVar[int] = 2
+    input_names: ClassVar[tuple[str, ...]] = ("current",)
+    road_names: ClassVar[tuple[str, ...]] = ("road",)
 
-    def initial_state(self, params: QuarterCarParams) -> jax.Array:
+    def rest_state(self, params: QuarterCarParams) -> jax.Array:
         """Static equilibrium, zero Bouc-Wen state, current at ``i_min``."""
         return jnp.zeros(6).at[5].set(params.damper.i_min)
+
+    def initial_state(self, params: QuarterCarParams, road0=None) -> jax.Array:
+        """Static equilibrium on the road at height ``road0`` [m] (level road at 0 if
+        ``None``): both masses at the road height, so spring, damper and tyre are
+        unloaded by the road, zero velocities and Bouc-Wen state, current at ``i_min``."""
+        x = self.rest_state(params)
+        if road0 is None:
+            return x
+        r0 = jnp.asarray(road0, dtype=x.dtype)
+        return x.at[0].set(r0).at[1].set(r0)
 
     def initial_command(self, params: QuarterCarParams) -> jax.Array:
         """Current command before the first control instant."""
         return jnp.asarray(params.damper.i_min)
 
+    def damper_force(self, x: jax.Array, params: QuarterCarParams) -> jax.Array:
+        """Damper force F [N] of eq. (1)-(3)."""
+        z_s, z_u, v_s, v_u, z_bw, i_coil = x
+        return bouc_wen_force(params.damper, z_s - z_u, v_s - v_u, z_bw, i_coil)
+
     def forces(self, x: jax.Array, road: jax.Array, params: QuarterCarParams):
         """Damper force F, suspension force F_d on the lower arm (B-7) and tyre force."""
-        z_s, z_u, v_s, v_u, z_bw, i_coil = x
-        f_damper = bouc_wen_force(params.damper, z_s - z_u, v_s - v_u, z_bw, i_coil)
+        f_damper = self.damper_force(x, params)
+        return (f_damper, *self._arm_and_tyre(x, f_damper, road, params))
+
+    def _arm_and_tyre(self, x, f_damper, road, params):
+        z_s, z_u = x[0], x[1]
         f_d = (params.k_s * (z_u - z_s) - f_damper) / jnp.cos(params.beta)
         f_tyre = params.k_t * (road - z_u)
-        return f_damper, f_d, f_tyre
+        return f_d, f_tyre
+
+    def accelerations(self, x, f_damper, road, params: QuarterCarParams) -> jax.Array:
+        """Eq. (9): ``m_s z_s'' = lambda F_d`` and ``m_u z_u'' = -lambda F_d + k_t (z_r - z_u)``."""
+        f_d, f_tyre = self._arm_and_tyre(x, f_damper, road, params)
+        lam = params.lam
+        return jnp.stack([lam * f_d / params.m_s, (-lam * f_d + f_tyre) / params.m_u])
 
     def rhs(self, x: jax.Array, u: jax.Array, road: jax.Array, params: QuarterCarParams):
-        """State derivative, eq. (9).
-
-        ``m_s z_s'' = lambda F_d`` and ``m_u z_u'' = -lambda F_d + k_t (z_r - z_u)``.
-        """
+        """State derivative, eq. (9), with the damper's Bouc-Wen state and coil lag."""
         _, _, v_s, v_u, z_bw, i_coil = x
-        _, f_d, f_tyre = self.forces(x, road, params)
-        lam = params.lam
-        a_s = lam * f_d / params.m_s
-        a_u = (-lam * f_d + f_tyre) / params.m_u
+        a_s, a_u = self.accelerations(x, self.damper_force(x, params), road, params)
         zdot = bouc_wen_zdot(params.damper, v_s - v_u, z_bw)
         idot = coil_current_rate(params.damper, i_coil, u)
         return jnp.stack([v_s, v_u, a_s, a_u, zdot, idot])
 
-    def observe(self, x: jax.Array, xdot: jax.Array) -> QuarterCarObs:
+    def observe(self, x: jax.Array, xdot: jax.Array, road, params) -> QuarterCarObs:
         """True-state observation for the controller."""
         return QuarterCarObs(v_s=x[2], v_u=x[3], a_s=xdot[2], x_rel=x[0] - x[1])
 
@@ -162,6 +184,17 @@ class QuarterCar(eqx.Module):
             "damper_force": f_damper,
             "current": x[5],
             "road": road,
+        }
+
+    def linear_outputs(self, x, acc, f_damper, road, params: QuarterCarParams) -> dict:
+        """Body acceleration [m/s^2], suspension travel [m], dynamic tyre load [N],
+        relative velocity [m/s] and damper force [N]."""
+        return {
+            "body_acc": acc[0],
+            "suspension_travel": x[0] - x[1],
+            "tyre_load": params.k_t * (road - x[1]),
+            "relative_velocity": x[2] - x[3],
+            "damper_force": f_damper,
         }
 
 

@@ -14,9 +14,9 @@ The sensor model and the estimator are separate modules so that another estimato
   roll rates at the centre of mass, moves them to the four corners with the geometric
   layout, and gives each damper's relative velocity.
 
-The simulator calls the observer once per step of ``1 / rate_hz``; controllers that
-run slower are wrapped in :class:`HeldController`. :func:`full_vehicle_loop` puts the
-pieces together.
+The simulator (:func:`workbench.simulate.closed_loop`) calls the observer once per
+step of ``1 / rate_hz``; controllers that run slower are wrapped in
+:class:`workbench.simulate.HeldController`.
 """
 
 from __future__ import annotations
@@ -30,18 +30,15 @@ import jax
 import jax.numpy as jnp
 import scipy.signal
 
-from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, true_observer
-from workbench.simulate import closed_loop
+from workbench.full_vehicle import FullVehicleObs, FullVehicleParams
+from workbench.simulate import Observer
 from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
-    "HeldController",
     "Measurements",
     "PaperEstimator",
     "SensorObserver",
     "SensorSpec",
-    "check_rates",
-    "full_vehicle_loop",
 ]
 
 N_CHANNELS = 11  # a_s (4), a_u (4), IMU a_g, theta, phi
@@ -181,9 +178,13 @@ class SensorSpec(eqx.Module):
         they are drawn from ``key``.
         """
         raw = self.sample(plant, x, xdot, params, key, normal)
-        b, a = _butter(self.lowpass_order, float(self.lowpass_hz), float(self.rate_hz))
-        state, y = _iir_step(b, a, state, raw)
+        state, y = self.lowpass(state, raw)
         return state, Measurements(y[0:4], y[4:8], y[8], y[9], y[10])
+
+    def lowpass(self, state, raw: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The anti-alias Butterworth low-pass on one raw sample (11,) of the channels."""
+        b, a = _butter(self.lowpass_order, float(self.lowpass_hz), float(self.rate_hz))
+        return _iir_step(b, a, state, raw)
 
 
 class _Layout(NamedTuple):
@@ -239,7 +240,7 @@ class PaperEstimator(eqx.Module):
         return (layout, z), obs
 
 
-class SensorObserver(eqx.Module):
+class SensorObserver(Observer):
     """Observer hook for :func:`workbench.simulate.closed_loop`: sensors then estimator.
 
     ``noise`` optionally holds the standard normal draws of the whole run, shape
@@ -252,6 +253,14 @@ class SensorObserver(eqx.Module):
     estimator: Any = PaperEstimator()
     noise: jax.Array | None = None
 
+    def __check_init__(self) -> None:
+        est_rate = getattr(self.estimator, "rate_hz", None)
+        if est_rate is not None and est_rate != self.sensors.rate_hz:
+            raise ParameterError(
+                f"estimator rate_hz = {est_rate:g} differs from sensor rate_hz = "
+                f"{self.sensors.rate_hz:g}; allowed: the sensor rate"
+            )
+
     def with_noise(self, key: jax.Array, n_samples: int) -> SensorObserver:
         """A copy with the noise draws of ``n_samples`` samples taken from ``key``.
 
@@ -262,6 +271,16 @@ class SensorObserver(eqx.Module):
         table = jax.random.normal(key, (n_samples, N_CHANNELS), dtype=jnp.float32)
         table = table.astype(jnp.result_type(float))
         return SensorObserver(self.sensors, self.estimator, table)
+
+    @property
+    def rate_hz(self) -> float:
+        """Sample rate of the sensors [Hz]."""
+        return self.sensors.rate_hz
+
+    def prepare(self, key: jax.Array, n_samples: int) -> SensorObserver:
+        """With no noise table, a copy whose table is drawn from ``key`` (see
+        :meth:`with_noise`); else unchanged. The simulator calls it before a run."""
+        return self.with_noise(key, n_samples) if self.noise is None else self
 
     def init(self, plant, params):
         return params, self.sensors.init(), self.estimator.init(plant, params)
@@ -280,116 +299,3 @@ class SensorObserver(eqx.Module):
         s_state, meas = self.sensors.step(s_state, plant, x, xdot, params, key, normal)
         e_state, obs = self.estimator.step(e_state, meas)
         return (params, s_state, e_state), obs
-
-
-def check_rates(sensor_rate_hz: float, control_rate_hz: float) -> int:
-    """Number of sensor samples per control period; the ratio must be a whole number.
-
-    Raises
-    ------
-    ParameterError
-        If either rate is not positive or ``sensor_rate_hz`` is not an integer
-        multiple of ``control_rate_hz``.
-    """
-    for name, v in (("sensor_rate_hz", sensor_rate_hz), ("control_rate_hz", control_rate_hz)):
-        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise ParameterError(f"{name} = {v!r} must be a number > 0")
-    ratio = sensor_rate_hz / control_rate_hz
-    k = round(ratio)
-    if k < 1 or abs(ratio - k) > 1e-9 * max(ratio, 1.0):
-        raise ParameterError(
-            f"sensor_rate_hz = {sensor_rate_hz:g} is not an integer multiple of "
-            f"control_rate_hz = {control_rate_hz:g} (ratio {ratio:.6g})"
-        )
-    return k
-
-
-class HeldController(eqx.Module):
-    """Runs ``inner`` every ``hold`` calls and holds its (4,) command in between.
-
-    The simulator steps at the sensor rate; this makes the controller run at
-    ``sensor rate / hold``. Scalar commands are broadcast to the four corners.
-    """
-
-    inner: Any
-    hold: int = eqx.field(static=True, default=1)
-
-    def __check_init__(self) -> None:
-        if not (isinstance(self.hold, int) and self.hold >= 1):
-            raise ParameterError(f"HeldController.hold = {self.hold!r} must be an integer >= 1")
-
-    def init(self):
-        return self.inner.init(), jnp.zeros((), dtype=jnp.int32), jnp.zeros(4)
-
-    def step(self, state, obs):
-        c_state, count, last = state
-        new_c, u = self.inner.step(c_state, obs)
-        u = jnp.broadcast_to(jnp.asarray(u, dtype=jnp.result_type(obs.v_s)), (4,))
-        if self.hold == 1:
-            return (new_c, count, u), u
-        fire = count % self.hold == 0
-        u = jnp.where(fire, u, last)
-        c_state = jax.tree_util.tree_map(lambda n, o: jnp.where(fire, n, o), new_c, c_state)
-        return (c_state, count + 1, u), u
-
-
-def full_vehicle_loop(
-    plant,
-    params: FullVehicleParams,
-    controller,
-    road,
-    *,
-    duration_s: float,
-    observer=None,
-    control_rate_hz: float = 400.0,
-    integration_rate_hz: float = 2000.0,
-    key: jax.Array | None = None,
-):
-    """Pure closed loop of the full vehicle with sensors (traceable, ``vmap``-able).
-
-    The simulator steps at the observer's sensor rate (``observer.sensors.rate_hz``,
-    or ``control_rate_hz`` for a true-state observer); the controller runs at
-    ``control_rate_hz`` through :class:`HeldController`; the plant is integrated by RK4
-    at ``integration_rate_hz``. A :class:`SensorObserver` without a noise table gets
-    one drawn from ``key``. Returns the :class:`workbench.simulate.Trajectory`.
-
-    Raises
-    ------
-    ParameterError
-        If the sensor rate is not a multiple of the control rate, the integration
-        rate not a multiple of the sensor rate, or ``duration_s`` not positive.
-    """
-    if observer is None:
-        observer = true_observer()
-    sensor_rate = getattr(getattr(observer, "sensors", None), "rate_hz", control_rate_hz)
-    hold = check_rates(sensor_rate, control_rate_hz)
-    est_rate = getattr(getattr(observer, "estimator", None), "rate_hz", sensor_rate)
-    if est_rate != sensor_rate:
-        raise ParameterError(
-            f"estimator rate_hz = {est_rate:g} differs from sensor rate_hz = {sensor_rate:g}"
-        )
-    ratio = integration_rate_hz / sensor_rate
-    n_sub = round(ratio)
-    if n_sub < 1 or abs(ratio - n_sub) > 1e-9 * ratio:
-        raise ParameterError(
-            f"integration_rate_hz = {integration_rate_hz:g} is not an integer multiple of "
-            f"the sensor rate {sensor_rate:g} Hz"
-        )
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise ParameterError(f"duration_s = {duration_s!r} must be > 0")
-    dt = 1.0 / sensor_rate
-    n_steps = round(duration_s * sensor_rate)
-    key = jax.random.PRNGKey(0) if key is None else key
-    if isinstance(observer, SensorObserver) and observer.noise is None:
-        observer = observer.with_noise(jax.random.fold_in(key, 0x5E45), n_steps)
-    return closed_loop(
-        plant,
-        params,
-        HeldController(controller, hold),
-        road,
-        n_steps=n_steps,
-        dt_control=dt,
-        n_substeps=n_sub,
-        observer=observer,
-        key=key,
-    )

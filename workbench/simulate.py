@@ -1,9 +1,19 @@
-"""Closed-loop simulator: ``lax.scan`` over control periods, RK4 substeps inside.
+"""The one closed-loop simulator, for every plant: ``lax.scan`` with RK4 substeps inside.
 
-The controller runs every ``dt_control`` seconds (400 Hz default) and its
-current command is held (zero-order hold) while the plant is integrated with
-``n_substeps`` fixed RK4 steps (5 -> 2 kHz default). The same pure function is
-``vmap``-able over roads, parameters and controller gains.
+Three rates, in Hz: the plant is integrated by fixed RK4 steps at
+``integration_rate_hz`` (2 kHz default); the observer samples its sensors at its own
+``rate_hz`` (the control rate when it has none); the controller runs at
+``control_rate_hz`` (400 Hz default) and its current command is held (zero-order
+hold) in between (:class:`HeldController` when the sensors run faster). The integration
+rate must be a whole multiple of the sensor rate, and that of the control rate.
+
+Interfaces (see ``docs/architecture.md``):
+
+- plant: :class:`workbench.plant.Plant`;
+- controller: ``init(plant, params) -> state``, ``step(state, obs, ctx) -> (state,
+  currents)`` with ``ctx`` a :class:`ControlContext` (time, road preview);
+- observer: ``init(plant, params) -> state``, ``step(state, plant, x, xdot, road, t,
+  key) -> (state, obs)``, an optional ``rate_hz`` and ``prepare(key, n_samples)``.
 
 Speed: the road is evaluated once per period at all RK4 stage times (one
 vectorised call), the substeps are an inner loop (flat compile time), the named
@@ -29,10 +39,17 @@ import workbench._xla_flags  # noqa: F401  (must precede the first JAX computati
 from workbench.validate import ParameterError
 
 __all__ = [
+    "ControlContext",
+    "HeldController",
+    "LoopTiming",
+    "Observer",
     "SimulationDiverged",
     "Trajectory",
     "TrueStateObserver",
+    "check_finite",
+    "check_rates",
     "closed_loop",
+    "loop_timing",
     "rk4_step",
     "simulate",
 ]
@@ -54,14 +71,82 @@ class Trajectory(NamedTuple):
     signals: dict[str, jax.Array]
 
 
-class TrueStateObserver(eqx.Module):
-    """Observer that hands the controller the true plant signals."""
+class ControlContext(NamedTuple):
+    """What a controller knows besides its observation.
+
+    ``t`` [s] is the time of the step; ``preview`` the road ahead, shape
+    ``(controller.preview_steps, *road_shape)`` [m], sampled every control period
+    from ``t + 1/control_rate_hz`` on (zeros where the run gives no preview).
+    """
+
+    t: jax.Array
+    preview: jax.Array
+
+
+class Observer(eqx.Module):
+    """Interface of an observer (true state, sensors + estimator, Kalman filter).
+
+    An observer may have a ``rate_hz`` attribute, its sample rate [Hz]; without one
+    it runs at the control rate.
+    """
+
+    def init(self, plant, params) -> Any:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, state, plant, x, xdot, road, t, key):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def prepare(self, key: jax.Array, n_samples: int) -> Observer:
+        """A copy ready for a run of ``n_samples`` samples (noise tables, ...)."""
+        return self
+
+
+class TrueStateObserver(Observer):
+    """Hands the controller the true plant signals (:meth:`Plant.observe`)."""
 
     def init(self, plant, params) -> Any:
-        return ()
+        return params
 
-    def step(self, state, plant, x, xdot, road_value, t, key):
-        return state, plant.observe(x, xdot)
+    def step(self, state, plant, x, xdot, road, t, key):
+        return state, plant.observe(x, xdot, road, state)
+
+
+class HeldController(eqx.Module):
+    """Runs ``inner`` every ``hold`` calls and holds its command in between.
+
+    The simulator steps at the sensor rate; this makes the controller run at
+    ``sensor rate / hold``. The command is broadcast to ``input_shape``.
+    """
+
+    inner: Any
+    hold: int = eqx.field(static=True, default=1)
+    input_shape: tuple[int, ...] = eqx.field(static=True, default=(4,))
+
+    def __check_init__(self) -> None:
+        if not (isinstance(self.hold, int) and self.hold >= 1):
+            raise ParameterError(f"HeldController.hold = {self.hold!r} must be an integer >= 1")
+
+    @property
+    def preview_steps(self) -> int:
+        return int(getattr(self.inner, "preview_steps", 0))
+
+    def init(self, plant, params):
+        return (
+            self.inner.init(plant, params),
+            jnp.zeros((), dtype=jnp.int32),
+            jnp.zeros(self.input_shape),
+        )
+
+    def step(self, state, obs, ctx: ControlContext):
+        c_state, count, last = state
+        new_c, u = self.inner.step(c_state, obs, ctx)
+        u = jnp.broadcast_to(jnp.asarray(u, dtype=jnp.result_type(obs.v_s)), self.input_shape)
+        if self.hold == 1:
+            return (new_c, count, u), u
+        fire = count % self.hold == 0
+        u = jnp.where(fire, u, last)
+        c_state = jax.tree_util.tree_map(lambda n, o: jnp.where(fire, n, o), new_c, c_state)
+        return (c_state, count + 1, u), u
 
 
 def _rk4(rhs, x, u, r0, r1, r2, params, h):
@@ -89,25 +174,140 @@ def _stage_times(t: jax.Array, dt_control: float, n_substeps: int) -> jax.Array:
     return jnp.stack([t_j, t_j + 0.5 * h, t_j + h], axis=-1)
 
 
+class LoopTiming(NamedTuple):
+    """The static step counts of one run (see :func:`loop_timing`)."""
+
+    n_steps: int  # observer samples in the run
+    dt: float  # observer sample period [s]
+    n_substeps: int  # RK4 steps per sample
+    hold: int  # samples per control period
+    control_dt: float  # control period [s]
+
+
+def _whole_ratio(fast_name: str, fast: float, slow_name: str, slow: float) -> int:
+    ratio = fast / slow
+    k = round(ratio)
+    if k < 1 or abs(ratio - k) > 1e-9 * max(ratio, 1.0):
+        raise ParameterError(
+            f"{fast_name} = {fast:g} is not an integer multiple of {slow_name} = {slow:g} "
+            f"(ratio {ratio:.6g}); allowed: k x {slow:g} Hz for a whole k >= 1"
+        )
+    return k
+
+
+def check_rates(sensor_rate_hz: float, control_rate_hz: float) -> int:
+    """Number of sensor samples per control period; the ratio must be a whole number.
+
+    Raises
+    ------
+    ParameterError
+        If either rate is not positive or ``sensor_rate_hz`` is not an integer
+        multiple of ``control_rate_hz``.
+    """
+    sensor = _check_rate("sensor_rate_hz", sensor_rate_hz)
+    control = _check_rate("control_rate_hz", control_rate_hz)
+    return _whole_ratio("sensor_rate_hz", sensor, "control_rate_hz", control)
+
+
+def _check_rate(name: str, v: Any) -> float:
+    if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        raise ParameterError(f"{name} = {v!r} must be a number > 0 (Hz)")
+    return float(v)
+
+
+def loop_timing(
+    duration_s: float,
+    control_rate_hz: float,
+    integration_rate_hz: float,
+    observer=None,
+) -> LoopTiming:
+    """Step counts of a run; checks every rate and that the ratios are whole numbers.
+
+    Raises
+    ------
+    ParameterError
+        If a rate or ``duration_s`` is not a positive number, the sensor rate is not
+        a whole multiple of the control rate, the integration rate not one of the
+        sensor rate, or the run is shorter than one control period.
+    """
+    control = _check_rate("control_rate_hz", control_rate_hz)
+    integ = _check_rate("integration_rate_hz", integration_rate_hz)
+    rate = getattr(observer, "rate_hz", None)
+    sensor = control if rate is None else _check_rate("observer rate_hz", rate)
+    est_rate = getattr(getattr(observer, "estimator", None), "rate_hz", None)
+    if est_rate is not None and rate is not None and est_rate != sensor:
+        raise ParameterError(
+            f"estimator rate_hz = {est_rate:g} differs from sensor rate_hz = {sensor:g}; "
+            f"allowed: the sensor rate"
+        )
+    hold = _whole_ratio("sensor_rate_hz", sensor, "control_rate_hz", control)
+    n_sub = _whole_ratio("integration_rate_hz", integ, "the sensor rate", sensor)
+    if not (isinstance(duration_s, int | float) and math.isfinite(duration_s) and duration_s > 0):
+        raise ParameterError(f"duration_s = {duration_s!r} must be a number > 0 (s)")
+    dt = 1.0 / sensor
+    n_steps = round(duration_s * sensor)
+    if n_steps < hold:
+        raise ParameterError(
+            f"duration_s = {duration_s!r} s is shorter than one control period "
+            f"(1 / control_rate_hz = {1.0 / control:g} s)"
+        )
+    return LoopTiming(n_steps, dt, n_sub, hold, 1.0 / control)
+
+
+def _input_shape(plant) -> tuple[int, ...]:
+    names = getattr(plant, "input_names", ("current",))
+    return () if len(names) == 1 else (len(names),)
+
+
+def _prepare(plant, controller, observer, key, timing: LoopTiming):
+    observer = TrueStateObserver() if observer is None else observer
+    key = jax.random.PRNGKey(0) if key is None else key
+    prepare = getattr(observer, "prepare", None)
+    if prepare is not None:
+        observer = prepare(jax.random.fold_in(key, 0x5E45), timing.n_steps)
+    if timing.hold > 1 or len(_input_shape(plant)) > 0:
+        controller = HeldController(controller, timing.hold, _input_shape(plant))
+    return controller, observer, key
+
+
 def closed_loop(
     plant,
     params,
     controller,
     road,
     *,
-    n_steps: int,
-    dt_control: float,
-    n_substeps: int,
-    x0: jax.Array | None = None,
+    duration_s: float,
+    control_rate_hz: float = 400.0,
+    integration_rate_hz: float = 2000.0,
     observer=None,
     key: jax.Array | None = None,
+    x0: jax.Array | None = None,
+    preview: bool = True,
 ) -> Trajectory:
-    """Pure closed loop (traceable; no divergence check). See :func:`simulate`."""
-    observer = TrueStateObserver() if observer is None else observer
-    key = jax.random.PRNGKey(0) if key is None else key
+    """Pure closed loop (traceable, ``vmap``-able; no divergence check).
+
+    See :func:`simulate` for the arguments. The rates and the duration are static
+    (Python numbers); everything else may be traced.
+    """
+    timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
+    return _scan(plant, params, controller, road, timing, x0, observer, key, preview)
+
+
+def _preview(road, t, n: int, dt: float, on: bool):
+    if n == 0:
+        return jnp.zeros((0, *jnp.shape(road(t))))
+    ts = t + dt * jnp.arange(1, n + 1)
+    vals = jax.vmap(road)(ts)
+    return vals if on else jnp.zeros_like(vals)
+
+
+def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key, preview):
+    controller, observer, key = _prepare(plant, controller, observer, key, timing)
+    n_steps, dt_control, n_substeps = timing.n_steps, timing.dt, timing.n_substeps
     x0 = plant.initial_state(params) if x0 is None else x0
     h = dt_control / n_substeps
     road_at = jax.vmap(road)
+    n_preview = int(getattr(controller, "preview_steps", 0))
 
     def period(carry, k):
         x, u_prev, c_state, o_state = carry
@@ -116,7 +316,8 @@ def closed_loop(
         r = rs[0, 0]  # road at t (first stage of the first substep)
         xdot = plant.rhs(x, u_prev, r, params)
         o_state, obs = observer.step(o_state, plant, x, xdot, r, t, jax.random.fold_in(key, k))
-        c_state, u = controller.step(c_state, obs)
+        ctx = ControlContext(t, _preview(road, t, n_preview, timing.control_dt, preview))
+        c_state, u = controller.step(c_state, obs, ctx)
         u = jnp.asarray(u, dtype=x.dtype)
 
         def substep(xj, r3):
@@ -127,7 +328,7 @@ def closed_loop(
         return (xn, u, c_state, o_state), (x, u)
 
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
-    carry0 = (x0, u0, controller.init(), observer.init(plant, params))
+    carry0 = (x0, u0, controller.init(plant, params), observer.init(plant, params))
     _, (xs, us) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
     t = jnp.arange(n_steps) * dt_control
     # Signals need no loop: x, the command held before each instant and the road
@@ -149,21 +350,10 @@ def first_bad_step(traj: Trajectory, limit: float = STATE_LIMIT) -> jax.Array:
     return jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def _jitted_loop(dynamic, static, n_steps, dt_control, n_sub):
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _jitted_loop(dynamic, static, timing, preview):
     plant, params, controller, road, x0, observer, key = eqx.combine(dynamic, static)
-    traj = closed_loop(
-        plant,
-        params,
-        controller,
-        road,
-        n_steps=n_steps,
-        dt_control=dt_control,
-        n_substeps=n_sub,
-        x0=x0,
-        observer=observer,
-        key=key,
-    )
+    traj = _scan(plant, params, controller, road, timing, x0, observer, key, preview)
     return traj, first_bad_step(traj)
 
 
@@ -189,49 +379,50 @@ def simulate(
     params,
     controller,
     road,
-    duration: float,
+    duration_s: float,
     *,
-    dt_control: float = 1.0 / 400.0,
-    n_substeps: int = 5,
-    x0: jax.Array | None = None,
+    control_rate_hz: float = 400.0,
+    integration_rate_hz: float = 2000.0,
     observer=None,
     key: jax.Array | None = None,
+    x0: jax.Array | None = None,
+    preview: bool = True,
 ) -> Trajectory:
-    """Run a closed loop for ``duration`` seconds and check it stayed finite.
+    """Run a closed loop for ``duration_s`` seconds and check that it stayed bounded.
 
     Parameters
     ----------
-    plant : a plant module (``rhs(x, u, road, params)``, ``observe``, ``signals``).
+    plant : a :class:`workbench.plant.Plant`.
     params : the plant's parameter pytree.
-    controller : module with ``init()`` / ``step(state, obs)``.
+    controller : ``init(plant, params)`` / ``step(state, obs, ctx)``.
     road : callable ``road(t)`` giving the road displacement(s) [m].
-    duration : simulated time [s]; dt_control : control period [s];
-    n_substeps : RK4 steps per control period.
+    duration_s : simulated time [s].
+    control_rate_hz : controller rate [Hz] (400, section 5.1).
+    integration_rate_hz : RK4 rate [Hz]; a whole multiple of the sensor rate.
+    observer : what the controller sees (default :class:`TrueStateObserver`).
+    key : PRNG key of the sensor noise.
+    x0 : initial state (default: ``plant.initial_state(params)``).
+    preview : give controllers with ``preview_steps > 0`` the road ahead (else zeros).
+
+    Returns
+    -------
+    Trajectory sampled at the observer's rate.
 
     Raises
     ------
     SimulationDiverged
         If any state becomes non-finite or exceeds ``STATE_LIMIT``.
+    ParameterError
+        For rates, durations or ratios that do not fit (see :func:`loop_timing`).
     """
-    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
-        raise ParameterError(f"duration = {duration!r} s must be > 0")
-    if not (isinstance(dt_control, int | float) and math.isfinite(dt_control) and dt_control > 0):
-        raise ParameterError(f"dt_control = {dt_control!r} s must be > 0")
-    if not (isinstance(n_substeps, int) and not isinstance(n_substeps, bool) and n_substeps >= 1):
-        raise ParameterError(f"n_substeps = {n_substeps!r} must be an integer >= 1")
-    n_steps = round(duration / dt_control)
-    if n_steps < 1:
-        raise ParameterError(
-            f"duration = {duration!r} s is shorter than one control period dt_control = "
-            f"{dt_control!r} s"
-        )
+    timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     # Numbers (Python or array) are traced, so new values reuse the compiled loop; anything
     # else (static fields, callables) is part of the cache key. jax.jit converts Python
     # scalars itself, far faster than converting every leaf here.
     dynamic, static = eqx.partition(
         (plant, params, controller, road, x0, observer, key), eqx.is_array_like
     )
-    traj, bad = _jitted_loop(dynamic, static, n_steps, float(dt_control), n_substeps)
+    traj, bad = _jitted_loop(dynamic, static, timing, bool(preview))
     i = int(bad)
     if i >= 0:
         _raise_diverged(traj, i)
