@@ -354,7 +354,7 @@ def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
     errs: dict[str, list[dict[str, float]]] = {e: [] for e in ESTIMATORS}
     nominal = _sensor_spec(s)
     std = measurement_noise_std(nominal)
-    b, a = _butter(nominal.lowpass_order, float(s["lowpass_hz"]), float(rate))
+    b, a = nominal.lowpass_coefficients()
     history = None
     for r in range(n_seeds):
         i = runs.index(("combined_kalman", r))

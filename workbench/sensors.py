@@ -181,9 +181,13 @@ class SensorSpec(eqx.Module):
         state, y = self.lowpass(state, raw)
         return state, Measurements(y[0:4], y[4:8], y[8], y[9], y[10])
 
+    def lowpass_coefficients(self) -> tuple[tuple, tuple]:
+        """``(b, a)`` of the digital Butterworth anti-alias low-pass."""
+        return _butter(self.lowpass_order, float(self.lowpass_hz), float(self.rate_hz))
+
     def lowpass(self, state, raw: jax.Array) -> tuple[jax.Array, jax.Array]:
         """The anti-alias Butterworth low-pass on one raw sample (11,) of the channels."""
-        b, a = _butter(self.lowpass_order, float(self.lowpass_hz), float(self.rate_hz))
+        b, a = self.lowpass_coefficients()
         return _iir_step(b, a, state, raw)
 
 
