@@ -7,6 +7,8 @@ The full-vehicle filter: :mod:`estimation.full_vehicle_kf`
 (``docs/estimation-full-vehicle.md``).
 """
 
+# workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
+import workbench  # noqa: F401
 from estimation.baseline import (
     BASELINE_CORNER_HZ,
     BandLimitedIntegrator,

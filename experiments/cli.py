@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from experiments.compare import CompareError, add_compare_command
-from experiments.config import ConfigError, Field, load_toml, validate
+from experiments.config import ConfigError, Field, Tagged, load_toml, validate
 from experiments.registry import commands, load_kinds, runners
 from experiments.results import ExperimentResult, atomic_write_text, commit_dir, staging_dir
 
@@ -85,10 +85,15 @@ def describe_schema(schema: dict, prefix: str = "") -> list[str]:
     """One line per config key: dotted name, what is allowed, default."""
     lines = []
     for k, spec in schema.items():
-        if isinstance(spec, dict):
-            lines += describe_schema(spec, f"{prefix}{k}.")
-        elif isinstance(spec, list):
-            lines += describe_schema(spec[0], f"{prefix}{k}[].")
+        item = spec[0] if isinstance(spec, list) else spec
+        sub = f"{prefix}{k}[]." if isinstance(spec, list) else f"{prefix}{k}."
+        if isinstance(item, Tagged):
+            lines += describe_schema(item.common, sub)
+            for value, keys in sorted(item.variants().items()):
+                lines.append(f"  {sub}* with {item.tag} = {value!r}:")
+                lines += describe_schema(keys, sub)
+        elif isinstance(item, dict):
+            lines += describe_schema(item, sub)
         else:
             default = "required" if spec.required else f"default {spec.default!r}"
             doc = f"  ({spec.doc})" if spec.doc else ""
@@ -143,6 +148,10 @@ def main(argv: list[str] | None = None) -> int:
                     print("\n".join(describe_schema({**COMMON, **schema})))
         else:
             return int(args.func(args) or 0)
+    except BrokenPipeError:
+        # Output piped into a reader that stopped (``| head``): not an error of ours.
+        sys.stderr.close()
+        return 0
     except (ConfigError, CompareError) as exc:
         print(f"workbench: error: {exc}", file=sys.stderr)
         return 2

@@ -1,7 +1,9 @@
 """Config files (TOML) with validation that names the file, key, value and range.
 
-A schema is a dict ``key -> Field | dict`` (a nested table) or ``[dict]`` (an
-array of tables). Units sit in the key names (``speed_kmh``, ``duration_s``).
+A schema is a dict ``key -> Field | dict`` (a nested table), ``[dict]`` (an
+array of tables) or a :class:`Tagged` table (or ``[Tagged]``) whose keys depend on
+the value of one key (``type``). Units sit in the key names (``speed_kmh``,
+``duration_s``).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ConfigError", "Field", "load_toml", "validate"]
+__all__ = ["ConfigError", "Field", "Tagged", "load_toml", "validate"]
 
 
 class ConfigError(ValueError):
@@ -51,6 +53,46 @@ class Field:
         if not parts:
             parts.append(" or ".join(_type_name(t) for t in self.types))
         return "; ".join(parts)
+
+
+@dataclass(frozen=True)
+class Tagged:
+    """A table whose allowed keys depend on its ``tag`` key (e.g. ``type``).
+
+    ``common`` holds the keys of every variant (the tag among them); ``variants()``
+    returns ``{tag value: schema of that variant's own keys}``, looked up when a
+    config is validated, so that variants registered later are known.
+    """
+
+    tag: str
+    common: dict
+    variants: Any  # Callable[[], dict[str, dict]]
+    default: str | None = None  # tag value when the table omits it
+
+    def schema_for(self, value: Any, where: str) -> dict:
+        variants = self.variants()
+        if value not in variants:
+            raise ConfigError(
+                f"{where} = {value!r} is not allowed; allowed: "
+                + ", ".join(repr(v) for v in sorted(variants))
+            )
+        return {**self.common, **variants[value]}
+
+
+def _validate_tagged(data: Any, spec: Tagged, source: str, prefix: str) -> dict:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: key '{prefix.rstrip('.')}' must be a table")
+    if spec.tag not in data and spec.default is None:
+        f = spec.common[spec.tag]
+        raise ConfigError(f"{source}: missing required key '{prefix}{spec.tag}' ({f.describe()})")
+    tag = data.get(spec.tag, spec.default)
+    where = f"{source}: key '{prefix}{spec.tag}'"
+    if not isinstance(tag, str):
+        raise ConfigError(f"{where} = {tag!r} has type {type(tag).__name__}; expected string")
+    schema = spec.schema_for(tag, where)
+    out = validate(data, schema, source, prefix, variant=f"{spec.tag} = {tag!r}")
+    out[spec.tag] = tag
+    return out
 
 
 def _type_name(t: type) -> str:
@@ -97,7 +139,7 @@ def _check_value(f: Field, value: Any, where: str) -> Any:
     return value
 
 
-def validate(data: dict, schema: dict, source: str, prefix: str = "") -> dict:
+def validate(data: dict, schema: dict, source: str, prefix: str = "", variant: str = "") -> dict:
     """Check ``data`` against ``schema``; return a copy with defaults filled in.
 
     Raises :class:`ConfigError` naming ``source`` and the dotted key.
@@ -108,18 +150,24 @@ def validate(data: dict, schema: dict, source: str, prefix: str = "") -> dict:
     for k in data:
         if k not in schema:
             allowed = ", ".join(sorted(schema))
-            raise ConfigError(f"{source}: unknown key '{prefix}{k}'; allowed keys here: {allowed}")
+            here = f" (for {variant})" if variant else ""
+            raise ConfigError(
+                f"{source}: unknown key '{prefix}{k}'; allowed keys here{here}: {allowed}"
+            )
     for k, spec in schema.items():
         where = f"{source}: key '{prefix}{k}'"
-        if isinstance(spec, dict):
+        if isinstance(spec, Tagged):
+            out[k] = _validate_tagged(data.get(k, {}), spec, source, f"{prefix}{k}.")
+        elif isinstance(spec, dict):
             out[k] = validate(data.get(k, {}), spec, source, f"{prefix}{k}.")
         elif isinstance(spec, list):
             items = data.get(k, [])
             if not isinstance(items, list):
                 raise ConfigError(f"{where} must be an array of tables ([[{prefix}{k}]])")
+            item_spec = spec[0]
+            check = _validate_tagged if isinstance(item_spec, Tagged) else validate
             out[k] = [
-                validate(item, spec[0], source, f"{prefix}{k}[{i}].")
-                for i, item in enumerate(items)
+                check(item, item_spec, source, f"{prefix}{k}[{i}].") for i, item in enumerate(items)
             ]
         elif k in data:
             out[k] = _check_value(spec, data[k], where)

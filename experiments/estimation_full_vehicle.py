@@ -43,15 +43,15 @@ from estimation.full_vehicle_kf import (
 )
 from experiments.config import ConfigError, Field
 from experiments.full_vehicle import (
-    _CONTROLLER_SCHEMA,
-    _SIM_SCHEMA,
-    _build_vehicle,
-    _controllers,
-    _stack,
-    _vehicle_schema,
+    MIXED_RULE_SCHEMA,
+    SIM_SCHEMA,
+    build_vehicle,
+    mixed_rule_set,
+    vehicle_schema,
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
+from workbench.batch import Batched, run_batch, stack_trees
 from workbench.full_vehicle import FullVehicle, FullVehicleParams
 from workbench.metrics import reduction_ratio, rms, wk_weighted_rms
 from workbench.roads import ISO8608_CLASSES
@@ -60,7 +60,7 @@ from workbench.sensors import (
     PaperEstimator,
     SensorSpec,
 )
-from workbench.simulate import check_rates, closed_loop
+from workbench.simulate import check_rates
 from workbench.tracks import TABLE5_SPEEDS_KMH, TRACK_NAMES, four_wheel_road, make_track
 from workbench.validate import ParameterError
 
@@ -127,11 +127,11 @@ SCHEMA = {
     "smoother": Field((bool,), default=True, doc="RTS smoother on seed 0 of every case"),
     "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True),
     "cases": [CASE_SCHEMA],
-    "vehicle": _vehicle_schema(),
-    "controller": _CONTROLLER_SCHEMA,
+    "vehicle": vehicle_schema(),
+    "controller": MIXED_RULE_SCHEMA,
     "sensors": SENSOR_SCHEMA,
     "kalman": KALMAN_SCHEMA,
-    "simulation": _SIM_SCHEMA,
+    "simulation": SIM_SCHEMA,
 }
 
 
@@ -179,26 +179,30 @@ class _EvalObserver(eqx.Module):
         return (params, s_state, b_state, k_state), obs
 
 
-@eqx.filter_jit
 def _batched(plant, params, ctrls, roads, keys, specs, noises, sources, baseline, kalman, setup):
+    """The runs of one case through the one batched runner; the Kalman filter and the
+    paper's estimator are shared (not batched), the sensors and their noise per run."""
     duration, control, integration, kalman_input = setup
+    observers = _EvalObserver(specs, baseline, kalman, noises, sources, kalman_input)
+    axes = _EvalObserver(0, None, None, 0, 0, kalman_input)
+    traj = run_batch(
+        plant,
+        Batched(params, 0),
+        Batched(ctrls, 0),
+        Batched(roads, 0),
+        duration_s=duration,
+        control_rate_hz=control,
+        integration_rate_hz=integration,
+        observers=Batched(observers, axes),
+        keys=list(keys),
+        x0=[plant.initial_state(params_i) for params_i in _unstack(params)],
+    )
+    return traj.signals, traj.states[..., 18:22]
 
-    def one(p, c, r, k, spec, noise, src):
-        obs = _EvalObserver(spec, baseline, kalman, noise, src, kalman_input)
-        traj = closed_loop(
-            plant,
-            p,
-            c,
-            r,
-            duration_s=duration,
-            observer=obs,
-            control_rate_hz=control,
-            integration_rate_hz=integration,
-            key=k,
-        )
-        return traj.signals, traj.states[:, 18:22]
 
-    return jax.vmap(one)(params, ctrls, roads, keys, specs, noises, sources)
+def _unstack(tree) -> list:
+    n = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    return [jax.tree_util.tree_map(lambda a, i=i: a[i], tree) for i in range(n)]
 
 
 def _as_float_leaves(tree):
@@ -330,11 +334,13 @@ def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
     src = {"passive": 0, "combined_truth": 0, "combined_baseline": 1, "combined_kalman": 2}
     sig, currents = _batched(
         plant,
-        _stack([_as_float_leaves(passive if v == "passive" else veh) for v, _ in runs]),
-        _stack([_as_float_leaves(ctrls[v if v == "passive" else "combined"]) for v, _ in runs]),
-        _stack([roads[r] for _, r in runs]),
+        stack_trees([_as_float_leaves(passive if v == "passive" else veh) for v, _ in runs]),
+        stack_trees(
+            [_as_float_leaves(ctrls[v if v == "passive" else "combined"]) for v, _ in runs]
+        ),
+        stack_trees([roads[r] for _, r in runs]),
         jnp.stack([jax.random.PRNGKey(cfg["seed"] * 1000 + r) for _, r in runs]),
-        _stack([_sensor_spec(s, biases[r]) for _, r in runs]),
+        stack_trees([_sensor_spec(s, biases[r]) for _, r in runs]),
         jnp.stack([jnp.asarray(noise[r]) for _, r in runs]),
         jnp.asarray([src[v] for v, _ in runs]),
         baseline,
@@ -423,7 +429,7 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         raise ConfigError(
             f"{source}: key 'settle_s' = {cfg['settle_s']} must be shorter than duration_s"
         )
-    veh, passive = _build_vehicle(cfg, source)
+    veh, passive = build_vehicle(cfg, source)
     s, sim = cfg["sensors"], cfg["simulation"]
     try:
         check_rates(s["rate_hz"], sim["control_rate_hz"])
@@ -436,7 +442,7 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             f"{source}: key 'simulation.integration_rate_hz' = {sim['integration_rate_hz']:g} "
             f"is not an integer multiple of the sensor rate {s['rate_hz']:g} Hz"
         )
-    ctrls = _controllers(veh, cfg["controller"])
+    ctrls = mixed_rule_set(veh, cfg["controller"])
     plant = FullVehicle.for_params(veh, signal_set="full")
     if FullVehicle.for_params(passive).bw_n != plant.bw_n:
         plant = FullVehicle(signal_set="full")

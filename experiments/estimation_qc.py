@@ -35,13 +35,12 @@ from estimation.kalman_qc import BIAS_DRIFT_DEFAULT, GAIN_MODES, quarter_car_kal
 from estimation.sensors import G0, AccelerometerSpec
 from estimation.sensors_qc import QC_BIAS_DEFAULT, QC_TRAVEL_NOISE_DEFAULT, QuarterCarSensors
 from experiments.config import ConfigError, Field
+from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.quarter_car import (
-    CONTROLLER_SCHEMA,
     DAMPER_SCHEMA,
     ROAD_SCHEMA,
     SIM_SCHEMA,
     VEHICLE_SCHEMA,
-    build_controller,
     build_quarter_car_params,
     make_roads,
 )
@@ -96,10 +95,7 @@ ESTIMATION_QC_SCHEMA = {
     "kalman": KALMAN_SCHEMA,
     "baseline": BASELINE_SCHEMA,
     "evaluation": EVAL_SCHEMA,
-    "controller": {
-        **{k: v for k, v in CONTROLLER_SCHEMA.items() if k != "name"},
-        "type": Field((str,), default="skyhook", choices=SEMI_ACTIVE_TYPES),
-    },
+    "controller": controller_schema(named=False, default="skyhook"),
 }
 ERROR_KEYS = ("relative_velocity", "body_velocity", "wheel_velocity", "suspension_travel")
 
@@ -199,8 +195,14 @@ def run_estimation_quarter_car(cfg: dict, source: str):
         source, "baseline", QuarterCarBaseline.build, sensors, b["highpass_hz"], b["leak_hz"]
     )
     ctrl_cfg = dict(cfg["controller"], name="controller")
-    controller = build_controller(ctrl_cfg, source, "controller")
-    passive = build_controller(dict(ctrl_cfg, i_min_a=0.0, i_max_a=0.0), source, "controller")
+    if ctrl_cfg["type"] not in SEMI_ACTIVE_TYPES:
+        raise ConfigError(
+            f"{source}: key 'controller.type' = {ctrl_cfg['type']!r} is not allowed here; "
+            f"allowed: {', '.join(SEMI_ACTIVE_TYPES)} (switching laws with i_min_a/i_max_a)"
+        )
+    ctx = BuildContext("quarter_car", params, source, "controller")
+    controller = build_controller(ctrl_cfg, ctx)
+    passive = build_controller(dict(ctrl_cfg, i_min_a=0.0, i_max_a=0.0), ctx)
     roads = make_roads(road_cfg)
     seeds = np.asarray(road_cfg["seeds"]) + cfg["sensors"]["seed_offset"]
     duration = road_cfg["duration_s"]

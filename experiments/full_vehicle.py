@@ -22,14 +22,15 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import ConfigError, Field
+from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench import damper as damper_module
 from workbench.attitude import EQ7_READINGS, MixedController
+from workbench.batch import run_batch as run_closed_loops
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import (
     APPENDIX_A_FREQUENCIES_HZ,
@@ -43,7 +44,7 @@ from workbench.full_vehicle import (
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
 from workbench.sensors import PaperEstimator, SensorObserver, SensorSpec
-from workbench.simulate import check_rates, closed_loop
+from workbench.simulate import check_rates
 from workbench.tracks import (
     TABLE5_SPEEDS_KMH,
     TABLE5_TARGET_MODES,
@@ -57,7 +58,6 @@ from workbench.validate import ParameterError
 
 __all__ = [
     "ACC_BANDS_HZ",
-    "CONTROLLERS",
     "METRIC_NAMES",
     "PAPER_TABLES",
     "band_rms",
@@ -69,7 +69,6 @@ __all__ = [
     "trajectory_metrics",
 ]
 
-CONTROLLERS = ("passive", "skyhook", "combined")
 METRIC_NAMES = (
     "rms_body_acc",
     "peak_body_acc",
@@ -252,7 +251,7 @@ _VEHICLE_KEYS = {
 }
 
 
-def _vehicle_schema() -> dict:
+def vehicle_schema() -> dict:
     s = {
         "damper": Field(
             (str,),
@@ -292,7 +291,7 @@ def _vehicle_schema() -> dict:
     return s
 
 
-def _build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicleParams]:
+def build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicleParams]:
     """Semi-active and passive vehicles from the ``[vehicle]`` table."""
     v = cfg["vehicle"]
     base = SUV_DEFAULT
@@ -327,7 +326,7 @@ def _build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehic
     return veh, passive
 
 
-_CONTROLLER_SCHEMA = {
+MIXED_RULE_SCHEMA = {
     "rho": Field((float,), default=0.70, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
     "mu": Field((float,), default=0.10, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
     "theta_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
@@ -336,7 +335,7 @@ _CONTROLLER_SCHEMA = {
     "i_max_a": Field((float,), default=3.0, lo=0.0, hi=3.0, doc="maximum current [A]"),
 }
 
-_SENSOR_SCHEMA = {
+SENSOR_SCHEMA = {
     "enabled": Field((bool,), default=True, doc="sensors + paper estimator (else true states)"),
     "rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True, doc="sampling rate"),
     "lowpass_hz": Field((float,), default=100.0, lo=0.0, lo_open=True, doc="low-pass cut-off"),
@@ -355,13 +354,13 @@ _SENSOR_SCHEMA = {
     ),
 }
 
-_SIM_SCHEMA = {
+SIM_SCHEMA = {
     "control_rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True),
     "integration_rate_hz": Field((float,), default=2000.0, lo=0.0, lo_open=True),
 }
 
 
-def _track_schema() -> dict:
+def track_schema() -> dict:
     s: dict[str, Field] = {"name": Field((str,), required=True, choices=TRACK_NAMES)}
     for dims in TRACK_DIMENSIONS.values():
         for key, (default, lo, hi, doc) in dims.items():
@@ -376,7 +375,7 @@ def _track_schema() -> dict:
     return s
 
 
-def _build_track(tcfg: dict, source: str):
+def build_track(tcfg: dict, source: str):
     name = tcfg["name"]
     allowed = TRACK_DIMENSIONS[name]
     dims = {}
@@ -395,7 +394,7 @@ def _build_track(tcfg: dict, source: str):
         raise ConfigError(f"{source}: [track]: {exc}") from exc
 
 
-def _observer(cfg: dict, source: str) -> tuple[Any, float]:
+def build_observer(cfg: dict, source: str) -> tuple[Any, float]:
     s, sim = cfg["sensors"], cfg["simulation"]
     try:
         if not s["enabled"]:
@@ -429,55 +428,28 @@ def _observer(cfg: dict, source: str) -> tuple[Any, float]:
 
 
 # -- batched simulation ----------------------------------------------------------------
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
-
-
-def _as_leaves(tree):
-    return jax.tree_util.tree_map(
-        lambda v: jnp.asarray(v, dtype=float) if isinstance(v, float | int) else v, tree
-    )
-
-
-@eqx.filter_jit
-def _batched(plant, params, controllers, roads, keys, observer, duration_s, control, integration):
-    def one(p, c, r, k):
-        traj = closed_loop(
-            plant,
-            p,
-            c,
-            r,
-            duration_s=duration_s,
-            observer=observer,
-            control_rate_hz=control,
-            integration_rate_hz=integration,
-            key=k,
-        )
-        return traj.signals
-
-    return jax.vmap(one)(params, controllers, roads, keys)
-
-
 def run_batch(
     plant, params_list, controllers, roads, keys, observer, duration_s, control, integration
 ):
-    """Simulate ``len(params_list)`` closed loops in one ``vmap``; returns numpy signals."""
-    out = _batched(
+    """Simulate ``len(params_list)`` closed loops in one ``vmap``; returns numpy signals.
+
+    A thin wrapper of :func:`workbench.batch.run_batch` (the one batched runner) that
+    keeps only the signals (states are not stored) and starts every run at rest.
+    """
+    traj = run_closed_loops(
         plant,
-        _stack([_as_leaves(p) for p in params_list]),
-        _stack([_as_leaves(c) for c in controllers]),
-        _stack(roads),
-        jnp.stack(keys),
-        observer,
-        float(duration_s),
-        float(control),
-        float(integration),
+        list(params_list),
+        list(controllers),
+        list(roads),
+        duration_s=float(duration_s),
+        control_rate_hz=float(control),
+        integration_rate_hz=float(integration),
+        observers=observer,
+        keys=list(keys),
+        x0=[plant.initial_state(p) for p in params_list],
+        keep_states=False,
     )
-    out = {k: np.asarray(v) for k, v in out.items()}
-    for k, v in out.items():
-        if not np.all(np.isfinite(v)):
-            raise ParameterError(f"simulation diverged: signal {k!r} is not finite")
-    return out
+    return {k: np.asarray(v) for k, v in traj.signals.items()}
 
 
 def trajectory_metrics(sig: dict[str, np.ndarray], index: int | None = None) -> dict[str, float]:
@@ -521,7 +493,10 @@ def band_rms(x: np.ndarray, rate_hz: float, bands=ACC_BANDS_HZ) -> np.ndarray:
     )
 
 
-def _controllers(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
+def mixed_rule_set(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
+    """Passive (0 A), sky-hook and the combined controller as three instances of the
+    mixed rule (section 3.4) from a ``[controller]`` table, so that one compiled loop
+    ``vmap``s over them (``rho = 1, mu = 0`` is eq. (4); ``i_max = 0`` is 0 A)."""
     common = dict(
         theta_threshold=math.radians(c["theta_threshold_deg"]),
         phi_threshold=math.radians(c["phi_threshold_deg"]),
@@ -538,6 +513,12 @@ def _controllers(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
 
 
 # -- road tests ------------------------------------------------------------------------
+ROAD_TEST_DAMPER = Field(
+    (str,),
+    default="mr",
+    choices=("mr", "passive"),
+    doc="'mr': the [vehicle] damper; 'passive': the original passive damper (section 2.2)",
+)
 ROAD_TEST_SCHEMA = {
     "duration_s": Field((float,), default=20.0, lo=0.0, lo_open=True, doc="run length"),
     "speed_kmh": Field((float,), default=None, doc="vehicle speed; default Table 5"),
@@ -547,11 +528,15 @@ ROAD_TEST_SCHEMA = {
         (str,), default="none", choices=("none", *PAPER_TABLES), doc="Table 6-10 to compare with"
     ),
     "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True, doc="road sampling step"),
-    "vehicle": _vehicle_schema(),
-    "controller": _CONTROLLER_SCHEMA,
-    "sensors": _SENSOR_SCHEMA,
-    "simulation": _SIM_SCHEMA,
-    "track": _track_schema(),
+    "reference": Field(
+        (str,), default="passive", doc="controller that eq. (13) compares the others with"
+    ),
+    "vehicle": vehicle_schema(),
+    "controller": Field((dict,), default=None, doc="removed: use [[controllers]] tables"),
+    "controllers": [controller_schema({"damper": ROAD_TEST_DAMPER})],
+    "sensors": SENSOR_SCHEMA,
+    "simulation": SIM_SCHEMA,
+    "track": track_schema(),
 }
 
 
@@ -573,6 +558,33 @@ def _scaled_force(d: MRDamperParams, g: float) -> MRDamperParams:
     )
 
 
+def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tuple]:
+    """``{name: (vehicle, controller)}`` from the ``[[controllers]]`` tables."""
+    if cfg.get("controller") is not None:
+        raise ConfigError(
+            f"{source}: key 'controller' is no longer read: list the controllers as "
+            "[[controllers]] tables with name and type ('passive' with damper = 'passive', "
+            "'skyhook', and 'mixed' with rho, mu, theta_threshold_deg, phi_threshold_deg, "
+            "eq7, i_max_a for the combined controller); see CHANGELOG.md"
+        )
+    if not cfg["controllers"]:
+        raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]] table")
+    runs: dict[str, tuple] = {}
+    for i, c in enumerate(cfg["controllers"]):
+        where = f"controllers[{i}]"
+        if c["name"] in runs:
+            raise ConfigError(f"{source}: key '{where}.name' = {c['name']!r} repeats")
+        vehicle = passive if c["damper"] == "passive" else veh
+        ctx = BuildContext("full_vehicle", vehicle, source, where)
+        runs[c["name"]] = (vehicle, build_controller(c, ctx))
+    if cfg["reference"] not in runs:
+        raise ConfigError(
+            f"{source}: key 'reference' = {cfg['reference']!r} names no controller; allowed: "
+            + ", ".join(repr(n) for n in runs)
+        )
+    return runs
+
+
 def simulate_road_test(
     cfg: dict,
     source: str,
@@ -590,15 +602,15 @@ def simulate_road_test(
     ``track``, ``speed``, ``vehicle``, ``names``, ``signals`` (numpy, run
     ``i * repetitions + r``), ``per_rep`` and ``metrics`` (means over repetitions).
     """
-    track = _build_track(cfg["track"], source)
+    track = build_track(cfg["track"], source)
     speed = _speed(cfg, track.name, source)
-    veh, passive = _build_vehicle(cfg, source)
+    veh, passive = build_vehicle(cfg, source)
     if not (math.isfinite(damper_scale) and damper_scale > 0):
         raise ParameterError(f"damper_scale = {damper_scale!r} must be > 0")
     if damper_scale != 1.0:
         veh = veh.replace(damper=_scaled_force(veh.damper, damper_scale))
         passive = passive.replace(damper=_scaled_force(passive.damper, damper_scale))
-    observer, _ = _observer(cfg, source)
+    observer, _ = build_observer(cfg, source)
     sim = cfg["simulation"]
     n_rep = cfg["repetitions"]
     try:
@@ -615,8 +627,7 @@ def simulate_road_test(
         ]
     except ParameterError as exc:
         raise ConfigError(f"{source}: [track]/duration_s/speed_kmh: {exc}") from exc
-    ctrls = _controllers(veh, cfg["controller"])
-    runs = {name: (passive if name == "passive" else veh, ctrls[name]) for name in CONTROLLERS}
+    runs = road_test_controllers(cfg, source, veh, passive)
     if extra_controllers is not None:
         runs.update({k: (veh, c) for k, c in extra_controllers(veh).items()})
     plant = FullVehicle.for_params(veh, signal_set="full")
@@ -682,11 +693,11 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "sensors": cfg["sensors"]["enabled"],
         },
     )
-    _road_plots(out_dir, sig, n_rep, cfg, track.name)
+    _road_plots(out_dir, sig, n_rep, cfg, track.name, res["names"])
     rate = cfg["sensors"]["rate_hz"] if cfg["sensors"]["enabled"] else sim["control_rate_hz"]
     bands = {
         name: np.sqrt(np.mean(band_rms(sig["body_acc"][i * n_rep : (i + 1) * n_rep], rate) ** 2, 0))
-        for i, name in enumerate(CONTROLLERS)
+        for i, name in enumerate(res["names"])
     }
     write_json(
         out_dir / "acc_bands.json",
@@ -696,16 +707,16 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     return ExperimentResult(cfg["name"], report, metrics)
 
 
-def _gamma(metrics, ctrl, m):
-    p0 = metrics["passive"][m]
+def _gamma(metrics, ctrl, m, ref="passive"):
+    p0 = metrics[ref][m]
     if p0 < _floor(m):
         return float("nan")
     return reduction_ratio(p0, metrics[ctrl][m])
 
 
-def _gamma_reps(per_rep, ctrl, m):
+def _gamma_reps(per_rep, ctrl, m, ref="passive"):
     vals = []
-    for a, b in zip(per_rep["passive"], per_rep[ctrl], strict=True):
+    for a, b in zip(per_rep[ref], per_rep[ctrl], strict=True):
         if a[m] >= _floor(m):
             vals.append(reduction_ratio(a[m], b[m]))
     return np.asarray(vals)
@@ -731,13 +742,14 @@ def _band_lines(bands) -> list[str]:
         "| controller | " + " | ".join(heads) + " |",
         "|---" * (len(heads) + 1) + "|",
     ]
-    for name in CONTROLLERS:
-        lines.append(f"| {name} | " + " | ".join(f"{v:.4g}" for v in bands[name]) + " |")
+    for name, row in bands.items():
+        lines.append(f"| {name} | " + " | ".join(f"{v:.4g}" for v in row) + " |")
     return lines
 
 
 def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
     title = cfg["title"] or f"Full vehicle on {track.name}"
+    ref = cfg["reference"]
     lines = [f"## {title}", ""]
     lines.append(
         f"Track `{track.name}` at {speed:g} km/h, {cfg['duration_s']:g} s, "
@@ -749,21 +761,21 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
         )
         + "; "
         f"sensors + paper estimator: {cfg['sensors']['enabled']}. Reduction ratio eq. (13), "
-        "mean ± std over repetitions (positive = better than passive)."
+        f"mean ± std over repetitions (positive = better than `{ref}`)."
     )
+    names = list(metrics)
+    others = [n for n in names if n != ref]
     lines += [
         "",
-        "| metric | passive | sky-hook | combined | Γ sky-hook [%] | Γ combined [%] |",
-        "|---|---|---|---|---|---|",
+        "| metric | " + " | ".join(names) + "".join(f" | Γ {n} [%]" for n in others) + " |",
+        "|---" * (1 + len(names) + len(others)) + "|",
     ]
     for m in METRIC_NAMES:
-        gs, gc = _gamma(metrics, "skyhook", m), _gamma(metrics, "combined", m)
-        fs = _fmt_gamma(gs, _gamma_reps(per_rep, "skyhook", m))
-        fc = _fmt_gamma(gc, _gamma_reps(per_rep, "combined", m))
-        lines.append(
-            f"| {m} | {metrics['passive'][m]:.4g} | {metrics['skyhook'][m]:.4g} | "
-            f"{metrics['combined'][m]:.4g} | {fs} | {fc} |"
-        )
+        cells = [f"{metrics[n][m]:.4g}" for n in names]
+        cells += [
+            _fmt_gamma(_gamma(metrics, n, m, ref), _gamma_reps(per_rep, n, m, ref)) for n in others
+        ]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
     if bands is not None:
         lines += _band_lines(bands)
     modes = TABLE5_TARGET_MODES.get(track.name)
@@ -772,8 +784,8 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
         for mode in modes:
             m = MODE_METRIC[mode]
             verdict = []
-            for ctrl in ("skyhook", "combined"):
-                g = _gamma(metrics, ctrl, m)
+            for ctrl in others:
+                g = _gamma(metrics, ctrl, m, ref)
                 if not np.isfinite(g):
                     verdict.append(f"{ctrl} n/a (not excited)")
                 else:
@@ -782,14 +794,21 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
             if mode == "vertical" and bands is not None:
                 # The body modes alone (heave 1.15, pitch 1.21, roll 1.39 Hz, Appendix A),
                 # without the wheel-hop band that dominates the rough tracks.
-                p0 = bands["passive"][0]
+                p0 = bands[ref][0]
                 cells = []
-                for ctrl in ("skyhook", "combined"):
+                for ctrl in others:
                     g = 100.0 * (p0 - bands[ctrl][0]) / p0
                     cells.append(f"{ctrl} {'yes' if g > 0 else 'NO'} ({g:+.1f} %)")
                 lines.append("- vertical, body-mode band 0-3 Hz only: " + ", ".join(cells))
     table = cfg["paper_table"]
-    if table != "none":
+    paper_names = {"skyhook", "combined", "passive"}
+    if table != "none" and not paper_names <= set(names):
+        lines += [
+            "",
+            f"Table {table} of the paper compares controllers named 'passive', 'skyhook' "
+            "and 'combined'; this run has " + ", ".join(names) + ", so it is not set beside it.",
+        ]
+    elif table != "none":
         t = PAPER_TABLES[table]
         lines += [
             "",
@@ -838,7 +857,7 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
     return "\n".join(lines)
 
 
-def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
+def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name, names) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -851,7 +870,9 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
     )
     n = sig["body_acc"].shape[1]
     t = np.arange(n) / fs
-    colours = {"passive": "0.4", "skyhook": "tab:blue", "combined": "tab:red"}
+    known = {"passive": "0.4", "skyhook": "tab:blue", "combined": "tab:red"}
+    spare = iter(["tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan"])
+    colours = {n: known.get(n) or next(spare, "k") for n in names}
     panels = [
         ("body_acc", "body acc. [m/s²]", 1.0),
         ("pitch", "pitch [deg]", 180 / np.pi),
@@ -859,7 +880,7 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
     ]
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for ax, (key, lab, scale) in zip(axes, panels, strict=True):
-        for i, name in enumerate(CONTROLLERS):
+        for i, name in enumerate(names):
             ax.plot(t, scale * sig[key][i * n_rep], lw=0.8, color=colours[name], label=name)
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
@@ -872,7 +893,7 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
     for ax, (key, lab, scale) in zip(axes, panels, strict=True):
-        for i, name in enumerate(CONTROLLERS):
+        for i, name in enumerate(names):
             pxx = []
             for r in range(n_rep):
                 f, p = psd(scale * sig[key][i * n_rep + r], fs, nperseg=min(n, 2048))
@@ -888,14 +909,12 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name) -> None:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    vals = [
-        [rms(sig["body_acc"][i * n_rep + r]) for r in range(n_rep)] for i in range(len(CONTROLLERS))
-    ]
+    vals = [[rms(sig["body_acc"][i * n_rep + r]) for r in range(n_rep)] for i in range(len(names))]
     ax.bar(
-        CONTROLLERS,
+        names,
         [np.mean(v) for v in vals],
         yerr=[np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals],
-        color=[colours[c] for c in CONTROLLERS],
+        color=[colours[c] for c in names],
         capsize=6,
     )
     ax.set_ylabel("RMS body acc. [m/s²]")
@@ -917,18 +936,18 @@ APPENDIX_D_SCHEMA = {
     "rms_mm": Field((float,), default=5.0, lo=0.0, lo_open=True, doc="road RMS per wheel"),
     "independent_wheels": Field((bool,), default=True, doc="four independent inputs"),
     "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
-    "vehicle": _vehicle_schema(),
-    "controller": _CONTROLLER_SCHEMA,
-    "sensors": {**_SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
-    "simulation": _SIM_SCHEMA,
+    "vehicle": vehicle_schema(),
+    "controller": MIXED_RULE_SCHEMA,
+    "sensors": {**SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
+    "simulation": SIM_SCHEMA,
 }
 
 
 @register_kind("full_vehicle_appendix_d", APPENDIX_D_SCHEMA)
 def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Peak body acceleration over a rho x mu grid (Appendix D)."""
-    veh, _ = _build_vehicle(cfg, source)
-    observer, _ = _observer(cfg, source)
+    veh, _ = build_vehicle(cfg, source)
+    observer, _ = build_observer(cfg, source)
     sim, c = cfg["simulation"], cfg["controller"]
     rhos = np.linspace(0.0, 1.0, cfg["n_rho"])
     mus = np.linspace(0.0, 1.0, cfg["n_mu"])
@@ -948,7 +967,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     except ParameterError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
     plant = FullVehicle.for_params(veh, signal_set="body_acc")
-    base = _controllers(veh, c)["combined"]
+    base = mixed_rule_set(veh, c)["combined"]
     grid_ctrls = [
         eqx.tree_at(lambda m: (m.rho, m.mu), base, (float(r), float(u))) for r in rhos for u in mus
     ]

@@ -11,7 +11,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import matplotlib
@@ -21,17 +20,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from experiments.config import ConfigError, Field
+from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench.controllers import (
-    ADD,
-    FuzzyController,
-    Groundhook,
-    HybridSkyGround,
-    Passive,
-    SkyHook,
-    SmoothSkyHook,
-)
+from workbench.batch import run_batch
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
 from workbench.paper import REFERENCES
@@ -50,11 +42,9 @@ from workbench.roads import (
     iso8608_harmonics,
     iso8608_white_noise,
 )
-from workbench.simulate import check_finite, closed_loop
 
 __all__ = [
     "QUARTER_CAR_SCHEMA",
-    "build_controller",
     "build_quarter_car_params",
     "make_roads",
     "quarter_car_metrics",
@@ -87,7 +77,6 @@ DAMPER_KEYS = {
     "i_max_a": "i_max",
 }
 VEHICLE_KEYS = {"m_s_kg": "m_s", "m_u_kg": "m_u", "k_s_n_per_m": "k_s", "k_t_n_per_m": "k_t"}
-CONTROLLER_TYPES = ("passive", "skyhook", "smooth_skyhook", "groundhook", "hybrid", "add", "fuzzy")
 METRIC_NAMES = (
     "rms_body_acc",
     "peak_body_acc",
@@ -122,24 +111,13 @@ SIM_SCHEMA = {
     "control_rate_hz": Field(_num, default=400.0, **_pos),
     "substeps": Field((int,), default=5, lo=1),
 }
-CONTROLLER_SCHEMA = {
-    "name": Field((str,), required=True),
-    "type": Field((str,), required=True, choices=CONTROLLER_TYPES),
-    "current_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
-    "i_min_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
-    "i_max_a": Field(_num, default=3.0, lo=0.0, hi=3.0),
-    "weight": Field(_num, default=0.5, lo=0.0, hi=1.0),
-    "width_m2_per_s2": Field(_num, default=1e-4, **_pos),
-    "v_s_scale_m_per_s": Field(_num, default=0.1, **_pos),
-    "v_rel_scale_m_per_s": Field(_num, default=0.2, **_pos),
-}
 QUARTER_CAR_SCHEMA = {
     "reference": Field((str,), default="none", choices=("none", *REFERENCES)),
     "road": ROAD_SCHEMA,
     "vehicle": VEHICLE_SCHEMA,
     "damper": DAMPER_SCHEMA,
     "simulation": SIM_SCHEMA,
-    "controllers": [CONTROLLER_SCHEMA],
+    "controllers": [controller_schema()],
 }
 
 
@@ -162,22 +140,6 @@ def build_quarter_car_params(cfg: dict, source: str) -> QuarterCarParams:
     base = VEHICLE_PRESETS[v["preset"]]
     vchanges = {VEHICLE_KEYS[k]: v[k] for k in VEHICLE_KEYS if v.get(k) is not None}
     return _wrap(source, "vehicle", base.replace, damper=damper, **vchanges)
-
-
-def build_controller(c: dict, source: str, where: str):
-    """One controller from a ``[[controllers]]`` table."""
-    lim = {"i_min": c["i_min_a"], "i_max": c["i_max_a"]}
-    t = c["type"]
-    make = {
-        "passive": lambda: Passive(c["current_a"]),
-        "skyhook": lambda: SkyHook(**lim),
-        "smooth_skyhook": lambda: SmoothSkyHook(c["width_m2_per_s2"], **lim),
-        "groundhook": lambda: Groundhook(**lim),
-        "hybrid": lambda: HybridSkyGround(c["weight"], **lim),
-        "add": lambda: ADD(**lim),
-        "fuzzy": lambda: FuzzyController(c["v_s_scale_m_per_s"], c["v_rel_scale_m_per_s"], **lim),
-    }[t]
-    return _wrap(source, where, make)
 
 
 def make_roads(road: dict, seeds: list[int] | None = None) -> SampledRoad:
@@ -206,24 +168,6 @@ def make_roads(road: dict, seeds: list[int] | None = None) -> SampledRoad:
     return SampledRoad(jnp.stack(values), dt)
 
 
-@eqx.filter_jit
-def _batched_loop(plant, params, controller, roads, duration, control_rate_hz, integration_rate_hz):
-    def one(values):
-        road = SampledRoad(values, roads.dt)
-        return closed_loop(
-            plant,
-            params,
-            controller,
-            road,
-            duration_s=duration,
-            control_rate_hz=control_rate_hz,
-            integration_rate_hz=integration_rate_hz,
-            x0=plant.initial_state(params, values[0]),
-        )
-
-    return jax.vmap(one)(roads.values)
-
-
 def run_quarter_car_batch(
     params: QuarterCarParams,
     controller,
@@ -233,21 +177,19 @@ def run_quarter_car_batch(
     control_rate_hz: float = 400.0,
     substeps: int = 5,
 ):
-    """Closed loops over the batch of roads; the car starts at rest on the road's first height."""
+    """Closed loops over the batch of roads (``roads.values`` stacked on the first axis);
+    the car starts in static equilibrium on each road's first height."""
     to_arr = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     rate = float(control_rate_hz)
-    traj = _batched_loop(
+    return run_batch(
         QuarterCar(),
         to_arr(params),
         to_arr(controller),
-        roads,
-        float(duration),
-        rate,
-        rate * substeps,
+        [SampledRoad(v, roads.dt) for v in roads.values],
+        duration_s=float(duration),
+        control_rate_hz=rate,
+        integration_rate_hz=rate * substeps,
     )
-    for i in range(roads.values.shape[0]):
-        check_finite(jax.tree_util.tree_map(lambda a, i=i: a[i], traj))
-    return traj
 
 
 def quarter_car_metrics(signals: dict[str, Any], fs: float) -> dict[str, float]:
@@ -366,7 +308,8 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
     for i, c in enumerate(cfg["controllers"]):
         if c["name"] in controllers:
             raise ConfigError(f"{source}: key 'controllers[{i}].name' = {c['name']!r} repeats")
-        controllers[c["name"]] = build_controller(c, source, f"controllers[{i}]")
+        ctx = BuildContext("quarter_car", params, source, f"controllers[{i}]")
+        controllers[c["name"]] = build_controller(c, ctx)
     roads = make_roads(cfg["road"])
     sim = cfg["simulation"]
     fs = sim["control_rate_hz"]

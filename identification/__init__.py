@@ -1,5 +1,7 @@
 """Identification package of the MR-suspension workbench: data, models, fitting, reports."""
 
+# workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
+import workbench  # noqa: F401
 from identification.data import (
     DataError,
     Dataset,

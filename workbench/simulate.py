@@ -49,6 +49,8 @@ __all__ = [
     "check_finite",
     "check_rates",
     "closed_loop",
+    "diverged_error",
+    "first_bad_step",
     "loop_timing",
     "rk4_step",
     "simulate",
@@ -357,14 +359,30 @@ def _jitted_loop(dynamic, static, timing, preview):
     return traj, first_bad_step(traj)
 
 
-def _raise_diverged(traj: Trajectory, i: int) -> None:
+def diverged_error(
+    t: float, i: int, state, previous, plant=None, prefix: str = ""
+) -> SimulationDiverged:
+    """The :class:`SimulationDiverged` for a run that blew up at step ``i`` (time ``t``),
+    naming the state (by entry name when ``plant`` is given) and the one before."""
+    x, xp = np.ravel(np.asarray(state)), np.ravel(np.asarray(previous))
+    names = getattr(plant, "state_names", None)
+    worst = ""
+    if names is not None and len(names) == x.size:
+        bad = ~np.isfinite(x) | ~(np.abs(x) <= STATE_LIMIT)
+        if bad.any():
+            j = int(np.argmax(bad))
+            worst = f" ({names[j]} = {x[j]:.4g}; limit |x| <= {STATE_LIMIT:g})"
+    return SimulationDiverged(
+        f"{prefix}simulation diverged at t = {t:.6g} s (control step {i}){worst}; state = "
+        f"{np.array2string(x, precision=4)}; previous state = "
+        f"{np.array2string(xp, precision=4)}"
+    )
+
+
+def _raise_diverged(traj: Trajectory, i: int, plant=None) -> None:
     flat = np.asarray(traj.states).reshape(traj.states.shape[0], -1)
     t = float(np.asarray(traj.t)[i])
-    raise SimulationDiverged(
-        f"simulation diverged at t = {t:.6g} s (control step {i}); state = "
-        f"{np.array2string(flat[i], precision=4)}; previous state = "
-        f"{np.array2string(flat[max(i - 1, 0)], precision=4)}"
-    )
+    raise diverged_error(t, i, flat[i], flat[max(i - 1, 0)], plant)
 
 
 def check_finite(traj: Trajectory, limit: float = STATE_LIMIT) -> None:
@@ -425,5 +443,5 @@ def simulate(
     traj, bad = _jitted_loop(dynamic, static, timing, bool(preview))
     i = int(bad)
     if i >= 0:
-        _raise_diverged(traj, i)
+        _raise_diverged(traj, i, plant)
     return traj

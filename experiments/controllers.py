@@ -1,0 +1,255 @@
+"""The controller registry: every ``[[controllers]]`` table names a registered ``type``.
+
+A controller type is a builder ``build(c, ctx) -> controller`` with the config keys it
+reads (a schema of :class:`experiments.config.Field`) and the plants it runs on. The
+same table works in every kind that simulates controllers (quarter-car studies,
+full-vehicle road tests, the quarter-car estimation study). Registering a new type is
+one call, from any module (a user's own file, a test)::
+
+    @register_controller("my_law", {"gain": Field((float,), default=1.0, lo=0.0)})
+    def _build(c, ctx):
+        return MyLaw(c["gain"])
+
+``ctx`` (:class:`BuildContext`) gives the plant (``"quarter_car"`` or
+``"full_vehicle"``) and its parameters, for laws that need the vehicle's geometry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from experiments.config import ConfigError, Field, Tagged
+from workbench.attitude import EQ7_READINGS, AttitudeCompensation, CornerSkyHook, MixedController
+from workbench.controllers import (
+    ADD,
+    FuzzyController,
+    Groundhook,
+    HybridSkyGround,
+    Passive,
+    SkyHook,
+    SmoothSkyHook,
+)
+
+__all__ = [
+    "PLANTS",
+    "BuildContext",
+    "ControllerType",
+    "build_controller",
+    "controller_schema",
+    "controller_types",
+    "register_controller",
+]
+
+PLANTS = ("quarter_car", "full_vehicle")
+
+
+@dataclass(frozen=True)
+class BuildContext:
+    """What a builder may use: the plant's name and parameters, where the table is."""
+
+    plant: str
+    params: Any
+    source: str = ""
+    where: str = "controllers"
+
+
+@dataclass(frozen=True)
+class ControllerType:
+    """A registered controller type: its builder, config keys and plants."""
+
+    name: str
+    build: Callable[[dict, BuildContext], Any]
+    schema: dict
+    plants: tuple[str, ...]
+    doc: str = ""
+
+
+_TYPES: dict[str, ControllerType] = {}
+
+COMMON = {
+    "name": Field((str,), required=True, doc="label in metrics.json and the report"),
+    "type": Field((str,), required=True, doc="registered controller type"),
+}
+
+
+def register_controller(
+    name: str,
+    schema: dict | None = None,
+    *,
+    plants: tuple[str, ...] = PLANTS,
+    doc: str = "",
+):
+    """Decorator: register ``build(c, ctx) -> controller`` as controller type ``name``.
+
+    ``schema`` holds the type's own config keys (besides ``name`` and ``type``);
+    ``plants`` the plants it runs on. Registering a name again replaces the entry.
+    """
+    bad = [p for p in plants if p not in PLANTS]
+    if bad:
+        raise ValueError(f"register_controller({name!r}): unknown plants {bad}; allowed: {PLANTS}")
+
+    def deco(build):
+        _TYPES[name] = ControllerType(name, build, dict(schema or {}), tuple(plants), doc)
+        return build
+
+    return deco
+
+
+def controller_types() -> dict[str, ControllerType]:
+    """The registered controller types by name."""
+    return dict(_TYPES)
+
+
+def controller_schema(
+    extra: dict | None = None, *, named: bool = True, default: str | None = None
+) -> Tagged:
+    """Schema of one controller table: ``name``, ``type`` and that type's keys.
+
+    ``extra`` adds keys that every table of this kind accepts (for example the road
+    test's ``damper``); ``named = False`` drops ``name`` (a kind's single
+    ``[controller]`` table); ``default`` is the type when the table omits it.
+    """
+    common = {**COMMON, **(extra or {})}
+    if not named:
+        common.pop("name")
+    return Tagged(
+        tag="type",
+        common=common,
+        variants=lambda: {k: t.schema for k, t in _TYPES.items()},
+        default=default,
+    )
+
+
+def build_controller(c: dict, ctx: BuildContext):
+    """The controller of a validated table ``c`` for the plant in ``ctx``.
+
+    Raises
+    ------
+    ConfigError
+        If the type does not run on this plant, or the builder rejects a value (the
+        message names the file and the table).
+    """
+    t = _TYPES[c["type"]]
+    if ctx.plant not in t.plants:
+        allowed = sorted(k for k, v in _TYPES.items() if ctx.plant in v.plants)
+        raise ConfigError(
+            f"{ctx.source}: key '{ctx.where}.type' = {c['type']!r} does not run on the "
+            f"{ctx.plant.replace('_', ' ')}; allowed: {', '.join(allowed)}"
+        )
+    try:
+        return t.build(c, ctx)
+    except ValueError as exc:
+        raise ConfigError(f"{ctx.source}: key '{ctx.where}': {exc}") from exc
+
+
+# -- the shipped types -------------------------------------------------------------------
+_pos = {"lo": 0.0, "lo_open": True}
+_LIMITS = {
+    "i_min_a": Field((float,), default=0.0, lo=0.0, hi=3.0, doc="current when off [A]"),
+    "i_max_a": Field((float,), default=3.0, lo=0.0, hi=3.0, doc="current when on [A]"),
+}
+_ATTITUDE = {
+    "theta_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="pitch dead band [deg]"),
+    "phi_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="roll dead band [deg]"),
+    "eq7": Field((str,), default="principle", choices=EQ7_READINGS, doc="reading of eq. (7)"),
+}
+
+
+def _lim(c: dict) -> dict:
+    return {"i_min": c["i_min_a"], "i_max": c["i_max_a"]}
+
+
+def _att(c: dict) -> dict:
+    return {
+        "theta_threshold": math.radians(c["theta_threshold_deg"]),
+        "phi_threshold": math.radians(c["phi_threshold_deg"]),
+        "eq7": c["eq7"],
+    }
+
+
+@register_controller(
+    "passive",
+    {"current_a": Field((float,), default=0.0, lo=0.0, hi=3.0, doc="constant current [A]")},
+    doc="constant current (0 A: the paper's passive MR damper)",
+)
+def _passive(c, ctx):
+    return Passive(c["current_a"])
+
+
+@register_controller("skyhook", _LIMITS, doc="on/off sky-hook, eq. (4), at every damper")
+def _skyhook(c, ctx):
+    if ctx.plant == "full_vehicle":
+        return CornerSkyHook(**_lim(c))
+    return SkyHook(**_lim(c))
+
+
+@register_controller(
+    "smooth_skyhook",
+    {"width_m2_per_s2": Field((float,), default=1e-4, **_pos), **_LIMITS},
+    doc="sigmoid surrogate of eq. (4) for gradients",
+)
+def _smooth_skyhook(c, ctx):
+    return SmoothSkyHook(c["width_m2_per_s2"], **_lim(c))
+
+
+@register_controller("groundhook", _LIMITS, doc="on/off groundhook")
+def _groundhook(c, ctx):
+    return Groundhook(**_lim(c))
+
+
+@register_controller(
+    "hybrid",
+    {"weight": Field((float,), default=0.5, lo=0.0, hi=1.0, doc="1 sky-hook, 0 ground"), **_LIMITS},
+    doc="hybrid sky-hook/groundhook",
+)
+def _hybrid(c, ctx):
+    return HybridSkyGround(c["weight"], **_lim(c))
+
+
+@register_controller(
+    "add", _LIMITS, plants=("quarter_car",), doc="acceleration-driven damper (ADD)"
+)
+def _add(c, ctx):
+    return ADD(**_lim(c))
+
+
+@register_controller(
+    "fuzzy",
+    {
+        "v_s_scale_m_per_s": Field((float,), default=0.1, **_pos),
+        "v_rel_scale_m_per_s": Field((float,), default=0.2, **_pos),
+        **_LIMITS,
+    },
+    plants=("quarter_car",),
+    doc="fuzzy controller of Table C1",
+)
+def _fuzzy(c, ctx):
+    return FuzzyController(c["v_s_scale_m_per_s"], c["v_rel_scale_m_per_s"], **_lim(c))
+
+
+@register_controller(
+    "mixed",
+    {
+        "rho": Field((float,), default=0.70, lo=0.0, hi=1.0, doc="section 3.4"),
+        "mu": Field((float,), default=0.10, lo=0.0, hi=1.0, doc="section 3.4"),
+        **_ATTITUDE,
+        **_LIMITS,
+    },
+    plants=("full_vehicle",),
+    doc="the paper's combined controller: sky-hook + attitude, mixed by rho/mu (3.4)",
+)
+def _mixed(c, ctx):
+    return MixedController.for_vehicle(ctx.params, rho=c["rho"], mu=c["mu"], **_att(c), **_lim(c))
+
+
+@register_controller(
+    "attitude",
+    {**_ATTITUDE, **_LIMITS},
+    plants=("full_vehicle",),
+    doc="attitude compensation alone, eq. (5)-(8)",
+)
+def _attitude(c, ctx):
+    return AttitudeCompensation.for_vehicle(ctx.params, **_att(c), **_lim(c))

@@ -1,0 +1,239 @@
+"""The one batched runner: many closed loops in one compiled, ``vmap``-ed call.
+
+:func:`run_batch` runs ``n`` closed loops of one plant. Each of ``params``,
+``controllers``, ``roads``, ``observers``, ``keys`` and ``x0`` is either one object,
+shared by every run (not batched, so XLA computes what depends only on it once), or
+a list of ``n`` objects, one per run. Runs with controllers of different types share
+the compiled loop through :class:`SelectController`. Every experiment kind runs its
+simulations through here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from workbench.simulate import (
+    ControlContext,
+    Trajectory,
+    closed_loop,
+    diverged_error,
+    first_bad_step,
+)
+from workbench.validate import ParameterError
+
+__all__ = ["Batched", "SelectController", "run_batch", "stack_controllers", "stack_trees"]
+
+
+class Batched(NamedTuple):
+    """An already stacked pytree and its ``vmap`` axes (a pytree prefix of ``tree``:
+    ``0`` for the batched parts, ``None`` for the shared ones)."""
+
+    tree: Any
+    axes: Any
+
+
+def _as_leaves(tree):
+    """Python numbers as arrays, so that they are batched and traced, not static."""
+    return jax.tree_util.tree_map(
+        lambda v: jnp.asarray(v, dtype=float) if isinstance(v, float | int) else v, tree
+    )
+
+
+def stack_trees(trees: Sequence[Any]) -> Any:
+    """Stack pytrees of one structure leaf by leaf along a new leading axis.
+
+    Raises
+    ------
+    ParameterError
+        If the trees differ in structure (other types or static fields).
+    """
+    trees = [_as_leaves(t) for t in trees]
+    first = jax.tree_util.tree_structure(trees[0])
+    for i, t in enumerate(trees[1:], start=1):
+        if jax.tree_util.tree_structure(t) != first:
+            raise ParameterError(
+                f"run_batch: item {i} ({type(t).__name__}) has another structure than item 0 "
+                f"({type(trees[0]).__name__}); batched items must share type and static fields"
+            )
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+class SelectController(eqx.Module):
+    """Runs every branch and hands out the command of branch ``index``.
+
+    Lets runs with controllers of different types share one compiled, vmapped loop:
+    each run carries all branches (the ones it does not use are fillers) and its own
+    ``index``. The chosen branch's arithmetic is unchanged, so its commands equal
+    those of a run of that controller alone.
+    """
+
+    branches: tuple
+    index: jax.Array
+
+    @property
+    def preview_steps(self) -> int:
+        return max(int(getattr(b, "preview_steps", 0)) for b in self.branches)
+
+    def init(self, plant, params):
+        return tuple(b.init(plant, params) for b in self.branches)
+
+    def step(self, state, obs, ctx: ControlContext):
+        outs = []
+        for b, s in zip(self.branches, state, strict=True):
+            n = int(getattr(b, "preview_steps", 0))
+            outs.append(b.step(s, obs, ctx._replace(preview=ctx.preview[:n])))
+        us = [jnp.asarray(u, dtype=jnp.result_type(obs.v_s)) for _, u in outs]
+        shape = jnp.broadcast_shapes(*(jnp.shape(u) for u in us))
+        us = [jnp.broadcast_to(u, shape) for u in us]
+        u = us[0]
+        for k in range(1, len(us)):
+            u = jnp.where(self.index == k, us[k], u)
+        return tuple(s for s, _ in outs), u
+
+
+def stack_controllers(controllers: Sequence[Any]) -> Any:
+    """One batched controller for a list of controllers (a :class:`SelectController`
+    with stacked branches when their types differ)."""
+    keys = [jax.tree_util.tree_structure(_as_leaves(c)) for c in controllers]
+    groups: list[Any] = []
+    for k in keys:
+        if k not in groups:
+            groups.append(k)
+    if len(groups) == 1:
+        return stack_trees(controllers)
+    index = [groups.index(k) for k in keys]
+    first = [controllers[index.index(g)] for g in range(len(groups))]
+    branches = tuple(
+        stack_trees([c if index[i] == g else first[g] for i, c in enumerate(controllers)])
+        for g in range(len(groups))
+    )
+    return SelectController(branches, jnp.asarray(index, dtype=jnp.int32))
+
+
+def _batched(item, n: int, name: str, stack: Callable = stack_trees):
+    """``(value, axes)``: a list of ``n`` items is stacked (axes 0), a :class:`Batched`
+    taken as it is, anything else shared (axes ``None``)."""
+    if isinstance(item, Batched):
+        return item.tree, item.axes
+    if isinstance(item, list | tuple) and not hasattr(item, "_fields"):
+        if len(item) != n:
+            raise ParameterError(f"run_batch: {name} has {len(item)} items; expected {n}")
+        return stack(list(item)), 0
+    return item, None
+
+
+@eqx.filter_jit
+def _run(plant, values, axes, setup):
+    duration, control, integration, preview, keep_states = setup
+
+    def one(params, controller, road, observer, key, x0):
+        x0 = plant.initial_state(params, road(0.0)) if x0 is None else x0
+        traj = closed_loop(
+            plant,
+            params,
+            controller,
+            road,
+            duration_s=duration,
+            control_rate_hz=control,
+            integration_rate_hz=integration,
+            observer=observer,
+            key=key,
+            x0=x0,
+            preview=preview,
+        )
+        bad = first_bad_step(traj)
+        at = (traj.states[jnp.maximum(bad, 0)], traj.states[jnp.maximum(bad - 1, 0)])
+        if not keep_states:
+            traj = traj._replace(states=None)
+        return traj, bad, at
+
+    return eqx.filter_vmap(one, in_axes=axes)(*values)
+
+
+def run_batch(
+    plant,
+    params,
+    controllers,
+    roads,
+    *,
+    duration_s: float,
+    control_rate_hz: float = 400.0,
+    integration_rate_hz: float = 2000.0,
+    observers=None,
+    keys=None,
+    x0=None,
+    n: int | None = None,
+    preview: bool = True,
+    keep_states: bool = True,
+    check: bool = True,
+) -> Trajectory:
+    """Closed loops over a batch; the trajectory has a leading run axis.
+
+    Parameters
+    ----------
+    plant : the :class:`workbench.plant.Plant` (one for all runs).
+    params, controllers, roads, observers, keys, x0 : one object (shared), a list of
+        ``n`` (one per run), or a :class:`Batched` (stacked, with its own axes).
+        ``x0`` ``None``: each run starts in static equilibrium on its road
+        (:meth:`Plant.initial_state`). ``keys`` ``None``: ``PRNGKey(0)``.
+    duration_s, control_rate_hz, integration_rate_hz, preview : as in
+        :func:`workbench.simulate.simulate`.
+    n : number of runs, needed only when nothing is given as a list.
+    keep_states : return the states (``False``: ``states`` is ``None``, which saves
+        memory in large batches).
+    check : raise :class:`workbench.simulate.SimulationDiverged` naming the run, time
+        and state when a run blows up.
+    """
+    lists = [v for v in (params, controllers, roads, observers, keys, x0) if isinstance(v, list)]
+    if n is None:
+        if not lists:
+            raise ParameterError("run_batch: give n, or at least one argument as a list")
+        n = len(lists[0])
+    keys = jax.random.PRNGKey(0) if keys is None else keys
+    if isinstance(keys, list):
+        keys = jnp.stack(keys)
+        if keys.shape[0] != n:
+            raise ParameterError(f"run_batch: keys has {keys.shape[0]} items; expected {n}")
+        k_ax = 0
+    else:
+        k_ax = None
+    vals, axes = [], []
+    for name, item, stack in (
+        ("params", params, stack_trees),
+        ("controllers", controllers, stack_controllers),
+        ("roads", roads, stack_trees),
+        ("observers", observers, stack_trees),
+    ):
+        v, ax = _batched(item, n, name, stack)
+        vals.append(v)
+        axes.append(ax)
+    vals.append(keys)
+    axes.append(k_ax)
+    v, ax = _batched(x0, n, "x0", lambda xs: jnp.stack([jnp.asarray(x) for x in xs]))
+    vals.append(v)
+    axes.append(ax)
+    if all(a is None for a in axes):
+        raise ParameterError(f"run_batch: n = {n} runs but no argument is a list")
+    setup = (
+        float(duration_s),
+        float(control_rate_hz),
+        float(integration_rate_hz),
+        bool(preview),
+        bool(keep_states),
+    )
+    traj, bad, (x_bad, x_prev) = _run(plant, tuple(vals), tuple(axes), setup)
+    if check:
+        bad = np.asarray(bad)
+        runs = np.flatnonzero(bad >= 0)
+        if runs.size:
+            i = int(runs[0])
+            k = int(bad[i])
+            t = float(np.asarray(traj.t)[i, k])
+            raise diverged_error(t, k, x_bad[i], x_prev[i], plant, prefix=f"run {i}: ")
+    return traj
