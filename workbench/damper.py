@@ -20,7 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench.paper import CURRENT_LIMITS_A, SECTION22_RIG, TABLE1
 from workbench.validate import ParameterError, check_nonnegative, check_positive, check_range
+
+_I_MIN, _I_MAX = CURRENT_LIMITS_A
 
 __all__ = [
     "TABLE1_CORRECTED",
@@ -67,17 +70,17 @@ class MRDamperParams(eqx.Module):
         Coil current lag time constant [s].
     """
 
-    c0: float | jax.Array = 2019.6
-    c1: float | jax.Array = 329.5
-    k0: float | jax.Array = 1876.1
-    k1: float | jax.Array = 962.1
-    alpha: float | jax.Array = 1327.9
-    gamma: float | jax.Array = 950.9
-    zeta: float | jax.Array = -175.7
-    A: float | jax.Array = -1187.3
+    c0: float | jax.Array = TABLE1["c0"]
+    c1: float | jax.Array = TABLE1["c1"]
+    k0: float | jax.Array = TABLE1["k0"]
+    k1: float | jax.Array = TABLE1["k1"]
+    alpha: float | jax.Array = TABLE1["alpha"]
+    gamma: float | jax.Array = TABLE1["gamma"]
+    zeta: float | jax.Array = TABLE1["zeta"]
+    A: float | jax.Array = TABLE1["A"]
     n: float | jax.Array = 1.0
-    i_min: float | jax.Array = 0.0
-    i_max: float | jax.Array = 3.0
+    i_min: float | jax.Array = _I_MIN
+    i_max: float | jax.Array = _I_MAX
     tau_coil: float | jax.Array = 0.01
     alpha1: float | jax.Array = 0.0
 
@@ -85,8 +88,8 @@ class MRDamperParams(eqx.Module):
         o = "MRDamperParams"
         check_nonnegative(o, "c0", self.c0)
         check_range(o, "n", self.n, 0.5, 10.0)
-        check_range(o, "i_min", self.i_min, 0.0, 3.0)
-        check_range(o, "i_max", self.i_max, 0.0, 3.0)
+        check_range(o, "i_min", self.i_min, _I_MIN, _I_MAX)
+        check_range(o, "i_max", self.i_max, _I_MIN, _I_MAX)
         check_positive(o, "tau_coil", self.tau_coil)
         for name in ("c1", "k0", "k1", "alpha", "alpha1", "gamma", "zeta", "A"):
             check_range(o, name, getattr(self, name))
@@ -108,11 +111,11 @@ class MRDamperParams(eqx.Module):
 
 # Table 1 exactly as printed. With alpha > 0 and A < 0 the hysteretic force opposes
 # the velocity and the loop injects energy at low speed (docs/seed-notes.md).
-TABLE1_PRINTED = MRDamperParams()
+TABLE1_PRINTED = MRDamperParams(**TABLE1)
 
 # Sign of A corrected so that alpha*z dissipates; the magnitude of the hysteretic
 # force is calibrated against Table 3 by ``experiments/quarter_car_table3.toml``.
-TABLE1_CORRECTED = MRDamperParams(A=1187.3)
+TABLE1_CORRECTED = MRDamperParams(A=-TABLE1["A"])
 
 
 @jax.custom_jvp
@@ -242,7 +245,10 @@ def energy_per_cycle(loop: LoopData) -> jax.Array:
 
 
 def equivalent_damping(
-    params: MRDamperParams, current: float, amplitude: float = 0.03, frequency: float = 4.0
+    params: MRDamperParams,
+    current: float,
+    amplitude: float = SECTION22_RIG["amplitude_m"],
+    frequency: float = SECTION22_RIG["frequencies_hz"][0],
 ) -> float:
     """Viscous coefficient that absorbs the same energy per cycle [N s/m].
 

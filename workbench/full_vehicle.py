@@ -39,6 +39,7 @@ from workbench.damper import (
     coil_current_rate,
     equivalent_damping,
 )
+from workbench.paper import APPENDIX_A_FREQUENCIES_HZ, SECTION22_DAMPING
 from workbench.plant import Plant
 from workbench.validate import ParameterError, check_positive, check_range
 
@@ -81,11 +82,14 @@ STATE_NAMES = (
     *(f"i_coil_{c}" for c in CORNERS),
 )
 
-# Appendix A: heave, pitch, roll, then the four wheel modes [Hz].
-APPENDIX_A_FREQUENCIES_HZ = (1.15, 1.21, 1.39, 6.31, 6.32, 6.78, 6.79)
+# Section 2.2: the MR damper's viscous law c = c0 + c1 I between its two quoted points.
+_C0_SECTION22 = SECTION22_DAMPING["mr_zero_field"]
+_C1_SECTION22 = (SECTION22_DAMPING["mr_max"] - _C0_SECTION22) / SECTION22_DAMPING[
+    "mr_max_current_a"
+]
 
 
-def passive_damper(c: float = 1800.0) -> MRDamperParams:
+def passive_damper(c: float = SECTION22_DAMPING["passive"]) -> MRDamperParams:
     """A linear viscous damper ``F = c v`` as an MR parameter set (no hysteresis, no current).
 
     ``c = 1800 N s/m`` is the vehicle's original passive damper (section 2.2).
@@ -95,7 +99,7 @@ def passive_damper(c: float = 1800.0) -> MRDamperParams:
     )
 
 
-PASSIVE_DAMPER_1800 = passive_damper(1800.0)
+PASSIVE_DAMPER_1800 = passive_damper()
 
 
 def section22_damper(yield_share: float = 0.0, yield_gain_per_m: float = 500.0) -> MRDamperParams:
@@ -122,14 +126,25 @@ def section22_damper(yield_share: float = 0.0, yield_gain_per_m: float = 500.0) 
     s = float(yield_share)
     if s == 0.0:
         return MRDamperParams(
-            c0=1200.0, c1=500.0, k0=0.0, k1=0.0, alpha=0.0, gamma=0.0, zeta=0.0, A=0.0
+            c0=_C0_SECTION22,
+            c1=_C1_SECTION22,
+            k0=0.0,
+            k1=0.0,
+            alpha=0.0,
+            gamma=0.0,
+            zeta=0.0,
+            A=0.0,
         )
     a = float(yield_gain_per_m)
     shape = dict(k0=0.0, k1=0.0, gamma=a / 2, zeta=a / 2, A=a)
     # z does not depend on the current, so a unit yield force fixes alpha1 exactly.
     unit = equivalent_damping(MRDamperParams(c0=0.0, c1=0.0, alpha=1.0, **shape), 0.0)
     return MRDamperParams(
-        c0=1200.0, c1=500.0 * (1.0 - s), alpha=0.0, alpha1=500.0 * s / unit, **shape
+        c0=_C0_SECTION22,
+        c1=_C1_SECTION22 * (1.0 - s),
+        alpha=0.0,
+        alpha1=_C1_SECTION22 * s / unit,
+        **shape,
     )
 
 

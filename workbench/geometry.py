@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench.paper import TABLE_B1_M
 from workbench.validate import check_positive, check_range
 
 __all__ = [
@@ -25,7 +26,7 @@ __all__ = [
 
 
 class DoubleWishboneGeometry(eqx.Module):
-    """Table B1 of the seed (metres).
+    """Double-wishbone linkage; defaults are Table B1 of the seed (metres).
 
     ``M, N``: upper arm body and knuckle joints; ``A``: damper lower mount on the
     lower arm ``O-A-P``; ``B``: damper top mount; ``C``: wheel centre. The force
@@ -33,27 +34,27 @@ class DoubleWishboneGeometry(eqx.Module):
     in docs/seed-notes.md for why they are kept as given).
     """
 
-    l_mn: float = 0.101
-    l_oa: float = 0.104
-    l_ap: float = 0.082
-    a_y: float = 0.103
-    a_z: float = 0.011
-    b_y: float = 0.074
-    b_z: float = 0.277
-    c_y: float = 0.210
-    c_z: float = 0.059
-    m_y: float = 0.035
-    m_z: float = 0.239
-    n_y: float = 0.136
-    n_z: float = 0.248
-    p_y: float = 0.185
-    p_z: float = 0.010
-    d_cu: float = 0.135
-    d_cly: float = 0.049
-    d_clz: float = 0.025
-    d_olz: float = 0.185
-    d_oly: float = 0.010
-    d_beta: float = 0.103
+    l_mn: float = TABLE_B1_M["l_mn"]
+    l_oa: float = TABLE_B1_M["l_oa"]
+    l_ap: float = TABLE_B1_M["l_ap"]
+    a_y: float = TABLE_B1_M["a_y"]
+    a_z: float = TABLE_B1_M["a_z"]
+    b_y: float = TABLE_B1_M["b_y"]
+    b_z: float = TABLE_B1_M["b_z"]
+    c_y: float = TABLE_B1_M["c_y"]
+    c_z: float = TABLE_B1_M["c_z"]
+    m_y: float = TABLE_B1_M["m_y"]
+    m_z: float = TABLE_B1_M["m_z"]
+    n_y: float = TABLE_B1_M["n_y"]
+    n_z: float = TABLE_B1_M["n_z"]
+    p_y: float = TABLE_B1_M["p_y"]
+    p_z: float = TABLE_B1_M["p_z"]
+    d_cu: float = TABLE_B1_M["d_cu"]
+    d_cly: float = TABLE_B1_M["d_cly"]
+    d_clz: float = TABLE_B1_M["d_clz"]
+    d_olz: float = TABLE_B1_M["d_olz"]
+    d_oly: float = TABLE_B1_M["d_oly"]
+    d_beta: float = TABLE_B1_M["d_beta"]
 
     def __check_init__(self) -> None:
         o = "DoubleWishboneGeometry"

@@ -29,6 +29,7 @@ from workbench.geometry import (
     damper_dip_angle,
     lambda_closed_form,
 )
+from workbench.paper import SECTION41
 from workbench.plant import Plant
 from workbench.validate import check_positive
 
@@ -59,10 +60,10 @@ class QuarterCarParams(eqx.Module):
         MR damper model.
     """
 
-    m_s: float | jax.Array = 510.6
-    m_u: float | jax.Array = 173.2
-    k_s: float | jax.Array = 278e3
-    k_t: float | jax.Array = 110e3
+    m_s: float | jax.Array = SECTION41["m_s"]
+    m_u: float | jax.Array = SECTION41["m_u"]
+    k_s: float | jax.Array = SECTION41["k_s"]
+    k_t: float | jax.Array = SECTION41["k_t"]
     geometry: DoubleWishboneGeometry = TABLE_B1
     damper: MRDamperParams = TABLE1_PRINTED
 
@@ -90,7 +91,7 @@ class QuarterCarParams(eqx.Module):
 # Section 4.1 as printed (ks = 278 kN/m, kt = 110 kN/m) and with the two swapped,
 # which is what a 510.6 kg corner of an SUV needs (docs/seed-notes.md).
 SECTION41_PRINTED = QuarterCarParams()
-SECTION41_SWAPPED = QuarterCarParams(k_s=110e3, k_t=278e3)
+SECTION41_SWAPPED = QuarterCarParams(k_s=SECTION41["k_t"], k_t=SECTION41["k_s"])
 
 # Embedded defaults: the values that ``experiments/quarter_car_table3.toml``
 # (experiments.table3) calibrates against Table 3; that experiment recomputes

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import scipy.signal
 
 from workbench.full_vehicle import FullVehicleObs, FullVehicleParams
+from workbench.paper import SECTION51_SENSORS
 from workbench.simulate import Observer
 from workbench.validate import ParameterError, check_nonnegative, check_positive
 
@@ -98,8 +99,8 @@ class SensorSpec(eqx.Module):
         IMU pitch and roll noise std and bias [rad].
     """
 
-    rate_hz: float = eqx.field(static=True, default=400.0)
-    lowpass_hz: float = eqx.field(static=True, default=100.0)
+    rate_hz: float = eqx.field(static=True, default=SECTION51_SENSORS["rate_hz"])
+    lowpass_hz: float = eqx.field(static=True, default=SECTION51_SENSORS["lowpass_hz"])
     lowpass_order: int = eqx.field(static=True, default=2)
     acc_noise_std: Any = 0.05
     acc_bias: Any = 0.0
@@ -214,7 +215,7 @@ class PaperEstimator(eqx.Module):
         Cut-off of the band-limited integrator [Hz] (integration drift and bias).
     """
 
-    rate_hz: float = eqx.field(static=True, default=400.0)
+    rate_hz: float = eqx.field(static=True, default=SECTION51_SENSORS["rate_hz"])
     highpass_hz: float = eqx.field(static=True, default=0.1)
 
     def __check_init__(self) -> None:

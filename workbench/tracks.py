@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench.paper import TABLE5_SPEEDS_KMH, TABLE5_TARGET_MODES
 from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise, kmh_to_ms
 from workbench.validate import ParameterError
 
@@ -35,26 +36,6 @@ __all__ = [
     "make_track",
     "white_noise_road",
 ]
-
-# Table 5: speed of each proving-ground track [km/h] and the body modes it targets.
-TABLE5_SPEEDS_KMH = {
-    "same_sine": 14.0,
-    "opposite_sine": 10.0,
-    "torture_pits": 10.0,
-    "impact_bump": 7.0,
-    "belgian_block": 7.0,
-    "cobblestone": 7.0,
-    "random_mix": 7.0,
-}
-TABLE5_TARGET_MODES = {
-    "same_sine": ("vertical",),
-    "opposite_sine": ("roll",),
-    "torture_pits": ("vertical", "pitch"),
-    "impact_bump": ("vertical", "pitch", "roll"),
-    "belgian_block": ("vertical", "pitch", "roll"),
-    "cobblestone": ("vertical", "pitch", "roll"),
-    "random_mix": ("vertical", "pitch", "roll"),
-}
 
 _COMMON = {
     "contact_length_m": (0.15, 0.0, 1.0, "tyre enveloping length (moving average) [m]"),
