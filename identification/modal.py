@@ -36,6 +36,7 @@ from workbench.full_vehicle import (
     modal_frequencies,
     stiffness_matrix,
 )
+from workbench.paper import SECTION41
 from workbench.validate import ParameterError
 
 __all__ = [
@@ -66,7 +67,9 @@ class Prior:
 
 # Physically plausible priors for a mid-size SUV; sources in docs/full-vehicle.md.
 SUV_PRIORS: dict[str, Prior] = {
-    "m_s": Prior(2042.4, 0.05, 1500.0, 3000.0, "kg", "4 x 510.6 kg, section 4.1 quarter car"),
+    "m_s": Prior(
+        4 * SECTION41["m_s"], 0.05, 1500.0, 3000.0, "kg", "4 x 510.6 kg, section 4.1 quarter car"
+    ),
     "i_yy": Prior(3452.0, 0.25, 1500.0, 7000.0, "kg m^2", "m_s (1.30 m)^2, SUV pitch gyration"),
     "i_xx": Prior(863.0, 0.25, 300.0, 2000.0, "kg m^2", "m_s (0.65 m)^2, SUV roll gyration"),
     "l_f": Prior(1.316, 0.05, 0.9, 1.9, "m", "2.80 m wheelbase, 53 % front axle load"),
@@ -75,10 +78,10 @@ SUV_PRIORS: dict[str, Prior] = {
     "b_r": Prior(1.60, 0.05, 1.3, 1.9, "m", "mid-size SUV rear track"),
     "k_s_front": Prior(30e3, 0.30, 10e3, 90e3, "N/m", "wheel rate for ~1.2 Hz ride"),
     "k_s_rear": Prior(32e3, 0.30, 10e3, 90e3, "N/m", "wheel rate for ~1.2 Hz ride"),
-    "k_t_front": Prior(278e3, 0.15, 150e3, 450e3, "N/m", "section 4.1 (ks/kt swapped)"),
-    "k_t_rear": Prior(278e3, 0.15, 150e3, 450e3, "N/m", "section 4.1 (ks/kt swapped)"),
-    "m_u_front": Prior(173.2, 0.20, 60.0, 260.0, "kg", "section 4.1 quarter car"),
-    "m_u_rear": Prior(173.2, 0.20, 60.0, 260.0, "kg", "section 4.1 quarter car"),
+    "k_t_front": Prior(SECTION41["k_s"], 0.15, 150e3, 450e3, "N/m", "section 4.1 (ks/kt swapped)"),
+    "k_t_rear": Prior(SECTION41["k_s"], 0.15, 150e3, 450e3, "N/m", "section 4.1 (ks/kt swapped)"),
+    "m_u_front": Prior(SECTION41["m_u"], 0.20, 60.0, 260.0, "kg", "section 4.1 quarter car"),
+    "m_u_rear": Prior(SECTION41["m_u"], 0.20, 60.0, 260.0, "kg", "section 4.1 quarter car"),
 }
 CALIBRATED_NAMES = tuple(SUV_PRIORS)
 

@@ -29,6 +29,7 @@ import scipy.signal
 
 from identification.data import DataError, Dataset
 from workbench.damper import TABLE1_CORRECTED, MRDamperParams, bouc_wen_force, bouc_wen_zdot
+from workbench.paper import BOUCWEN_BENCHMARK_TRUE_SI, SPENCER_1997_SI
 from workbench.validate import check_nonnegative, check_positive, check_range
 
 __all__ = [
@@ -230,20 +231,20 @@ class SpencerParams(eqx.Module):
     [1/m^n], A [-], n [-], eta [1/s].
     """
 
-    c0a: float | jax.Array = 2100.0
-    c0b: float | jax.Array = 350.0
-    k0: float | jax.Array = 4690.0
-    c1a: float | jax.Array = 28300.0
-    c1b: float | jax.Array = 295.0
-    k1: float | jax.Array = 500.0
-    x0: float | jax.Array = 0.143
-    alpha_a: float | jax.Array = 14000.0
-    alpha_b: float | jax.Array = 69500.0
-    gamma: float | jax.Array = 3.63e6
-    beta: float | jax.Array = 3.63e6
-    A: float | jax.Array = 301.0
-    n: float | jax.Array = 2.0
-    eta: float | jax.Array = 190.0
+    c0a: float | jax.Array = SPENCER_1997_SI["c0a"]
+    c0b: float | jax.Array = SPENCER_1997_SI["c0b"]
+    k0: float | jax.Array = SPENCER_1997_SI["k0"]
+    c1a: float | jax.Array = SPENCER_1997_SI["c1a"]
+    c1b: float | jax.Array = SPENCER_1997_SI["c1b"]
+    k1: float | jax.Array = SPENCER_1997_SI["k1"]
+    x0: float | jax.Array = SPENCER_1997_SI["x0"]
+    alpha_a: float | jax.Array = SPENCER_1997_SI["alpha_a"]
+    alpha_b: float | jax.Array = SPENCER_1997_SI["alpha_b"]
+    gamma: float | jax.Array = SPENCER_1997_SI["gamma"]
+    beta: float | jax.Array = SPENCER_1997_SI["beta"]
+    A: float | jax.Array = SPENCER_1997_SI["A"]
+    n: float | jax.Array = SPENCER_1997_SI["n"]
+    eta: float | jax.Array = SPENCER_1997_SI["eta"]
 
     def __check_init__(self) -> None:
         o = "SpencerParams"
@@ -257,10 +258,8 @@ class SpencerParams(eqx.Module):
         check_positive(o, "eta", self.eta)
 
 
-# Spencer, Dyke, Sain & Carlson (1997), J. Eng. Mech. 123(3), Table 1, as quoted in
-# ../shared/data/README.md (cm, N, V), converted to SI: N s/cm -> x100 N s/m,
-# N/cm -> x100 N/m, cm -> x0.01 m, cm^-2 -> x1e4 m^-2.
-SPENCER_1997 = SpencerParams()
+# Spencer, Dyke, Sain & Carlson (1997), Table 1 (workbench.paper.SPENCER_1997_SI).
+SPENCER_1997 = SpencerParams(**SPENCER_1997_SI)
 
 
 class SpencerBoucWen(IdentModel):
@@ -449,14 +448,14 @@ class BoucWenOscillatorParams(eqx.Module):
     nu [-]; ``z`` is a force [N].
     """
 
-    m: float | jax.Array = 2.0
-    c: float | jax.Array = 10.0
-    k: float | jax.Array = 5e4
-    alpha: float | jax.Array = 5e4
-    beta: float | jax.Array = 1e3
-    gamma: float | jax.Array = 0.8
-    delta: float | jax.Array = -1.1
-    nu: float | jax.Array = 1.0
+    m: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["m"]
+    c: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["c"]
+    k: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["k"]
+    alpha: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["alpha"]
+    beta: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["beta"]
+    gamma: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["gamma"]
+    delta: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["delta"]
+    nu: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["nu"]
 
     def __check_init__(self) -> None:
         o = "BoucWenOscillatorParams"
@@ -467,8 +466,8 @@ class BoucWenOscillatorParams(eqx.Module):
         check_range(o, "nu", self.nu, 0.5, 10.0)
 
 
-# The benchmark's true values (data README; Noel & Schoukens 2016, section 2).
-BOUCWEN_BENCHMARK_TRUE = BoucWenOscillatorParams()
+# The benchmark's true values (Noel & Schoukens 2016, section 2).
+BOUCWEN_BENCHMARK_TRUE = BoucWenOscillatorParams(**BOUCWEN_BENCHMARK_TRUE_SI)
 
 
 class BoucWenOscillator(IdentModel):

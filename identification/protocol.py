@@ -22,6 +22,7 @@ import numpy as np
 
 from identification.data import Dataset
 from identification.models import IdentModel
+from workbench.paper import SECTION22_RIG
 from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = ["RigProtocol", "generate_rig_data", "steady_cycle"]
@@ -49,9 +50,9 @@ class RigProtocol:
         Generation grid refinement over ``fs_hz``.
     """
 
-    amplitude_m: float = 0.03
-    frequencies_hz: tuple[float, ...] = (4.0, 5.5)
-    currents_a: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)
+    amplitude_m: float = SECTION22_RIG["amplitude_m"]
+    frequencies_hz: tuple[float, ...] = SECTION22_RIG["frequencies_hz"]
+    currents_a: tuple[float, ...] = SECTION22_RIG["currents_a"]
     fs_hz: float = 5000.0
     n_cycles: int = 3
     force_noise_rel: float = 0.01
