@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from workbench.metrics import rms
+from workbench.paper import SECTION51_SENSORS
 from workbench.quarter_car import QuarterCar, QuarterCarParams
 from workbench.roads import SampledRoad
 from workbench.simulate import Trajectory, check_finite, closed_loop
@@ -103,7 +104,7 @@ def replay_batch(
     traj: Trajectory,
     roads: SampledRoad,
     sensor_seeds,
-    control_rate_hz: float = 400.0,
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
 ):
     """:func:`replay_observer` over a batch made by :func:`run_observed_batch`.
 
@@ -158,7 +159,7 @@ def run_observed_batch(
     duration: float,
     *,
     observer=None,
-    control_rate_hz: float = 400.0,
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     substeps: int = 5,
 ) -> Trajectory:
     """Quarter-car closed loops over a batch of roads, each with its own sensor noise.

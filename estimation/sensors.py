@@ -45,6 +45,7 @@ import numpy as np
 import scipy.linalg
 
 from estimation.linear import small_matvec, van_loan
+from workbench.paper import SECTION51_SENSORS
 from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
@@ -58,7 +59,13 @@ __all__ = [
 ]
 
 G0 = 9.80665  # m/s^2, standard gravity
-ADC_LSB_DEFAULT = 20.0 / 2**16 / 0.2 * G0  # m/s^2: 16 bit over +/-10 V at 200 mV/g
+# m/s^2: 16 bit over +/-10 V (assumed span) at 200 mV/g
+ADC_LSB_DEFAULT = (
+    20.0
+    / 2 ** SECTION51_SENSORS["adc_bits"]
+    / SECTION51_SENSORS["accelerometer_sensitivity_v_per_g"]
+    * G0
+)
 
 
 def butterworth_lowpass(order: int, cutoff_hz: float):
@@ -120,7 +127,7 @@ class AccelerometerSpec(eqx.Module):
     noise_density: float = 100e-6 * G0
     # static: whether to quantise at all is decided when the loop is traced
     adc_lsb: float = eqx.field(static=True, default=ADC_LSB_DEFAULT)
-    full_scale: float = 10.0 * G0
+    full_scale: float = SECTION51_SENSORS["accelerometer_range_g"] * G0
 
     def __check_init__(self) -> None:
         check_nonnegative("AccelerometerSpec", "noise_density", self.noise_density)
@@ -172,8 +179,8 @@ class AccelerometerChain(eqx.Module):
         bias,
         spec: AccelerometerSpec | None = None,
         *,
-        rate_hz: float = 400.0,
-        lowpass_hz: float = 100.0,
+        rate_hz: float = SECTION51_SENSORS["rate_hz"],
+        lowpass_hz: float = SECTION51_SENSORS["lowpass_hz"],
         lowpass_order: int = 2,
     ) -> None:
         o = "AccelerometerChain"

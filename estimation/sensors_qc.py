@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from estimation.sensors import AccelerometerChain, AccelerometerSpec, ChainState, counter_normals
+from workbench.paper import SECTION51_SENSORS
 from workbench.validate import ParameterError, check_nonnegative
 
 __all__ = [
@@ -62,8 +63,8 @@ class QuarterCarSensors(eqx.Module):
         bias=QC_BIAS_DEFAULT,
         spec: AccelerometerSpec | None = None,
         *,
-        rate_hz: float = 400.0,
-        lowpass_hz: float = 100.0,
+        rate_hz: float = SECTION51_SENSORS["rate_hz"],
+        lowpass_hz: float = SECTION51_SENSORS["lowpass_hz"],
         lowpass_order: int = 2,
         travel_sensor: bool = False,
         travel_noise: float = QC_TRAVEL_NOISE_DEFAULT,
