@@ -25,7 +25,6 @@ import numpy as np
 
 from experiments.config import ConfigError, Field
 from experiments.identify_report import (
-    TABLE2_MAPE,
     mape_table_md,
     param_table_md,
     plot_loops,
@@ -53,6 +52,7 @@ from identification.models import (
 from identification.params import BoundsError, ParameterSpace, check_bounds
 from identification.protocol import RigProtocol, generate_rig_data, steady_cycle
 from workbench.damper import TABLE1_CORRECTED, dissipation_check
+from workbench.paper import BENCHMARK_PUBLISHED, TABLE2_MAPE
 from workbench.validate import ParameterError
 
 __all__ = [
@@ -65,15 +65,6 @@ __all__ = [
     "run_rig_synthetic",
     "shared_data_root",
 ]
-
-# Data README (Noel & Schoukens benchmark; multisine test e_RMS in simulation, metres).
-BENCHMARK_PUBLISHED = {
-    "state-space ANN (Schoukens 2021)": 7.16e-6,
-    "neural state-space (Forgione et al.)": 7.87e-6,
-    "decoupled PNLSS (Esfahani et al. 2017)": 1.87e-5,
-    "dynoNet": 4.52e-5,
-    "NFIR": 1.63e-4,
-}
 
 
 def _in_x64(runner):

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from identification.data import Dataset
+from workbench.paper import TABLE2_MAPE
 
 __all__ = [
     "TABLE2_MAPE",
@@ -26,19 +27,6 @@ __all__ = [
     "plot_residuals",
     "plot_timeseries",
 ]
-
-# Paper, Table 2: MAPE per current (A) and stroke frequency (Hz) for the force-displacement
-# and force-velocity curves (30 mm stroke). The paper prints them without a unit.
-TABLE2_MAPE: dict[tuple[float, float], tuple[float, float]] = {
-    (0.0, 4.0): (0.1376, 0.1274),
-    (1.0, 4.0): (0.4326, 0.3308),
-    (2.0, 4.0): (0.1855, 0.2298),
-    (3.0, 4.0): (0.2156, 0.1543),
-    (0.0, 5.5): (0.0962, 0.1914),
-    (1.0, 5.5): (0.0967, 0.3695),
-    (2.0, 5.5): (0.1745, 0.3528),
-    (3.0, 5.5): (0.1480, 0.3259),
-}
 
 
 def fmt(x: float, digits: int = 5) -> str:

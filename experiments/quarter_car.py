@@ -34,7 +34,12 @@ from workbench.controllers import (
 )
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
-from workbench.paper import REFERENCES
+from workbench.paper import (
+    CURRENT_LIMITS_A,
+    REFERENCES,
+    SECTION42_ROAD,
+    SECTION51_SENSORS,
+)
 from workbench.quarter_car import (
     CALIBRATED,
     CALIBRATED_DAMPER,
@@ -98,12 +103,13 @@ METRIC_NAMES = (
 )
 
 _pos = {"lo": 0.0, "lo_open": True}
+_I_MIN, _I_MAX = CURRENT_LIMITS_A
 _num = (float,)
 ROAD_SCHEMA = {
     "profile": Field((str,), default="iso8608", choices=("iso8608",)),
-    "class": Field((str,), default="B", choices=tuple(ISO8608_CLASSES)),
+    "class": Field((str,), default=SECTION42_ROAD["road_class"], choices=tuple(ISO8608_CLASSES)),
     "gd_m3": Field(_num, default=None, **_pos, doc="overrides the class value"),
-    "speed_kmh": Field(_num, default=20.0, **_pos),
+    "speed_kmh": Field(_num, default=SECTION42_ROAD["speed_kmh"], **_pos),
     "duration_s": Field(_num, default=20.0, **_pos),
     "method": Field((str,), default="white_noise", choices=("white_noise", "harmonics")),
     "n1_per_m": Field(_num, default=0.011, **_pos),
@@ -116,18 +122,18 @@ VEHICLE_SCHEMA.update({k: Field(_num, default=None, **_pos) for k in VEHICLE_KEY
 DAMPER_SCHEMA = {"preset": Field((str,), default="calibrated", choices=tuple(DAMPER_PRESETS))}
 DAMPER_SCHEMA.update({k: Field(_num, default=None) for k in DAMPER_KEYS})
 DAMPER_SCHEMA["tau_coil_s"] = Field(_num, default=None, **_pos)
-DAMPER_SCHEMA["i_min_a"] = Field(_num, default=None, lo=0.0, hi=3.0)
-DAMPER_SCHEMA["i_max_a"] = Field(_num, default=None, lo=0.0, hi=3.0)
+DAMPER_SCHEMA["i_min_a"] = Field(_num, default=None, lo=_I_MIN, hi=_I_MAX)
+DAMPER_SCHEMA["i_max_a"] = Field(_num, default=None, lo=_I_MIN, hi=_I_MAX)
 SIM_SCHEMA = {
-    "control_rate_hz": Field(_num, default=400.0, **_pos),
+    "control_rate_hz": Field(_num, default=SECTION51_SENSORS["rate_hz"], **_pos),
     "substeps": Field((int,), default=5, lo=1),
 }
 CONTROLLER_SCHEMA = {
     "name": Field((str,), required=True),
     "type": Field((str,), required=True, choices=CONTROLLER_TYPES),
-    "current_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
-    "i_min_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
-    "i_max_a": Field(_num, default=3.0, lo=0.0, hi=3.0),
+    "current_a": Field(_num, default=_I_MIN, lo=_I_MIN, hi=_I_MAX),
+    "i_min_a": Field(_num, default=_I_MIN, lo=_I_MIN, hi=_I_MAX),
+    "i_max_a": Field(_num, default=_I_MAX, lo=_I_MIN, hi=_I_MAX),
     "weight": Field(_num, default=0.5, lo=0.0, hi=1.0),
     "width_m2_per_s2": Field(_num, default=1e-4, **_pos),
     "v_s_scale_m_per_s": Field(_num, default=0.1, **_pos),
@@ -230,7 +236,7 @@ def run_quarter_car_batch(
     roads: SampledRoad,
     duration: float,
     *,
-    control_rate_hz: float = 400.0,
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     substeps: int = 5,
 ):
     """Closed loops over the batch of roads; the car starts at rest on the road's first height."""
