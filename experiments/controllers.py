@@ -32,6 +32,7 @@ from workbench.controllers import (
     SkyHook,
     SmoothSkyHook,
 )
+from workbench.paper import CURRENT_LIMITS_A, SECTION34_MIXED_RULE
 
 __all__ = [
     "PLANTS",
@@ -147,9 +148,10 @@ def build_controller(c: dict, ctx: BuildContext):
 
 # -- the shipped types -------------------------------------------------------------------
 _pos = {"lo": 0.0, "lo_open": True}
+_I_MIN, _I_MAX = CURRENT_LIMITS_A
 _LIMITS = {
-    "i_min_a": Field((float,), default=0.0, lo=0.0, hi=3.0, doc="current when off [A]"),
-    "i_max_a": Field((float,), default=3.0, lo=0.0, hi=3.0, doc="current when on [A]"),
+    "i_min_a": Field((float,), default=_I_MIN, lo=_I_MIN, hi=_I_MAX, doc="current when off [A]"),
+    "i_max_a": Field((float,), default=_I_MAX, lo=_I_MIN, hi=_I_MAX, doc="current when on [A]"),
 }
 _ATTITUDE = {
     "theta_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="pitch dead band [deg]"),
@@ -172,7 +174,7 @@ def _att(c: dict) -> dict:
 
 @register_controller(
     "passive",
-    {"current_a": Field((float,), default=0.0, lo=0.0, hi=3.0, doc="constant current [A]")},
+    {"current_a": Field((float,), default=_I_MIN, lo=_I_MIN, hi=_I_MAX, doc="constant [A]")},
     doc="constant current (0 A: the paper's passive MR damper)",
 )
 def _passive(c, ctx):
@@ -233,8 +235,8 @@ def _fuzzy(c, ctx):
 @register_controller(
     "mixed",
     {
-        "rho": Field((float,), default=0.70, lo=0.0, hi=1.0, doc="section 3.4"),
-        "mu": Field((float,), default=0.10, lo=0.0, hi=1.0, doc="section 3.4"),
+        "rho": Field((float,), default=SECTION34_MIXED_RULE["rho"], lo=0.0, hi=1.0),
+        "mu": Field((float,), default=SECTION34_MIXED_RULE["mu"], lo=0.0, hi=1.0),
         **_ATTITUDE,
         **_LIMITS,
     },

@@ -26,7 +26,12 @@ from experiments.results import ExperimentResult, write_json
 from workbench.batch import run_batch
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
-from workbench.paper import REFERENCES
+from workbench.paper import (
+    CURRENT_LIMITS_A,
+    REFERENCES,
+    SECTION42_ROAD,
+    SECTION51_SENSORS,
+)
 from workbench.quarter_car import (
     CALIBRATED,
     CALIBRATED_DAMPER,
@@ -87,12 +92,13 @@ METRIC_NAMES = (
 )
 
 _pos = {"lo": 0.0, "lo_open": True}
+_I_MIN, _I_MAX = CURRENT_LIMITS_A
 _num = (float,)
 ROAD_SCHEMA = {
     "profile": Field((str,), default="iso8608", choices=("iso8608",)),
-    "class": Field((str,), default="B", choices=tuple(ISO8608_CLASSES)),
+    "class": Field((str,), default=SECTION42_ROAD["road_class"], choices=tuple(ISO8608_CLASSES)),
     "gd_m3": Field(_num, default=None, **_pos, doc="overrides the class value"),
-    "speed_kmh": Field(_num, default=20.0, **_pos),
+    "speed_kmh": Field(_num, default=SECTION42_ROAD["speed_kmh"], **_pos),
     "duration_s": Field(_num, default=20.0, **_pos),
     "method": Field((str,), default="white_noise", choices=("white_noise", "harmonics")),
     "n1_per_m": Field(_num, default=0.011, **_pos),
@@ -105,10 +111,10 @@ VEHICLE_SCHEMA.update({k: Field(_num, default=None, **_pos) for k in VEHICLE_KEY
 DAMPER_SCHEMA = {"preset": Field((str,), default="calibrated", choices=tuple(DAMPER_PRESETS))}
 DAMPER_SCHEMA.update({k: Field(_num, default=None) for k in DAMPER_KEYS})
 DAMPER_SCHEMA["tau_coil_s"] = Field(_num, default=None, **_pos)
-DAMPER_SCHEMA["i_min_a"] = Field(_num, default=None, lo=0.0, hi=3.0)
-DAMPER_SCHEMA["i_max_a"] = Field(_num, default=None, lo=0.0, hi=3.0)
+DAMPER_SCHEMA["i_min_a"] = Field(_num, default=None, lo=_I_MIN, hi=_I_MAX)
+DAMPER_SCHEMA["i_max_a"] = Field(_num, default=None, lo=_I_MIN, hi=_I_MAX)
 SIM_SCHEMA = {
-    "control_rate_hz": Field(_num, default=400.0, **_pos),
+    "control_rate_hz": Field(_num, default=SECTION51_SENSORS["rate_hz"], **_pos),
     "substeps": Field((int,), default=5, lo=1),
 }
 QUARTER_CAR_SCHEMA = {
@@ -174,7 +180,7 @@ def run_quarter_car_batch(
     roads: SampledRoad,
     duration: float,
     *,
-    control_rate_hz: float = 400.0,
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     substeps: int = 5,
 ):
     """Closed loops over the batch of roads (``roads.values`` stacked on the first axis);
