@@ -142,8 +142,11 @@ def _check_value(f: Field, value: Any, where: str) -> Any:
 def validate(data: dict, schema: dict, source: str, prefix: str = "", variant: str = "") -> dict:
     """Check ``data`` against ``schema``; return a copy with defaults filled in.
 
-    Raises :class:`ConfigError` naming ``source`` and the dotted key.
+    ``schema`` may also be a :class:`Tagged` table. Raises :class:`ConfigError` naming
+    ``source`` and the dotted key.
     """
+    if isinstance(schema, Tagged):
+        return _validate_tagged(data, schema, source, prefix)
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: key '{prefix.rstrip('.')}' must be a table")
     out: dict[str, Any] = {}

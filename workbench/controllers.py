@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from workbench.validate import ParameterError, check_positive, check_range
+from workbench.validate import ParameterError, check_positive, check_range, is_concrete
 
 __all__ = [
     "ADD",
@@ -56,7 +56,8 @@ class Controller(eqx.Module):
 def _check_limits(owner: str, i_min: float, i_max: float) -> None:
     check_range(owner, "i_min", i_min, 0.0, 3.0)
     check_range(owner, "i_max", i_max, 0.0, 3.0)
-    if float(i_min) > float(i_max):
+    # Traced values (inside jit or grad) were checked when the object was first built.
+    if is_concrete(i_min) and is_concrete(i_max) and float(i_min) > float(i_max):
         raise ParameterError(f"{owner}.i_min = {i_min} exceeds i_max = {i_max}")
 
 
