@@ -6,7 +6,8 @@ Continuous time, deviations from the operating point ``(x_eq, u_eq, r_eq)``::
     dy  = C dx + D du + D_road dr
 
 ``u`` is the plant's input (the commanded coil currents, or the damper forces for a
-model built with ``input="force"``), ``r`` the road displacement(s) under the
+model built with ``input="force"``, or an estimator's known inputs for a model built
+from its matrices with ``input="known"``), ``r`` the road displacement(s) under the
 tyre(s) and ``y`` the named outputs. :meth:`workbench.plant.Plant.linearize` builds
 it by ``jax.jacfwd`` of the plant's own equations, so every estimator and every
 model-based controller works on the same matrices as the simulator.
@@ -29,7 +30,7 @@ from workbench.validate import ParameterError
 
 __all__ = ["DiscreteLinearModel", "LinearModel", "zoh"]
 
-INPUT_KINDS = ("current", "force")
+INPUT_KINDS = ("current", "force", "known")
 
 
 def zoh(a: jax.Array, b: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
@@ -57,7 +58,8 @@ class LinearModel(eqx.Module):
     x_eq : (n,) operating state; u_eq : (m,) operating input; r_eq : (p,) operating road [m].
     state_names, input_names, road_names, output_names : names of the entries, in order.
     input : ``"current"`` (u in A) or ``"force"`` (u = damper forces in N, the damper's
-        own states dropped from x).
+        own states dropped from x), or ``"known"`` (an estimator's known inputs, see
+        :meth:`from_matrices`).
     """
 
     A: jax.Array
@@ -87,6 +89,55 @@ class LinearModel(eqx.Module):
             "LinearModel",
             mats,
             {"A": (n, n), "B": (n, m), "G": (n, p), "C": (q, n), "D": (q, m), "D_road": (q, p)},
+        )
+
+    @classmethod
+    def from_matrices(
+        cls,
+        A,
+        B,
+        C,
+        D=None,
+        G=None,
+        D_road=None,
+        *,
+        state_names: tuple[str, ...] | None = None,
+        input_names: tuple[str, ...] | None = None,
+        road_names: tuple[str, ...] | None = None,
+        output_names: tuple[str, ...] | None = None,
+        input: str = "known",
+    ) -> LinearModel:
+        """A model given by its matrices, about the zero operating point.
+
+        For models written down rather than linearised (an estimator's process model).
+        ``D``, ``G`` and ``D_road`` default to zeros (no road input when ``G`` is not
+        given); names default to ``x0, x1, ...``, ``u0, ...``, ``r0, ...``, ``y0, ...``.
+        """
+        A, B, C = (jnp.asarray(m, dtype=float) for m in (A, B, C))
+        n, m, q = A.shape[0], B.shape[1], C.shape[0]
+        G = jnp.zeros((n, 0)) if G is None else jnp.asarray(G, dtype=float)
+        p = G.shape[1]
+        D = jnp.zeros((q, m)) if D is None else jnp.asarray(D, dtype=float)
+        D_road = jnp.zeros((q, p)) if D_road is None else jnp.asarray(D_road, dtype=float)
+
+        def names(given, prefix, k):
+            return tuple(f"{prefix}{i}" for i in range(k)) if given is None else tuple(given)
+
+        return cls(
+            A=A,
+            B=B,
+            G=G,
+            C=C,
+            D=D,
+            D_road=D_road,
+            x_eq=jnp.zeros(n),
+            u_eq=jnp.zeros(m),
+            r_eq=jnp.zeros(p),
+            state_names=names(state_names, "x", n),
+            input_names=names(input_names, "u", m),
+            road_names=names(road_names, "r", p),
+            output_names=names(output_names, "y", q),
+            input=input,
         )
 
     @property
@@ -145,7 +196,7 @@ class DiscreteLinearModel(eqx.Module):
     """``dx_{k+1} = F dx_k + B du_k + G dr_k``, ``dy_k = C dx_k + D du_k + D_road dr_k``.
 
     ``dt`` [s] is the sample period; ``continuous`` the model it came from (names,
-    operating point).
+    operating point), or ``None`` for a model given directly in discrete time.
     """
 
     F: jax.Array
@@ -155,11 +206,51 @@ class DiscreteLinearModel(eqx.Module):
     D: jax.Array
     D_road: jax.Array
     dt: float = eqx.field(static=True)
-    continuous: LinearModel
+    continuous: LinearModel | None = None
+
+    def __check_init__(self) -> None:
+        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
+            raise ParameterError(
+                f"DiscreteLinearModel.dt = {self.dt!r} s must be a finite number > 0"
+            )
+        n = np.shape(self.F)[0] if np.ndim(self.F) else 0
+        m, p, q = (
+            np.shape(x)[i] if np.ndim(x) == 2 else -1
+            for x, i in ((self.B, 1), (self.G, 1), (self.C, 0))
+        )
+        mats = {k: getattr(self, k) for k in ("F", "B", "G", "C", "D", "D_road")}
+        _check_shapes(
+            "DiscreteLinearModel",
+            mats,
+            {"F": (n, n), "B": (n, m), "G": (n, p), "C": (q, n), "D": (q, m), "D_road": (q, p)},
+        )
+
+    @classmethod
+    def from_matrices(cls, F, B, C, dt: float, D=None, G=None, D_road=None):
+        """A model given directly in discrete time (``continuous = None``); ``D``, ``G``,
+        ``D_road`` default to zeros (no road input when ``G`` is not given)."""
+        F, B, C = (jnp.asarray(m, dtype=float) for m in (F, B, C))
+        n, m, q = F.shape[0], B.shape[1], C.shape[0]
+        G = jnp.zeros((n, 0)) if G is None else jnp.asarray(G, dtype=float)
+        D = jnp.zeros((q, m)) if D is None else jnp.asarray(D, dtype=float)
+        D_road = jnp.zeros((q, G.shape[1])) if D_road is None else jnp.asarray(D_road, dtype=float)
+        return cls(F=F, B=B, G=G, C=C, D=D, D_road=D_road, dt=dt, continuous=None)
 
     @property
     def rate_hz(self) -> float:
         return 1.0 / self.dt
+
+    @property
+    def n_states(self) -> int:
+        return int(np.shape(self.F)[0])
+
+    @property
+    def n_inputs(self) -> int:
+        return int(np.shape(self.B)[1])
+
+    @property
+    def n_outputs(self) -> int:
+        return int(np.shape(self.C)[0])
 
 
 def _index(what: str, names: tuple[str, ...], name: str) -> int:
