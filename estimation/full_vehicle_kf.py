@@ -1,20 +1,20 @@
 """Kalman estimation of the 7-DOF full vehicle from 8 accelerometers and the IMU.
 
-Three layers:
+Two layers on the shared Kalman stack of :mod:`estimation.kalman` (JAX twin
+:func:`~estimation.kalman.kf_predict` / :func:`~estimation.kalman.kf_update`,
+filterpy reference :class:`~estimation.kalman.ReferenceKalman`, gain schedule
+:func:`~estimation.kalman.riccati_gains`, DARE gain
+:func:`~estimation.kalman.steady_state_gain`, smoother
+:func:`~estimation.kalman.rts_smooth`), all on one
+:class:`~estimation.linear.DiscreteGaussianModel` with the feedthrough ``D``:
 
-- A linear Kalman filter as pure functions (:func:`kf_predict`, :func:`kf_update`,
-  :func:`riccati_gains`) on :class:`KalmanMatrices`: the JAX twin of
-  ``filterpy.kalman.KalmanFilter`` (same equations, same order of operations: prior
-  ``x = F x + B u``, ``P = F P F' + Q``; update with ``K = P H' inv(H P H' + R)`` and the
-  Joseph form). :func:`filterpy_filter` builds the reference filter from the same
-  matrices, :func:`steady_state_gain` the gain of ``scipy.linalg.solve_discrete_are``.
 - The full-vehicle model (:func:`full_vehicle_kalman`): state ``[q (7), q' (7), road
   (4), accelerometer biases (9), IMU angle biases (2)]`` (29), measurement ``[a_s (4),
   a_u (4), a_g, theta, phi]`` (11). Process model from :func:`workbench.full_vehicle.
   state_space` with a nominal damping inside ``A`` and the rest of the damper force as a
   known input computed from the coil currents and the estimate; roads as eq. (12)
   (first-order filtered white noise, ISO 8608 class and speed); biases as random walks;
-  all discretised exactly at the sensor rate (matrix exponential, Van Loan for ``Q``).
+  all discretised exactly at the sensor rate (:func:`estimation.linear.discretize`).
   Accelerometers measure rows of ``A x + B u``, the IMU angles measure ``theta``, ``phi``.
 - :class:`FullVehicleKalman` (``init(plant, params)`` / ``step(state, y, current)``),
   the estimator that runs inside the jitted closed loop, and :class:`KalmanObserver`,
@@ -23,15 +23,12 @@ Three layers:
   Riccati recursion (time-varying for ``gain_schedule_s``, then the steady-state gain),
   so each step costs two matrix-vector products.
 
-Offline: :func:`rts_smooth` (filterpy's RTS smoother, with the known inputs handled by
-superposition) for analysis plots.
+Offline: :func:`run_filterpy` and :func:`filter_inputs` feed
+:func:`estimation.kalman.rts_smooth` for analysis plots.
 
-The generic machinery of :mod:`estimation.kalman` works on models without input
-feedthrough (its quarter-car filter models the low-pass so that its measurements are
-strictly proper); accelerometers on the full vehicle measure ``A x + B u`` directly,
-so this module carries the feedthrough ``D`` in :class:`KalmanMatrices` and has its
-own predict/update on plain matrices. docs/estimation-full-vehicle.md states the model,
-the tuning method and the measured accuracy.
+Accelerometers on the full vehicle measure ``A x + B u`` directly, so the model has a
+feedthrough ``D`` of the known inputs. docs/estimation-full-vehicle.md states the
+model, the tuning method and the measured accuracy.
 """
 
 from __future__ import annotations
@@ -43,9 +40,21 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 
-from estimation.linear import check_covariance
+from estimation.kalman import (
+    KalmanState,
+    ReferenceKalman,
+    kf_predict,
+    kf_update,
+    riccati_gains,
+    steady_state_gain,
+)
+from estimation.linear import (
+    DiscreteGaussianModel,
+    LinearGaussianModel,
+    check_covariance,
+    discretize,
+)
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, state_space
 from workbench.roads import N0, iso8608_gd, kmh_to_ms
@@ -53,21 +62,15 @@ from workbench.sensors import SensorObserver, SensorSpec
 from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [
+    "INPUT_NAMES",
     "MEAS_NAMES",
     "STATE_NAMES",
     "FullVehicleKalman",
-    "KalmanMatrices",
     "KalmanObserver",
     "coil_currents",
-    "discretise",
     "filter_inputs",
-    "filterpy_filter",
     "full_vehicle_kalman",
-    "kf_predict",
-    "kf_update",
     "measurement_noise_std",
-    "riccati_gains",
-    "rts_smooth",
     "run_filterpy",
     "run_scheduled",
     "run_twin",
@@ -99,78 +102,21 @@ MEAS_NAMES = (
     "theta",
     "phi",
 )
-N_X = len(STATE_NAMES)  # 29
-N_Z = len(MEAS_NAMES)  # 11
 # Known inputs: damper force beyond the nominal damping at each corner [N], then the
 # front road estimate one wheelbase back, at the rear left and right wheels [m].
-N_U = 6
+INPUT_NAMES = (
+    *(f"force_deviation_{c}" for c in CORNERS),
+    "road_preview_LR",
+    "road_preview_RR",
+)
+N_X = len(STATE_NAMES)  # 29
+N_Z = len(MEAS_NAMES)  # 11
+N_U = len(INPUT_NAMES)  # 6
 I_REAR_ROAD = slice(16, 18)
 I_ROAD = slice(14, 18)
 I_BIAS_ACC = slice(18, 27)
 I_BIAS_ANGLE = slice(27, 29)
 N_DYN = 18  # mechanics (14) and roads (4); the 11 biases follow, one per measurement
-
-
-# -- validation ------------------------------------------------------------------------
-def _concrete(m) -> np.ndarray | None:
-    try:
-        return np.asarray(m, dtype=float)
-    except (TypeError, jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
-
-
-class KalmanMatrices(eqx.Module):
-    """A discrete linear model with known input for the Kalman filter.
-
-    ``x_{k+1} = F x_k + B u_k + w_k``, ``z_k = H x_k + D u_k + v_k``,
-    ``w ~ N(0, Q)``, ``v ~ N(0, R)``, ``x_0 ~ N(x0, P0)``. Shapes are checked, and
-    ``Q``, ``R`` and ``P0`` must be symmetric positive semi-definite (``R`` definite).
-    """
-
-    F: jax.Array
-    B: jax.Array
-    H: jax.Array
-    D: jax.Array
-    Q: jax.Array
-    R: jax.Array
-    x0: jax.Array
-    P0: jax.Array
-
-    def __check_init__(self) -> None:
-        o = "KalmanMatrices"
-        n = self.F.shape[0]
-        p = self.H.shape[0]
-        m = self.B.shape[1] if self.B.ndim == 2 else -1
-        want = {
-            "F": (n, n),
-            "B": (n, m),
-            "H": (p, n),
-            "D": (p, m),
-            "Q": (n, n),
-            "R": (p, p),
-            "x0": (n,),
-            "P0": (n, n),
-        }
-        for name, shape in want.items():
-            got = tuple(getattr(self, name).shape)
-            if got != shape:
-                raise ParameterError(
-                    f"{o}.{name} has shape {got}; expected {shape} (n = {n} states, "
-                    f"p = {p} measurements, m = {m} inputs)"
-                )
-        for name in ("Q", "R", "P0"):
-            check_covariance(o, name, getattr(self, name), want[name][0])
-        r = _concrete(self.R)
-        if r is not None and np.linalg.eigvalsh(0.5 * (r + r.T))[0] <= 0.0:
-            raise ParameterError(f"{o}.R must be positive definite (the innovation is inverted)")
-
-    @property
-    def n(self) -> int:
-        return int(self.F.shape[0])
-
-    @property
-    def p(self) -> int:
-        return int(self.H.shape[0])
 
 
 def _check_z(z: jax.Array, p: int, where: str) -> None:
@@ -179,97 +125,6 @@ def _check_z(z: jax.Array, p: int, where: str) -> None:
             f"{where}: measurement vector has shape {tuple(z.shape)}; the filter expects "
             f"({p},)" + (f" = [{', '.join(MEAS_NAMES)}]" if p == N_Z else "")
         )
-
-
-# -- the JAX twin of filterpy.kalman.KalmanFilter --------------------------------------
-def kf_predict(x, P, F, B, u, Q):
-    """Prior: ``x = F x + B u``, ``P = F P F' + Q`` (filterpy ``predict``)."""
-    return F @ x + B @ u, (F @ P) @ F.T + Q
-
-
-def kf_update(x, P, z, H, R):
-    """Posterior (filterpy ``update``): ``K = P H' inv(H P H' + R)``, Joseph form for ``P``.
-
-    Returns ``(x, P, K)``.
-    """
-    _check_z(z, H.shape[0], "kf_update")
-    y = z - H @ x
-    pht = P @ H.T
-    s = H @ pht + R
-    k = pht @ jnp.linalg.inv(s)
-    x = x + k @ y
-    i_kh = jnp.eye(P.shape[0], dtype=P.dtype) - k @ H
-    P = (i_kh @ P) @ i_kh.T + (k @ R) @ k.T
-    return x, P, k
-
-
-def riccati_gains(mats: KalmanMatrices, n_steps: int) -> tuple[jax.Array, jax.Array]:
-    """Gains ``K_0 .. K_{n-1}`` of the time-varying filter and the prior covariance that
-    follows the last step.
-
-    Step 0 updates the prior ``(x0, P0)``; every later step predicts first, as
-    :func:`run_twin` and :func:`run_filterpy` do. The gains do not depend on the data.
-    """
-    if not (isinstance(n_steps, int) and n_steps >= 1):
-        raise ParameterError(f"riccati_gains: n_steps = {n_steps!r} must be an integer >= 1")
-    zeros = jnp.zeros(mats.p)
-
-    def step(p_prior, _):
-        _, p_post, k = kf_update(jnp.zeros(mats.n), p_prior, zeros, mats.H, mats.R)
-        return (mats.F @ p_post) @ mats.F.T + mats.Q, k
-
-    p_next, ks = jax.lax.scan(step, mats.P0, None, length=n_steps)
-    return ks, p_next
-
-
-def steady_state_gain(mats: KalmanMatrices) -> tuple[np.ndarray, np.ndarray]:
-    """Steady-state gain and prior covariance from ``scipy.linalg.solve_discrete_are``.
-
-    The filter Riccati equation is the control one of the dual pair ``(F', H')``.
-    """
-    F, H, Q, R = (np.asarray(m, dtype=float) for m in (mats.F, mats.H, mats.Q, mats.R))
-    P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, R)
-    P = 0.5 * (P + P.T)
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    return K, P
-
-
-def filterpy_filter(mats: KalmanMatrices):
-    """A ``filterpy.kalman.KalmanFilter`` holding the same matrices (1-D state)."""
-    from filterpy.kalman import KalmanFilter
-
-    kf = KalmanFilter(dim_x=mats.n, dim_z=mats.p, dim_u=int(mats.B.shape[1]))
-    kf.F = np.array(mats.F, dtype=float)
-    kf.B = np.array(mats.B, dtype=float)
-    kf.H = np.array(mats.H, dtype=float)
-    kf.Q = np.array(mats.Q, dtype=float)
-    kf.R = np.array(mats.R, dtype=float)
-    kf.x = np.array(mats.x0, dtype=float)
-    kf.P = np.array(mats.P0, dtype=float)
-    return kf
-
-
-# -- discretisation ----------------------------------------------------------------------
-def discretise(a: np.ndarray, b: np.ndarray, w: np.ndarray, dt: float):
-    """Exact discretisation at step ``dt``: ``F = e^{A dt}``, zero-order-hold input
-    ``B_d = int_0^dt e^{A s} ds B``, and (Van Loan, 1978) the process noise
-    ``Q = int_0^dt e^{A s} W e^{A' s} ds`` of a continuous white noise with intensity
-    ``W`` (already mapped onto the states).
-    """
-    a, b, w = (np.asarray(m, dtype=float) for m in (a, b, w))
-    n, m = b.shape
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n] = a
-    aug[:n, n:] = b
-    e = scipy.linalg.expm(aug * dt)
-    f, bd = e[:n, :n], e[:n, n:]
-    vl = np.zeros((2 * n, 2 * n))
-    vl[:n, :n] = -a
-    vl[:n, n:] = w
-    vl[n:, n:] = a.T
-    ev = scipy.linalg.expm(vl * dt)
-    q = ev[n:, n:].T @ ev[:n, n:]
-    return f, bd, 0.5 * (q + q.T)
 
 
 def measurement_noise_std(sensors: SensorSpec) -> np.ndarray:
@@ -388,7 +243,9 @@ class FullVehicleKalman(eqx.Module):
 
     Attributes
     ----------
-    mats : the discrete model (:class:`KalmanMatrices`).
+    model : the discrete model (:class:`~estimation.linear.DiscreteGaussianModel`,
+        29 states, 6 known inputs, 11 measurements with feedthrough ``D``).
+    x0, P0 : the prior at the first sample (29,), (29, 29).
     gains : (n_schedule + 1, 29, 11) gains of steps ``0..n_schedule-1`` of the
         time-varying filter, then the steady-state gain (used from step
         ``n_schedule`` on).
@@ -405,7 +262,9 @@ class FullVehicleKalman(eqx.Module):
     n_buffer : length of the front-road ring buffer (0: no preview).
     """
 
-    mats: KalmanMatrices
+    model: DiscreteGaussianModel
+    x0: jax.Array
+    P0: jax.Array
     gains: jax.Array
     damper: MRDamperParams
     c_nom: jax.Array
@@ -420,10 +279,16 @@ class FullVehicleKalman(eqx.Module):
 
     def __check_init__(self) -> None:
         check_positive("FullVehicleKalman", "rate_hz", self.rate_hz)
-        if tuple(self.gains.shape[1:]) != (self.mats.n, self.mats.p):
+        n, p = self.model.n_states, self.model.n_outputs
+        if tuple(np.shape(self.x0)) != (n,):
+            raise ParameterError(
+                f"FullVehicleKalman.x0 has shape {np.shape(self.x0)}; expected ({n},)"
+            )
+        check_covariance("FullVehicleKalman", "P0", self.P0, n)
+        if tuple(self.gains.shape[1:]) != (n, p):
             raise ParameterError(
                 f"FullVehicleKalman.gains has shape {tuple(self.gains.shape)}; expected "
-                f"(n_schedule + 1, {self.mats.n}, {self.mats.p})"
+                f"(n_schedule + 1, {n}, {p})"
             )
 
     @property
@@ -453,7 +318,7 @@ class FullVehicleKalman(eqx.Module):
         return jnp.concatenate([self.damper_input(x, current), rear])
 
     def init(self, plant, params):
-        x0 = jnp.asarray(self.mats.x0)
+        x0 = jnp.asarray(self.x0)
         front = jnp.zeros((max(self.n_buffer, 1), 2), dtype=x0.dtype)
         return x0, jnp.zeros(4, dtype=x0.dtype), jnp.zeros((), dtype=jnp.int32), front
 
@@ -620,10 +485,24 @@ def full_vehicle_kalman(
             check_positive(o, "bias correlation time", corr)
             a[idx, idx] = -np.eye(k) / corr
             w[idx, idx] += 2.0 * prior**2 / corr * np.eye(k)
-    f, bd, q = discretise(a, b, w, dt)
-    _check_block_structure(f, bd, h)
     std = measurement_noise_std(sensors)
     r = np.diag(std**2)
+    cont = LinearGaussianModel.from_matrices(
+        a,
+        b,
+        np.eye(N_X),  # w is already the intensity on the states
+        w,
+        h,
+        r,
+        d,
+        state_names=STATE_NAMES,
+        input_names=INPUT_NAMES,
+        output_names=MEAS_NAMES,
+    )
+    # numpy backend: the matrices of the stated results (see discretize)
+    model = discretize(cont, dt, backend="numpy")
+    f, bd = np.asarray(model.F), np.asarray(model.B)
+    _check_block_structure(f, bd, h)
     p0 = np.zeros((N_X, N_X))
     # The plant starts at rest in static equilibrium: small position/rate uncertainty.
     p0[:7, :7] = (1e-3) ** 2 * np.eye(7)
@@ -633,27 +512,19 @@ def full_vehicle_kalman(
         p0[I_REAR_ROAD, I_REAR_ROAD] = (q_road / (2.0 * preview_pole)) * np.eye(2)
     p0[I_BIAS_ACC, I_BIAS_ACC] = acc_bias_prior_ms2**2 * np.eye(9)
     p0[I_BIAS_ANGLE, I_BIAS_ANGLE] = math.radians(angle_bias_prior_deg) ** 2 * np.eye(2)
-    mats = KalmanMatrices(
-        F=jnp.asarray(f),
-        B=jnp.asarray(bd),
-        H=jnp.asarray(h),
-        D=jnp.asarray(d),
-        Q=jnp.asarray(q),
-        R=jnp.asarray(r),
-        x0=jnp.zeros(N_X),
-        P0=jnp.asarray(p0),
-    )
     n_sched = round(gain_schedule_s * rate)
-    k_ss, _ = steady_state_gain(mats)
+    k_ss, _ = steady_state_gain(model)
     if n_sched > 0:
-        ks, _ = jax.jit(riccati_gains, static_argnums=1)(mats, n_sched)
+        ks, _ = jax.jit(riccati_gains, static_argnums=2)(model, jnp.asarray(p0), n_sched)
         gains = jnp.concatenate([ks, jnp.asarray(k_ss)[None]], axis=0)
     else:
         gains = jnp.asarray(k_ss)[None]
     levers = (np.asarray(params.pitch_levers), np.asarray(params.roll_levers))
     body = np.stack([np.ones(4), *levers], axis=1)
     return FullVehicleKalman(
-        mats=mats,
+        model=model,
+        x0=jnp.zeros(N_X),
+        P0=jnp.asarray(p0),
         gains=gains,
         damper=damper,
         c_nom=jnp.asarray(c_nom),
@@ -762,41 +633,42 @@ def run_filterpy(est: FullVehicleKalman, ys, currents) -> tuple[np.ndarray, np.n
     Returns the posterior states ``(n, 29)`` and covariances ``(n, 29, 29)``.
     """
     ys, currents = _check_run(est, ys, currents)
-    kf = filterpy_filter(est.mats)
-    d = np.asarray(est.mats.D)
-    xs = np.zeros((len(ys), est.mats.n))
-    ps = np.zeros((len(ys), est.mats.n, est.mats.n))
+    ref = ReferenceKalman(est.model, np.asarray(est.x0), np.asarray(est.P0))
+    n = est.model.n_states
+    xs = np.zeros((len(ys), n))
+    ps = np.zeros((len(ys), n, n))
     front = xs[:, 14:16]  # a view: the history grows as the posteriors are stored
     known = _numpy_inputs(est, front)
     i_prev = np.zeros(4)
     for k, (y, i) in enumerate(zip(ys, currents, strict=True)):
         if k > 0:
-            kf.predict(u=known(kf.x, 0.5 * (i_prev + i), k, 0.5))
-        kf.update(y - d @ known(kf.x, i, k, 0.0))
-        xs[k], ps[k] = kf.x, kf.P
+            ref.predict(known(ref.kf.x, 0.5 * (i_prev + i), k, 0.5))
+        ref.update(y, known(ref.kf.x, i, k, 0.0))
+        xs[k], ps[k] = ref.kf.x, ref.kf.P
         i_prev = i
     return xs, ps
 
 
 def run_twin(est: FullVehicleKalman, ys, currents) -> tuple[jax.Array, jax.Array]:
-    """The JAX twin with full covariance propagation (:func:`kf_predict`,
-    :func:`kf_update`); returns posterior states and covariances."""
+    """The JAX twin with full covariance propagation
+    (:func:`~estimation.kalman.kf_predict`, :func:`~estimation.kalman.kf_update`);
+    returns posterior states and covariances."""
     ys, currents = _check_run(est, ys, currents)
-    m = est.mats
+    m = est.model
 
     def step(carry, yi):
         state, P = carry
         y, i = yi
         x, _, k, _ = state
         u_pred, _ = est.inputs(state, None, i)
-        xp, Pp = kf_predict(x, P, m.F, m.B, u_pred, m.Q)
+        xp, Pp = kf_predict(m, KalmanState(x, P), u_pred)
         xp = jnp.where(k == 0, x, xp)
         Pp = jnp.where(k == 0, P, Pp)
         _, u_meas = est.inputs(state, xp, i)
-        x, P, _ = kf_update(xp, Pp, y - m.D @ u_meas, m.H, m.R)
+        x, P = kf_update(m, KalmanState(xp, Pp), y, u_meas)
         return (est._advance(state, x, i), P), (x, P)
 
-    carry0 = (est.init(None, None), m.P0)
+    carry0 = (est.init(None, None), est.P0)
     _, (xs, ps) = jax.lax.scan(step, carry0, (jnp.asarray(ys), jnp.asarray(currents)))
     return xs, ps
 
@@ -822,34 +694,6 @@ def filter_inputs(est: FullVehicleKalman, xs, currents) -> np.ndarray:
     for k in range(len(xs) - 1):
         us[k] = known(xs[k], 0.5 * (currents[k] + currents[k + 1]), k + 1, 0.5)
     return us
-
-
-def rts_smooth(mats: KalmanMatrices, xs, ps, us) -> tuple[np.ndarray, np.ndarray]:
-    """Rauch-Tung-Striebel smoother (``filterpy.kalman.KalmanFilter.rts_smoother``).
-
-    ``xs``, ``ps``: filtered posteriors; ``us[k]``: the known input of the prediction
-    from ``k`` to ``k + 1``. filterpy's smoother has no input term, so the input is
-    removed by superposition: the deterministic response ``x_u`` (``x_u,k+1 = F x_u,k +
-    B u_k``, ``x_u,0 = 0``) is subtracted, the remainder smoothed, ``x_u`` added back.
-    """
-    from filterpy.kalman import KalmanFilter
-
-    xs, ps, us = (np.asarray(v, dtype=float) for v in (xs, ps, us))
-    F, B, Q = (np.asarray(v, dtype=float) for v in (mats.F, mats.B, mats.Q))
-    n = len(xs)
-    if ps.shape != (n, mats.n, mats.n) or us.shape != (n, B.shape[1]):
-        raise ParameterError(
-            f"rts_smooth: xs {xs.shape}, ps {ps.shape}, us {us.shape} do not match "
-            f"(n, {mats.n}), (n, {mats.n}, {mats.n}), (n, {B.shape[1]})"
-        )
-    x_u = np.zeros_like(xs)
-    for k in range(1, n):
-        x_u[k] = F @ x_u[k - 1] + B @ us[k - 1]
-    kf = KalmanFilter(dim_x=mats.n, dim_z=mats.p)
-    fs = np.broadcast_to(F, (n, mats.n, mats.n))
-    qs = np.broadcast_to(Q, (n, mats.n, mats.n))
-    x_s, p_s, _, _ = kf.rts_smoother(xs - x_u, ps, Fs=fs, Qs=qs)
-    return x_s + x_u, p_s
 
 
 def scheduled_gain_error(est: FullVehicleKalman) -> float:

@@ -47,7 +47,7 @@ from estimation.kalman import (
     steady_step_matrix,
 )
 from estimation.linear import (
-    DiscreteModel,
+    DiscreteGaussianModel,
     LinearGaussianModel,
     check_covariance,
     discretize,
@@ -169,13 +169,17 @@ def quarter_car_model(
     if sensors.travel_sensor:
         h[2, XS] = 1.0
         r.append(float(sensors.travel_noise) ** 2)
-    return LinearGaussianModel(
+    lp_names = tuple(f"lp_{s}_{i}" for s in ("s", "u") for i in range(nf))
+    return LinearGaussianModel.from_matrices(
         jnp.asarray(a),
         jnp.asarray(b),
         jnp.asarray(g),
         jnp.asarray(qc),
         jnp.asarray(h),
         jnp.asarray(np.diag(r)),
+        state_names=QC_STATE_NAMES + lp_names,
+        input_names=("force_deviation",),
+        output_names=("a_s", "a_u", "x_rel")[: sensors.dim_z],
     )
 
 
@@ -206,7 +210,7 @@ class QuarterCarKalman(eqx.Module):
     Build it with :func:`quarter_car_kalman`.
     """
 
-    model: DiscreteModel
+    model: DiscreteGaussianModel
     sensors: QuarterCarSensors
     damper: MRDamperParams
     nominal_current: float
@@ -220,10 +224,10 @@ class QuarterCarKalman(eqx.Module):
 
     def __check_init__(self) -> None:
         o = "QuarterCarKalman"
-        n = self.model.dim_x
-        if self.model.dim_z != self.sensors.dim_z:
+        n = self.model.n_states
+        if self.model.n_outputs != self.sensors.dim_z:
             raise ParameterError(
-                f"{o}: the model has {self.model.dim_z} measurements but the sensors give "
+                f"{o}: the model has {self.model.n_outputs} measurements but the sensors give "
                 f"{self.sensors.dim_z} (travel_sensor = {self.sensors.travel_sensor})"
             )
         rate = self.sensors.rate_hz
@@ -250,7 +254,7 @@ class QuarterCarKalman(eqx.Module):
 
     @property
     def n_lowpass(self) -> int:
-        return (self.model.dim_x - 6) // 2
+        return (self.model.n_states - 6) // 2
 
     def init(self, plant=None, params=None) -> QuarterCarKalmanState:
         """Prior at the first sample; the filter keeps the parameters it was built for."""
@@ -280,11 +284,11 @@ class QuarterCarKalman(eqx.Module):
     def step_detail(self, state, plant, x, xdot, road_value, t, key):
         """:meth:`step` plus a dict of the measurement, posterior, input and current."""
         sensor, y, current = self.sensors.measure(state.sensor, x, xdot, t, key)
-        n = self.model.dim_x
+        n = self.model.n_states
         if self.mode == "full":
             post = kf_update(self.model, state.kf, y)
         else:
-            check_measurement("QuarterCarKalman.step", y, self.model.dim_z)
+            check_measurement("QuarterCarKalman.step", y, self.model.n_outputs)
             both = small_matvec(self.step_matrix, jnp.concatenate([state.kf.x, y]))
             post = KalmanState(both[:n], state.kf.P)
         du = self.force_deviation(post.x, state.z_bw, current)
@@ -351,7 +355,7 @@ def quarter_car_kalman(
         nominal_current=nominal_current,
     )
     model = discretize(cont, 1.0 / rate)
-    n = model.dim_x
+    n = model.n_states
     nf = (n - 6) // 2
     p0 = np.zeros((n, n))
     p0[XS, XS] = p0[XT, XT] = position_std**2
@@ -394,8 +398,8 @@ def filterpy_reference_run(observer: QuarterCarKalman, ys, currents):
     force = eqx.filter_jit(observer.force_deviation)
     advance = eqx.filter_jit(observer.bouc_wen_next)
     z = jnp.zeros(())
-    xs = np.empty((len(ys), observer.model.dim_x))
-    ps = np.empty((len(ys), observer.model.dim_x, observer.model.dim_x))
+    xs = np.empty((len(ys), observer.model.n_states))
+    ps = np.empty((len(ys), observer.model.n_states, observer.model.n_states))
     us = np.empty(len(ys))
     for k, (y, i) in enumerate(zip(ys, currents, strict=True)):
         ref.update(y)

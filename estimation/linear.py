@@ -1,17 +1,19 @@
 """Linear-Gaussian models and their exact discretisation.
 
-Continuous model (unit-free here; the builders state units)::
+The deterministic part is the workbench's one linear-model type,
+:class:`workbench.linear.LinearModel` (continuous) and
+:class:`workbench.linear.DiscreteLinearModel` (discrete); the classes here add the
+noise. Continuous model (unit-free here; the builders state units)::
 
-    x' = A x + B u + G w,    E[w(t) w(s)^T] = Qc delta(t - s)   (two-sided intensity)
-    z_k = H x_k + v_k,       E[v_k v_k^T] = R
+    x' = A x + B u + L w,       E[w(t) w(s)^T] = Qc delta(t - s)   (two-sided intensity)
+    z_k = H x_k + D u_k + v_k,  E[v_k v_k^T] = R
 
-``u`` is held constant over each sample period (zero-order hold). Measurements
-have no direct feedthrough of ``u``: sampled outputs pass an anti-alias low-pass
-first, and modelling it (see :mod:`estimation.sensors`) makes them strictly proper.
+with ``H`` the model's output matrix ``C``. ``u`` is held constant over each sample
+period (zero-order hold).
 
 :func:`discretize` gives ``F = e^{A dt}``, ``B_d = int_0^dt e^{A s} ds B`` (one
 matrix exponential of the block ``[[A, B], [0, 0]]``) and the process-noise
-covariance ``Q = int_0^dt e^{A s} G Qc G^T e^{A^T s} ds`` by Van Loan's method
+covariance ``Q = int_0^dt e^{A s} L Qc L^T e^{A^T s} ds`` by Van Loan's method
 (C. F. Van Loan, "Computing integrals involving the matrix exponential",
 IEEE Trans. Autom. Control 23(3), 1978).
 """
@@ -25,11 +27,14 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
+import scipy.linalg
 
+from workbench.linear import DiscreteLinearModel, LinearModel, zoh
 from workbench.validate import ParameterError, is_concrete
 
 __all__ = [
-    "DiscreteModel",
+    "BACKENDS",
+    "DiscreteGaussianModel",
     "LinearGaussianModel",
     "check_covariance",
     "discretize",
@@ -38,6 +43,7 @@ __all__ = [
     "zoh",
 ]
 
+BACKENDS = ("jax", "numpy")
 SYMMETRY_RTOL = 1e-9  # relative asymmetry tolerated in a covariance
 PSD_RTOL = 1e-9  # negative eigenvalues tolerated, relative to the largest one
 
@@ -96,80 +102,121 @@ class LinearGaussianModel(eqx.Module):
 
     Attributes
     ----------
-    A : (n, n) state matrix; B : (n, m) known-input matrix; G : (n, p) noise input.
+    system : the deterministic part (:class:`~workbench.linear.LinearModel`); its
+        outputs ``C x + D u`` are the measurements.
+    L : (n, p) noise input matrix.
     Qc : (p, p) two-sided intensity of the continuous white noise ``w``.
-    H : (q, n) measurement matrix; R : (q, q) covariance of the sampled measurement noise.
+    R : (q, q) covariance of the sampled measurement noise.
     """
 
-    A: jax.Array
-    B: jax.Array
-    G: jax.Array
+    system: LinearModel
+    L: jax.Array
     Qc: jax.Array
-    H: jax.Array
     R: jax.Array
 
     def __check_init__(self) -> None:
         o = "LinearGaussianModel"
-        n = _check_matrix(o, "A", self.A, None, None)[0]
-        _check_matrix(o, "A", self.A, n, n)
-        _check_matrix(o, "B", self.B, n, None)
-        p = _check_matrix(o, "G", self.G, n, None)[1]
+        n = self.system.n_states
+        p = _check_matrix(o, "L", self.L, n, None)[1]
         check_covariance(o, "Qc", self.Qc, p)
-        q = _check_matrix(o, "H", self.H, None, n)[0]
-        check_covariance(o, "R", self.R, q)
+        check_covariance(o, "R", self.R, self.system.n_outputs)
+        for name in ("A", "B", "C", "D"):
+            _check_matrix(o, f"system.{name}", getattr(self.system, name), None, None)
+
+    @classmethod
+    def from_matrices(cls, A, B, L, Qc, H, R, D=None, **names) -> LinearGaussianModel:
+        """Model from its matrices; ``names`` go to :meth:`LinearModel.from_matrices`."""
+        system = LinearModel.from_matrices(A, B, H, D, **names)
+        return cls(system, jnp.asarray(L, dtype=float), jnp.asarray(Qc), jnp.asarray(R))
 
     @property
-    def dim_x(self) -> int:
-        return int(np.shape(self.A)[0])
+    def A(self) -> jax.Array:
+        return self.system.A
 
     @property
-    def dim_u(self) -> int:
-        return int(np.shape(self.B)[1])
+    def B(self) -> jax.Array:
+        return self.system.B
 
     @property
-    def dim_z(self) -> int:
-        return int(np.shape(self.H)[0])
+    def H(self) -> jax.Array:
+        return self.system.C
+
+    @property
+    def D(self) -> jax.Array:
+        return self.system.D
+
+    @property
+    def n_states(self) -> int:
+        return self.system.n_states
+
+    @property
+    def n_inputs(self) -> int:
+        return self.system.n_inputs
+
+    @property
+    def n_outputs(self) -> int:
+        return self.system.n_outputs
 
 
-class DiscreteModel(eqx.Module):
-    """Discrete-time model ``x_{k+1} = F x_k + B u_k + w_k``, ``z_k = H x_k + v_k``.
+class DiscreteGaussianModel(eqx.Module):
+    """``x_{k+1} = F x_k + B u_k + w_k``, ``z_k = H x_k + D u_k + v_k``.
 
-    ``Q = cov(w_k)``, ``R = cov(v_k)``; ``dt`` [s] is the sample period it was built for.
+    ``system`` is the deterministic part (:class:`~workbench.linear.DiscreteLinearModel`,
+    ``H`` its ``C``); ``Q = cov(w_k)``, ``R = cov(v_k)``; ``dt`` [s] the sample period.
     """
 
-    F: jax.Array
-    B: jax.Array
+    system: DiscreteLinearModel
     Q: jax.Array
-    H: jax.Array
     R: jax.Array
-    dt: float = eqx.field(static=True)
 
     def __check_init__(self) -> None:
-        o = "DiscreteModel"
-        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
-            raise ParameterError(f"{o}.dt = {self.dt!r} s must be a finite number > 0")
-        n = _check_matrix(o, "F", self.F, None, None)[0]
-        _check_matrix(o, "F", self.F, n, n)
-        _check_matrix(o, "B", self.B, n, None)
-        check_covariance(o, "Q", self.Q, n)
-        q = _check_matrix(o, "H", self.H, None, n)[0]
-        check_covariance(o, "R", self.R, q)
+        o = "DiscreteGaussianModel"
+        check_covariance(o, "Q", self.Q, self.system.n_states)
+        check_covariance(o, "R", self.R, self.system.n_outputs)
+        for name in ("F", "B", "C", "D"):
+            _check_matrix(o, f"system.{name}", getattr(self.system, name), None, None)
+
+    @classmethod
+    def from_matrices(cls, F, B, Q, H, R, dt: float, D=None) -> DiscreteGaussianModel:
+        """Model given directly in discrete time (``D`` defaults to zeros)."""
+        system = DiscreteLinearModel.from_matrices(F, B, H, dt, D=D)
+        return cls(system, jnp.asarray(Q), jnp.asarray(R))
+
+    @property
+    def F(self) -> jax.Array:
+        return self.system.F
+
+    @property
+    def B(self) -> jax.Array:
+        return self.system.B
+
+    @property
+    def H(self) -> jax.Array:
+        return self.system.C
+
+    @property
+    def D(self) -> jax.Array:
+        return self.system.D
+
+    @property
+    def dt(self) -> float:
+        return self.system.dt
 
     @property
     def rate_hz(self) -> float:
-        return 1.0 / self.dt
+        return 1.0 / self.system.dt
 
     @property
-    def dim_x(self) -> int:
-        return int(np.shape(self.F)[0])
+    def n_states(self) -> int:
+        return self.system.n_states
 
     @property
-    def dim_u(self) -> int:
-        return int(np.shape(self.B)[1])
+    def n_inputs(self) -> int:
+        return self.system.n_inputs
 
     @property
-    def dim_z(self) -> int:
-        return int(np.shape(self.H)[0])
+    def n_outputs(self) -> int:
+        return self.system.n_outputs
 
 
 def small_matvec(m: jax.Array, v: jax.Array) -> jax.Array:
@@ -181,15 +228,6 @@ def small_matvec(m: jax.Array, v: jax.Array) -> jax.Array:
     leading batch axes: ``(..., k) -> (..., n)`` for ``m`` of shape ``(n, k)``.
     """
     return jnp.sum(m * v[..., None, :], axis=-1)
-
-
-def zoh(a: jax.Array, b: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
-    """Exact zero-order-hold discretisation: ``(e^{A dt}, int_0^dt e^{A s} ds B)``."""
-    n, m = a.shape[0], b.shape[1]
-    blk = jnp.zeros((n + m, n + m), dtype=jnp.result_type(a, b, float))
-    blk = blk.at[:n, :n].set(a).at[:n, n:].set(b)
-    e = jsl.expm(blk * dt)
-    return e[:n, :n], e[:n, n:]
 
 
 def van_loan(a: jax.Array, gqg: jax.Array, dt: float) -> jax.Array:
@@ -206,12 +244,67 @@ def van_loan(a: jax.Array, gqg: jax.Array, dt: float) -> jax.Array:
     return 0.5 * (q + q.T)
 
 
-def discretize(model: LinearGaussianModel, dt: float) -> DiscreteModel:
-    """Exact discretisation at the sample period ``dt`` [s] (ZOH input, Van Loan noise)."""
+def _van_loan_numpy(a: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
+    n = a.shape[0]
+    vl = np.zeros((2 * n, 2 * n))
+    vl[:n, :n] = -a
+    vl[:n, n:] = w
+    vl[n:, n:] = a.T
+    ev = scipy.linalg.expm(vl * dt)
+    q = ev[n:, n:].T @ ev[:n, n:]
+    return 0.5 * (q + q.T)
+
+
+def _discretize_numpy(system: LinearModel, gqg: np.ndarray, dt: float):
+    a = np.asarray(system.A, dtype=float)
+    bg = np.concatenate([np.asarray(system.B, float), np.asarray(system.G, float)], axis=1)
+    n, k = bg.shape
+    aug = np.zeros((n + k, n + k))
+    aug[:n, :n] = a
+    aug[:n, n:] = bg
+    e = scipy.linalg.expm(aug * dt)
+    return e[:n, :n], e[:n, n:], _van_loan_numpy(a, gqg, dt)
+
+
+def discretize(
+    model: LinearGaussianModel, dt: float, *, backend: str = "jax"
+) -> DiscreteGaussianModel:
+    """Exact discretisation at the sample period ``dt`` [s] (ZOH input, Van Loan noise).
+
+    Parameters
+    ----------
+    model : the continuous model; its road input ``system.G``, if any, is held too.
+    dt : sample period [s].
+    backend : ``"jax"`` (default): ``jax.scipy.linalg.expm``, traceable;
+        ``"numpy"``: ``scipy.linalg.expm`` and numpy products on concrete matrices,
+        on the host. The two agree to rounding but not bit for bit, and a closed loop
+        with switching laws turns a last-bit difference into visible metric changes:
+        a filter keeps the backend its results are stated for.
+    """
     if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
         raise ParameterError(f"discretize: dt = {dt!r} s must be a finite number > 0")
-    a = jnp.asarray(model.A, dtype=float)
-    f, bd = zoh(a, jnp.asarray(model.B, dtype=float), dt)
-    g = jnp.asarray(model.G, dtype=float)
-    q = van_loan(a, g @ jnp.asarray(model.Qc, dtype=float) @ g.T, dt)
-    return DiscreteModel(f, bd, q, jnp.asarray(model.H, float), jnp.asarray(model.R, float), dt)
+    if backend not in BACKENDS:
+        raise ParameterError(f"discretize: backend = {backend!r}; allowed: {', '.join(BACKENDS)}")
+    system = model.system
+    if backend == "jax":
+        sys_d = system.discretize(dt)
+        a = jnp.asarray(system.A, dtype=float)
+        g = jnp.asarray(model.L, dtype=float)
+        q = van_loan(a, g @ jnp.asarray(model.Qc, dtype=float) @ g.T, dt)
+    else:
+        g = np.asarray(model.L, dtype=float)
+        gqg = g @ np.asarray(model.Qc, dtype=float) @ g.T
+        f, bg, q = _discretize_numpy(system, gqg, float(dt))
+        m = system.n_inputs
+        sys_d = DiscreteLinearModel(
+            F=jnp.asarray(f),
+            B=jnp.asarray(bg[:, :m]),
+            G=jnp.asarray(bg[:, m:]),
+            C=system.C,
+            D=system.D,
+            D_road=system.D_road,
+            dt=float(dt),
+            continuous=system,
+        )
+        q = jnp.asarray(q)
+    return DiscreteGaussianModel(sys_d, q, jnp.asarray(model.R, dtype=float))

@@ -37,10 +37,10 @@ from estimation.full_vehicle_kf import (
     filter_inputs,
     full_vehicle_kalman,
     measurement_noise_std,
-    rts_smooth,
     run_filterpy,
     run_scheduled,
 )
+from estimation.kalman import rts_smooth
 from experiments.config import ConfigError, Field
 from experiments.full_vehicle import (
     _CONTROLLER_SCHEMA,
@@ -382,7 +382,7 @@ def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
         )
         if r == 0 and cfg["smoother"]:
             xf, pf = run_filterpy(kalman, yk, currents[i])
-            x_s, _ = rts_smooth(kalman.mats, xf, pf, filter_inputs(kalman, xf, currents[i]))
+            x_s, _ = rts_smooth(kalman.model, xf, pf, filter_inputs(kalman, xf, currents[i]))
             errs["kalman_rts"].append(
                 _errors(x_s[:, 7:10] @ lev.T, x_s[:, 10:14], x_s[:, 1], x_s[:, 2], sig, i, tail)
             )

@@ -30,7 +30,7 @@ from estimation.evaluate import (
     run_observed_batch,
     true_quarter_car_signals,
 )
-from estimation.kalman import rts_smooth
+from estimation.kalman import kalman_smooth
 from estimation.kalman_qc import BIAS_DRIFT_DEFAULT, GAIN_MODES, quarter_car_kalman
 from estimation.sensors import G0, AccelerometerSpec
 from estimation.sensors_qc import QC_BIAS_DEFAULT, QC_TRAVEL_NOISE_DEFAULT, QuarterCarSensors
@@ -240,7 +240,9 @@ def run_estimation_quarter_car(cfg: dict, source: str):
     if cfg["evaluation"]["smoother"]:
         ys = np.asarray(info_k["y"][0])
         us = np.asarray(info_k["u"][0])
-        _, _, xs, _ = rts_smooth(kalman.model, ys, us, np.asarray(kalman.x0), np.asarray(kalman.P0))
+        _, _, xs, _ = kalman_smooth(
+            kalman.model, ys, us, np.asarray(kalman.x0), np.asarray(kalman.P0)
+        )
         smoothed = QuarterCarObs(v_s=xs[:, 2], v_u=xs[:, 3], a_s=xs[:, 2] * 0.0, x_rel=xs[:, 0])
         st0 = np.asarray(tr_true.states[0])
         metrics["rts_smoother"] = estimation_errors(smoothed, st0, skip=skip)

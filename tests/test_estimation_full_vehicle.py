@@ -23,21 +23,23 @@ from estimation.full_vehicle_kf import (
     N_U,
     N_X,
     N_Z,
-    KalmanMatrices,
     KalmanObserver,
-    discretise,
     filter_inputs,
-    filterpy_filter,
     full_vehicle_kalman,
-    kf_update,
     measurement_noise_std,
-    riccati_gains,
-    rts_smooth,
     run_filterpy,
     run_scheduled,
     run_twin,
+)
+from estimation.kalman import (
+    KalmanState,
+    ReferenceKalman,
+    kf_update,
+    riccati_gains,
+    rts_smooth,
     steady_state_gain,
 )
+from estimation.linear import DiscreteGaussianModel, LinearGaussianModel, discretize
 from tests.conftest import assert_allclose
 from workbench.attitude import MixedController
 from workbench.damper import TABLE1_CORRECTED
@@ -107,14 +109,17 @@ def _v_rel(est, xs):
 
 
 # -- model ---------------------------------------------------------------------------
-def test_discretisation_against_scipy_and_the_ou_variance(kalman):
+@pytest.mark.parametrize("backend", ["numpy", "jax"])
+def test_discretisation_against_scipy_and_the_ou_variance(kalman, backend):
     rng = np.random.default_rng(0)
     a = rng.standard_normal((5, 5)) - 2 * np.eye(5)
     b = rng.standard_normal((5, 2))
     L = rng.standard_normal((5, 3))
     w = L @ L.T
     dt = 0.01
-    f, bd, q = discretise(a, b, w, dt)
+    cont = LinearGaussianModel.from_matrices(a, b, np.eye(5), w, np.eye(1, 5), np.eye(1))
+    disc = discretize(cont, dt, backend=backend)
+    f, bd, q = (np.asarray(m) for m in (disc.F, disc.B, disc.Q))
     fz, bz, *_ = scipy.signal.cont2discrete((a, b, np.eye(5), np.zeros((5, 2))), dt, "zoh")
     assert_allclose(f, fz, rtol=1e-12, atol=1e-14)
     assert_allclose(bd, bz, rtol=1e-12, atol=1e-14)
@@ -129,7 +134,7 @@ def test_discretisation_against_scipy_and_the_ou_variance(kalman):
     q_road = (2 * math.pi * 0.1) ** 2 * 64e-6 * v / 2
     dt = 1 / 400
     expect = q_road * (1 - math.exp(-2 * pole * dt)) / (2 * pole)
-    q_diag = np.diag(np.asarray(kalman.mats.Q)[I_ROAD, I_ROAD])
+    q_diag = np.diag(np.asarray(kalman.model.Q)[I_ROAD, I_ROAD])
     assert_allclose(q_diag[:2], expect, rtol=1e-9)
     # rear: deviation from the previewed front road, same intensity, 1 Hz corner
     pole = 2 * math.pi * 1.0
@@ -149,7 +154,7 @@ def test_measurement_model_equals_the_sensor_model_of_the_plant(kalman):
     from its rhs) for random states, currents and roads."""
     plant = FullVehicle.for_params(VEH)
     rng = np.random.default_rng(1)
-    H, D = np.asarray(kalman.mats.H), np.asarray(kalman.mats.D)
+    H, D = np.asarray(kalman.model.H), np.asarray(kalman.model.D)
     for _ in range(5):
         current = rng.uniform(0, 3, 4)
         x = _plant_state(rng, current)
@@ -189,7 +194,7 @@ def test_one_step_prediction_equals_the_plant_flow(kalman):
 
         return jax.lax.scan(sub, x, None, length=200)[0]
 
-    F = np.asarray(kalman.mats.F)
+    F = np.asarray(kalman.model.F)
     for _ in range(3):
         x = _plant_state(rng, i_nom)
         xk = np.zeros(N_X)
@@ -221,12 +226,12 @@ def test_filterpy_gain_converges_to_the_dare_gain():
     est = full_vehicle_kalman(
         VEH, SPEC, speed_kmh=20.0, acc_bias_corr_s=1.0, angle_bias_corr_s=1.0, gain_schedule_s=0
     )
-    K_dare, P_dare = steady_state_gain(est.mats)
-    F, H, Q, R = (np.asarray(m) for m in (est.mats.F, est.mats.H, est.mats.Q, est.mats.R))
+    K_dare, P_dare = steady_state_gain(est.model)
+    F, H, Q, R = (np.asarray(m) for m in (est.model.F, est.model.H, est.model.Q, est.model.R))
     # P is the fixed point of the filter Riccati equation
     P_next = F @ (P_dare - P_dare @ H.T @ np.linalg.solve(H @ P_dare @ H.T + R, H @ P_dare)) @ F.T
     assert_allclose(P_next + Q, P_dare, rtol=1e-8, atol=1e-10 * np.abs(P_dare).max())
-    kf = filterpy_filter(est.mats)
+    kf = ReferenceKalman(est.model, est.x0, est.P0).kf
     z, u = np.zeros(N_Z), np.zeros(N_U)
     kf.update(z)
     for _ in range(12000):
@@ -234,7 +239,7 @@ def test_filterpy_gain_converges_to_the_dare_gain():
         kf.update(z)
     assert np.linalg.norm(kf.K - K_dare) / np.linalg.norm(K_dare) < 1e-6
     # the JAX Riccati recursion gets there too
-    ks, _ = jax.jit(riccati_gains, static_argnums=1)(est.mats, 12001)
+    ks, _ = jax.jit(riccati_gains, static_argnums=2)(est.model, est.P0, 12001)
     assert np.linalg.norm(np.asarray(ks[-1]) - K_dare) / np.linalg.norm(K_dare) < 1e-6
 
 
@@ -248,20 +253,11 @@ def test_rts_smoother_with_inputs_equals_the_batch_solution():
     H = np.array([[1.0, 0.0]])
     Q = np.array([[1e-4, 2e-5], [2e-5, 4e-4]])
     R = np.array([[0.05]])
-    m = KalmanMatrices(
-        F=jnp.asarray(F),
-        B=jnp.asarray(B),
-        H=jnp.asarray(H),
-        D=jnp.zeros((1, 1)),
-        Q=jnp.asarray(Q),
-        R=jnp.asarray(R),
-        x0=jnp.zeros(2),
-        P0=jnp.eye(2) * 0.1,
-    )
+    m = DiscreteGaussianModel.from_matrices(F, B, Q, H, R, 1 / 400, D=np.zeros((1, 1)))
     n = 40
     us = rng.standard_normal((n, 1))
     zs = rng.standard_normal((n, 1)) * 0.3
-    kf = filterpy_filter(m)
+    kf = ReferenceKalman(m, np.zeros(2), np.eye(2) * 0.1).kf
     xs, ps = np.zeros((n, 2)), np.zeros((n, 2, 2))
     for k in range(n):
         if k > 0:
@@ -297,7 +293,7 @@ def test_rts_smoother_with_inputs_equals_the_batch_solution():
 def test_rts_smoother_lowers_the_error_on_the_full_vehicle(kalman, run_data):
     sig, ys, cur = run_data
     xf, pf = run_filterpy(kalman, ys, cur)
-    x_s, p_s = rts_smooth(kalman.mats, xf, pf, filter_inputs(kalman, xf, cur))
+    x_s, p_s = rts_smooth(kalman.model, xf, pf, filter_inputs(kalman, xf, cur))
     tail = slice(400, None)
     e_f = np.sqrt(np.mean((_v_rel(kalman, xf) - sig["relative_velocity"])[tail] ** 2))
     e_s = np.sqrt(np.mean((_v_rel(kalman, x_s) - sig["relative_velocity"])[tail] ** 2))
@@ -355,8 +351,8 @@ def test_wrong_measurement_size_is_rejected(kalman, run_data):
     _, ys, cur = run_data
     with pytest.raises(ParameterError, match=r"measurement vector has shape \(10,\).*\(11,\)"):
         kalman.step(kalman.init(None, None), jnp.zeros(10), jnp.zeros(4))
-    with pytest.raises(ParameterError, match="measurement vector has shape"):
-        kf_update(jnp.zeros(N_X), jnp.eye(N_X), jnp.zeros(12), kalman.mats.H, kalman.mats.R)
+    with pytest.raises(ParameterError, match=r"measurement z has shape \(12,\)"):
+        kf_update(kalman.model, KalmanState(jnp.zeros(N_X), jnp.eye(N_X)), jnp.zeros(12))
     with pytest.raises(ParameterError, match=r"measurements have shape \(4000, 9\)"):
         run_filterpy(kalman, ys[:, :9], cur)
     with pytest.raises(ParameterError, match="currents have shape"):
@@ -364,7 +360,7 @@ def test_wrong_measurement_size_is_rejected(kalman, run_data):
     assert len(MEAS_NAMES) == N_Z
 
 
-def _mats(**over):
+def _small_model(**over):
     base = dict(
         F=jnp.eye(2),
         B=jnp.zeros((2, 1)),
@@ -372,27 +368,31 @@ def _mats(**over):
         D=jnp.zeros((2, 1)),
         Q=jnp.eye(2) * 1e-3,
         R=jnp.eye(2) * 1e-2,
-        x0=jnp.zeros(2),
-        P0=jnp.eye(2),
     )
     base.update(over)
-    return KalmanMatrices(**base)
+    return DiscreteGaussianModel.from_matrices(dt=1 / 400, **base)
 
 
 def test_q_and_r_must_be_symmetric_positive_semidefinite():
-    _mats()  # valid
-    with pytest.raises(ParameterError, match=r"KalmanMatrices.Q is not symmetric: entry \(0, 1\)"):
-        _mats(Q=jnp.array([[1e-3, 1e-4], [0.0, 1e-3]]))
-    with pytest.raises(ParameterError, match=r"KalmanMatrices\.Q is not positive semi-definite"):
-        _mats(Q=jnp.array([[1e-3, 0.0], [0.0, -1e-4]]))
-    with pytest.raises(ParameterError, match=r"KalmanMatrices\.R is not symmetric"):
-        _mats(R=jnp.array([[1.0, 0.5], [0.4, 1.0]]))
-    with pytest.raises(ParameterError, match=r"KalmanMatrices\.R is not positive semi-definite"):
-        _mats(R=jnp.array([[1.0, 2.0], [2.0, 1.0]]))
-    with pytest.raises(ParameterError, match=r"KalmanMatrices\.R must be positive definite"):
-        _mats(R=jnp.zeros((2, 2)))
-    with pytest.raises(ParameterError, match=r"H has shape \(2, 3\); expected \(2, 2\)"):
-        _mats(H=jnp.zeros((2, 3)))
+    _small_model()  # valid
+    with pytest.raises(
+        ParameterError, match=r"DiscreteGaussianModel.Q is not symmetric: entry \(0, 1\)"
+    ):
+        _small_model(Q=jnp.array([[1e-3, 1e-4], [0.0, 1e-3]]))
+    with pytest.raises(
+        ParameterError, match=r"DiscreteGaussianModel\.Q is not positive semi-definite"
+    ):
+        _small_model(Q=jnp.array([[1e-3, 0.0], [0.0, -1e-4]]))
+    with pytest.raises(ParameterError, match=r"DiscreteGaussianModel\.R is not symmetric"):
+        _small_model(R=jnp.array([[1.0, 0.5], [0.4, 1.0]]))
+    with pytest.raises(
+        ParameterError, match=r"DiscreteGaussianModel\.R is not positive semi-definite"
+    ):
+        _small_model(R=jnp.array([[1.0, 2.0], [2.0, 1.0]]))
+    with pytest.raises(ParameterError, match=r"steady_state_gain: R must be positive definite"):
+        steady_state_gain(_small_model(R=jnp.zeros((2, 2))))
+    with pytest.raises(ParameterError, match=r"C has shape \(2, 3\); expected \(2, 2\)"):
+        _small_model(H=jnp.zeros((2, 3)))
 
 
 def test_sensor_rate_must_match_the_filter(kalman):

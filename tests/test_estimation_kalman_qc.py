@@ -121,7 +121,7 @@ def test_filterpy_gain_converges_to_the_dare_gain():
     """Done-when 2 (quarter car): filterpy's gain after 30 s equals the DARE gain to 1e-6."""
     kf = quarter_car_kalman(CALIBRATED, QuarterCarSensors(), road_gd=CALIBRATED_GD, speed=SPEED)
     ref = ReferenceKalman(kf.model, np.asarray(kf.x0), np.asarray(kf.P0))
-    z = np.zeros(kf.model.dim_z)
+    z = np.zeros(kf.model.n_outputs)
     for _ in range(30 * 400):
         ref.update(z)
         ref.predict(0.0)

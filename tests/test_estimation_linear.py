@@ -18,7 +18,13 @@ import scipy.integrate
 import scipy.linalg
 import scipy.signal
 
-from estimation.linear import DiscreteModel, LinearGaussianModel, discretize, van_loan, zoh
+from estimation.linear import (
+    DiscreteGaussianModel,
+    LinearGaussianModel,
+    discretize,
+    van_loan,
+    zoh,
+)
 from estimation.sensors import (
     G0,
     AccelerometerChain,
@@ -69,7 +75,7 @@ def test_van_loan_matches_quadrature():
 def test_discretize_ornstein_uhlenbeck_closed_form():
     """x' = -a x + w, intensity q: F = e^{-a dt}, Q = q (1 - e^{-2 a dt}) / (2 a)."""
     a, q, dt = 3.0, 0.7, 0.02
-    m = LinearGaussianModel(
+    m = LinearGaussianModel.from_matrices(
         jnp.array([[-a]]),
         jnp.array([[1.0]]),
         jnp.array([[1.0]]),
@@ -213,7 +219,7 @@ def test_adc_quantises_to_the_documented_step():
 
 
 def _model(q=None, r=None):
-    return DiscreteModel(
+    return DiscreteGaussianModel.from_matrices(
         jnp.eye(2),
         jnp.zeros((2, 1)),
         jnp.eye(2) * 1e-3 if q is None else jnp.asarray(q),
@@ -226,14 +232,17 @@ def _model(q=None, r=None):
 @pytest.mark.parametrize(
     ("kw", "fragments"),
     [
-        ({"q": [[1.0, 0.5], [0.0, 1.0]]}, ["DiscreteModel.Q", "not symmetric", "0.5", "allowed"]),
+        (
+            {"q": [[1.0, 0.5], [0.0, 1.0]]},
+            ["DiscreteGaussianModel.Q", "not symmetric", "0.5", "allowed"],
+        ),
         (
             {"q": [[1.0, 0.0], [0.0, -0.2]]},
-            ["DiscreteModel.Q", "not positive semi-definite", "-0.2", "allowed >="],
+            ["DiscreteGaussianModel.Q", "not positive semi-definite", "-0.2", "allowed >="],
         ),
-        ({"r": [[-1.0]]}, ["DiscreteModel.R", "not positive semi-definite", "-1"]),
-        ({"r": [[1.0, 0.0], [0.0, 1.0]]}, ["DiscreteModel.R", "shape (2, 2)", "(1, 1)"]),
-        ({"q": [[np.nan, 0.0], [0.0, 1.0]]}, ["DiscreteModel.Q", "non-finite"]),
+        ({"r": [[-1.0]]}, ["DiscreteGaussianModel.R", "not positive semi-definite", "-1"]),
+        ({"r": [[1.0, 0.0], [0.0, 1.0]]}, ["DiscreteGaussianModel.R", "shape (2, 2)", "(1, 1)"]),
+        ({"q": [[np.nan, 0.0], [0.0, 1.0]]}, ["DiscreteGaussianModel.Q", "non-finite"]),
     ],
 )
 def test_covariances_must_be_symmetric_psd(kw, fragments):
@@ -245,7 +254,7 @@ def test_covariances_must_be_symmetric_psd(kw, fragments):
 
 def test_continuous_model_checks_its_intensity():
     with pytest.raises(ParameterError, match=r"LinearGaussianModel\.Qc is not symmetric"):
-        LinearGaussianModel(
+        LinearGaussianModel.from_matrices(
             jnp.eye(2),
             jnp.zeros((2, 1)),
             jnp.eye(2),
@@ -258,7 +267,7 @@ def test_continuous_model_checks_its_intensity():
 def test_sample_period_must_be_positive():
     with pytest.raises(ParameterError, match=r"dt = -0.1 s must be a finite number > 0"):
         discretize(
-            LinearGaussianModel(
+            LinearGaussianModel.from_matrices(
                 jnp.eye(1), jnp.eye(1), jnp.eye(1), jnp.eye(1), jnp.eye(1), jnp.eye(1)
             ),
             -0.1,

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimation.kalman import ReferenceKalman, rts_smooth
+from estimation.kalman import ReferenceKalman, kalman_smooth
 from estimation.linear import LinearGaussianModel, discretize
 from tests.conftest import assert_allclose
 from workbench.validate import ParameterError
@@ -20,10 +20,10 @@ from workbench.validate import ParameterError
 
 def _model():
     """Unit mass pushed by a known force: p' = v, v' = u + w; position measured."""
-    cont = LinearGaussianModel(
+    cont = LinearGaussianModel.from_matrices(
         A=jnp.array([[0.0, 1.0], [0.0, -0.5]]),
         B=jnp.array([[0.0], [1.0]]),
-        G=jnp.array([[0.0], [1.0]]),
+        L=jnp.array([[0.0], [1.0]]),
         Qc=jnp.array([[0.2]]),
         H=jnp.array([[1.0, 0.0]]),
         R=jnp.array([[0.01]]),
@@ -71,7 +71,7 @@ def test_smoother_with_inputs_matches_textbook_and_filterpy():
     model = _model()
     truth, zs, us = _simulate(model, 600)
     x0, p0 = np.zeros(2), np.eye(2)
-    xf, pf, xs, ps = rts_smooth(model, zs, us, x0, p0)
+    xf, pf, xs, ps = kalman_smooth(model, zs, us, x0, p0)
     xf_ref, xs_ref, ps_ref = _textbook_rts(model, zs, us, x0, p0)
     assert_allclose(xf, xf_ref, rtol=1e-9, atol=1e-12)
     assert_allclose(xs, xs_ref, rtol=1e-9, atol=1e-12)
@@ -92,5 +92,5 @@ def test_smoother_with_inputs_matches_textbook_and_filterpy():
 
 def test_smoother_rejects_wrong_measurement_shape():
     model = _model()
-    with pytest.raises(ParameterError, match=r"rts_smooth: zs has shape \(10, 2\); expected"):
-        rts_smooth(model, np.zeros((10, 2)), np.zeros(10), np.zeros(2), np.eye(2))
+    with pytest.raises(ParameterError, match=r"kalman_smooth: zs has shape \(10, 2\); expected"):
+        kalman_smooth(model, np.zeros((10, 2)), np.zeros(10), np.zeros(2), np.eye(2))
