@@ -6,6 +6,3 @@ registers itself in :mod:`experiments.registry`; the TOML configs of the paper's
 studies lie beside them (``workbench reproduce`` runs them all). Nothing below
 this package imports it.
 """
-
-# workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
-import workbench  # noqa: F401

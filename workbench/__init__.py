@@ -1,6 +1,12 @@
-"""MR-suspension workbench: damper and vehicle models, roads, controllers, simulation."""
+"""MR-suspension workbench: damper and vehicle models, roads, controllers, simulation.
 
-# First, before anything can start a JAX backend: XLA reads its flags only then.
+Importing the package turns on JAX's 64-bit mode (``jax_enable_x64``): the models,
+references and calibrations are float64 throughout, and the parameter objects built
+at import (such as ``SUV_DEFAULT``) must be float64 too.
+"""
+
+# First, before anything can start a JAX backend or build an array: XLA reads its flags
+# only then, and constants made in 32-bit mode stay 32-bit (_xla_flags turns on x64).
 import workbench._xla_flags  # noqa: F401
 from workbench.attitude import (
     AttitudeCompensation,

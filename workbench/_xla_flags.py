@@ -14,6 +14,10 @@ single 20 s quarter-car loop about four times faster and a full-vehicle loop
 about 2.7 times; large batched (``vmap``) loops stay above the threshold and
 keep the multi-threaded thunk path, where per-operation overhead is amortised.
 
+Importing this module also turns on JAX's 64-bit mode (``jax_enable_x64``), before
+any module of the package builds an array: parameter objects made at import (such as
+``SUV_DEFAULT``) would otherwise hold float32 values for the rest of the session.
+
 XLA reads ``XLA_FLAGS`` once, when the first JAX backend starts, so this module
 must be imported before any JAX computation runs (``workbench`` imports it
 first). Set ``WORKBENCH_XLA_SMALL_LOOP_BYTES=0`` to leave ``XLA_FLAGS``
@@ -72,3 +76,12 @@ _STATUS = _configure()
 def small_loop_flag_status() -> str:
     """How the small-loop threshold was handled when ``workbench`` was imported."""
     return _STATUS
+
+
+def _enable_x64() -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+_enable_x64()
