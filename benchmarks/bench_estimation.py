@@ -38,9 +38,7 @@ def _run(params, controller, road, observer, key, n_steps):
         params,
         controller,
         road,
-        n_steps=n_steps,
-        dt_control=1.0 / 400.0,
-        n_substeps=5,
+        duration_s=n_steps / 400.0,
         observer=observer,
         key=key,
     ).states

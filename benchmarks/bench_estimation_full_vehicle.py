@@ -45,14 +45,13 @@ from workbench.full_vehicle import (  # noqa: E402
     SECTION22_LINEAR,
     SUV_DEFAULT,
     FullVehicle,
-    true_observer,
 )
 from workbench.sensors import (  # noqa: E402
     PaperEstimator,
     SensorObserver,
     SensorSpec,
-    full_vehicle_loop,
 )
+from workbench.simulate import TrueStateObserver, closed_loop  # noqa: E402
 from workbench.tracks import four_wheel_road, make_track  # noqa: E402
 
 DURATION = 20.0
@@ -106,7 +105,7 @@ def main() -> None:
     full_vehicle_kalman(params, spec, speed_kmh=SPEED_KMH, gain_schedule_s=DURATION)
     rebuild_s = time.perf_counter() - t0
     observers = {
-        "true states": true_observer(),
+        "true states": TrueStateObserver(),
         "paper estimator": SensorObserver(spec, PaperEstimator()),
         "Kalman filter": KalmanObserver(spec, kalman),
     }
@@ -120,7 +119,7 @@ def main() -> None:
     def single(obs):
         @jax.jit
         def run(key):
-            traj = full_vehicle_loop(
+            traj = closed_loop(
                 plant, params, ctrl, road, duration_s=DURATION, observer=obs, key=key
             )
             return traj.signals["body_acc"]
@@ -131,7 +130,7 @@ def main() -> None:
         @jax.jit
         def run(keys):
             def one(k):
-                traj = full_vehicle_loop(
+                traj = closed_loop(
                     plant, params, ctrl, road, duration_s=DURATION, observer=obs, key=k
                 )
                 return jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2))

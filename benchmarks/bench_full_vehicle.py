@@ -42,8 +42,8 @@ from workbench.sensors import (  # noqa: E402
     SensorSpec,
     _band_integrator,
     _butter,
-    full_vehicle_loop,
 )
+from workbench.simulate import closed_loop  # noqa: E402
 from workbench.tracks import four_wheel_road, make_track  # noqa: E402
 
 DURATION = 20.0
@@ -64,7 +64,7 @@ def time_single(params, road, ctrl, repeats: int):
 
     @jax.jit
     def run(key):
-        return full_vehicle_loop(
+        return closed_loop(
             plant, params, ctrl, road, duration_s=DURATION, observer=obs, key=key
         ).signals["body_acc"]
 
@@ -96,7 +96,7 @@ def time_batch(params, road, ctrl, n: int, repeats: int = 3):
                 theta_threshold=ctrl.theta_threshold,
                 phi_threshold=ctrl.phi_threshold,
             )
-            sig = full_vehicle_loop(
+            sig = closed_loop(
                 plant, params, c, road, duration_s=DURATION, observer=obs, key=key
             ).signals["body_acc"]
             return jnp.sqrt(jnp.mean(sig**2))

@@ -53,6 +53,8 @@ PARAMS = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
 PLANT = QuarterCar()
 CONTROLLER = SkyHook()
 N_STEPS = round(DURATION / DT_CONTROL)
+# At rest at the level reference, as the solve_ivp reference starts.
+X0 = PLANT.initial_state(PARAMS)
 TARGETS = {"single_ms": 10.0, "compile_s": 5.0, "batch_s": 5.0, "speedup": 300.0}
 
 
@@ -71,15 +73,7 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 
 def _rms_body_acc(road):
-    traj = closed_loop(
-        PLANT,
-        PARAMS,
-        CONTROLLER,
-        road,
-        n_steps=N_STEPS,
-        dt_control=DT_CONTROL,
-        n_substeps=N_SUBSTEPS,
-    )
+    traj = closed_loop(PLANT, PARAMS, CONTROLLER, road, duration_s=DURATION, x0=X0)
     return jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2))
 
 
@@ -177,18 +171,14 @@ def main() -> None:
 
     # 1. compile: first call = trace + compile + run; compile = first - steady
     t0 = time.perf_counter()
-    traj = jax.block_until_ready(simulate(PLANT, PARAMS, CONTROLLER, road, DURATION))
+    traj = jax.block_until_ready(simulate(PLANT, PARAMS, CONTROLLER, road, DURATION, x0=X0))
     first = time.perf_counter() - t0
     sim_med, sim_min = _timed(
-        lambda: simulate(PLANT, PARAMS, CONTROLLER, road, DURATION), args.repeats
+        lambda: simulate(PLANT, PARAMS, CONTROLLER, road, DURATION, x0=X0), args.repeats
     )
     compile_s = first - sim_med
 
-    bare = jax.jit(
-        lambda p, r: closed_loop(
-            PLANT, p, CONTROLLER, r, n_steps=N_STEPS, dt_control=DT_CONTROL, n_substeps=N_SUBSTEPS
-        )
-    )
+    bare = jax.jit(lambda p, r: closed_loop(PLANT, p, CONTROLLER, r, duration_s=DURATION, x0=X0))
     jax.block_until_ready(bare(PARAMS, road))
     bare_med, bare_min = _timed(lambda: bare(PARAMS, road), args.repeats)
     rms_jax = float(jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2)))
@@ -234,6 +224,12 @@ def main() -> None:
         ("  (min)", f"{1e3 * sim_min:.2f} ms", "", None),
         ("one 20 s loop, jit(closed_loop) (median)", f"{1e3 * bare_med:.2f} ms", "", None),
         ("  (min)", f"{1e3 * bare_min:.2f} ms", "", None),
+        (
+            "simulate() / jit(closed_loop) (medians)",
+            f"{sim_med / bare_med:.2f}x",
+            "<= 1.2x",
+            sim_med / bare_med <= 1.2,
+        ),
         (
             f"{args.batch} runs, jax.vmap (median)",
             f"{vmap_med:.2f} s",

@@ -223,7 +223,7 @@ def study_rho_mu_grid(reps_random: int, n: int = 11) -> str:
     ]
     for track, keys in PAPER_ANGLE_WINS.items():
         cfg, src = config(track, reps_random if track == "random_mix" else 1)
-        c = cfg["controller"]
+        c = next(t for t in cfg["controllers"] if t["name"] == "combined")
         thr = dict(
             theta_threshold=math.radians(c["theta_threshold_deg"]),
             phi_threshold=math.radians(c["phi_threshold_deg"]),

@@ -11,7 +11,13 @@ from pathlib import Path
 from experiments.compare import CompareError, add_compare_command
 from experiments.config import ConfigError, Field, Tagged, load_toml, validate
 from experiments.registry import commands, load_kinds, runners
-from experiments.results import ExperimentResult, atomic_write_text, commit_dir, staging_dir
+from experiments.results import (
+    ExperimentResult,
+    atomic_write_text,
+    commit_dir,
+    staging_dir,
+    write_json,
+)
 
 __all__ = ["main", "run_config", "run_configs"]
 
@@ -59,6 +65,8 @@ def run_configs(paths: list[Path], out: Path, *, report_title: str) -> list[Expe
             t0 = time.perf_counter()
             try:
                 res = runner(cfg, source, stage)
+                # The one writer of the metrics contract (README, "Results").
+                write_json(stage / "metrics.json", res.metrics)
             except BaseException:
                 shutil.rmtree(stage, ignore_errors=True)
                 raise

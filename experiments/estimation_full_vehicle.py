@@ -195,14 +195,8 @@ def _batched(plant, params, ctrls, roads, keys, specs, noises, sources, baseline
         integration_rate_hz=integration,
         observers=Batched(observers, axes),
         keys=list(keys),
-        x0=[plant.initial_state(params_i) for params_i in _unstack(params)],
     )
     return traj.signals, traj.states[..., 18:22]
-
-
-def _unstack(tree) -> list:
-    n = jax.tree_util.tree_leaves(tree)[0].shape[0]
-    return [jax.tree_util.tree_map(lambda a, i=i: a[i], tree) for i in range(n)]
 
 
 def _as_float_leaves(tree):
@@ -462,7 +456,6 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
                 metrics[v][f"{cid}/{m}"] = val
         if hist is not None:
             histories[cid] = hist
-    write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "cases.json", per_case)
     _plots(out_dir, per_case, histories)
     return ExperimentResult(cfg["name"], _report(cfg, per_case), metrics)

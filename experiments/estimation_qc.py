@@ -408,7 +408,6 @@ def _report(cfg: dict, metrics: dict, extras: dict, plots: list[str]) -> str:
 def estimation_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Kind ``estimation_quarter_car``: Kalman vs the paper's baseline on the quarter car."""
     metrics, extras = run_estimation_quarter_car(cfg, source)
-    write_json(out_dir / "metrics.json", metrics)
     write_json(
         out_dir / "baseline_corner_sweep.json",
         {f"{fc:g}": e for fc, e in extras["sweep"].items()},

@@ -321,7 +321,8 @@ def run_batch(
     """Simulate ``len(params_list)`` closed loops in one ``vmap``; returns numpy signals.
 
     A thin wrapper of :func:`workbench.batch.run_batch` (the one batched runner) that
-    keeps only the signals (states are not stored) and starts every run at rest.
+    keeps only the signals (states are not stored); every run starts in static
+    equilibrium on its road.
     """
     traj = run_closed_loops(
         plant,
@@ -333,7 +334,6 @@ def run_batch(
         integration_rate_hz=float(integration),
         observers=observer,
         keys=list(keys),
-        x0=[plant.initial_state(p) for p in params_list],
         keep_states=False,
     )
     return {k: np.asarray(v) for k, v in traj.signals.items()}
@@ -565,7 +565,6 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     per_rep, metrics = res["per_rep"], res["metrics"]
     sim = cfg["simulation"]
     n_rep = cfg["repetitions"]
-    write_json(out_dir / "metrics.json", metrics)
     write_json(out_dir / "repetitions.json", per_rep)
     write_json(
         out_dir / "setup.json",
@@ -893,7 +892,6 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "rms_body_acc": float(rmss.mean(0)[-1, 0]),
         },
     }
-    write_json(out_dir / "metrics.json", metrics)
     write_json(
         out_dir / "grid.json",
         {

@@ -416,7 +416,6 @@ def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
         },
         "time_s": time.perf_counter() - t_start,
     }
-    write_json(out_dir / "metrics.json", metrics)
 
     md = [f"## {cfg['title'] or cfg['name']}\n"]
     md.append(
@@ -624,7 +623,6 @@ def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
         "n_estimation_samples": est.n,
         "time_s": time.perf_counter() - t_start,
     }
-    write_json(out_dir / "metrics.json", metrics)
     md = [f"## {cfg['title'] or cfg['name']}\n"]
     md.append(
         f"Estimated on `dynonet_train_multisine.npz` only ({est.n} samples at 750 Hz), free-run "
@@ -788,7 +786,6 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
         "fit": res.summary(),
         "time_s": time.perf_counter() - t_start,
     }
-    write_json(out_dir / "metrics.json", metrics)
     md = [f"## {cfg['title'] or cfg['name']}\n"]
     md.append(
         f"Spencer et al. (1997) modified Bouc-Wen model fitted by free-run simulation error to "

@@ -341,7 +341,6 @@ def quarter_car_study(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
     names = list(metrics)
     ref = REFERENCES.get(cfg["reference"])
     contract = {n: {k: m[k] for k in METRIC_NAMES} for n, m in metrics.items()}
-    write_json(out_dir / "metrics.json", contract)
     write_json(
         out_dir / "metrics_std.json",
         {n: {k: m[k + "_std"] for k in METRIC_NAMES} for n, m in metrics.items()},

@@ -301,9 +301,7 @@ def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
     # exact-law evaluation on the calibration seeds and on unseen seeds
     results, trajs = _evaluate(best_params, best.gd, road, road["seeds"], sim)
     val, _ = _evaluate(best_params, best.gd, road, cal["validation_seeds"], sim)
-    write_json(
-        out_dir / "metrics.json", {n: {k: m[k] for k in METRIC_NAMES} for n, m in results.items()}
-    )
+    contract = {n: {k: m[k] for k in METRIC_NAMES} for n, m in results.items()}
     write_json(
         out_dir / "params.json",
         {
@@ -408,7 +406,7 @@ def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
         md += ["", "### Can the sign of the tyre-load change be matched?", ""]
         md += _sign_evidence(best, bounds, road, sim)
     md += ["", "Plots: " + ", ".join(f"`{cfg['name']}/{p}`" for p in plots)]
-    return ExperimentResult(cfg["name"], "\n".join(md), {})
+    return ExperimentResult(cfg["name"], "\n".join(md), contract)
 
 
 def _metrics_row(params, gd, road, sim, seeds=None, scaling=None):

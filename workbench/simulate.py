@@ -306,7 +306,9 @@ def _preview(road, t, n: int, dt: float, on: bool):
 def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key, preview):
     controller, observer, key = _prepare(plant, controller, observer, key, timing)
     n_steps, dt_control, n_substeps = timing.n_steps, timing.dt, timing.n_substeps
-    x0 = plant.initial_state(params) if x0 is None else x0
+    # On the road: static equilibrium at the road's first height (a car at rest on a
+    # level reference while the road starts elsewhere would take a tyre-force step).
+    x0 = plant.initial_state(params, road(0.0)) if x0 is None else x0
     h = dt_control / n_substeps
     road_at = jax.vmap(road)
     n_preview = int(getattr(controller, "preview_steps", 0))
@@ -419,7 +421,8 @@ def simulate(
     integration_rate_hz : RK4 rate [Hz]; a whole multiple of the sensor rate.
     observer : what the controller sees (default :class:`TrueStateObserver`).
     key : PRNG key of the sensor noise.
-    x0 : initial state (default: ``plant.initial_state(params)``).
+    x0 : initial state (default: static equilibrium on the road at ``t = 0``,
+        ``plant.initial_state(params, road(0.0))``).
     preview : give controllers with ``preview_steps > 0`` the road ahead (else zeros).
 
     Returns
