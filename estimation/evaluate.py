@@ -13,11 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench.batch import Batched, run_batch
 from workbench.metrics import rms
 from workbench.paper import SECTION51_SENSORS
 from workbench.quarter_car import QuarterCar, QuarterCarParams
 from workbench.roads import SampledRoad
-from workbench.simulate import Trajectory, check_finite, closed_loop
+from workbench.simulate import Trajectory
 from workbench.validate import ParameterError
 
 __all__ = [
@@ -128,27 +129,12 @@ def replay_batch(
     )
 
 
-@eqx.filter_jit
-def _observed_batch(plant, params, controller, observer, values, dt_road, seeds, sim):
-    duration, control_rate_hz, substeps = sim
-
-    def one(v, seed):
-        road = SampledRoad(v, dt_road)
-        obs = None if observer is None else observer.with_seed(seed)
-        return closed_loop(
-            plant,
-            params,
-            controller,
-            road,
-            duration_s=duration,
-            control_rate_hz=control_rate_hz,
-            integration_rate_hz=control_rate_hz * substeps,
-            x0=plant.initial_state(params, v[0]),
-            observer=obs,
-            key=jax.random.PRNGKey(0),
-        )
-
-    return jax.vmap(one)(values, seeds)
+def _seeded(observer, seeds):
+    """``observer.with_seed`` over all ``seeds`` as one :class:`Batched` observer: the
+    leaves that the seed replaces are batched, every other leaf stays shared."""
+    tree = observer.with_seed(seeds)
+    axes = jax.tree_util.tree_map(lambda new, old: None if new is old else 0, tree, observer)
+    return Batched(tree, axes)
 
 
 def run_observed_batch(
@@ -175,18 +161,18 @@ def run_observed_batch(
     to_arr = lambda t: jax.tree_util.tree_map(  # noqa: E731
         lambda v: jnp.asarray(v) if isinstance(v, float | int) else v, t
     )
-    traj = _observed_batch(
+    seeds = jnp.asarray(sensor_seeds, dtype=jnp.uint32)
+    rate = float(control_rate_hz)
+    traj = run_batch(
         QuarterCar(),
         to_arr(params),
         to_arr(controller),
-        observer,
-        roads.values,
-        roads.dt,
-        jnp.asarray(sensor_seeds, dtype=jnp.uint32),
-        (float(duration), float(control_rate_hz), substeps),
+        [SampledRoad(v, roads.dt) for v in roads.values],
+        duration_s=float(duration),
+        control_rate_hz=rate,
+        integration_rate_hz=rate * substeps,
+        observers=None if observer is None else _seeded(observer, seeds),
     )
-    for i in range(roads.values.shape[0]):
-        check_finite(jax.tree_util.tree_map(lambda a, i=i: a[i], traj))
     return traj
 
 

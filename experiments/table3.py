@@ -38,6 +38,7 @@ from experiments.quarter_car import (
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
+from workbench.batch import Batched, batched_closed_loop
 from workbench.controllers import Passive, SkyHook, SmoothSkyHook
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED, dissipation_check
 from workbench.metrics import reduction_ratio
@@ -51,7 +52,7 @@ from workbench.quarter_car import (
     QuarterCarParams,
 )
 from workbench.roads import SampledRoad, iso8608_gd
-from workbench.simulate import SimulationDiverged, closed_loop
+from workbench.simulate import SimulationDiverged
 
 __all__ = ["TABLE3_SCHEMA", "Table3Fit", "calibrate_table3", "table3_residuals"]
 
@@ -117,26 +118,20 @@ def _params(base: QuarterCarParams, alpha, tau) -> QuarterCarParams:
 
 def _rms_batch(params, controller, unit_roads, gd, duration, control_rate_hz, substeps):
     """Mean RMS (acc, travel, tyre) over the roads; roads scale with sqrt(gd)."""
-    plant = QuarterCar()
-
-    def one(values):
-        values = values * jnp.sqrt(gd)
-        road = SampledRoad(values, unit_roads.dt)
-        tr = closed_loop(
-            plant,
-            params,
-            controller,
-            road,
-            duration_s=duration,
-            control_rate_hz=control_rate_hz,
-            integration_rate_hz=control_rate_hz * substeps,
-            x0=plant.initial_state(params, values[0]),
-        )
-        s = tr.signals
-        r = lambda a: jnp.sqrt(jnp.mean(a**2))  # noqa: E731
-        return jnp.stack([r(s["body_acc"]), r(s["suspension_travel"]), r(s["tyre_load"])])
-
-    return jnp.mean(jax.vmap(one)(unit_roads.values), axis=0)
+    roads = SampledRoad(unit_roads.values * jnp.sqrt(gd), unit_roads.dt)
+    tr = batched_closed_loop(
+        QuarterCar(),
+        params,
+        controller,
+        Batched(roads, jax.tree_util.tree_map(lambda _: 0, roads)),
+        duration_s=duration,
+        control_rate_hz=control_rate_hz,
+        integration_rate_hz=control_rate_hz * substeps,
+    )
+    s = tr.signals
+    r = lambda a: jnp.sqrt(jnp.mean(a**2, axis=-1))  # noqa: E731
+    rms = jnp.stack([r(s["body_acc"]), r(s["suspension_travel"]), r(s["tyre_load"])], axis=-1)
+    return jnp.mean(rms, axis=0)
 
 
 def table3_residuals(

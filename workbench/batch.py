@@ -27,7 +27,14 @@ from workbench.simulate import (
 )
 from workbench.validate import ParameterError
 
-__all__ = ["Batched", "SelectController", "run_batch", "stack_controllers", "stack_trees"]
+__all__ = [
+    "Batched",
+    "SelectController",
+    "batched_closed_loop",
+    "run_batch",
+    "stack_controllers",
+    "stack_trees",
+]
 
 
 class Batched(NamedTuple):
@@ -128,8 +135,7 @@ def _batched(item, n: int, name: str, stack: Callable = stack_trees):
     return item, None
 
 
-@eqx.filter_jit
-def _run(plant, values, axes, setup):
+def _vmapped(plant, values, axes, setup):
     duration, control, integration, preview, keep_states = setup
 
     def one(params, controller, road, observer, key, x0):
@@ -154,6 +160,78 @@ def _run(plant, values, axes, setup):
         return traj, bad, at
 
     return eqx.filter_vmap(one, in_axes=axes)(*values)
+
+
+@eqx.filter_jit
+def _run(plant, values, axes, setup):
+    return _vmapped(plant, values, axes, setup)
+
+
+def _prepare(params, controllers, roads, observers, keys, x0, n):
+    lists = [v for v in (params, controllers, roads, observers, keys, x0) if isinstance(v, list)]
+    if n is None:
+        if not lists:
+            raise ParameterError("run_batch: give n, or at least one argument as a list")
+        n = len(lists[0])
+    keys = jax.random.PRNGKey(0) if keys is None else keys
+    if isinstance(keys, list):
+        keys = jnp.stack(keys)
+        if keys.shape[0] != n:
+            raise ParameterError(f"run_batch: keys has {keys.shape[0]} items; expected {n}")
+        k_ax = 0
+    else:
+        k_ax = None
+    vals, axes = [], []
+    for name, item, stack in (
+        ("params", params, stack_trees),
+        ("controllers", controllers, stack_controllers),
+        ("roads", roads, stack_trees),
+        ("observers", observers, stack_trees),
+    ):
+        v, ax = _batched(item, n, name, stack)
+        vals.append(v)
+        axes.append(ax)
+    vals.append(keys)
+    axes.append(k_ax)
+    v, ax = _batched(x0, n, "x0", lambda xs: jnp.stack([jnp.asarray(x) for x in xs]))
+    vals.append(v)
+    axes.append(ax)
+    if all(a is None for a in axes):
+        raise ParameterError(f"run_batch: n = {n} runs but no argument is a list or Batched")
+    return tuple(vals), tuple(axes)
+
+
+def _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states):
+    return (
+        float(duration_s),
+        float(control_rate_hz),
+        float(integration_rate_hz),
+        bool(preview),
+        bool(keep_states),
+    )
+
+
+def batched_closed_loop(
+    plant,
+    params,
+    controllers,
+    roads,
+    *,
+    duration_s: float,
+    control_rate_hz: float = 400.0,
+    integration_rate_hz: float = 2000.0,
+    observers=None,
+    keys=None,
+    x0=None,
+    n: int | None = None,
+    preview: bool = True,
+) -> Trajectory:
+    """The pure (traceable) batched loop behind :func:`run_batch`: same arguments, no
+    divergence check, for use inside ``jax.grad``, ``jax.jacfwd`` or a user's ``jit``."""
+    vals, axes = _prepare(params, controllers, roads, observers, keys, x0, n)
+    setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, True)
+    traj, _, _ = _vmapped(plant, vals, axes, setup)
+    return traj
 
 
 def run_batch(
@@ -190,44 +268,9 @@ def run_batch(
     check : raise :class:`workbench.simulate.SimulationDiverged` naming the run, time
         and state when a run blows up.
     """
-    lists = [v for v in (params, controllers, roads, observers, keys, x0) if isinstance(v, list)]
-    if n is None:
-        if not lists:
-            raise ParameterError("run_batch: give n, or at least one argument as a list")
-        n = len(lists[0])
-    keys = jax.random.PRNGKey(0) if keys is None else keys
-    if isinstance(keys, list):
-        keys = jnp.stack(keys)
-        if keys.shape[0] != n:
-            raise ParameterError(f"run_batch: keys has {keys.shape[0]} items; expected {n}")
-        k_ax = 0
-    else:
-        k_ax = None
-    vals, axes = [], []
-    for name, item, stack in (
-        ("params", params, stack_trees),
-        ("controllers", controllers, stack_controllers),
-        ("roads", roads, stack_trees),
-        ("observers", observers, stack_trees),
-    ):
-        v, ax = _batched(item, n, name, stack)
-        vals.append(v)
-        axes.append(ax)
-    vals.append(keys)
-    axes.append(k_ax)
-    v, ax = _batched(x0, n, "x0", lambda xs: jnp.stack([jnp.asarray(x) for x in xs]))
-    vals.append(v)
-    axes.append(ax)
-    if all(a is None for a in axes):
-        raise ParameterError(f"run_batch: n = {n} runs but no argument is a list")
-    setup = (
-        float(duration_s),
-        float(control_rate_hz),
-        float(integration_rate_hz),
-        bool(preview),
-        bool(keep_states),
-    )
-    traj, bad, (x_bad, x_prev) = _run(plant, tuple(vals), tuple(axes), setup)
+    vals, axes = _prepare(params, controllers, roads, observers, keys, x0, n)
+    setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states)
+    traj, bad, (x_bad, x_prev) = _run(plant, vals, axes, setup)
     if check:
         bad = np.asarray(bad)
         runs = np.flatnonzero(bad >= 0)
