@@ -97,7 +97,35 @@ def _check_matrix(owner: str, name: str, value, rows: int | None, cols: int | No
     return shape
 
 
-class LinearGaussianModel(eqx.Module):
+class _SystemView(eqx.Module):
+    """The deterministic part's matrices and sizes, read through ``self.system``."""
+
+    @property
+    def B(self) -> jax.Array:
+        return self.system.B
+
+    @property
+    def H(self) -> jax.Array:
+        return self.system.C
+
+    @property
+    def D(self) -> jax.Array:
+        return self.system.D
+
+    @property
+    def n_states(self) -> int:
+        return self.system.n_states
+
+    @property
+    def n_inputs(self) -> int:
+        return self.system.n_inputs
+
+    @property
+    def n_outputs(self) -> int:
+        return self.system.n_outputs
+
+
+class LinearGaussianModel(_SystemView):
     """Continuous-time linear model with white process noise and sampled measurements.
 
     Attributes
@@ -133,32 +161,8 @@ class LinearGaussianModel(eqx.Module):
     def A(self) -> jax.Array:
         return self.system.A
 
-    @property
-    def B(self) -> jax.Array:
-        return self.system.B
 
-    @property
-    def H(self) -> jax.Array:
-        return self.system.C
-
-    @property
-    def D(self) -> jax.Array:
-        return self.system.D
-
-    @property
-    def n_states(self) -> int:
-        return self.system.n_states
-
-    @property
-    def n_inputs(self) -> int:
-        return self.system.n_inputs
-
-    @property
-    def n_outputs(self) -> int:
-        return self.system.n_outputs
-
-
-class DiscreteGaussianModel(eqx.Module):
+class DiscreteGaussianModel(_SystemView):
     """``x_{k+1} = F x_k + B u_k + w_k``, ``z_k = H x_k + D u_k + v_k``.
 
     ``system`` is the deterministic part (:class:`~workbench.linear.DiscreteLinearModel`,
@@ -187,36 +191,12 @@ class DiscreteGaussianModel(eqx.Module):
         return self.system.F
 
     @property
-    def B(self) -> jax.Array:
-        return self.system.B
-
-    @property
-    def H(self) -> jax.Array:
-        return self.system.C
-
-    @property
-    def D(self) -> jax.Array:
-        return self.system.D
-
-    @property
     def dt(self) -> float:
         return self.system.dt
 
     @property
     def rate_hz(self) -> float:
         return 1.0 / self.system.dt
-
-    @property
-    def n_states(self) -> int:
-        return self.system.n_states
-
-    @property
-    def n_inputs(self) -> int:
-        return self.system.n_inputs
-
-    @property
-    def n_outputs(self) -> int:
-        return self.system.n_outputs
 
 
 def small_matvec(m: jax.Array, v: jax.Array) -> jax.Array:

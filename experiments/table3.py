@@ -38,7 +38,7 @@ from experiments.quarter_car import (
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench.batch import Batched, batched_closed_loop
+from workbench.batch import Batched, run_batch
 from workbench.controllers import Passive, SkyHook, SmoothSkyHook
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED, dissipation_check
 from workbench.metrics import reduction_ratio
@@ -119,7 +119,7 @@ def _params(base: QuarterCarParams, alpha, tau) -> QuarterCarParams:
 def _rms_batch(params, controller, unit_roads, gd, duration, control_rate_hz, substeps):
     """Mean RMS (acc, travel, tyre) over the roads; roads scale with sqrt(gd)."""
     roads = SampledRoad(unit_roads.values * jnp.sqrt(gd), unit_roads.dt)
-    tr = batched_closed_loop(
+    tr = run_batch(
         QuarterCar(),
         params,
         controller,
@@ -127,6 +127,7 @@ def _rms_batch(params, controller, unit_roads, gd, duration, control_rate_hz, su
         duration_s=duration,
         control_rate_hz=control_rate_hz,
         integration_rate_hz=control_rate_hz * substeps,
+        check=False,  # traced by jacfwd; the calibration checks its runs itself
     )
     s = tr.signals
     r = lambda a: jnp.sqrt(jnp.mean(a**2, axis=-1))  # noqa: E731

@@ -30,7 +30,6 @@ from workbench.validate import ParameterError
 __all__ = [
     "Batched",
     "SelectController",
-    "batched_closed_loop",
     "run_batch",
     "stack_controllers",
     "stack_trees",
@@ -168,11 +167,13 @@ def _run(plant, values, axes, setup):
 
 
 def _prepare(params, controllers, roads, observers, keys, x0, n):
-    lists = [v for v in (params, controllers, roads, observers, keys, x0) if isinstance(v, list)]
+    items = (params, controllers, roads, observers, keys, x0)
     if n is None:
-        if not lists:
-            raise ParameterError("run_batch: give n, or at least one argument as a list")
-        n = len(lists[0])
+        sizes = [len(v) for v in items if isinstance(v, list)]
+        sizes += [s for v in items if isinstance(v, Batched) for s in _batch_sizes(v)]
+        if not sizes:
+            raise ParameterError("run_batch: give n, or at least one argument as a list or Batched")
+        n = sizes[0]
     keys = jax.random.PRNGKey(0) if keys is None else keys
     if isinstance(keys, list):
         keys = jnp.stack(keys)
@@ -201,6 +202,16 @@ def _prepare(params, controllers, roads, observers, keys, x0, n):
     return tuple(vals), tuple(axes)
 
 
+def _batch_sizes(item: Batched) -> list[int]:
+    """Leading sizes of the batched parts of ``item`` (its axes are a tree prefix)."""
+    axes, treedef = jax.tree_util.tree_flatten(item.axes, is_leaf=lambda a: a is None)
+    sizes = []
+    for ax, sub in zip(axes, treedef.flatten_up_to(item.tree), strict=True):
+        if ax is not None:
+            sizes += [jnp.shape(leaf)[ax] for leaf in jax.tree_util.tree_leaves(sub)]
+    return sizes
+
+
 def _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states):
     return (
         float(duration_s),
@@ -209,29 +220,6 @@ def _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_state
         bool(preview),
         bool(keep_states),
     )
-
-
-def batched_closed_loop(
-    plant,
-    params,
-    controllers,
-    roads,
-    *,
-    duration_s: float,
-    control_rate_hz: float = 400.0,
-    integration_rate_hz: float = 2000.0,
-    observers=None,
-    keys=None,
-    x0=None,
-    n: int | None = None,
-    preview: bool = True,
-) -> Trajectory:
-    """The pure (traceable) batched loop behind :func:`run_batch`: same arguments, no
-    divergence check, for use inside ``jax.grad``, ``jax.jacfwd`` or a user's ``jit``."""
-    vals, axes = _prepare(params, controllers, roads, observers, keys, x0, n)
-    setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, True)
-    traj, _, _ = _vmapped(plant, vals, axes, setup)
-    return traj
 
 
 def run_batch(
@@ -266,17 +254,19 @@ def run_batch(
     keep_states : return the states (``False``: ``states`` is ``None``, which saves
         memory in large batches).
     check : raise :class:`workbench.simulate.SimulationDiverged` naming the run, time
-        and state when a run blows up.
+        and state when a run blows up. ``check=False`` makes the call pure (traceable),
+        for use inside ``jax.grad``, ``jax.jacfwd`` or a user's ``jit``.
     """
     vals, axes = _prepare(params, controllers, roads, observers, keys, x0, n)
     setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states)
     traj, bad, (x_bad, x_prev) = _run(plant, vals, axes, setup)
-    if check:
-        bad = np.asarray(bad)
-        runs = np.flatnonzero(bad >= 0)
-        if runs.size:
-            i = int(runs[0])
-            k = int(bad[i])
-            t = float(np.asarray(traj.t)[i, k])
-            raise diverged_error(t, k, x_bad[i], x_prev[i], plant, prefix=f"run {i}: ")
+    if not check:
+        return traj
+    bad = np.asarray(bad)
+    runs = np.flatnonzero(bad >= 0)
+    if runs.size:
+        i = int(runs[0])
+        k = int(bad[i])
+        t = float(np.asarray(traj.t)[i, k])
+        raise diverged_error(t, k, x_bad[i], x_prev[i], plant, prefix=f"run {i}: ")
     return traj

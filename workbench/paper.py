@@ -170,117 +170,60 @@ TABLE5_TARGET_MODES = {
 }
 """Table 5: body modes each track targets (ticked columns)."""
 
-ROAD_TEST_TABLES: dict[str, dict[str, Any]] = {
-    "6": {
-        "track": "same_sine",
-        "rows": [
-            (
-                "RMS vertical acceleration (m/s^2)",
-                "rms_body_acc",
-                3.3075,
-                1.6949,
-                1.5261,
-                48.96,
-                53.86,
-            ),
-            (
-                "Peak vertical acceleration (m/s^2)",
-                "peak_body_acc",
-                8.4968,
-                4.3689,
-                3.8288,
-                49.58,
-                53.94,
-            ),
-        ],
-    },
-    "7": {
-        "track": "opposite_sine",
-        "rows": [
-            ("RMS roll angle (deg)", "rms_roll_deg", 3.0713, 2.3008, 2.0260, 25.04, 34.09),
-            ("Peak roll angle (deg)", "peak_roll_deg", 5.7373, 3.9549, 3.6705, 31.07, 36.02),
-        ],
-    },
-    "8": {
-        "track": "torture_pits",
-        "rows": [
-            (
-                "RMS body vertical acceleration (m/s^2)",
-                "rms_body_acc",
-                0.8918,
-                0.5576,
-                0.4669,
-                37.47,
-                47.65,
-            ),
-            ("RMS pitch angle (deg)", "rms_pitch_deg", 0.7826, 0.4428, 0.3849, 43.42, 50.82),
-            ("RMS roll angle (deg)", "rms_roll_deg", 0.6591, 0.4312, 0.3997, 34.58, 39.36),
-            (
-                "Peak body vertical acceleration (m/s^2)",
-                "peak_body_acc",
-                4.6760,
-                3.1542,
-                2.5070,
-                32.54,
-                46.38,
-            ),
-            ("Peak pitch angle (deg)", "peak_pitch_deg", 3.3583, 2.5350, 2.1280, 24.52, 36.63),
-            ("Peak roll angle (deg)", "peak_roll_deg", 2.8935, 1.8587, 1.7169, 36.80, 40.66),
-        ],
-    },
-    "9": {
-        "track": "impact_bump",
-        "rows": [
-            (
-                "RMS body vertical acceleration (m/s^2)",
-                "rms_body_acc",
-                1.7179,
-                1.2855,
-                1.1007,
-                25.17,
-                35.93,
-            ),
-            ("RMS pitch angle (deg)", "rms_pitch_deg", 1.2484, 1.0082, 0.9213, 19.24, 26.20),
-            (
-                "Peak body vertical acceleration (m/s^2)",
-                "peak_body_acc",
-                6.8667,
-                4.8167,
-                3.9020,
-                29.85,
-                43.18,
-            ),
-            ("Peak pitch angle (deg)", "peak_pitch_deg", 3.1782, 2.7381, 2.3354, 13.85, 26.52),
-        ],
-    },
-    "10": {
-        "track": "random_mix",
-        "rows": [
-            (
-                "RMS body vertical acceleration (m/s^2)",
-                "rms_body_acc",
-                0.1847,
-                0.1480,
-                0.1326,
-                19.87,
-                28.21,
-            ),
-            ("RMS pitch angle (deg)", "rms_pitch_deg", 0.0932, 0.0669, 0.0544, 28.22, 41.63),
-            ("RMS roll angle (deg)", "rms_roll_deg", 0.1730, 0.1033, 0.0892, 40.29, 48.44),
-            (
-                "Peak body vertical acceleration (m/s^2)",
-                "peak_body_acc",
-                0.8187,
-                0.7288,
-                0.5555,
-                10.98,
-                32.15,
-            ),
-            ("Peak pitch angle (deg)", "peak_pitch_deg", 0.4181, 0.2724, 0.2499, 34.85, 40.23),
-            ("Peak roll angle (deg)", "peak_roll_deg", 0.4922, 0.3756, 0.2806, 23.69, 42.99),
-        ],
-    },
+_ROW_LABELS = {
+    "rms_body_acc": "RMS body vertical acceleration (m/s^2)",
+    "peak_body_acc": "Peak body vertical acceleration (m/s^2)",
+    "rms_pitch_deg": "RMS pitch angle (deg)",
+    "peak_pitch_deg": "Peak pitch angle (deg)",
+    "rms_roll_deg": "RMS roll angle (deg)",
+    "peak_roll_deg": "Peak roll angle (deg)",
 }
+# Table 6 prints its acceleration rows without "body".
+_TABLE6_LABELS = {
+    **_ROW_LABELS,
+    "rms_body_acc": "RMS vertical acceleration (m/s^2)",
+    "peak_body_acc": "Peak vertical acceleration (m/s^2)",
+}
+
+
+# Tables 6-10 as printed: passive, sky-hook, combined, then Gamma (eq. 13) of sky-hook
+# and of the combined controller [%]; angles in degrees.
+_TABLES_6_10 = """
+table  track          metric          passive  skyhook  combined  gamma_sky  gamma_comb
+6      same_sine      rms_body_acc    3.3075   1.6949   1.5261    48.96      53.86
+6      same_sine      peak_body_acc   8.4968   4.3689   3.8288    49.58      53.94
+7      opposite_sine  rms_roll_deg    3.0713   2.3008   2.0260    25.04      34.09
+7      opposite_sine  peak_roll_deg   5.7373   3.9549   3.6705    31.07      36.02
+8      torture_pits   rms_body_acc    0.8918   0.5576   0.4669    37.47      47.65
+8      torture_pits   rms_pitch_deg   0.7826   0.4428   0.3849    43.42      50.82
+8      torture_pits   rms_roll_deg    0.6591   0.4312   0.3997    34.58      39.36
+8      torture_pits   peak_body_acc   4.6760   3.1542   2.5070    32.54      46.38
+8      torture_pits   peak_pitch_deg  3.3583   2.5350   2.1280    24.52      36.63
+8      torture_pits   peak_roll_deg   2.8935   1.8587   1.7169    36.80      40.66
+9      impact_bump    rms_body_acc    1.7179   1.2855   1.1007    25.17      35.93
+9      impact_bump    rms_pitch_deg   1.2484   1.0082   0.9213    19.24      26.20
+9      impact_bump    peak_body_acc   6.8667   4.8167   3.9020    29.85      43.18
+9      impact_bump    peak_pitch_deg  3.1782   2.7381   2.3354    13.85      26.52
+10     random_mix     rms_body_acc    0.1847   0.1480   0.1326    19.87      28.21
+10     random_mix     rms_pitch_deg   0.0932   0.0669   0.0544    28.22      41.63
+10     random_mix     rms_roll_deg    0.1730   0.1033   0.0892    40.29      48.44
+10     random_mix     peak_body_acc   0.8187   0.7288   0.5555    10.98      32.15
+10     random_mix     peak_pitch_deg  0.4181   0.2724   0.2499    34.85      40.23
+10     random_mix     peak_roll_deg   0.4922   0.3756   0.2806    23.69      42.99
+"""
+
+
+def _road_test_tables(text: str) -> dict[str, dict[str, Any]]:
+    tables: dict[str, dict[str, Any]] = {}
+    for line in text.strip().splitlines()[1:]:
+        table, track, metric, *values = line.split()
+        labels = _TABLE6_LABELS if table == "6" else _ROW_LABELS
+        t = tables.setdefault(table, {"track": track, "rows": []})
+        t["rows"].append((labels[metric], metric, *(float(v) for v in values)))
+    return tables
+
+
+ROAD_TEST_TABLES: dict[str, dict[str, Any]] = _road_test_tables(_TABLES_6_10)
 """Tables 6-10, the full-vehicle road tests (section 5.3), keyed by table number.
 
 Each has the Table 5 track it was measured on and rows ``(label, metric, passive,

@@ -27,6 +27,7 @@ instead of ~50 runtime dispatches per control period.
 from __future__ import annotations
 
 import functools
+import inspect
 import math
 from typing import Any, NamedTuple
 
@@ -394,20 +395,7 @@ def check_finite(traj: Trajectory, limit: float = STATE_LIMIT) -> None:
         _raise_diverged(traj, i)
 
 
-def simulate(
-    plant,
-    params,
-    controller,
-    road,
-    duration_s: float,
-    *,
-    control_rate_hz: float = 400.0,
-    integration_rate_hz: float = 2000.0,
-    observer=None,
-    key: jax.Array | None = None,
-    x0: jax.Array | None = None,
-    preview: bool = True,
-) -> Trajectory:
+def simulate(plant, params, controller, road, duration_s: float, **options) -> Trajectory:
     """Run a closed loop for ``duration_s`` seconds and check that it stayed bounded.
 
     Parameters
@@ -417,13 +405,13 @@ def simulate(
     controller : ``init(plant, params)`` / ``step(state, obs, ctx)``.
     road : callable ``road(t)`` giving the road displacement(s) [m].
     duration_s : simulated time [s].
-    control_rate_hz : controller rate [Hz] (400, section 5.1).
-    integration_rate_hz : RK4 rate [Hz]; a whole multiple of the sensor rate.
-    observer : what the controller sees (default :class:`TrueStateObserver`).
-    key : PRNG key of the sensor noise.
-    x0 : initial state (default: static equilibrium on the road at ``t = 0``,
-        ``plant.initial_state(params, road(0.0))``).
-    preview : give controllers with ``preview_steps > 0`` the road ahead (else zeros).
+    **options : the keywords of :func:`closed_loop`: ``control_rate_hz`` (controller
+        rate [Hz], 400 as in section 5.1), ``integration_rate_hz`` (RK4 rate [Hz], a
+        whole multiple of the sensor rate; 2000), ``observer`` (what the controller
+        sees; default :class:`TrueStateObserver`), ``key`` (PRNG key of the sensor
+        noise), ``x0`` (initial state; default static equilibrium on the road at
+        ``t = 0``, ``plant.initial_state(params, road(0.0))``) and ``preview`` (give
+        controllers with ``preview_steps > 0`` the road ahead, else zeros).
 
     Returns
     -------
@@ -436,6 +424,11 @@ def simulate(
     ParameterError
         For rates, durations or ratios that do not fit (see :func:`loop_timing`).
     """
+    bound = _CLOSED_LOOP.bind(plant, params, controller, road, duration_s=duration_s, **options)
+    bound.apply_defaults()
+    a = bound.arguments
+    control_rate_hz, integration_rate_hz = a["control_rate_hz"], a["integration_rate_hz"]
+    observer, key, x0, preview = a["observer"], a["key"], a["x0"], a["preview"]
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     # Numbers (Python or array) are traced, so new values reuse the compiled loop; anything
     # else (static fields, callables) is part of the cache key. jax.jit converts Python
@@ -448,3 +441,6 @@ def simulate(
     if i >= 0:
         _raise_diverged(traj, i, plant)
     return traj
+
+
+_CLOSED_LOOP = inspect.signature(closed_loop)
