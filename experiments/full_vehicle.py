@@ -24,7 +24,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from experiments.config import ConfigError, Field
+from experiments.config import ConfigError, Field, validate
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
@@ -406,6 +406,12 @@ ROAD_TEST_DAMPER = Field(
     choices=("mr", "passive"),
     doc="'mr': the [vehicle] damper; 'passive': the original passive damper (section 2.2)",
 )
+# Without [[controllers]] tables a road test runs the paper's three (Tables 6-10).
+PAPER_CONTROLLERS = (
+    {"name": "passive", "type": "passive", "damper": "passive"},
+    {"name": "skyhook", "type": "skyhook"},
+    {"name": "combined", "type": "mixed"},
+)
 ROAD_TEST_SCHEMA = {
     "duration_s": Field((float,), default=20.0, lo=0.0, lo_open=True, doc="run length"),
     "speed_kmh": Field((float,), default=None, doc="vehicle speed; default Table 5"),
@@ -454,10 +460,12 @@ def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tup
             "'skyhook', and 'mixed' with rho, mu, theta_threshold_deg, phi_threshold_deg, "
             "eq7, i_max_a for the combined controller); see CHANGELOG.md"
         )
-    if not cfg["controllers"]:
-        raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]] table")
+    tables = cfg["controllers"] or [
+        validate(t, controller_schema({"damper": ROAD_TEST_DAMPER}), source, "controllers.")
+        for t in PAPER_CONTROLLERS
+    ]
     runs: dict[str, tuple] = {}
-    for i, c in enumerate(cfg["controllers"]):
+    for i, c in enumerate(tables):
         where = f"controllers[{i}]"
         if c["name"] in runs:
             raise ConfigError(f"{source}: key '{where}.name' = {c['name']!r} repeats")
