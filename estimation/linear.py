@@ -25,11 +25,10 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 import scipy.linalg
 
-from workbench.linear import DiscreteLinearModel, LinearModel, zoh
+from workbench.linear import DiscreteLinearModel, LinearModel, small_matvec, van_loan, zoh
 from workbench.validate import ParameterError, is_concrete
 
 __all__ = [
@@ -217,31 +216,6 @@ class DiscreteGaussianModel(eqx.Module):
     @property
     def n_outputs(self) -> int:
         return self.system.n_outputs
-
-
-def small_matvec(m: jax.Array, v: jax.Array) -> jax.Array:
-    """``m @ v`` over the last axes as multiply-and-sum, for matrices of a few dozen entries.
-
-    Inside the jitted closed loop on CPU every ``dot`` is a separate kernel with a
-    fixed cost of the order of a microsecond, as much as several plant evaluations;
-    written elementwise, XLA fuses the product with its neighbours. ``v`` may carry
-    leading batch axes: ``(..., k) -> (..., n)`` for ``m`` of shape ``(n, k)``.
-    """
-    return jnp.sum(m * v[..., None, :], axis=-1)
-
-
-def van_loan(a: jax.Array, gqg: jax.Array, dt: float) -> jax.Array:
-    """``int_0^dt e^{A s} W e^{A^T s} ds`` for ``W = G Qc G^T`` (Van Loan 1978, theorem 1).
-
-    With ``C = [[-A, W], [0, A^T]] dt`` and ``e^C = [[., E12], [0, E22]]``:
-    ``e^{A dt} = E22^T`` and the integral is ``E22^T E12``.
-    """
-    n = a.shape[0]
-    blk = jnp.zeros((2 * n, 2 * n), dtype=jnp.result_type(a, gqg, float))
-    blk = blk.at[:n, :n].set(-a).at[:n, n:].set(gqg).at[n:, n:].set(a.T)
-    e = jsl.expm(blk * dt)
-    q = e[n:, n:].T @ e[:n, n:]
-    return 0.5 * (q + q.T)
 
 
 def _van_loan_numpy(a: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:

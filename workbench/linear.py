@@ -28,7 +28,7 @@ import numpy as np
 
 from workbench.validate import ParameterError
 
-__all__ = ["DiscreteLinearModel", "LinearModel", "zoh"]
+__all__ = ["DiscreteLinearModel", "LinearModel", "small_matvec", "van_loan", "zoh"]
 
 INPUT_KINDS = ("current", "force", "known")
 
@@ -40,6 +40,31 @@ def zoh(a: jax.Array, b: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
     blk = blk.at[:n, :n].set(a).at[:n, n:].set(b)
     e = jsl.expm(blk * dt)
     return e[:n, :n], e[:n, n:]
+
+
+def small_matvec(m: jax.Array, v: jax.Array) -> jax.Array:
+    """``m @ v`` over the last axes as multiply-and-sum, for matrices of a few dozen entries.
+
+    Inside the jitted closed loop on CPU every ``dot`` is a separate kernel with a
+    fixed cost of the order of a microsecond, as much as several plant evaluations;
+    written elementwise, XLA fuses the product with its neighbours. ``v`` may carry
+    leading batch axes: ``(..., k) -> (..., n)`` for ``m`` of shape ``(n, k)``.
+    """
+    return jnp.sum(m * v[..., None, :], axis=-1)
+
+
+def van_loan(a: jax.Array, gqg: jax.Array, dt: float) -> jax.Array:
+    """``int_0^dt e^{A s} W e^{A^T s} ds`` for ``W = G Qc G^T`` (Van Loan 1978, theorem 1).
+
+    With ``C = [[-A, W], [0, A^T]] dt`` and ``e^C = [[., E12], [0, E22]]``:
+    ``e^{A dt} = E22^T`` and the integral is ``E22^T E12``.
+    """
+    n = a.shape[0]
+    blk = jnp.zeros((2 * n, 2 * n), dtype=jnp.result_type(a, gqg, float))
+    blk = blk.at[:n, :n].set(-a).at[:n, n:].set(gqg).at[n:, n:].set(a.T)
+    e = jsl.expm(blk * dt)
+    q = e[n:, n:].T @ e[:n, n:]
+    return 0.5 * (q + q.T)
 
 
 def _check_shapes(owner: str, mats: dict[str, jax.Array], dims: dict[str, tuple[int, int]]):
