@@ -24,10 +24,10 @@ import jax.numpy as jnp  # noqa: E402
 
 from estimation.baseline import QuarterCarBaseline  # noqa: E402
 from estimation.kalman_qc import quarter_car_kalman  # noqa: E402
-from estimation.sensors_qc import QuarterCarSensors  # noqa: E402
 from workbench.controllers import SkyHook  # noqa: E402
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar  # noqa: E402
 from workbench.roads import iso8608_white_noise  # noqa: E402
+from workbench.sensors import QuarterCarSensors  # noqa: E402
 from workbench.simulate import closed_loop  # noqa: E402
 
 

@@ -2,7 +2,7 @@
 
 The same 20-s closed loop (combined controller, 400 Hz; RK4 at 2 kHz; ISO 8608 class
 B at 20 km/h) is timed with three observers after JIT: the true states (no sensors),
-the sensors with the paper's estimator (:class:`workbench.sensors.PaperEstimator`)
+the sensors with the paper's estimator (:class:`estimation.baseline.PaperEstimator`)
 and the sensors with the Kalman filter
 (:class:`estimation.full_vehicle_kf.KalmanObserver`):
 
@@ -38,6 +38,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from estimation.baseline import PaperEstimator, SensorObserver  # noqa: E402
 from estimation.full_vehicle_kf import KalmanObserver, full_vehicle_kalman  # noqa: E402
 from workbench._xla_flags import small_loop_flag_status  # noqa: E402
 from workbench.attitude import MixedController  # noqa: E402
@@ -48,8 +49,6 @@ from workbench.full_vehicle import (  # noqa: E402
     true_observer,
 )
 from workbench.sensors import (  # noqa: E402
-    PaperEstimator,
-    SensorObserver,
     SensorSpec,
     full_vehicle_loop,
 )

@@ -33,15 +33,17 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 import scipy.signal  # noqa: E402
 
+from estimation.baseline import (  # noqa: E402
+    PaperEstimator,
+    SensorObserver,
+    band_integrator_coefficients,
+)
 from workbench.attitude import MixedController  # noqa: E402
 from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle  # noqa: E402
 from workbench.sensors import (  # noqa: E402
     N_CHANNELS,
-    PaperEstimator,
-    SensorObserver,
     SensorSpec,
-    _band_integrator,
-    _butter,
+    digital_butterworth,
     full_vehicle_loop,
 )
 from workbench.tracks import four_wheel_road, make_track  # noqa: E402
@@ -138,8 +140,8 @@ class NumpyLoop:
             spec.angle_noise_std,
         ]
         self.noise = noise
-        self.lp = _butter(2, 100.0, 400.0)
-        self.bi = _band_integrator(0.1, 400.0)
+        self.lp = digital_butterworth(2, 100.0, 400.0)
+        self.bi = band_integrator_coefficients(0.1, 400.0)
         g = np.stack([np.ones(4), self.a, self.b], axis=1)
         self.pinv = np.linalg.pinv(g)
 

@@ -1,8 +1,10 @@
 """Estimation: the paper's integrating baseline, Kalman filters (filterpy reference and JAX twin).
 
-Generic machinery (:mod:`estimation.linear`, :mod:`estimation.kalman`,
-:mod:`estimation.sensors`) and its quarter-car instance (:mod:`estimation.sensors_qc`,
-:mod:`estimation.kalman_qc`, :mod:`estimation.baseline`); see ``docs/estimation.md``.
+Generic machinery (:mod:`estimation.linear`, :mod:`estimation.kalman`), the paper's
+estimator of section 3.1 on both plants and the sensors-then-estimator observer hook
+(:mod:`estimation.baseline`), the quarter-car filter (:mod:`estimation.kalman_qc`); see
+``docs/estimation.md``. The sensors themselves are part of the simulated world
+(:mod:`workbench.sensors`).
 The full-vehicle filter: :mod:`estimation.full_vehicle_kf`
 (``docs/estimation-full-vehicle.md``).
 """
@@ -12,7 +14,9 @@ import workbench  # noqa: F401
 from estimation.baseline import (
     BASELINE_CORNER_HZ,
     BandLimitedIntegrator,
+    PaperEstimator,
     QuarterCarBaseline,
+    SensorObserver,
 )
 from estimation.evaluate import (
     check_observer_rate,
@@ -52,32 +56,22 @@ from estimation.linear import (
     van_loan,
     zoh,
 )
-from estimation.sensors import (
-    AccelerometerChain,
-    AccelerometerSpec,
-    butterworth_lowpass,
-    counter_normals,
-)
-from estimation.sensors_qc import QuarterCarSensors
 
 __all__ = [
     "BASELINE_CORNER_HZ",
-    "AccelerometerChain",
-    "AccelerometerSpec",
     "BandLimitedIntegrator",
     "DiscreteGaussianModel",
     "FullVehicleKalman",
     "KalmanObserver",
     "KalmanState",
     "LinearGaussianModel",
+    "PaperEstimator",
     "QuarterCarBaseline",
     "QuarterCarKalman",
-    "QuarterCarSensors",
     "ReferenceKalman",
-    "butterworth_lowpass",
+    "SensorObserver",
     "check_covariance",
     "check_observer_rate",
-    "counter_normals",
     "discretize",
     "estimation_errors",
     "filterpy_reference_run",

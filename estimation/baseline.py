@@ -1,8 +1,9 @@
-"""The paper's baseline estimator: integrate the filtered accelerations (section 3.1).
+"""The paper's estimator of section 3.1 on both plants: integrate the filtered accelerations.
 
 Section 3.1 integrates the accelerations measured at both ends of each damper to
 velocities, after a low-pass filter against high-frequency noise (the 100 Hz
-anti-alias filter of section 5.1, part of :mod:`estimation.sensors`). A pure
+anti-alias filter of section 5.1, part of the sensor chain
+:class:`workbench.sensors.SensorChain`). A pure
 integrator of a measured acceleration drifts: a bias ``b`` becomes a ramp ``b t``
 and white noise a random walk. The paper states no remedy; the baseline here
 uses the usual band-limited integrator
@@ -20,26 +21,52 @@ baseline's price (phase lead ``atan(f_h / f) + atan(f_l / f)``).
 
 The quarter-car observer (:class:`QuarterCarBaseline`) gives the sprung and
 unsprung velocities and their difference, the damper's relative velocity.
+
+On the full vehicle, :class:`PaperEstimator` integrates by ``s / (s + w_c)^2`` (the
+two corners at one frequency), forms the body heave, pitch and roll rates at the
+centre of mass, moves them to the four corners with the geometric layout, and gives
+each damper's relative velocity. :class:`SensorObserver` puts the full vehicle's
+sensors (:class:`workbench.sensors.SensorSpec`) and an estimator (by default
+:class:`PaperEstimator`; :class:`estimation.full_vehicle_kf.KalmanObserver` swaps
+in the Kalman filter) behind the simulator's observer hook.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import scipy.signal
 
-from estimation.sensors_qc import QuarterCarSensors
+from workbench.full_vehicle import FullVehicleObs, FullVehicleParams
+from workbench.paper import SECTION51_SENSORS
 from workbench.quarter_car import QuarterCarObs
+from workbench.sensors import (
+    N_CHANNELS,
+    Measurements,
+    QuarterCarSensors,
+    SensorSpec,
+    iir_init,
+    iir_step,
+    noise_table,
+    sample_normals,
+)
+from workbench.simulate import Observer
 from workbench.validate import ParameterError, check_positive
 
 __all__ = [
     "BASELINE_CORNER_HZ",
     "BandLimitedIntegrator",
     "IntegratorState",
+    "PaperEstimator",
     "QuarterCarBaseline",
     "QuarterCarBaselineState",
+    "SensorObserver",
+    "band_integrator_coefficients",
 ]
 
 BASELINE_CORNER_HZ = 0.1  # default high-pass and leak corner [Hz] (docs/estimation.md)
@@ -106,7 +133,7 @@ class QuarterCarBaselineState(NamedTuple):
     x_rel: IntegratorState
 
 
-class QuarterCarBaseline(eqx.Module):
+class QuarterCarBaseline(Observer):
     """The paper's baseline on the quarter car (observer hook of ``closed_loop``).
 
     Velocities by :class:`BandLimitedIntegrator` of each accelerometer; ``a_s`` is
@@ -165,3 +192,122 @@ class QuarterCarBaseline(eqx.Module):
         """Observer hook: sample the sensors at ``t`` [s], return ``(state, QuarterCarObs)``."""
         state, obs, _ = self.step_detail(state, plant, x, xdot, road_value, t, key)
         return state, obs
+
+
+# -- full vehicle -----------------------------------------------------------------------
+@functools.lru_cache(maxsize=64)
+def band_integrator_coefficients(cutoff_hz: float, rate_hz: float) -> tuple[tuple, tuple]:
+    """``(b, a)`` of ``s / (s + w_c)^2``, ``w_c = 2 pi cutoff_hz``, by Tustin at ``rate_hz``."""
+    wc = 2.0 * math.pi * cutoff_hz
+    b, a = scipy.signal.bilinear([1.0, 0.0], [1.0, 2.0 * wc, wc * wc], fs=rate_hz)
+    return tuple(float(v) for v in b), tuple(float(v) for v in a)
+
+
+class _Layout(NamedTuple):
+    pitch_levers: jax.Array
+    roll_levers: jax.Array
+    body_from_corners: jax.Array  # (3, 4) least squares [a_g, theta'', phi''] from a_s
+
+
+class PaperEstimator(eqx.Module):
+    """Section 3.1: integrate, low-pass, corner velocities from the centre-of-mass signals.
+
+    Heave acceleration from the IMU; pitch and roll accelerations from the four body
+    accelerometers (least squares on ``a_si = a_g + a_i theta'' + b_i phi''``); each
+    integrated by ``s / (s + w_c)^2`` with ``w_c = 2 pi highpass_hz``; corner
+    velocities ``v_si = v_g + a_i theta' + b_i phi'``; wheel velocities from the wheel
+    accelerometers; damper relative velocity ``v_si - v_ui``.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Sample rate of the measurements [Hz].
+    highpass_hz : float
+        Cut-off of the band-limited integrator [Hz] (integration drift and bias).
+    """
+
+    rate_hz: float = eqx.field(static=True, default=SECTION51_SENSORS["rate_hz"])
+    highpass_hz: float = eqx.field(static=True, default=0.1)
+
+    def __check_init__(self) -> None:
+        check_positive("PaperEstimator", "rate_hz", self.rate_hz)
+        check_positive("PaperEstimator", "highpass_hz", self.highpass_hz)
+        if not self.highpass_hz < 0.5 * self.rate_hz:
+            raise ParameterError(
+                f"PaperEstimator.highpass_hz = {self.highpass_hz} must be below Nyquist"
+            )
+
+    def init(self, plant, params: FullVehicleParams):
+        a, b = params.pitch_levers, params.roll_levers
+        g = jnp.stack([jnp.ones(4), a, b], axis=1)
+        layout = _Layout(a, b, jnp.linalg.pinv(g))
+        return layout, iir_init(2, 7)
+
+    def step(self, state, meas: Measurements):
+        layout, z = state
+        body = layout.body_from_corners @ meas.a_s
+        acc = jnp.concatenate([jnp.stack([meas.a_g, body[1], body[2]]), meas.a_u])
+        b, a = band_integrator_coefficients(float(self.highpass_hz), float(self.rate_hz))
+        z, vel = iir_step(b, a, z, acc)
+        v_s = vel[0] + layout.pitch_levers * vel[1] + layout.roll_levers * vel[2]
+        obs = FullVehicleObs(
+            v_s=v_s, v_u=vel[3:7], a_s=meas.a_s, theta=meas.theta, phi=meas.phi, a_g=meas.a_g
+        )
+        return (layout, z), obs
+
+
+class SensorObserver(Observer):
+    """Observer hook for :func:`workbench.simulate.closed_loop`: sensors then estimator.
+
+    ``noise`` optionally holds the standard normal draws of the whole run, shape
+    ``(n_samples, 11)``, sample ``k`` used at ``t = k / rate_hz``; drawing them in one
+    batch is much faster than one draw per step. Without it each step draws from its
+    key. :meth:`with_noise` fills it.
+    """
+
+    sensors: SensorSpec = SensorSpec()
+    estimator: Any = PaperEstimator()
+    noise: jax.Array | None = None
+
+    def __check_init__(self) -> None:
+        est_rate = getattr(self.estimator, "rate_hz", None)
+        if est_rate is not None and est_rate != self.sensors.rate_hz:
+            raise ParameterError(
+                f"estimator rate_hz = {est_rate:g} differs from sensor rate_hz = "
+                f"{self.sensors.rate_hz:g}; allowed: the sensor rate"
+            )
+
+    def with_noise(self, key: jax.Array, n_samples: int) -> SensorObserver:
+        """A copy with the noise draws of ``n_samples`` samples taken from ``key``.
+
+        The draws are :func:`workbench.sensors.noise_table` (float32, stored as float64).
+        """
+        return SensorObserver(self.sensors, self.estimator, noise_table(key, n_samples, N_CHANNELS))
+
+    @property
+    def rate_hz(self) -> float:
+        """Sample rate of the sensors [Hz]."""
+        return self.sensors.rate_hz
+
+    def prepare(self, key: jax.Array, n_samples: int) -> SensorObserver:
+        """With no noise table, a copy whose table is drawn from ``key`` (see
+        :meth:`with_noise`); else unchanged. The simulator calls it before a run."""
+        return self.with_noise(key, n_samples) if self.noise is None else self
+
+    def init(self, plant, params):
+        return params, self.sensors.init(), self.estimator.init(plant, params)
+
+    def normals(self, t) -> jax.Array | None:
+        """The standard normal draws of the sample at time ``t`` [s] from the noise
+        table, or ``None`` without one (the sensors then draw from the step's key)."""
+        if self.noise is None:
+            return None
+        k = jnp.round(t * self.sensors.rate_hz).astype(jnp.int32)
+        return sample_normals(k, N_CHANNELS, table=self.noise)
+
+    def step(self, state, plant, x, xdot, road_value, t, key):
+        params, s_state, e_state = state
+        normal = self.normals(t)
+        s_state, meas = self.sensors.step(s_state, plant, x, xdot, params, key, normal)
+        e_state, obs = self.estimator.step(e_state, meas)
+        return (params, s_state, e_state), obs

@@ -18,7 +18,7 @@ filterpy reference :class:`~estimation.kalman.ReferenceKalman`, gain schedule
   Accelerometers measure rows of ``A x + B u``, the IMU angles measure ``theta``, ``phi``.
 - :class:`FullVehicleKalman` (``init(plant, params)`` / ``step(state, y, current)``),
   the estimator that runs inside the jitted closed loop, and :class:`KalmanObserver`,
-  the simulator's observer hook (a :class:`workbench.sensors.SensorObserver` whose
+  the simulator's observer hook (a :class:`estimation.baseline.SensorObserver` whose
   estimator is the Kalman filter). Gains come from a table computed once by the
   Riccati recursion (time-varying for ``gain_schedule_s``, then the steady-state gain),
   so each step costs two matrix-vector products.
@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimation.baseline import SensorObserver
 from estimation.kalman import (
     KalmanState,
     ReferenceKalman,
@@ -58,7 +59,7 @@ from estimation.linear import (
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, state_space
 from workbench.roads import N0, iso8608_gd, kmh_to_ms
-from workbench.sensors import SensorObserver, SensorSpec
+from workbench.sensors import SensorSpec
 from workbench.validate import ParameterError, check_nonnegative, check_positive
 
 __all__ = [

@@ -53,10 +53,11 @@ from estimation.linear import (
     discretize,
     small_matvec,
 )
-from estimation.sensors_qc import QuarterCarSensors
 from workbench.damper import MRDamperParams, bouc_wen_force, bouc_wen_zdot
 from workbench.quarter_car import QuarterCarObs, QuarterCarParams, linear_state_space
 from workbench.roads import N0
+from workbench.sensors import QuarterCarSensors
+from workbench.simulate import Observer
 from workbench.validate import ParameterError, check_nonnegative, check_positive, check_range
 
 __all__ = [
@@ -191,7 +192,7 @@ class QuarterCarKalmanState(NamedTuple):
     z_bw: jax.Array
 
 
-class QuarterCarKalman(eqx.Module):
+class QuarterCarKalman(Observer):
     """Quarter-car Kalman estimator as a closed-loop observer (pure JAX twin).
 
     ``init(plant, params)`` / ``step(state, plant, x, xdot, road_value, t, key)`` as the

@@ -4,7 +4,7 @@ estimator on the full vehicle, open loop (estimation error) and closed loop.
 For every ``[[cases]]`` entry (a track and a speed) and every seed, one ``vmap``-ed
 batch runs four closed loops on the same road and the same sensor noise and bias
 draws: the original passive damper, and the combined controller (section 3.4) fed by
-the true states, by the paper's estimator (:class:`workbench.sensors.PaperEstimator`)
+the true states, by the paper's estimator (:class:`estimation.baseline.PaperEstimator`)
 and by the Kalman filter (:class:`estimation.full_vehicle_kf.FullVehicleKalman`). From
 the Kalman-fed run, both estimators are re-run on the recorded sensor samples and
 compared with the simulated truth: RMS error of the damper relative velocity, the
@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
+from estimation.baseline import PaperEstimator
 from estimation.full_vehicle_kf import (
     INPUTS,
     FullVehicleKalman,
@@ -57,10 +58,9 @@ from workbench.metrics import reduction_ratio, rms, wk_weighted_rms
 from workbench.roads import ISO8608_CLASSES
 from workbench.sensors import (
     Measurements,
-    PaperEstimator,
     SensorSpec,
 )
-from workbench.simulate import check_rates
+from workbench.simulate import Observer, check_rates
 from workbench.tracks import TABLE5_SPEEDS_KMH, TRACK_NAMES, four_wheel_road, make_track
 from workbench.validate import ParameterError
 
@@ -135,7 +135,7 @@ SCHEMA = {
 }
 
 
-class _EvalObserver(eqx.Module):
+class _EvalObserver(Observer):
     """Sensors, the paper's estimator and the Kalman filter in one observer; ``source``
     (0 truth, 1 paper, 2 Kalman) picks what the controller sees, so that one compiled
     loop ``vmap``s over the three feeds."""

@@ -32,8 +32,6 @@ from estimation.evaluate import (
 )
 from estimation.kalman import kalman_smooth
 from estimation.kalman_qc import BIAS_DRIFT_DEFAULT, GAIN_MODES, quarter_car_kalman
-from estimation.sensors import G0, AccelerometerSpec
-from estimation.sensors_qc import QC_BIAS_DEFAULT, QC_TRAVEL_NOISE_DEFAULT, QuarterCarSensors
 from experiments.config import ConfigError, Field
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.quarter_car import (
@@ -49,6 +47,13 @@ from experiments.results import ExperimentResult, write_json
 from workbench.metrics import psd, reduction_ratio, rms
 from workbench.quarter_car import QuarterCarObs
 from workbench.roads import iso8608_gd
+from workbench.sensors import (
+    G0,
+    QC_BIAS_DEFAULT,
+    QC_TRAVEL_NOISE_DEFAULT,
+    AccelerometerSpec,
+    QuarterCarSensors,
+)
 
 __all__ = ["ESTIMATION_QC_SCHEMA", "build_sensors", "run_estimation_quarter_car"]
 

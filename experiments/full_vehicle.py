@@ -24,6 +24,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from estimation.baseline import PaperEstimator, SensorObserver
 from experiments.config import ConfigError, Field
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.registry import register_kind
@@ -44,7 +45,7 @@ from workbench.full_vehicle import (
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
 from workbench.paper import ROAD_TEST_TABLES as PAPER_TABLES
-from workbench.sensors import PaperEstimator, SensorObserver, SensorSpec
+from workbench.sensors import SensorSpec
 from workbench.simulate import check_rates
 from workbench.tracks import (
     TABLE5_SPEEDS_KMH,

@@ -19,11 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimation.baseline import QuarterCarBaseline
+from estimation.baseline import QuarterCarBaseline, SensorObserver
 from estimation.full_vehicle_kf import KalmanObserver, full_vehicle_kalman
 from estimation.kalman_qc import quarter_car_kalman
-from estimation.sensors import AccelerometerSpec
-from estimation.sensors_qc import QuarterCarSensors
 from experiments.config import validate
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.controllers import controller_types as registered
@@ -32,7 +30,7 @@ from workbench.batch import run_batch
 from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
 from workbench.quarter_car import CALIBRATED, QuarterCar
 from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
-from workbench.sensors import SensorObserver, SensorSpec
+from workbench.sensors import AccelerometerSpec, QuarterCarSensors, SensorSpec
 from workbench.simulate import TrueStateObserver, closed_loop
 from workbench.tracks import four_wheel_road, make_track
 

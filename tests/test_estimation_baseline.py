@@ -15,8 +15,8 @@ import pytest
 import scipy.signal
 
 from estimation.baseline import BandLimitedIntegrator, QuarterCarBaseline
-from estimation.sensors_qc import QuarterCarSensors
 from tests.conftest import assert_allclose
+from workbench.sensors import QuarterCarSensors
 from workbench.validate import ParameterError
 
 RATE = 400.0

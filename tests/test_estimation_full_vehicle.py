@@ -15,6 +15,7 @@ import scipy.integrate
 import scipy.linalg
 import scipy.signal
 
+from estimation.baseline import PaperEstimator
 from estimation.full_vehicle_kf import (
     I_BIAS_ACC,
     I_BIAS_ANGLE,
@@ -51,9 +52,8 @@ from workbench.full_vehicle import (
 )
 from workbench.sensors import (
     Measurements,
-    PaperEstimator,
     SensorSpec,
-    _butter,
+    digital_butterworth,
 )
 from workbench.simulate import TrueStateObserver, closed_loop
 from workbench.tracks import four_wheel_road, make_track
@@ -307,7 +307,7 @@ def test_kalman_halves_the_relative_velocity_error_of_the_paper_estimator(kalman
     2-s start: the damper relative-velocity error drops by more than half, and pitch and
     roll stay within the IMU's own error."""
     sig, ys, cur = run_data
-    b, a = _butter(2, 100.0, 400.0)
+    b, a = digital_butterworth(2, 100.0, 400.0)
     ylp = scipy.signal.lfilter(b, a, ys, axis=0)
     est = PaperEstimator()
     state = est.init(FullVehicle(), VEH)

@@ -26,11 +26,11 @@ from estimation.kalman_qc import (
     quarter_car_kalman,
     quarter_car_model,
 )
-from estimation.sensors_qc import QuarterCarSensors
 from tests.conftest import assert_allclose
 from workbench.controllers import SkyHook
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar
 from workbench.roads import SampledRoad, iso8608_white_noise
+from workbench.sensors import QuarterCarSensors
 from workbench.simulate import simulate
 from workbench.validate import ParameterError
 

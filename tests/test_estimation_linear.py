@@ -25,17 +25,17 @@ from estimation.linear import (
     van_loan,
     zoh,
 )
-from estimation.sensors import (
-    G0,
-    AccelerometerChain,
-    AccelerometerSpec,
-    butterworth_lowpass,
-    counter_normals,
-)
 from tests.conftest import assert_allclose
 from workbench.controllers import Passive
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar
 from workbench.roads import iso8608_white_noise
+from workbench.sensors import (
+    G0,
+    AccelerometerSpec,
+    SensorChain,
+    butterworth_lowpass,
+    counter_normals,
+)
 from workbench.simulate import simulate
 from workbench.validate import ParameterError
 
@@ -106,7 +106,7 @@ def test_butterworth_realisation_matches_scipy(order):
 def test_accelerometer_chain_tracks_a_sinusoid_with_the_filter_response():
     """Noise-free chain: steady output = |H(j w)| sin(w t + arg H)."""
     spec = AccelerometerSpec(noise_density=0.0, adc_lsb=0.0)
-    ch = AccelerometerChain([0.0], spec, rate_hz=400.0, lowpass_hz=100.0, lowpass_order=2)
+    ch = SensorChain([0.0], spec, rate_hz=400.0, lowpass_hz=100.0, lowpass_order=2)
     f = 5.0
     t = np.arange(4000) / 400.0
     w = 2 * np.pi * f
@@ -152,7 +152,7 @@ def test_accelerometer_chain_on_the_quarter_car_matches_a_ten_times_finer_chain(
             ],
             axis=1,
         )
-        ch = AccelerometerChain([0.0, 0.0], spec, rate_hz=rate)
+        ch = SensorChain([0.0, 0.0], spec, rate_hz=rate)
 
         def step(s, k):
             return ch.sample(s, kin[k], jnp.zeros((2, 2)), k == 0)
@@ -171,7 +171,7 @@ def test_accelerometer_chain_noise_variance_equals_density_times_enbw():
     rho = 1e-3
     spec = AccelerometerSpec(noise_density=rho, adc_lsb=0.0)
     order, fc = 2, 100.0
-    ch = AccelerometerChain(np.zeros(64), spec, rate_hz=400.0, lowpass_hz=fc, lowpass_order=order)
+    ch = SensorChain(np.zeros(64), spec, rate_hz=400.0, lowpass_hz=fc, lowpass_order=order)
     n = 3000
 
     def step(state, k):
@@ -208,7 +208,7 @@ def test_adc_quantises_to_the_documented_step():
     """16 bit over +/-10 V at 200 mV/g: 20 V / 2^16 / 0.2 V/g = 1.526e-3 g."""
     spec = AccelerometerSpec(noise_density=0.0)
     assert_allclose(spec.adc_lsb, 20.0 / 65536 / 0.2 * G0, rtol=1e-15)
-    ch = AccelerometerChain([0.0], spec)
+    ch = SensorChain([0.0], spec)
     state = ch.init()
     _, y = ch.sample(state, jnp.asarray([[0.123456, 0.0, 0.0]]), jnp.zeros((1, 2)), True)
     q = float(y[0]) / spec.adc_lsb

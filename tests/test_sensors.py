@@ -1,4 +1,4 @@
-"""Sensor model (section 5.1) and the paper's velocity estimator (section 3.1)."""
+"""Sensor chain (section 5.1) on both plants and the paper's velocity estimator (section 3.1)."""
 
 from __future__ import annotations
 
@@ -10,17 +10,15 @@ import numpy as np
 import pytest
 import scipy.signal
 
+from estimation.baseline import PaperEstimator, SensorObserver, band_integrator_coefficients
 from tests.conftest import assert_allclose
 from workbench.attitude import CornerSkyHook, MixedController
 from workbench.full_vehicle import PASSIVE_DAMPER_1800, SUV_DEFAULT, FullVehicle
 from workbench.sensors import (
     Measurements,
-    PaperEstimator,
-    SensorObserver,
     SensorSpec,
-    _band_integrator,
-    _butter,
-    _iir_step,
+    digital_butterworth,
+    iir_step,
 )
 from workbench.simulate import HeldController, check_rates, closed_loop
 from workbench.validate import ParameterError
@@ -28,7 +26,7 @@ from workbench.validate import ParameterError
 
 def _filter(b, a, x):
     def step(z, xi):
-        z, y = _iir_step(b, a, z, xi)
+        z, y = iir_step(b, a, z, xi)
         return z, y
 
     _, y = jax.lax.scan(step, jnp.zeros((len(a) - 1, x.shape[1])), jnp.asarray(x))
@@ -37,7 +35,7 @@ def _filter(b, a, x):
 
 def test_lowpass_matches_scipy_lfilter(key):
     x = np.asarray(jax.random.normal(key, (2000, 11)))
-    b, a = _butter(2, 100.0, 400.0)
+    b, a = digital_butterworth(2, 100.0, 400.0)
     assert_allclose(_filter(b, a, x), scipy.signal.lfilter(b, a, x, axis=0), rtol=1e-10, atol=1e-12)
     # -3 dB at the 100 Hz cut-off (Butterworth), unit gain at DC
     _, h = scipy.signal.freqz(b, a, worN=[0.0, 100.0], fs=400.0)
@@ -48,7 +46,7 @@ def test_band_integrator_integrates_and_rejects_bias():
     fs, f0 = 400.0, 1.2
     t = np.arange(int(40 * fs)) / fs
     acc = 2 * np.pi * f0 * np.cos(2 * np.pi * f0 * t) + 0.3  # v = sin(2 pi f0 t), plus a bias
-    b, a = _band_integrator(0.1, fs)
+    b, a = band_integrator_coefficients(0.1, fs)
     v = _filter(b, a, acc[:, None])[:, 0]
     tail = t > 30
     # s/(s + w_c)^2 at 1.2 Hz: |H| = 1/(1 + (f_c/f)^2) -> amplitude 0.993, phase +9.5 deg
@@ -80,8 +78,8 @@ def test_observer_estimates_track_the_true_relative_velocities(key):
     est = np.asarray(traj.commands)
     # implementation: the chain equals low-pass then s/(s + w_c)^2 applied to the true
     # corner relative acceleration (rigid body: the four accelerometers fix the corners)
-    b1, a1 = _butter(2, 100.0, 400.0)
-    b2, a2 = _band_integrator(0.1, 400.0)
+    b1, a1 = digital_butterworth(2, 100.0, 400.0)
+    b2, a2 = band_integrator_coefficients(0.1, 400.0)
     ref = scipy.signal.lfilter(
         b2, a2, scipy.signal.lfilter(b1, a1, sig["sprung_acc"] - sig["wheel_acc"], axis=0), axis=0
     )
@@ -131,7 +129,7 @@ def test_noise_and_bias_reach_the_measurements(key):
         return m
 
     m = jax.vmap(one)(keys)
-    b0, _ = _butter(2, 190.0, 400.0)
+    b0, _ = digital_butterworth(2, 190.0, 400.0)
     a_s = np.asarray(m.a_s)
     assert_allclose(a_s.mean(), 0.5 * b0[0], rtol=0.02)  # first filter output = b0 x
     assert_allclose(a_s.std(), 0.1 * b0[0], rtol=0.05)

@@ -82,8 +82,8 @@ from workbench.roads import (
 )
 from workbench.sensors import (
     Measurements,
-    PaperEstimator,
-    SensorObserver,
+    QuarterCarSensors,
+    SensorChain,
     SensorSpec,
 )
 from workbench.simulate import (
@@ -148,15 +148,15 @@ __all__ = [
     "MixedController",
     "ModalResult",
     "Observer",
-    "PaperEstimator",
     "ParameterError",
     "Passive",
     "Plant",
     "QuarterCar",
     "QuarterCarObs",
     "QuarterCarParams",
+    "QuarterCarSensors",
     "SampledRoad",
-    "SensorObserver",
+    "SensorChain",
     "SensorSpec",
     "SimulationDiverged",
     "SineRoad",
