@@ -16,9 +16,11 @@ from workbench.attitude import CornerSkyHook, MixedController
 from workbench.full_vehicle import PASSIVE_DAMPER_1800, SUV_DEFAULT, FullVehicle
 from workbench.sensors import (
     Measurements,
+    QuarterCarSensors,
     SensorSpec,
     digital_butterworth,
     iir_step,
+    noise_table,
 )
 from workbench.simulate import HeldController, check_rates, closed_loop
 from workbench.validate import ParameterError
@@ -205,3 +207,66 @@ def test_sensor_rate_above_control_rate_holds_the_command(key):
     assert u.shape == (800, 4)
     assert_allclose(u[1::2], u[0::2], rtol=0)  # command changes only every second sample
     assert np.ptp(u) == 3.0
+
+
+def _qc_channel(sensors, acc):
+    """Sprung channel of the quarter-car layout for the body accelerations ``acc``."""
+    rate = sensors.rate_hz
+
+    def step(s, ka):
+        k, a = ka
+        x = jnp.zeros(6)
+        xdot = jnp.zeros(6).at[2].set(a).at[3].set(a)
+        s, y, _ = sensors.measure(s, x, xdot, k / rate, None)
+        return s, y[0]
+
+    _, y = jax.lax.scan(step, sensors.init(), (jnp.arange(len(acc)), jnp.asarray(acc)))
+    return np.asarray(y)
+
+
+def _fv_channel(spec, acc, noise):
+    """First sprung channel of the full-vehicle layout for the heave accelerations ``acc``."""
+    plant = FullVehicle()
+
+    def step(s, an):
+        a, normal = an
+        xdot = jnp.zeros(22).at[7].set(a).at[10:14].set(a)
+        s, m = spec.step(s, plant, jnp.zeros(22), xdot, SUV_DEFAULT, None, normal)
+        return s, m.a_s[0]
+
+    _, y = jax.lax.scan(step, spec.init(), (jnp.asarray(acc), jnp.asarray(noise)))
+    return np.asarray(y)
+
+
+def test_one_chain_same_response_and_noise_on_both_plants():
+    """A quarter-car and a full-vehicle accelerometer of one specification (digital chain,
+    400 Hz, 100 Hz 2-pole Butterworth, 0.05 m/s^2 per sample, 0.03 m/s^2 bias) give the
+    same low-pass response and the same noise statistics."""
+    rate, fc, sigma, bias = 400.0, 100.0, 0.05, 0.03
+    n = 20000
+    t = np.arange(n) / rate
+    acc = np.sin(2 * np.pi * 60.0 * t) + 0.5 * np.sin(2 * np.pi * 100.0 * t)
+    b, a = digital_butterworth(2, fc, rate)
+    # response: noise-free channels equal each other and the Butterworth filter
+    qc = QuarterCarSensors(
+        bias=(bias, bias), discretisation="digital", noise_std=0.0, rate_hz=rate, lowpass_hz=fc
+    )
+    fv = SensorSpec(rate_hz=rate, lowpass_hz=fc, acc_noise_std=0.0, acc_bias=bias)
+    y_qc = _qc_channel(qc, acc)
+    y_fv = _fv_channel(fv, acc, np.zeros((n, 11)))
+    assert_allclose(y_qc, y_fv, rtol=1e-14, atol=1e-14)
+    assert_allclose(y_qc, scipy.signal.lfilter(b, a, acc + bias), rtol=1e-10, atol=1e-12)
+    # noise: each plant's own stream (counter-based, table), the same statistics
+    still = np.zeros(n)
+    qc = QuarterCarSensors(
+        bias=(bias, bias), discretisation="digital", noise_std=sigma, seed=7, rate_hz=rate
+    )
+    fv = SensorSpec(rate_hz=rate, lowpass_hz=fc, acc_noise_std=sigma, acc_bias=bias)
+    e_qc = _qc_channel(qc, still)[200:]
+    e_fv = _fv_channel(fv, still, noise_table(jax.random.PRNGKey(7), n, 11))[200:]
+    h = scipy.signal.lfilter(b, a, np.r_[1.0, np.zeros(199)])
+    std = sigma * np.sqrt(np.sum(h**2))  # white noise through the low-pass
+    for e in (e_qc, e_fv):
+        assert abs(e.mean() - bias) < 4 * std / np.sqrt(len(e) / 4)
+        assert_allclose(e.std(), std, rtol=0.03)
+    assert_allclose(e_qc.std(), e_fv.std(), rtol=0.04)
