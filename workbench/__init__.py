@@ -88,8 +88,8 @@ from workbench.roads import (
 )
 from workbench.sensors import (
     Measurements,
-    PaperEstimator,
-    SensorObserver,
+    QuarterCarSensors,
+    SensorChain,
     SensorSpec,
 )
 from workbench.simulate import (
@@ -154,15 +154,15 @@ __all__ = [
     "MixedController",
     "ModalResult",
     "Observer",
-    "PaperEstimator",
     "ParameterError",
     "Passive",
     "Plant",
     "QuarterCar",
     "QuarterCarObs",
     "QuarterCarParams",
+    "QuarterCarSensors",
     "SampledRoad",
-    "SensorObserver",
+    "SensorChain",
     "SensorSpec",
     "SimulationDiverged",
     "SineRoad",
