@@ -173,14 +173,18 @@ def main() -> None:
     t0 = time.perf_counter()
     traj = jax.block_until_ready(simulate(PLANT, PARAMS, CONTROLLER, road, DURATION, x0=X0))
     first = time.perf_counter() - t0
-    sim_med, sim_min = _timed(
-        lambda: simulate(PLANT, PARAMS, CONTROLLER, road, DURATION, x0=X0), args.repeats
-    )
-    compile_s = first - sim_med
-
     bare = jax.jit(lambda p, r: closed_loop(PLANT, p, CONTROLLER, r, duration_s=DURATION, x0=X0))
     jax.block_until_ready(bare(PARAMS, road))
-    bare_med, bare_min = _timed(lambda: bare(PARAMS, road), args.repeats)
+    # Interleaved, so that a change of machine load hits both alike.
+    sims, bares = [], []
+    for _ in range(args.repeats):
+        sims.append(
+            _timed(lambda: simulate(PLANT, PARAMS, CONTROLLER, road, DURATION, x0=X0), 1)[0]
+        )
+        bares.append(_timed(lambda: bare(PARAMS, road), 1)[0])
+    sim_med, sim_min = statistics.median(sims), min(sims)
+    bare_med, bare_min = statistics.median(bares), min(bares)
+    compile_s = first - sim_med
     rms_jax = float(jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2)))
 
     # 2. batch over road seeds
