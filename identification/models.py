@@ -83,6 +83,42 @@ def _signed_pow(z: jax.Array, n: jax.Array) -> tuple[jax.Array, jax.Array]:
     return p, jnp.sign(z) * p
 
 
+def _parameter_table(text: str) -> tuple[dict[str, str], dict[str, tuple[float, float]]]:
+    """``(units, bounds)`` from lines ``name | SI unit | lo | hi`` (``-``: unbounded)."""
+    units, bounds = {}, {}
+    for line in text.strip().splitlines():
+        name, unit, lo, hi = (f.strip() for f in line.split("|"))
+        units[name] = unit
+        if lo != "-":
+            bounds[name] = (float(lo), float(hi))
+    return units, bounds
+
+
+# The paper's Bouc-Wen (eq. 1-3): parameter | SI unit | physical bounds (- = none).
+_PAPER_BOUC_WEN_TABLE = _parameter_table("""
+c0    | N s/m     | 0   | inf
+c1    | N s/(m A) | -   | -
+k0    | N/m       | -   | -
+k1    | N/(m A)   | -   | -
+alpha | N         | 0   | inf
+gamma | 1/m^n     | 0   | inf
+zeta  | 1/m^n     | -   | -
+A     | 1/m^(n-1) | 0   | inf
+n     | -         | 0.5 | 10
+""")
+# The Bouc-Wen benchmark oscillator (Noel & Schoukens 2016), same columns.
+_OSCILLATOR_TABLE = _parameter_table("""
+m     | kg         | 0   | inf
+c     | N s/m      | 0   | inf
+k     | N/m        | 0   | inf
+alpha | N/m        | 0   | inf
+beta  | N^(1-nu)/m | 0   | inf
+gamma | -          | -   | -
+delta | -          | -   | -
+nu    | -          | 0.5 | 10
+""")
+
+
 class IdentModel(eqx.Module):
     """Interface of an identifiable model.
 
@@ -176,26 +212,10 @@ class PaperBoucWen(IdentModel):
         return {k: float(getattr(TABLE1_CORRECTED, k)) for k in self.param_names}
 
     def default_bounds(self) -> dict[str, tuple[float, float]]:
-        return {
-            "c0": (0.0, INF),
-            "alpha": (0.0, INF),
-            "gamma": (0.0, INF),
-            "A": (0.0, INF),
-            "n": (0.5, 10.0),
-        }
+        return dict(_PAPER_BOUC_WEN_TABLE[1])
 
     def units(self) -> dict[str, str]:
-        return {
-            "c0": "N s/m",
-            "c1": "N s/(m A)",
-            "k0": "N/m",
-            "k1": "N/(m A)",
-            "alpha": "N",
-            "gamma": "1/m^n",
-            "zeta": "1/m^n",
-            "A": "1/m^(n-1)",
-            "n": "-",
-        }
+        return dict(_PAPER_BOUC_WEN_TABLE[0])
 
     def make_params(self, values: Mapping[str, float | jax.Array]) -> MRDamperParams:
         return MRDamperParams(**{k: values[k] for k in self.param_names})
@@ -503,26 +523,10 @@ class BoucWenOscillator(IdentModel):
         return {k: float(getattr(BOUCWEN_BENCHMARK_TRUE, k)) for k in self.param_names}
 
     def default_bounds(self) -> dict[str, tuple[float, float]]:
-        return {
-            "m": (0.0, INF),
-            "c": (0.0, INF),
-            "k": (0.0, INF),
-            "alpha": (0.0, INF),
-            "beta": (0.0, INF),
-            "nu": (0.5, 10.0),
-        }
+        return dict(_OSCILLATOR_TABLE[1])
 
     def units(self) -> dict[str, str]:
-        return {
-            "m": "kg",
-            "c": "N s/m",
-            "k": "N/m",
-            "alpha": "N/m",
-            "beta": "N^(1-nu)/m",
-            "gamma": "-",
-            "delta": "-",
-            "nu": "-",
-        }
+        return dict(_OSCILLATOR_TABLE[0])
 
     def make_params(self, values: Mapping[str, float | jax.Array]) -> BoucWenOscillatorParams:
         return BoucWenOscillatorParams(**{k: values[k] for k in self.param_names})

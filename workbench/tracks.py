@@ -53,75 +53,97 @@ _BASE = {
 }
 _INTEGERS = ("n_alternating", "n_bumps")
 
-# name -> key -> (default, lo, hi, doc). ``None`` defaults are resolved at build time
-# (a sinusoid's wavelength defaults to the wheelbase).
-TRACK_DIMENSIONS: dict[str, dict[str, tuple[Any, float, float, str]]] = {
-    "same_sine": {
-        "length_m": (120.0, 1.0, 1e5, "track length [m]"),
-        "start_m": (3.0, 0.0, 1e4, "flat lead-in before the first wave [m]"),
-        "amplitude_m": (0.035, 0.0, 0.3, "wave amplitude (half peak-to-peak) [m]"),
-        "wavelength_m": (None, 0.05, 100.0, "wavelength [m]; default the wheelbase"),
-    },
-    "opposite_sine": {
-        "length_m": (90.0, 1.0, 1e5, "track length [m]"),
-        "start_m": (3.0, 0.0, 1e4, "flat lead-in before the first wave [m]"),
-        "amplitude_m": (0.035, 0.0, 0.3, "wave amplitude per side [m]"),
-        "wavelength_m": (None, 0.05, 100.0, "wavelength [m]; default the wheelbase"),
-    },
-    "torture_pits": {
-        "length_m": (70.0, 1.0, 1e5, "track length [m]"),
-        "pit_length_m": (1.0, 0.01, 5.0, "pit length along the road [m]"),
-        "pit_depth_m": (0.07, 0.0, 0.3, "pit depth [m]"),
-        "pair_1_m": (5.0, 0.0, 1e4, "first pair of side-by-side pits (leading edge) [m]"),
-        "pair_2_m": (14.0, 0.0, 1e4, "second pair of side-by-side pits [m]"),
-        "alternating_start_m": (24.0, 0.0, 1e4, "first alternating pit (left side) [m]"),
-        "alternating_spacing_m": (2.5, 0.1, 100.0, "distance between alternating pits [m]"),
-        "n_alternating": (8, 0, 1000, "number of alternating pits (left, right, ...)"),
-    },
-    "impact_bump": {
-        "length_m": (45.0, 1.0, 1e5, "track length [m]"),
-        "bump_height_m": (0.10, 0.0, 0.3, "bump height [m]"),
-        "bump_length_m": (0.5, 0.01, 5.0, "flat top length [m]"),
-        "ramp_length_m": (0.10, 0.0, 1.0, "rise and fall length each [m]"),
-        "first_bump_m": (5.0, 0.0, 1e4, "leading edge of the first bump [m]"),
-        "bump_spacing_m": (7.0, 0.1, 1e3, "distance between bumps [m]"),
-        "n_bumps": (4, 1, 1000, "number of bumps per side"),
-        "right_offset_m": (0.2, -5.0, 5.0, "right bumps this far behind the left ones [m]"),
-    },
-    "belgian_block": {
-        "length_m": (45.0, 1.0, 1e5, "track length [m]"),
-        "start_m": (3.0, 0.0, 1e4, "start of the paving [m]"),
-        "fade_m": (1.0, 0.0, 100.0, "linear fade-in of the paving [m]"),
-        "block_length_min_m": (0.12, 0.01, 2.0, "shortest block [m]"),
-        "block_length_max_m": (0.22, 0.01, 2.0, "longest block [m]"),
-        "block_height_std_m": (0.002, 0.0, 0.1, "std of block top heights [m]"),
-        "joint_width_m": (0.015, 0.0, 0.2, "joint (gap) width [m]"),
-        "joint_depth_m": (0.004, 0.0, 0.1, "joint depth below the mean top [m]"),
-    },
-    "cobblestone": {
-        "length_m": (45.0, 1.0, 1e5, "track length [m]"),
-        "start_m": (3.0, 0.0, 1e4, "start of the paving [m]"),
-        "fade_m": (1.0, 0.0, 100.0, "linear fade-in of the paving [m]"),
-        "stone_length_min_m": (0.25, 0.01, 3.0, "shortest stone [m]"),
-        "stone_length_max_m": (0.45, 0.01, 3.0, "longest stone [m]"),
-        "stone_height_min_m": (0.003, 0.0, 0.2, "lowest dome height [m]"),
-        "stone_height_max_m": (0.010, 0.0, 0.2, "highest dome height [m]"),
-    },
-    "washboard": {
-        "length_m": (70.0, 1.0, 1e5, "track length [m]"),
-        "start_m": (3.0, 0.0, 1e4, "flat lead-in [m]"),
-        "amplitude_m": (0.01, 0.0, 0.2, "corrugation amplitude [m]"),
-        "wavelength_m": (0.7, 0.05, 20.0, "corrugation wavelength [m]"),
-    },
-    "iso8608": {
-        "length_m": (300.0, 1.0, 1e6, "track length [m]"),
-        "road_class": ("C", None, None, "ISO 8608 class A-H"),
-        "lr_coherence": (0.0, 0.0, 1.0, "left/right correlation (0 independent, 1 identical)"),
-        "n1_per_m": (0.011, 1e-4, 1.0, "low cut-off spatial frequency of eq. (12) [1/m]"),
-        "start_m": (3.0, 0.0, 1e4, "flat lead-in [m]"),
-        "fade_m": (5.0, 0.0, 1e3, "linear fade-in after start_m [m]"),
-    },
-}
+# [track], then one line per dimension: key, default, lo, hi | doc. A default of "-"
+# is resolved at build time (a sinusoid's wavelength defaults to the wheelbase); "-"
+# bounds belong to a choice, not a number.
+_DIMENSIONS_TABLE = """
+[same_sine]
+  length_m     120   1    100000 | track length [m]
+  start_m      3     0    10000  | flat lead-in before the first wave [m]
+  amplitude_m  0.035 0    0.3    | wave amplitude (half peak-to-peak) [m]
+  wavelength_m -     0.05 100    | wavelength [m]; default the wheelbase
+[opposite_sine]
+  length_m     90    1    100000 | track length [m]
+  start_m      3     0    10000  | flat lead-in before the first wave [m]
+  amplitude_m  0.035 0    0.3    | wave amplitude per side [m]
+  wavelength_m -     0.05 100    | wavelength [m]; default the wheelbase
+[torture_pits]
+  length_m              70   1    100000 | track length [m]
+  pit_length_m          1    0.01 5      | pit length along the road [m]
+  pit_depth_m           0.07 0    0.3    | pit depth [m]
+  pair_1_m              5    0    10000  | first pair of side-by-side pits (leading edge) [m]
+  pair_2_m              14   0    10000  | second pair of side-by-side pits [m]
+  alternating_start_m   24   0    10000  | first alternating pit (left side) [m]
+  alternating_spacing_m 2.5  0.1  100    | distance between alternating pits [m]
+  n_alternating         8    0    1000   | number of alternating pits (left, right, ...)
+[impact_bump]
+  length_m       45  1    100000 | track length [m]
+  bump_height_m  0.1 0    0.3    | bump height [m]
+  bump_length_m  0.5 0.01 5      | flat top length [m]
+  ramp_length_m  0.1 0    1      | rise and fall length each [m]
+  first_bump_m   5   0    10000  | leading edge of the first bump [m]
+  bump_spacing_m 7   0.1  1000   | distance between bumps [m]
+  n_bumps        4   1    1000   | number of bumps per side
+  right_offset_m 0.2 -5   5      | right bumps this far behind the left ones [m]
+[belgian_block]
+  length_m           45    1    100000 | track length [m]
+  start_m            3     0    10000  | start of the paving [m]
+  fade_m             1     0    100    | linear fade-in of the paving [m]
+  block_length_min_m 0.12  0.01 2      | shortest block [m]
+  block_length_max_m 0.22  0.01 2      | longest block [m]
+  block_height_std_m 0.002 0    0.1    | std of block top heights [m]
+  joint_width_m      0.015 0    0.2    | joint (gap) width [m]
+  joint_depth_m      0.004 0    0.1    | joint depth below the mean top [m]
+[cobblestone]
+  length_m           45    1    100000 | track length [m]
+  start_m            3     0    10000  | start of the paving [m]
+  fade_m             1     0    100    | linear fade-in of the paving [m]
+  stone_length_min_m 0.25  0.01 3      | shortest stone [m]
+  stone_length_max_m 0.45  0.01 3      | longest stone [m]
+  stone_height_min_m 0.003 0    0.2    | lowest dome height [m]
+  stone_height_max_m 0.01  0    0.2    | highest dome height [m]
+[washboard]
+  length_m     70   1    100000 | track length [m]
+  start_m      3    0    10000  | flat lead-in [m]
+  amplitude_m  0.01 0    0.2    | corrugation amplitude [m]
+  wavelength_m 0.7  0.05 20     | corrugation wavelength [m]
+[iso8608]
+  length_m     300   1      1e+06 | track length [m]
+  road_class   C     -      -     | ISO 8608 class A-H
+  lr_coherence 0     0      1     | left/right correlation (0 independent, 1 identical)
+  n1_per_m     0.011 0.0001 1     | low cut-off spatial frequency of eq. (12) [1/m]
+  start_m      3     0      10000 | flat lead-in [m]
+  fade_m       5     0      1000  | linear fade-in after start_m [m]
+"""
+
+
+def _dimension(key: str, text: str) -> Any:
+    if text == "-":
+        return None
+    if key in _INTEGERS:
+        return int(text)
+    if key in _CHOICES:
+        return text
+    return float(text)
+
+
+def _dimensions(text: str) -> dict[str, dict[str, tuple[Any, float, float, str]]]:
+    dims: dict[str, dict[str, tuple[Any, float, float, str]]] = {}
+    track = ""
+    for line in text.strip().splitlines():
+        if line.startswith("["):
+            track = line.strip("[] ")
+            continue
+        values, doc = line.split("|", 1)
+        key, *nums = values.split()
+        dims.setdefault(track, {})[key] = (*(_dimension(key, v) for v in nums), doc.strip())
+    return dims
+
+
+# name -> key -> (default, lo, hi, doc).
+TRACK_DIMENSIONS: dict[str, dict[str, tuple[Any, float, float, str]]] = _dimensions(
+    _DIMENSIONS_TABLE
+)
 for _name in ("belgian_block", "cobblestone"):
     TRACK_DIMENSIONS[_name].update(_BASE)
 TRACK_DIMENSIONS["random_mix"] = {
