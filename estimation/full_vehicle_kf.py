@@ -57,7 +57,8 @@ from estimation.linear import (
     discretize,
 )
 from workbench.damper import MRDamperParams
-from workbench.full_vehicle import FullVehicleObs, FullVehicleParams, state_space
+from workbench.full_vehicle import CORNERS, N_DOF, FullVehicleObs, FullVehicleParams, state_space
+from workbench.full_vehicle import STATE_NAMES as PLANT_STATE_NAMES
 from workbench.roads import N0, iso8608_gd, kmh_to_ms
 from workbench.sensors import SensorSpec
 from workbench.validate import ParameterError, check_nonnegative, check_positive
@@ -79,16 +80,9 @@ __all__ = [
     "steady_state_gain",
 ]
 
-CORNERS = ("LF", "RF", "LR", "RR")
+# The plant's coordinates and their rates (its state order), then the filter's own.
 STATE_NAMES = (
-    "z_g",
-    "theta",
-    "phi",
-    *(f"z_u_{c}" for c in CORNERS),
-    "v_g",
-    "theta_rate",
-    "phi_rate",
-    *(f"v_u_{c}" for c in CORNERS),
+    *PLANT_STATE_NAMES[: 2 * N_DOF],
     *(f"road_{c}" for c in CORNERS),
     *(f"bias_a_s_{c}" for c in CORNERS),
     *(f"bias_a_u_{c}" for c in CORNERS),

@@ -19,11 +19,11 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from estimation.evaluate import run_observed_batch
 from experiments.config import ConfigError, Field
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench.batch import run_batch
 from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
 from workbench.paper import (
@@ -37,7 +37,6 @@ from workbench.quarter_car import (
     CALIBRATED_DAMPER,
     SECTION41_PRINTED,
     SECTION41_SWAPPED,
-    QuarterCar,
     QuarterCarParams,
 )
 from workbench.roads import (
@@ -184,17 +183,17 @@ def run_quarter_car_batch(
     substeps: int = 5,
 ):
     """Closed loops over the batch of roads (``roads.values`` stacked on the first axis);
-    the car starts in static equilibrium on each road's first height."""
-    to_arr = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
-    rate = float(control_rate_hz)
-    return run_batch(
-        QuarterCar(),
-        to_arr(params),
-        to_arr(controller),
-        [SampledRoad(v, roads.dt) for v in roads.values],
-        duration_s=float(duration),
-        control_rate_hz=rate,
-        integration_rate_hz=rate * substeps,
+    the car starts in static equilibrium on each road's first height (true states:
+    :func:`estimation.evaluate.run_observed_batch` without an observer)."""
+    n = roads.values.shape[0]
+    return run_observed_batch(
+        params,
+        controller,
+        roads,
+        [0] * n,
+        duration,
+        control_rate_hz=control_rate_hz,
+        substeps=substeps,
     )
 
 
