@@ -18,6 +18,7 @@ inputs are interpolated linearly (damper models) or upsampled (benchmark).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import ClassVar
 
@@ -30,7 +31,15 @@ import scipy.signal
 from identification.data import DataError, Dataset
 from workbench.damper import TABLE1_CORRECTED, MRDamperParams, bouc_wen_force, bouc_wen_zdot
 from workbench.paper import BOUCWEN_BENCHMARK_TRUE_SI, SPENCER_1997_SI
-from workbench.validate import check_nonnegative, check_positive, check_range
+from workbench.validate import (
+    FINITE,
+    NONNEGATIVE,
+    POSITIVE,
+    check_fields,
+    check_nonnegative,
+    check_positive,
+    check_range,
+)
 
 __all__ = [
     "BOUCWEN_BENCHMARK_TRUE",
@@ -48,6 +57,11 @@ __all__ = [
 ]
 
 INF = float("inf")
+
+
+def _field_names(cls) -> tuple[str, ...]:
+    """Parameter names of a params class, in declaration order (no class variables)."""
+    return tuple(f.name for f in dataclasses.fields(cls))
 
 
 def _rk4(f, s, h, a0, am, a1):
@@ -266,16 +280,17 @@ class SpencerParams(eqx.Module):
     n: float | jax.Array = SPENCER_1997_SI["n"]
     eta: float | jax.Array = SPENCER_1997_SI["eta"]
 
+    # bounds checked at construction, in this order (workbench.validate.check_fields)
+    BOUNDS: ClassVar[dict] = {
+        **dict.fromkeys(("c0a", "c1a"), POSITIVE),
+        **dict.fromkeys(("c0b", "c1b", "k0", "k1", "alpha_a", "alpha_b"), NONNEGATIVE),
+        **dict.fromkeys(("x0", "gamma", "beta", "A"), FINITE),
+        "n": (0.5, 10.0, False),
+        "eta": POSITIVE,
+    }
+
     def __check_init__(self) -> None:
-        o = "SpencerParams"
-        for name in ("c0a", "c1a"):
-            check_positive(o, name, getattr(self, name))
-        for name in ("c0b", "c1b", "k0", "k1", "alpha_a", "alpha_b"):
-            check_nonnegative(o, name, getattr(self, name))
-        for name in ("x0", "gamma", "beta", "A"):
-            check_range(o, name, getattr(self, name))
-        check_range(o, "n", self.n, 0.5, 10.0)
-        check_positive(o, "eta", self.eta)
+        check_fields("SpencerParams", self, self.BOUNDS)
 
 
 # Spencer, Dyke, Sain & Carlson (1997), Table 1 (workbench.paper.SPENCER_1997_SI).
@@ -294,7 +309,7 @@ class SpencerBoucWen(IdentModel):
 
     name: ClassVar[str] = "spencer"
     output: ClassVar[str] = "force"
-    param_names: ClassVar[tuple[str, ...]] = tuple(SpencerParams.__dataclass_fields__)
+    param_names: ClassVar[tuple[str, ...]] = _field_names(SpencerParams)
     substeps: int = eqx.field(static=True, default=8)
     command: str = eqx.field(static=True, default="voltage")
 
@@ -417,7 +432,7 @@ class HyperbolicTangent(IdentModel):
 
     name: ClassVar[str] = "hyperbolic_tangent"
     output: ClassVar[str] = "force"
-    param_names: ClassVar[tuple[str, ...]] = tuple(TanhParams.__dataclass_fields__)
+    param_names: ClassVar[tuple[str, ...]] = _field_names(TanhParams)
 
     def inputs(self) -> tuple[str, ...]:
         return ("x", "v", "current")
@@ -477,13 +492,15 @@ class BoucWenOscillatorParams(eqx.Module):
     delta: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["delta"]
     nu: float | jax.Array = BOUCWEN_BENCHMARK_TRUE_SI["nu"]
 
+    BOUNDS: ClassVar[dict] = {
+        "m": POSITIVE,
+        "c": NONNEGATIVE,
+        **dict.fromkeys(("k", "alpha", "beta", "gamma", "delta"), FINITE),
+        "nu": (0.5, 10.0, False),
+    }
+
     def __check_init__(self) -> None:
-        o = "BoucWenOscillatorParams"
-        check_positive(o, "m", self.m)
-        check_nonnegative(o, "c", self.c)
-        for name in ("k", "alpha", "beta", "gamma", "delta"):
-            check_range(o, name, getattr(self, name))
-        check_range(o, "nu", self.nu, 0.5, 10.0)
+        check_fields("BoucWenOscillatorParams", self, self.BOUNDS)
 
 
 # The benchmark's true values (Noel & Schoukens 2016, section 2).
@@ -503,7 +520,7 @@ class BoucWenOscillator(IdentModel):
 
     name: ClassVar[str] = "boucwen_oscillator"
     output: ClassVar[str] = "x"
-    param_names: ClassVar[tuple[str, ...]] = tuple(BoucWenOscillatorParams.__dataclass_fields__)
+    param_names: ClassVar[tuple[str, ...]] = _field_names(BoucWenOscillatorParams)
     upsample: int = eqx.field(static=True, default=20)
     interpolation: str = eqx.field(static=True, default="fft")
 

@@ -12,7 +12,22 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["ParameterError", "check_nonnegative", "check_positive", "check_range", "is_concrete"]
+__all__ = [
+    "FINITE",
+    "NONNEGATIVE",
+    "POSITIVE",
+    "ParameterError",
+    "check_fields",
+    "check_nonnegative",
+    "check_positive",
+    "check_range",
+    "is_concrete",
+]
+
+# (lo, hi, lo_open) bounds for check_fields
+POSITIVE = (0.0, math.inf, True)
+NONNEGATIVE = (0.0, math.inf, False)
+FINITE = (-math.inf, math.inf, False)
 
 
 class ParameterError(ValueError):
@@ -73,3 +88,10 @@ def check_positive(owner: str, name: str, value: Any) -> None:
 def check_nonnegative(owner: str, name: str, value: Any) -> None:
     """Non-negative and finite."""
     check_range(owner, name, value, 0.0, math.inf)
+
+
+def check_fields(owner: str, obj: Any, bounds: dict[str, tuple[float, float, bool]]) -> None:
+    """Check each field ``name`` of ``obj`` against ``bounds[name] = (lo, hi, lo_open)``,
+    in the order of ``bounds`` (:data:`POSITIVE`, :data:`NONNEGATIVE`, :data:`FINITE`)."""
+    for name, (lo, hi, lo_open) in bounds.items():
+        check_range(owner, name, getattr(obj, name), lo, hi, lo_open=lo_open)
