@@ -18,7 +18,7 @@ Six studies, each on the shipped configs with one thing changed, printed as mark
    reports the combined controller ahead of sky-hook in an RMS angle (Tables 7-10):
    per track the best margin over sky-hook, and whether any single pair is ahead on
    all of them.
-6. Section 2.2's damping range carried partly by a yield force (``[vehicle]
+6. Section 2.2's damping range carried partly by a yield force (``[plant]
    yield_share``, :func:`workbench.section22_damper`): shares 0, 0.25, 0.5, 1 at the same
    equivalent damping on the section 2.2 test (30 mm, 4 Hz).
 
@@ -268,7 +268,7 @@ def study_yield_share(reps_random: int) -> str:
     for share in (0.0, 0.25, 0.5, 1.0):
         for track in ("same_sine", *PAPER_ANGLE_WINS):
             cfg, src = config(track, reps_random if track == "random_mix" else 1)
-            cfg["vehicle"]["yield_share"] = share
+            cfg["plant"]["yield_share"] = share
             met = simulate_road_test(cfg, src)["metrics"]
             cells = [
                 f"{gamma(met, 'skyhook', k):+.1f} / {gamma(met, 'combined', k):+.1f}"

@@ -6,10 +6,12 @@ import argparse
 import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from experiments.compare import CompareError, add_compare_command
 from experiments.config import ConfigError, Field, Tagged, load_toml, validate
+from experiments.plants import integration_substeps, upgrade_legacy_tables
 from experiments.registry import commands, load_kinds, runners
 from experiments.results import (
     ExperimentResult,
@@ -42,7 +44,16 @@ def parse_config(path: Path) -> tuple[dict, str]:
             f"{', '.join(sorted(kinds))}"
         )
     _, schema = kinds[kind]
+    plant = schema.get("plant")
+    if isinstance(plant, Tagged) or "simulation" in schema:
+        data, notes = upgrade_legacy_tables(
+            data, plant.default if isinstance(plant, Tagged) else None, source
+        )
+        for note in notes:
+            warnings.warn(note, FutureWarning, stacklevel=2)
     cfg = validate(data, {**COMMON, **schema}, source)
+    if isinstance(cfg.get("simulation"), dict) and "integration_rate_hz" in cfg["simulation"]:
+        integration_substeps(cfg["simulation"], source)
     if cfg["name"] is None:
         cfg["name"] = path.stem
     return cfg, source

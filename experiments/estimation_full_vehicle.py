@@ -48,8 +48,8 @@ from experiments.full_vehicle import (
     SIM_SCHEMA,
     build_vehicle,
     mixed_rule_set,
-    vehicle_schema,
 )
+from experiments.plants import plant_schema
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.batch import Batched, run_batch, stack_trees
@@ -127,7 +127,7 @@ SCHEMA = {
     "smoother": Field((bool,), default=True, doc="RTS smoother on seed 0 of every case"),
     "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True),
     "cases": [CASE_SCHEMA],
-    "vehicle": vehicle_schema(),
+    "plant": plant_schema("full_vehicle"),
     "controller": MIXED_RULE_SCHEMA,
     "sensors": SENSOR_SCHEMA,
     "kalman": KALMAN_SCHEMA,

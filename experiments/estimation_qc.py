@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import jax
 import matplotlib
@@ -32,16 +33,15 @@ from estimation.evaluate import (
 )
 from estimation.kalman import kalman_smooth
 from estimation.kalman_qc import BIAS_DRIFT_DEFAULT, GAIN_MODES, quarter_car_kalman
-from experiments.config import ConfigError, Field
+from experiments.config import ConfigError, Field, validate
 from experiments.controllers import BuildContext, build_controller, controller_schema
-from experiments.quarter_car import (
-    DAMPER_SCHEMA,
-    ROAD_SCHEMA,
-    SIM_SCHEMA,
-    VEHICLE_SCHEMA,
-    build_quarter_car_params,
-    make_roads,
+from experiments.plants import (
+    SIMULATION_SCHEMA,
+    build_quarter_car,
+    integration_substeps,
+    plant_schema,
 )
+from experiments.quarter_car import ROAD_SCHEMA, make_roads
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.metrics import psd, reduction_ratio, rms
@@ -93,15 +93,17 @@ EVAL_SCHEMA = {
 }
 ESTIMATION_QC_SCHEMA = {
     "road": ROAD_SCHEMA,
-    "vehicle": VEHICLE_SCHEMA,
-    "damper": DAMPER_SCHEMA,
-    "simulation": SIM_SCHEMA,
+    "plant": plant_schema("quarter_car"),
+    "simulation": SIMULATION_SCHEMA,
     "sensors": SENSOR_SCHEMA,
     "kalman": KALMAN_SCHEMA,
     "baseline": BASELINE_SCHEMA,
     "evaluation": EVAL_SCHEMA,
-    "controller": controller_schema(named=False, default="skyhook"),
+    "controller": Field((dict,), default=None, doc="removed: use [[controllers]] tables"),
+    "controllers": [controller_schema()],
 }
+# Without [[controllers]] tables: sky-hook (eq. 4).
+DEFAULT_CONTROLLERS = ({"name": "skyhook", "type": "skyhook"},)
 ERROR_KEYS = ("relative_velocity", "body_velocity", "wheel_velocity", "suspension_travel")
 
 
@@ -164,6 +166,38 @@ def _fmt(v: float, scale: float = 1.0) -> str:
     return f"{v * scale:.3g}" if math.isfinite(v) else str(v)
 
 
+def _controllers(cfg: dict, source: str, params) -> dict[str, tuple[dict, Any]]:
+    """``{name: (table, controller)}`` of the ``[[controllers]]`` tables (semi-active
+    switching laws: each is also run at 0 A as the passive reference)."""
+    if cfg.get("controller") is not None:
+        raise ConfigError(
+            f"{source}: key 'controller' is no longer read: list the controllers as "
+            "[[controllers]] tables with name and type (e.g. name = 'skyhook', type = "
+            "'skyhook'); see CHANGELOG.md"
+        )
+    tables = cfg["controllers"] or [
+        validate(t, controller_schema(), source, "controllers.") for t in DEFAULT_CONTROLLERS
+    ]
+    out: dict[str, tuple[dict, Any]] = {}
+    for i, c in enumerate(tables):
+        where = f"controllers[{i}]"
+        if c["type"] not in SEMI_ACTIVE_TYPES:
+            raise ConfigError(
+                f"{source}: key '{where}.type' = {c['type']!r} is not allowed here; "
+                f"allowed: {', '.join(SEMI_ACTIVE_TYPES)} (switching laws with i_min_a/i_max_a)"
+            )
+        if c["name"] in out or c["name"] == "passive":
+            raise ConfigError(
+                f"{source}: key '{where}.name' = {c['name']!r} repeats (or is 'passive', the "
+                "0 A reference)"
+            )
+        out[c["name"]] = (
+            c,
+            build_controller(c, BuildContext("quarter_car", params, source, where)),
+        )
+    return out
+
+
 def run_estimation_quarter_car(cfg: dict, source: str):
     """Run the experiment; returns ``(metrics, extras)`` (extras: data for plots)."""
     road_cfg = cfg["road"]
@@ -177,7 +211,7 @@ def run_estimation_quarter_car(cfg: dict, source: str):
             f"'simulation.control_rate_hz' = {rate} Hz (the estimators run once per control "
             f"period); allowed: {rate}"
         )
-    params = build_quarter_car_params(cfg, source)
+    params = build_quarter_car(cfg, source)
     sensors = build_sensors(cfg["sensors"], source)
     gd = road_cfg["gd_m3"] if road_cfg["gd_m3"] is not None else iso8608_gd(road_cfg["class"])
     k = cfg["kalman"]
@@ -199,15 +233,8 @@ def run_estimation_quarter_car(cfg: dict, source: str):
     baseline = _wrap(
         source, "baseline", QuarterCarBaseline.build, sensors, b["highpass_hz"], b["leak_hz"]
     )
-    ctrl_cfg = dict(cfg["controller"], name="controller")
-    if ctrl_cfg["type"] not in SEMI_ACTIVE_TYPES:
-        raise ConfigError(
-            f"{source}: key 'controller.type' = {ctrl_cfg['type']!r} is not allowed here; "
-            f"allowed: {', '.join(SEMI_ACTIVE_TYPES)} (switching laws with i_min_a/i_max_a)"
-        )
-    ctx = BuildContext("quarter_car", params, source, "controller")
-    controller = build_controller(ctrl_cfg, ctx)
-    passive = build_controller(dict(ctrl_cfg, i_min_a=0.0, i_max_a=0.0), ctx)
+    ctx = BuildContext("quarter_car", params, source, "controllers")
+    controllers = _controllers(cfg, source, params)
     roads = make_roads(road_cfg)
     seeds = np.asarray(road_cfg["seeds"]) + cfg["sensors"]["seed_offset"]
     duration = road_cfg["duration_s"]
@@ -218,16 +245,24 @@ def run_estimation_quarter_car(cfg: dict, source: str):
             f"{source}: key 'evaluation.settle_s' = {cfg['evaluation']['settle_s']} s leaves "
             f"nothing of road.duration_s = {duration} s; allowed: [0, {duration})"
         )
-    run = dict(control_rate_hz=rate, substeps=sim["substeps"])
+    run = dict(control_rate_hz=rate, substeps=integration_substeps(sim, source))
 
-    # The passive damper is the controller with I_min = I_max = 0 A: the same
+    # The passive damper is the first controller with I_min = I_max = 0 A: the same
     # compiled loop as the controlled one.
+    first_name, (first_cfg, _) = next(iter(controllers.items()))
+    passive = build_controller(dict(first_cfg, i_min_a=0.0, i_max_a=0.0), ctx)
     tr_passive = run_observed_batch(params, passive, roads, seeds, duration, **run)
-    tr_true = run_observed_batch(params, controller, roads, seeds, duration, **run)
-    tr_base = run_observed_batch(
-        params, controller, roads, seeds, duration, observer=baseline, **run
-    )
-    tr_kal = run_observed_batch(params, controller, roads, seeds, duration, observer=kalman, **run)
+    loops = {}
+    for name, (_, controller) in controllers.items():
+        loops[name] = (
+            run_observed_batch(params, controller, roads, seeds, duration, **run),
+            run_observed_batch(
+                params, controller, roads, seeds, duration, observer=baseline, **run
+            ),
+            run_observed_batch(params, controller, roads, seeds, duration, observer=kalman, **run),
+        )
+    # estimation errors on the motion of the first controller fed by the true states
+    tr_true = loops[first_name][0]
 
     obs_k, info_k = replay_batch(kalman, params, tr_true, roads, seeds, rate)
     obs_b, _ = replay_batch(baseline, params, tr_true, roads, seeds, rate)
@@ -235,8 +270,6 @@ def run_estimation_quarter_car(cfg: dict, source: str):
         "kalman": _errors_per_seed(obs_k, tr_true.states, skip),
         "baseline": _errors_per_seed(obs_b, tr_true.states, skip),
     }
-    in_loop_k, _ = replay_batch(kalman, params, tr_kal, roads, seeds, rate)
-    in_loop_b, _ = replay_batch(baseline, params, tr_base, roads, seeds, rate)
     sweep = {}
     for fc in b["corner_sweep_hz"]:
         ob = _wrap(source, "baseline.corner_sweep_hz", QuarterCarBaseline.build, sensors, fc, fc)
@@ -258,22 +291,23 @@ def run_estimation_quarter_car(cfg: dict, source: str):
         )
 
     acc_p = _body_acc(tr_passive)
-    acc = {"true": _body_acc(tr_true), "baseline": _body_acc(tr_base), "kalman": _body_acc(tr_kal)}
-    red_true = reduction_ratio(acc_p, acc["true"])
-    ctrl_name = ctrl_cfg["type"]
     metrics["passive"] = {"rms_body_acc": acc_p}
-    for src_name, a in acc.items():
-        red = reduction_ratio(acc_p, a)
-        metrics[f"{ctrl_name}_{src_name}"] = {
-            "rms_body_acc": a,
-            "body_acc_reduction_pct": red,
-            "fraction_of_true_reduction": red / red_true if red_true != 0 else float("nan"),
-        }
-    for src_name, o, tr in (("kalman", in_loop_k, tr_kal), ("baseline", in_loop_b, tr_base)):
-        e = _errors_per_seed(o, tr.states, skip)
-        metrics[f"{ctrl_name}_{src_name}"].update(
-            {f"in_loop_{kk}": e[kk] for kk in e if kk.startswith("rms_err") and "std" not in kk}
-        )
+    for name, (t_true, t_base, t_kal) in loops.items():
+        acc = {"true": _body_acc(t_true), "baseline": _body_acc(t_base), "kalman": _body_acc(t_kal)}
+        red_true = reduction_ratio(acc_p, acc["true"])
+        for src_name, a in acc.items():
+            red = reduction_ratio(acc_p, a)
+            metrics[f"{name}_{src_name}"] = {
+                "rms_body_acc": a,
+                "body_acc_reduction_pct": red,
+                "fraction_of_true_reduction": red / red_true if red_true != 0 else float("nan"),
+            }
+        for src_name, obs, tr in (("kalman", kalman, t_kal), ("baseline", baseline, t_base)):
+            o, _ = replay_batch(obs, params, tr, roads, seeds, rate)
+            e = _errors_per_seed(o, tr.states, skip)
+            metrics[f"{name}_{src_name}"].update(
+                {f"in_loop_{kk}": e[kk] for kk in e if kk.startswith("rms_err") and "std" not in kk}
+            )
     e_k = metrics["kalman"]["rms_err_relative_velocity"]
     e_b = metrics["baseline"]["rms_err_relative_velocity"]
     metrics["kalman"]["rel_velocity_error_reduction_vs_baseline_pct"] = reduction_ratio(e_b, e_k)
@@ -286,7 +320,8 @@ def run_estimation_quarter_car(cfg: dict, source: str):
         "gd": gd,
         "rate": rate,
         "skip": skip,
-        "ctrl_name": ctrl_name,
+        "ctrl_name": first_name,
+        "controllers": tuple(controllers),
     }
     return metrics, extras
 
@@ -341,7 +376,7 @@ def _report(cfg: dict, metrics: dict, extras: dict, plots: list[str]) -> str:
     lines = [
         f"## {title}",
         "",
-        f"Quarter car (vehicle `{cfg['vehicle']['preset']}`, damper `{cfg['damper']['preset']}`), "
+        f"Quarter car (vehicle `{cfg['plant']['preset']}`, damper `{cfg['plant']['damper']}`), "
         f"ISO 8608 road G_d(0.1) = {extras['gd']:.4g} m³, {road['speed_kmh']} km/h, "
         f"{road['duration_s']} s, {len(road['seeds'])} seeds (mean ± std); first "
         f"{cfg['evaluation']['settle_s']} s left out of the errors. Sensors: "
@@ -388,20 +423,21 @@ def _report(cfg: dict, metrics: dict, extras: dict, plots: list[str]) -> str:
             f"| {fc:g} | {_fmt(e['rms_err_relative_velocity'], 1e3)} | "
             f"{_fmt(e['rms_err_body_velocity'], 1e3)} | {_fmt(e['rms_err_wheel_velocity'], 1e3)} |"
         )
+    names = extras["controllers"]
     lines += [
         "",
-        f"Closed loop, {c} fed by each source (RMS body acceleration; reduction eq. 13 vs "
-        f"passive 0 A = {metrics['passive']['rms_body_acc']:.4g} m/s²):",
+        f"Closed loop, {', '.join(names)} fed by each source (RMS body acceleration; "
+        f"reduction eq. 13 vs passive 0 A = {metrics['passive']['rms_body_acc']:.4g} m/s²):",
         "",
-        "| fed by | RMS body acc. [m/s²] | reduction [%] | fraction of true-state reduction "
-        "| in-loop rel. velocity error [mm/s] |",
-        "|---|---|---|---|---|",
+        "| controller | fed by | RMS body acc. [m/s²] | reduction [%] | fraction of true-state "
+        "reduction | in-loop rel. velocity error [mm/s] |",
+        "|---|---|---|---|---|---|",
     ]
-    for src in ("true", "baseline", "kalman"):
+    for c, src in ((c, src) for c in names for src in ("true", "baseline", "kalman")):
         m = metrics[f"{c}_{src}"]
         err = m.get("in_loop_rms_err_relative_velocity", 0.0)
         lines.append(
-            f"| {src} | {m['rms_body_acc']:.4g} | {m['body_acc_reduction_pct']:.2f} | "
+            f"| {c} | {src} | {m['rms_body_acc']:.4g} | {m['body_acc_reduction_pct']:.2f} | "
             f"{m['fraction_of_true_reduction']:.3f} | "
             f"{'—' if src == 'true' else _fmt(err, 1e3)} |"
         )

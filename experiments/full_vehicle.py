@@ -27,21 +27,22 @@ import numpy as np
 from estimation.baseline import PaperEstimator, SensorObserver
 from experiments.config import ConfigError, Field, validate
 from experiments.controllers import BuildContext, build_controller, controller_schema
+from experiments.plants import (
+    SIMULATION_SCHEMA,
+    build_full_vehicle,
+    integration_substeps,
+    plant_schema,
+)
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench import damper as damper_module
 from workbench.attitude import EQ7_READINGS, MixedController
 from workbench.batch import run_batch as run_closed_loops
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import (
     APPENDIX_A_FREQUENCIES_HZ,
-    SECTION22_LINEAR,
-    SUV_DEFAULT,
     FullVehicle,
     FullVehicleParams,
     modal_analysis,
-    passive_damper,
-    section22_damper,
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
 from workbench.paper import ROAD_TEST_TABLES as PAPER_TABLES
@@ -63,8 +64,7 @@ __all__ = [
     "METRIC_NAMES",
     "PAPER_TABLES",
     "band_rms",
-    "damper_set",
-    "damper_set_names",
+    "build_vehicle",
     "run_appendix_d",
     "run_road_test",
     "simulate_road_test",
@@ -96,122 +96,10 @@ def _floor(metric: str) -> float:
     return NOT_EXCITED["travel"] if "travel" in metric else NOT_EXCITED["load"]
 
 
-# -- damper and vehicle from config -------------------------------------------------
-def damper_set_names() -> tuple[str, ...]:
-    """Damper parameter sets a config may name (lower-case).
-
-    Every :class:`MRDamperParams` constant of :mod:`workbench.damper` (so a newly
-    calibrated set is picked up by name) and ``section22_linear``.
-    """
-    names = {
-        k.lower()
-        for k, v in vars(damper_module).items()
-        if k.isupper() and isinstance(v, MRDamperParams)
-    }
-    names.add("section22_linear")
-    return tuple(sorted(names))
-
-
-def damper_set(name: str, alpha_n: float | None = None) -> MRDamperParams:
-    """The damper parameter set ``name``, with ``alpha`` replaced by ``alpha_n`` [N] if given."""
-    if name not in damper_set_names():
-        raise ParameterError(
-            f"damper = {name!r} is not a known damper set; allowed: {', '.join(damper_set_names())}"
-        )
-    d = SECTION22_LINEAR if name == "section22_linear" else getattr(damper_module, name.upper())
-    return d if alpha_n is None else d.replace(alpha=float(alpha_n))
-
-
-_VEHICLE_KEYS = {
-    "m_s_kg": ("m_s", None),
-    "i_yy_kgm2": ("i_yy", None),
-    "i_xx_kgm2": ("i_xx", None),
-    "l_f_m": ("l_f", None),
-    "l_r_m": ("l_r", None),
-    "b_f_m": ("b_f", None),
-    "b_r_m": ("b_r", None),
-    "k_s_front_n_per_m": ("k_s", "front"),
-    "k_s_rear_n_per_m": ("k_s", "rear"),
-    "k_t_front_n_per_m": ("k_t", "front"),
-    "k_t_rear_n_per_m": ("k_t", "rear"),
-    "m_u_front_kg": ("m_u", "front"),
-    "m_u_rear_kg": ("m_u", "rear"),
-}
-
-
-def vehicle_schema() -> dict:
-    s = {
-        "damper": Field(
-            (str,),
-            default="section22_linear",
-            choices=damper_set_names(),
-            doc="MR damper parameter set",
-        ),
-        "alpha_n": Field((float,), default=None, doc="override of the hysteretic force alpha [N]"),
-        "yield_share": Field(
-            (float,),
-            default=0.0,
-            lo=0.0,
-            hi=1.0,
-            doc="share of section 2.2's field-dependent damping carried by a yield force "
-            "(section22_linear only; workbench.section22_damper)",
-        ),
-        "tau_coil_s": Field(
-            (float,),
-            default=None,
-            lo=0.0,
-            lo_open=True,
-            doc="override of the coil time constant [s]",
-        ),
-        "passive_c_ns_per_m": Field(
-            (float,), default=1800.0, lo=0.0, doc="original passive damper (section 2.2) [N s/m]"
-        ),
-        "tyre_liftoff": Field((bool,), default=True, doc="tyres cannot pull"),
-    }
-    for key in _VEHICLE_KEYS:
-        s[key] = Field(
-            (float,),
-            default=None,
-            lo=0.0,
-            lo_open=True,
-            doc="override of the calibrated SUV value (SI)",
-        )
-    return s
-
-
 def build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicleParams]:
-    """Semi-active and passive vehicles from the ``[vehicle]`` table."""
-    v = cfg["vehicle"]
-    base = SUV_DEFAULT
-    changes: dict[str, Any] = {}
-    for key, (field, axle) in _VEHICLE_KEYS.items():
-        if v[key] is None:
-            continue
-        if axle is None:
-            changes[field] = v[key]
-        else:
-            arr = np.asarray(changes.get(field, getattr(base, field)), dtype=float).copy()
-            arr[[0, 1] if axle == "front" else [2, 3]] = v[key]
-            changes[field] = arr
-    if v["yield_share"] > 0.0 and v["damper"] != "section22_linear":
-        raise ConfigError(
-            f"{source}: [vehicle] key 'yield_share' = {v['yield_share']!r} applies to "
-            f"damper = 'section22_linear' only, not {v['damper']!r}"
-        )
-    try:
-        if v["yield_share"] > 0.0:
-            mr = section22_damper(v["yield_share"])
-            if v["alpha_n"] is not None:
-                mr = mr.replace(alpha=float(v["alpha_n"]))
-        else:
-            mr = damper_set(v["damper"], v["alpha_n"])
-        if v["tau_coil_s"] is not None:
-            mr = mr.replace(tau_coil=v["tau_coil_s"])
-        veh = base.replace(**changes, damper=mr, tyre_liftoff=v["tyre_liftoff"])
-        passive = veh.with_damper(passive_damper(v["passive_c_ns_per_m"]))
-    except ParameterError as exc:
-        raise ConfigError(f"{source}: [vehicle]: {exc}") from exc
-    return veh, passive
+    """Semi-active and passive vehicles from the ``[plant]`` table
+    (:func:`experiments.plants.build_full_vehicle`)."""
+    return build_full_vehicle(cfg, source)
 
 
 MIXED_RULE_SCHEMA = {
@@ -242,10 +130,7 @@ SENSOR_SCHEMA = {
     ),
 }
 
-SIM_SCHEMA = {
-    "control_rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True),
-    "integration_rate_hz": Field((float,), default=2000.0, lo=0.0, lo_open=True),
-}
+SIM_SCHEMA = SIMULATION_SCHEMA
 
 
 def track_schema() -> dict:
@@ -306,12 +191,7 @@ def build_observer(cfg: dict, source: str) -> tuple[Any, float]:
             f"'simulation.control_rate_hz')"
         ) from exc
     rate = s["rate_hz"]
-    ratio = sim["integration_rate_hz"] / rate
-    if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
-        raise ConfigError(
-            f"{source}: key 'simulation.integration_rate_hz' = {sim['integration_rate_hz']:g} "
-            f"is not an integer multiple of the sensor rate {rate:g} Hz"
-        )
+    integration_substeps(sim, source, rate, "the sensor rate 'sensors.rate_hz'")
     return SensorObserver(spec, est), rate
 
 
@@ -425,7 +305,7 @@ ROAD_TEST_SCHEMA = {
     "reference": Field(
         (str,), default="passive", doc="controller that eq. (13) compares the others with"
     ),
-    "vehicle": vehicle_schema(),
+    "plant": plant_schema("full_vehicle"),
     "controller": Field((dict,), default=None, doc="removed: use [[controllers]] tables"),
     "controllers": [controller_schema({"damper": ROAD_TEST_DAMPER})],
     "sensors": SENSOR_SCHEMA,
@@ -583,8 +463,8 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "dims": track.dims,
             "wheelbase_m": float(veh.wheelbase),
             "repetitions": n_rep,
-            "damper": cfg["vehicle"]["damper"],
-            "yield_share": cfg["vehicle"]["yield_share"],
+            "damper": cfg["plant"]["damper"],
+            "yield_share": cfg["plant"]["yield_share"],
             "sensors": cfg["sensors"]["enabled"],
         },
     )
@@ -648,10 +528,10 @@ def _road_report(cfg, track, speed, metrics, per_rep, bands=None) -> str:
     lines = [f"## {title}", ""]
     lines.append(
         f"Track `{track.name}` at {speed:g} km/h, {cfg['duration_s']:g} s, "
-        f"{cfg['repetitions']} repetition(s); damper `{cfg['vehicle']['damper']}`"
+        f"{cfg['repetitions']} repetition(s); damper `{cfg['plant']['damper']}`"
         + (
-            f" with yield share {cfg['vehicle']['yield_share']:g}"
-            if cfg["vehicle"]["yield_share"] > 0
+            f" with yield share {cfg['plant']['yield_share']:g}"
+            if cfg["plant"]["yield_share"] > 0
             else ""
         )
         + "; "
@@ -831,7 +711,7 @@ APPENDIX_D_SCHEMA = {
     "rms_mm": Field((float,), default=5.0, lo=0.0, lo_open=True, doc="road RMS per wheel"),
     "independent_wheels": Field((bool,), default=True, doc="four independent inputs"),
     "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
-    "vehicle": vehicle_schema(),
+    "plant": plant_schema("full_vehicle"),
     "controller": MIXED_RULE_SCHEMA,
     "sensors": {**SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
     "simulation": SIM_SCHEMA,

@@ -22,9 +22,14 @@ import matplotlib.pyplot as plt
 from estimation.evaluate import run_observed_batch
 from experiments.config import ConfigError, Field
 from experiments.controllers import BuildContext, build_controller, controller_schema
+from experiments.plants import (
+    SIMULATION_SCHEMA,
+    build_quarter_car,
+    integration_substeps,
+    plant_schema,
+)
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
 from workbench.paper import (
     CURRENT_LIMITS_A,
@@ -33,10 +38,6 @@ from workbench.paper import (
     SECTION51_SENSORS,
 )
 from workbench.quarter_car import (
-    CALIBRATED,
-    CALIBRATED_DAMPER,
-    SECTION41_PRINTED,
-    SECTION41_SWAPPED,
     QuarterCarParams,
 )
 from workbench.roads import (
@@ -55,32 +56,6 @@ __all__ = [
     "run_quarter_car_batch",
 ]
 
-VEHICLE_PRESETS = {
-    "calibrated": CALIBRATED,
-    "section41_printed": SECTION41_PRINTED,
-    "section41_swapped": SECTION41_SWAPPED,
-}
-DAMPER_PRESETS = {
-    "calibrated": CALIBRATED_DAMPER,
-    "table1_printed": TABLE1_PRINTED,
-    "table1_corrected": TABLE1_CORRECTED,
-}
-# config key -> MRDamperParams field
-DAMPER_KEYS = {
-    "c0_n_s_per_m": "c0",
-    "c1_n_s_per_m_a": "c1",
-    "k0_n_per_m": "k0",
-    "k1_n_per_m_a": "k1",
-    "alpha_n": "alpha",
-    "gamma_per_m": "gamma",
-    "zeta_per_m": "zeta",
-    "a_per_m": "A",
-    "n": "n",
-    "tau_coil_s": "tau_coil",
-    "i_min_a": "i_min",
-    "i_max_a": "i_max",
-}
-VEHICLE_KEYS = {"m_s_kg": "m_s", "m_u_kg": "m_u", "k_s_n_per_m": "k_s", "k_t_n_per_m": "k_t"}
 METRIC_NAMES = (
     "rms_body_acc",
     "peak_body_acc",
@@ -105,46 +80,19 @@ ROAD_SCHEMA = {
     "sample_rate_hz": Field(_num, default=2000.0, **_pos),
     "seeds": Field((list,), default=[0, 1, 2, 3, 4, 5, 6, 7], item_types=(int,)),
 }
-VEHICLE_SCHEMA = {"preset": Field((str,), default="calibrated", choices=tuple(VEHICLE_PRESETS))}
-VEHICLE_SCHEMA.update({k: Field(_num, default=None, **_pos) for k in VEHICLE_KEYS})
-DAMPER_SCHEMA = {"preset": Field((str,), default="calibrated", choices=tuple(DAMPER_PRESETS))}
-DAMPER_SCHEMA.update({k: Field(_num, default=None) for k in DAMPER_KEYS})
-DAMPER_SCHEMA["tau_coil_s"] = Field(_num, default=None, **_pos)
-DAMPER_SCHEMA["i_min_a"] = Field(_num, default=None, lo=_I_MIN, hi=_I_MAX)
-DAMPER_SCHEMA["i_max_a"] = Field(_num, default=None, lo=_I_MIN, hi=_I_MAX)
-SIM_SCHEMA = {
-    "control_rate_hz": Field(_num, default=SECTION51_SENSORS["rate_hz"], **_pos),
-    "substeps": Field((int,), default=5, lo=1),
-}
 QUARTER_CAR_SCHEMA = {
     "reference": Field((str,), default="none", choices=("none", *REFERENCES)),
     "road": ROAD_SCHEMA,
-    "vehicle": VEHICLE_SCHEMA,
-    "damper": DAMPER_SCHEMA,
-    "simulation": SIM_SCHEMA,
+    "plant": plant_schema("quarter_car"),
+    "simulation": SIMULATION_SCHEMA,
     "controllers": [controller_schema()],
 }
 
 
-def _wrap(source: str, where: str, fn, *args, **kw):
-    """Re-raise parameter errors from the models as config errors naming the key."""
-    try:
-        return fn(*args, **kw)
-    except ValueError as exc:
-        raise ConfigError(f"{source}: key '{where}': {exc}") from exc
-
-
 def build_quarter_car_params(cfg: dict, source: str) -> QuarterCarParams:
-    """Quarter-car parameters from the ``vehicle`` and ``damper`` tables."""
-    d = cfg["damper"]
-    damper = DAMPER_PRESETS[d["preset"]]
-    changes = {DAMPER_KEYS[k]: d[k] for k in DAMPER_KEYS if d.get(k) is not None}
-    if changes:
-        damper = _wrap(source, "damper", damper.replace, **changes)
-    v = cfg["vehicle"]
-    base = VEHICLE_PRESETS[v["preset"]]
-    vchanges = {VEHICLE_KEYS[k]: v[k] for k in VEHICLE_KEYS if v.get(k) is not None}
-    return _wrap(source, "vehicle", base.replace, damper=damper, **vchanges)
+    """Quarter-car parameters from the ``[plant]`` table
+    (:func:`experiments.plants.build_quarter_car`)."""
+    return build_quarter_car(cfg, source)
 
 
 def make_roads(road: dict, seeds: list[int] | None = None) -> SampledRoad:
@@ -326,7 +274,7 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
             roads,
             cfg["road"]["duration_s"],
             control_rate_hz=fs,
-            substeps=sim["substeps"],
+            substeps=integration_substeps(sim, source),
         )
         trajs[name] = tr
         metrics[name] = batch_metrics(tr, fs)
@@ -353,7 +301,7 @@ def quarter_car_study(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
         "",
         f"Road: ISO 8608 G_d(0.1) = {gd:.3g} m³ ({road['method']}), {road['speed_kmh']} km/h, "
         f"{road['duration_s']} s, {len(road['seeds'])} seeds (mean ± std over seeds). "
-        f"Vehicle preset `{cfg['vehicle']['preset']}`, damper preset `{cfg['damper']['preset']}`.",
+        f"Vehicle preset `{cfg['plant']['preset']}`, damper preset `{cfg['plant']['damper']}`.",
         "",
         comparison_table(metrics, ref, names),
         "",

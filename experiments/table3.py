@@ -26,10 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import ConfigError, Field
+from experiments.plants import SIMULATION_SCHEMA, integration_substeps
 from experiments.quarter_car import (
     METRIC_NAMES,
     ROAD_SCHEMA,
-    SIM_SCHEMA,
     batch_metrics,
     comparison_table,
     make_roads,
@@ -65,7 +65,7 @@ TARGET_KEYS = ("rms_body_acc", "rms_suspension_travel", "rms_tyre_load")
 
 TABLE3_SCHEMA = {
     "road": ROAD_SCHEMA,
-    "simulation": SIM_SCHEMA,
+    "simulation": SIMULATION_SCHEMA,
     "calibration": {
         "assignments": Field((list,), default=["printed", "swapped"], item_types=(str,)),
         "gd_bounds_m3": Field((list,), default=[4e-6, 256e-6], item_types=(float,)),
@@ -254,7 +254,9 @@ def _row(m: dict) -> list[float]:
 @register_kind("quarter_car_table3", TABLE3_SCHEMA)
 def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Calibrate to Table 3, report residuals, sensitivity and sign evidence."""
-    cal, road, sim = cfg["calibration"], cfg["road"], cfg["simulation"]
+    cal, road = cfg["calibration"], cfg["road"]
+    # integration steps per control period, from the two rates
+    sim = {**cfg["simulation"], "substeps": integration_substeps(cfg["simulation"], source)}
     for key, b in (
         ("gd_bounds_m3", cal["gd_bounds_m3"]),
         ("alpha_bounds_n", cal["alpha_bounds_n"]),

@@ -23,10 +23,10 @@ class = "B"
 speed_kmh = 20.0
 duration_s = 1.0
 seeds = [0, 1]
-[vehicle]
+[plant]
+type = "quarter_car"
 preset = "calibrated"
-[damper]
-preset = "calibrated"
+damper = "calibrated"
 [[controllers]]
 name = "passive"
 type = "passive"
@@ -56,11 +56,20 @@ def edit(old: str, new: str) -> str:
         (edit("speed_kmh = 20.0", 'speed_kmh = "fast"'), ["'road.speed_kmh'", "'fast'", "number"]),
         (edit("seeds = [0, 1]", "seeds = 3"), ["'road.seeds'", "list"]),
         (
-            edit(
-                'preset = "calibrated"\n[damper]',
-                'preset = "calibrated"\nm_s_kg = -510.6\n[damper]',
-            ),
-            ["'vehicle.m_s_kg'", "-510.6", "(0.0, inf)"],
+            edit('preset = "calibrated"', 'preset = "calibrated"\nm_s_kg = -510.6'),
+            ["'plant.m_s_kg'", "-510.6", "(0.0, inf)"],
+        ),
+        (
+            edit('damper = "calibrated"', 'damper = "unobtainium"'),
+            ["'plant.damper'", "'unobtainium'", "'section22_linear'"],
+        ),
+        (
+            edit('type = "quarter_car"', 'type = "full_vehicle"'),
+            ["'plant.type'", "'full_vehicle'", "allowed: 'quarter_car'"],
+        ),
+        (
+            BASE + "[simulation]\ncontrol_rate_hz = 400.0\nintegration_rate_hz = 1000.0\n",
+            ["'simulation.integration_rate_hz'", "1000", "integer multiple", "400"],
         ),
         (
             edit("current_a = 0.0", "current_a = 3.5"),
@@ -97,23 +106,23 @@ def test_damper_override_checked_by_model(tmp_path):
     path = write(
         tmp_path,
         edit(
-            'preset = "calibrated"\n[[controllers]]',
-            'preset = "calibrated"\ntau_coil_s = -0.01\n[[controllers]]',
+            'damper = "calibrated"\n[[controllers]]',
+            'damper = "calibrated"\ntau_coil_s = -0.01\n[[controllers]]',
         ),
     )
-    with pytest.raises(ConfigError, match=r"damper.tau_coil_s"):
+    with pytest.raises(ConfigError, match=r"plant.tau_coil_s"):
         parse_config(path)
     path = write(
         tmp_path,
         edit(
-            'preset = "calibrated"\n[[controllers]]',
-            'preset = "calibrated"\nn = 50.0\n[[controllers]]',
+            'damper = "calibrated"\n[[controllers]]',
+            'damper = "calibrated"\nn = 50.0\n[[controllers]]',
         ),
     )
     cfg, source = parse_config(path)
     from experiments.quarter_car import build_quarter_car_params
 
-    with pytest.raises(ConfigError, match=r"key 'damper'.*MRDamperParams.n = 50"):
+    with pytest.raises(ConfigError, match=r"key 'plant'.*MRDamperParams.n = 50"):
         build_quarter_car_params(cfg, source)
 
 
@@ -148,7 +157,7 @@ def test_run_writes_output_contract(tmp_path):
 def test_failed_run_leaves_no_results_folder(tmp_path):
     # 10 Hz control with one RK4 step per period: h = 0.1 s is outside RK4's stability
     # region for the 7 Hz wheel mode (omega h = 4.4 > 2.8), so the loop blows up.
-    text = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nsubsteps = 1\n"
+    text = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
     text = text.replace("duration_s = 1.0", "duration_s = 20.0")
     out = tmp_path / "results"
     with pytest.raises(SimulationDiverged, match=r"diverged at t = .* s .*state = "):
@@ -160,7 +169,7 @@ def test_failed_run_keeps_older_results_untouched(tmp_path):
     out = tmp_path / "results"
     run_config(write(tmp_path, BASE), out)
     before = (out / "case" / "metrics.json").read_text()
-    bad = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nsubsteps = 1\n"
+    bad = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
     with pytest.raises(SimulationDiverged):
         run_config(write(tmp_path, bad.replace("duration_s = 1.0", "duration_s = 20.0")), out)
     assert (out / "case" / "metrics.json").read_text() == before
@@ -173,3 +182,41 @@ def test_cli_reports_config_error_with_exit_code_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "road.class" in err and "'Z'" in err
     assert not (tmp_path / "r").exists()
+
+
+LEGACY = BASE.replace(
+    '[plant]\ntype = "quarter_car"\npreset = "calibrated"\ndamper = "calibrated"\n',
+    '[vehicle]\npreset = "calibrated"\nm_s_kg = 500.0\n[damper]\npreset = "table1_corrected"\n'
+    "alpha_n = 80.0\n[simulation]\ncontrol_rate_hz = 200.0\nsubsteps = 4\n",
+)
+
+
+def test_legacy_tables_are_translated_with_one_line_each(tmp_path):
+    """``[vehicle]``, ``[damper]`` and ``simulation.substeps`` still work (CHANGELOG):
+    the same validated config as the ``[plant]`` tables, one FutureWarning line each."""
+    new = BASE.replace(
+        'damper = "calibrated"\n',
+        'damper = "table1_corrected"\nm_s_kg = 500.0\nalpha_n = 80.0\n'
+        "[simulation]\ncontrol_rate_hz = 200.0\nintegration_rate_hz = 800.0\n",
+    )
+    with pytest.warns(FutureWarning) as record:
+        old_cfg, _ = parse_config(write(tmp_path, LEGACY, "case.toml"))
+    lines = [str(w.message) for w in record]
+    assert len(lines) == 2 and all("\n" not in m for m in lines)
+    assert "[vehicle] and [damper] are deprecated" in lines[0] and "[plant]" in lines[0]
+    assert "integration_rate_hz = 800" in lines[1]
+    new_cfg, _ = parse_config(write(tmp_path, new, "case.toml"))
+    assert old_cfg == new_cfg
+    from experiments.quarter_car import build_quarter_car_params
+
+    p = build_quarter_car_params(new_cfg, "x")
+    assert (float(p.m_s), float(p.damper.alpha)) == (500.0, 80.0)
+
+
+def test_legacy_and_new_tables_together_are_refused(tmp_path):
+    text = LEGACY.replace("[vehicle]", '[plant]\ntype = "quarter_car"\n[vehicle]')
+    with pytest.raises(ConfigError, match=r"\[vehicle\], \[damper\] and \[plant\] are both"):
+        parse_config(write(tmp_path, text))
+    text = BASE + "[simulation]\nsubsteps = 4\nintegration_rate_hz = 1600.0\n"
+    with pytest.raises(ConfigError, match=r"'simulation.substeps' and .* both given"):
+        parse_config(write(tmp_path, text))

@@ -40,7 +40,8 @@ def test_shipped_config_is_valid():
 
 def test_run_writes_the_output_contract(tmp_path):
     out = tmp_path / "results"
-    run_config(_short(tmp_path), out)
+    second = '\n[[controllers]]\nname = "gh"\ntype = "groundhook"\n'
+    run_config(_short(tmp_path, ('type = "skyhook"', 'type = "skyhook"' + second)), out)
     folder = out / "estimation_quarter_car"
     metrics = json.loads((folder / "metrics.json").read_text())
     for name in ("kalman", "baseline", "rts_smoother"):
@@ -48,8 +49,11 @@ def test_run_writes_the_output_contract(tmp_path):
             v = metrics[name][f"rms_err_{q}"]
             assert math.isfinite(v) and v > 0, (name, q, v)
     for src in ("true", "baseline", "kalman"):
-        m = metrics[f"skyhook_{src}"]
-        assert math.isfinite(m["rms_body_acc"]) and m["rms_body_acc"] > 0
+        for name in ("skyhook", "gh"):
+            m = metrics[f"{name}_{src}"]
+            assert math.isfinite(m["rms_body_acc"]) and m["rms_body_acc"] > 0
+    assert metrics["gh_true"]["fraction_of_true_reduction"] == 1.0
+    assert metrics["gh_true"]["rms_body_acc"] != metrics["skyhook_true"]["rms_body_acc"]
     assert metrics["skyhook_true"]["fraction_of_true_reduction"] == 1.0
     assert metrics["skyhook_true"]["rms_body_acc"] < metrics["passive"]["rms_body_acc"]
     assert (folder / "estimation_time.png").stat().st_size > 0
@@ -66,7 +70,18 @@ def test_run_writes_the_output_contract(tmp_path):
             ["'sensors.rate_hz' = 500.0 Hz does not match", "'simulation.control_rate_hz'"],
         ),
         (('mode = "steady"', 'mode = "fast"'), ["'kalman.mode'", "'fast'", "'steady', 'full'"]),
-        (('type = "skyhook"', 'type = "passive"'), ["'controller.type'", "'passive'"]),
+        (('type = "skyhook"', 'type = "passive"'), ["'controllers[0].type'", "'passive'"]),
+        (
+            ('name = "skyhook"', 'name = "passive"'),
+            ["'controllers[0].name' = 'passive'", "0 A reference"],
+        ),
+        (
+            (
+                '[[controllers]]\nname = "skyhook"\ntype = "skyhook"',
+                '[controller]\ntype = "skyhook"',
+            ),
+            ["key 'controller' is no longer read", "[[controllers]]"],
+        ),
         (("settle_s = 0.5", "settle_s = 5.0"), ["'evaluation.settle_s' = 5.0 s", "[0, 2.0)"]),
         (
             ("lowpass_hz = 100.0", "lowpass_hz = 250.0"),

@@ -14,10 +14,9 @@ from experiments.full_vehicle import (
     METRIC_NAMES,
     PAPER_TABLES,
     band_rms,
-    damper_set,
-    damper_set_names,
     simulate_road_test,
 )
+from experiments.plants import damper_set, damper_set_names
 from experiments.registry import load_kinds
 from workbench.attitude import MixedController
 from workbench.validate import ParameterError
@@ -83,17 +82,21 @@ def test_kinds_are_registered():
             r"sensor_rate_hz = 500 is not an integer multiple of control_rate_hz = 400",
         ),
         (
-            {"extra": "[vehicle]\ni_xx_kgm2 = -800.0\n"},
-            r"key 'vehicle\.i_xx_kgm2' = -800.0 is out of range",
+            {"extra": "[plant]\ni_xx_kgm2 = -800.0\n"},
+            r"key 'plant\.i_xx_kgm2' = -800.0 is out of range",
         ),
-        ({"extra": '[vehicle]\ndamper = "unobtainium"\n'}, r"vehicle\.damper"),
+        ({"extra": '[plant]\ndamper = "unobtainium"\n'}, r"plant\.damper' = 'unobtainium'"),
         (
-            {"extra": "[vehicle]\nyield_share = 1.5\n"},
-            r"key 'vehicle\.yield_share' = 1.5 is out of range",
+            {"extra": "[plant]\nyield_share = 1.5\n"},
+            r"key 'plant\.yield_share' = 1.5 is out of range",
         ),
         (
-            {"extra": '[vehicle]\ndamper = "table1_corrected"\nyield_share = 0.5\n'},
-            r"key 'yield_share' = 0.5 applies to damper = 'section22_linear' only",
+            {"extra": '[plant]\ndamper = "table1_corrected"\nyield_share = 0.5\n'},
+            r"key 'plant\.yield_share' = 0.5 applies to damper = 'section22_linear' only",
+        ),
+        (
+            {"extra": '[plant]\ntype = "quarter_car"\n'},
+            r"key 'plant\.type' = 'quarter_car' is not allowed; allowed: 'full_vehicle'",
         ),
         (
             {"track_extra": "pit_depth_m = 0.05\n", "track": "same_sine", "speed": 14.0},
@@ -192,13 +195,13 @@ def test_damper_sets_by_name_and_alpha_override():
 
 
 def test_yield_share_builds_the_section22_yield_damper(tmp_path):
-    """``[vehicle] yield_share`` gives the MR vehicle section22_damper(share); the passive
+    """``[plant] yield_share`` gives the MR vehicle section22_damper(share); the passive
     vehicle keeps the original 1800 N s/m damper."""
     from experiments.full_vehicle import build_vehicle
     from workbench.full_vehicle import section22_damper
 
     load_kinds()
-    cfg, src = parse_config(write(tmp_path, extra="[vehicle]\nyield_share = 0.5\n"))
+    cfg, src = parse_config(write(tmp_path, extra="[plant]\nyield_share = 0.5\n"))
     veh, passive = build_vehicle(cfg, src)
     ref = section22_damper(0.5)
     for name in ("c0", "c1", "alpha", "alpha1", "gamma", "zeta", "A"):
