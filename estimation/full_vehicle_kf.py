@@ -59,6 +59,7 @@ from estimation.linear import (
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import CORNERS, N_DOF, FullVehicleObs, FullVehicleParams, state_space
 from workbench.full_vehicle import STATE_NAMES as PLANT_STATE_NAMES
+from workbench.paper import SECTION42_ROAD, SECTION51_SENSORS
 from workbench.roads import N0, iso8608_gd, kmh_to_ms
 from workbench.sensors import SensorSpec
 from workbench.validate import ParameterError, check_nonnegative, check_positive
@@ -269,7 +270,7 @@ class FullVehicleKalman(eqx.Module):
     f_tail: jax.Array
     hd: jax.Array
     delay_samples: float = eqx.field(static=True, default=0.0)
-    rate_hz: float = eqx.field(static=True, default=400.0)
+    rate_hz: float = eqx.field(static=True, default=SECTION51_SENSORS["rate_hz"])
     n_buffer: int = eqx.field(static=True, default=0)
 
     def __check_init__(self) -> None:
@@ -374,7 +375,7 @@ def full_vehicle_kalman(
     sensors: SensorSpec | None = None,
     *,
     speed_kmh: float,
-    road_class: str = "B",
+    road_class: str = SECTION42_ROAD["road_class"],
     n1_per_m: float = 0.011,
     force_noise_n: float = 20.0,
     force_corr_s: float = 0.005,

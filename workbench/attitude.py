@@ -37,6 +37,7 @@ import numpy as np
 
 from workbench.controllers import Controller, skyhook_on
 from workbench.full_vehicle import FullVehicleParams
+from workbench.paper import CURRENT_LIMITS_A, SECTION34_MIXED_RULE
 from workbench.validate import ParameterError, check_nonnegative, check_positive, check_range
 
 __all__ = [
@@ -112,7 +113,7 @@ class CornerSkyHook(Controller):
     """On/off sky-hook of eq. (4) at each corner: ``I_max`` when ``v_s (v_s - v_u) >= 0``."""
 
     i_min: Any = 0.0
-    i_max: Any = 3.0
+    i_max: Any = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         _check_currents("CornerSkyHook", self.i_min, self.i_max)
@@ -154,7 +155,7 @@ class AttitudeCompensation(Controller):
     theta_threshold: Any = 0.0
     phi_threshold: Any = 0.0
     i_min: Any = 0.0
-    i_max: Any = 3.0
+    i_max: Any = CURRENT_LIMITS_A[1]
     eq7: str = eqx.field(static=True, default="principle")
 
     def __check_init__(self) -> None:
@@ -190,12 +191,12 @@ class MixedController(Controller):
     """
 
     geometry: _Geometry
-    rho: Any = 0.70
-    mu: Any = 0.10
+    rho: Any = SECTION34_MIXED_RULE["rho"]
+    mu: Any = SECTION34_MIXED_RULE["mu"]
     theta_threshold: Any = 0.0
     phi_threshold: Any = 0.0
     i_min: Any = 0.0
-    i_max: Any = 3.0
+    i_max: Any = CURRENT_LIMITS_A[1]
     eq7: str = eqx.field(static=True, default="principle")
 
     def __check_init__(self) -> None:

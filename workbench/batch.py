@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench.paper import SECTION51_SENSORS
 from workbench.simulate import (
     ControlContext,
     Trajectory,
@@ -229,7 +230,7 @@ def run_batch(
     roads,
     *,
     duration_s: float,
-    control_rate_hz: float = 400.0,
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     integration_rate_hz: float = 2000.0,
     observers=None,
     keys=None,

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench.paper import CURRENT_LIMITS_A
 from workbench.validate import ParameterError, check_positive, check_range, is_concrete
 
 __all__ = [
@@ -82,7 +83,7 @@ class SkyHook(Controller):
     """On/off sky-hook, eq. (4): ``I_max`` when ``v_s (v_s - v_u) >= 0`` else ``I_min``."""
 
     i_min: float = 0.0
-    i_max: float = 3.0
+    i_max: float = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         _check_limits("SkyHook", self.i_min, self.i_max)
@@ -102,7 +103,7 @@ class SmoothSkyHook(Controller):
 
     width: float = 1e-4
     i_min: float = 0.0
-    i_max: float = 3.0
+    i_max: float = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         check_positive("SmoothSkyHook", "width", self.width)
@@ -117,7 +118,7 @@ class Groundhook(Controller):
     """On/off groundhook: ``I_max`` when ``-v_u (v_s - v_u) >= 0`` (damps wheel hop)."""
 
     i_min: float = 0.0
-    i_max: float = 3.0
+    i_max: float = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         _check_limits("Groundhook", self.i_min, self.i_max)
@@ -136,7 +137,7 @@ class HybridSkyGround(Controller):
 
     weight: float = 0.5
     i_min: float = 0.0
-    i_max: float = 3.0
+    i_max: float = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         check_range("HybridSkyGround", "weight", self.weight, 0.0, 1.0)
@@ -154,7 +155,7 @@ class ADD(Controller):
     """Acceleration-driven damper (Savaresi et al. 2005): ``I_max`` when ``a_s (v_s - v_u) > 0``."""
 
     i_min: float = 0.0
-    i_max: float = 3.0
+    i_max: float = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         _check_limits("ADD", self.i_min, self.i_max)
@@ -202,7 +203,7 @@ class FuzzyController(Controller):
     v_s_scale: float = 0.1
     v_rel_scale: float = 0.2
     i_min: float = 0.0
-    i_max: float = 3.0
+    i_max: float = CURRENT_LIMITS_A[1]
 
     def __check_init__(self) -> None:
         check_positive("FuzzyController", "v_s_scale", self.v_s_scale)

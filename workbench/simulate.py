@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import workbench._xla_flags  # noqa: F401  (must precede the first JAX computation)
+from workbench.paper import SECTION51_SENSORS
 from workbench.validate import ParameterError
 
 __all__ = [
@@ -280,7 +281,7 @@ def closed_loop(
     road,
     *,
     duration_s: float,
-    control_rate_hz: float = 400.0,
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     integration_rate_hz: float = 2000.0,
     observer=None,
     key: jax.Array | None = None,
