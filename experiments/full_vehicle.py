@@ -407,6 +407,11 @@ ROAD_TEST_DAMPER = Field(
     choices=("mr", "passive"),
     doc="'mr': the [vehicle] damper; 'passive': the original passive damper (section 2.2)",
 )
+# One [[controllers]] table of the full-vehicle kinds: name, type, the type's keys, damper.
+CONTROLLER_TABLE = controller_schema({"damper": ROAD_TEST_DAMPER})
+# The [controller] table of earlier versions: still a known key, so that it is refused
+# with a message saying how to migrate (refuse_controller_table).
+REMOVED_CONTROLLER = Field((dict,), default=None, doc="removed: use [[controllers]] tables")
 # Without [[controllers]] tables a road test runs the paper's three (Tables 6-10).
 PAPER_CONTROLLERS = (
     {"name": "passive", "type": "passive", "damper": "passive"},
@@ -426,8 +431,8 @@ ROAD_TEST_SCHEMA = {
         (str,), default="passive", doc="controller that eq. (13) compares the others with"
     ),
     "vehicle": vehicle_schema(),
-    "controller": Field((dict,), default=None, doc="removed: use [[controllers]] tables"),
-    "controllers": [controller_schema({"damper": ROAD_TEST_DAMPER})],
+    "controller": REMOVED_CONTROLLER,
+    "controllers": [CONTROLLER_TABLE],
     "sensors": SENSOR_SCHEMA,
     "simulation": SIM_SCHEMA,
     "track": track_schema(),
@@ -452,32 +457,56 @@ def _scaled_force(d: MRDamperParams, g: float) -> MRDamperParams:
     )
 
 
-def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tuple]:
-    """``{name: (vehicle, controller)}`` from the ``[[controllers]]`` tables."""
+def refuse_controller_table(cfg: dict, source: str, how: str) -> None:
+    """Refuse the ``[controller]`` table of earlier versions; ``how`` says what to write."""
     if cfg.get("controller") is not None:
-        raise ConfigError(
-            f"{source}: key 'controller' is no longer read: list the controllers as "
-            "[[controllers]] tables with name and type ('passive' with damper = 'passive', "
-            "'skyhook', and 'mixed' with rho, mu, theta_threshold_deg, phi_threshold_deg, "
-            "eq7, i_max_a for the combined controller); see CHANGELOG.md"
-        )
+        raise ConfigError(f"{source}: key 'controller' is no longer read: {how}; see CHANGELOG.md")
+
+
+def controller_tables(
+    cfg: dict, source: str, veh, passive, defaults: tuple[dict, ...]
+) -> dict[str, tuple[str, FullVehicleParams, Any]]:
+    """``{name: (damper, vehicle, controller)}`` from the ``[[controllers]]`` tables.
+
+    ``damper`` is the table's ``'mr'`` (``veh``) or ``'passive'`` (``passive``), the
+    vehicle the controller runs on; ``defaults`` are the tables used when the config
+    gives none. A repeated name is refused.
+    """
     tables = cfg["controllers"] or [
-        validate(t, controller_schema({"damper": ROAD_TEST_DAMPER}), source, "controllers.")
-        for t in PAPER_CONTROLLERS
+        validate(t, CONTROLLER_TABLE, source, "controllers.") for t in defaults
     ]
-    runs: dict[str, tuple] = {}
+    runs: dict[str, tuple[str, FullVehicleParams, Any]] = {}
     for i, c in enumerate(tables):
         where = f"controllers[{i}]"
         if c["name"] in runs:
             raise ConfigError(f"{source}: key '{where}.name' = {c['name']!r} repeats")
         vehicle = passive if c["damper"] == "passive" else veh
         ctx = BuildContext("full_vehicle", vehicle, source, where)
-        runs[c["name"]] = (vehicle, build_controller(c, ctx))
-    if cfg["reference"] not in runs:
+        runs[c["name"]] = (c["damper"], vehicle, build_controller(c, ctx))
+    return runs
+
+
+def check_reference(cfg: dict, source: str, names) -> None:
+    """The ``reference`` key must name one of ``names`` (the controllers)."""
+    if cfg["reference"] not in names:
         raise ConfigError(
             f"{source}: key 'reference' = {cfg['reference']!r} names no controller; allowed: "
-            + ", ".join(repr(n) for n in runs)
+            + ", ".join(repr(n) for n in names)
         )
+
+
+def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tuple]:
+    """``{name: (vehicle, controller)}`` from the ``[[controllers]]`` tables."""
+    refuse_controller_table(
+        cfg,
+        source,
+        "list the controllers as [[controllers]] tables with name and type ('passive' with "
+        "damper = 'passive', 'skyhook', and 'mixed' with rho, mu, theta_threshold_deg, "
+        "phi_threshold_deg, eq7, i_max_a for the combined controller)",
+    )
+    tables = controller_tables(cfg, source, veh, passive, PAPER_CONTROLLERS)
+    runs = {name: (vehicle, ctrl) for name, (_, vehicle, ctrl) in tables.items()}
+    check_reference(cfg, source, runs)
     return runs
 
 
