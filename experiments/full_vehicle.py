@@ -20,13 +20,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import equinox as eqx
 import jax
 import numpy as np
 
 from estimation.baseline import PaperEstimator, SensorObserver
-from experiments.config import ConfigError, Field, validate
-from experiments.controllers import BuildContext, build_controller, controller_schema
+from experiments.config import ConfigError, Field, Tagged, validate
+from experiments.controllers import (
+    BuildContext,
+    build_controller,
+    controller_schema,
+    controller_types,
+)
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench import damper as damper_module
@@ -849,6 +853,61 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name, names) -> None:
 
 
 # -- Appendix D ------------------------------------------------------------------------
+GRID_KEYS = ("rho", "mu")
+
+
+def _grid_types() -> dict[str, dict]:
+    """The registered types with ``rho`` and ``mu`` keys, those keys left unset (the grid
+    sets them: a value given in the table is refused by :func:`appendix_d_table`)."""
+    unset = Field((float,), default=None, doc="set by the grid (n_rho, n_mu); do not give")
+    return {
+        name: {**t.schema, **dict.fromkeys(GRID_KEYS, unset)}
+        for name, t in controller_types().items()
+        if all(k in t.schema for k in GRID_KEYS)
+    }
+
+
+# The one [[controllers]] table of Appendix D: a type with rho and mu keys (mixed);
+# its name is optional (a label in the report).
+APPENDIX_D_CONTROLLER = Tagged(
+    tag="type",
+    common={
+        **controller_schema(named=False).common,
+        "name": Field((str,), default=None, doc="label in the report"),
+    },
+    variants=_grid_types,
+)
+APPENDIX_D_DEFAULT = {"type": "mixed"}
+
+
+def appendix_d_table(cfg: dict, source: str) -> dict:
+    """The validated controller table of Appendix D (``rho``/``mu`` still unset)."""
+    refuse_controller_table(
+        cfg,
+        source,
+        "give the mixed rule as one [[controllers]] table with type = 'mixed' and "
+        "theta_threshold_deg, phi_threshold_deg, eq7, i_max_a (the grid sets rho and mu)",
+    )
+    tables = cfg["controllers"]
+    if len(tables) > 1:
+        raise ConfigError(
+            f"{source}: key 'controllers' takes one [[controllers]] table (the controller "
+            f"whose rho and mu the grid sets); got {len(tables)}"
+        )
+    c = (
+        tables[0]
+        if tables
+        else validate(APPENDIX_D_DEFAULT, APPENDIX_D_CONTROLLER, source, "controllers[0].")
+    )
+    for key in GRID_KEYS:
+        if c[key] is not None:
+            raise ConfigError(
+                f"{source}: key 'controllers[0].{key}' = {c[key]!r} is set by the grid "
+                f"(n_rho x n_mu points in [0, 1]); remove it from the table"
+            )
+    return c
+
+
 APPENDIX_D_SCHEMA = {
     "duration_s": Field((float,), default=10.0, lo=0.0, lo_open=True),
     "n_rho": Field((int,), default=11, lo=2, hi=101),
@@ -861,7 +920,8 @@ APPENDIX_D_SCHEMA = {
     "independent_wheels": Field((bool,), default=True, doc="four independent inputs"),
     "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
     "vehicle": vehicle_schema(),
-    "controller": MIXED_RULE_SCHEMA,
+    "controller": REMOVED_CONTROLLER,
+    "controllers": [APPENDIX_D_CONTROLLER],
     "sensors": {**SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
     "simulation": SIM_SCHEMA,
 }
@@ -872,7 +932,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Peak body acceleration over a rho x mu grid (Appendix D)."""
     veh, _ = build_vehicle(cfg, source)
     observer, _ = build_observer(cfg, source)
-    sim, c = cfg["simulation"], cfg["controller"]
+    sim, c = cfg["simulation"], appendix_d_table(cfg, source)
     rhos = np.linspace(0.0, 1.0, cfg["n_rho"])
     mus = np.linspace(0.0, 1.0, cfg["n_mu"])
     try:
@@ -891,9 +951,9 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     except ParameterError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
     plant = FullVehicle.for_params(veh, signal_set="body_acc")
-    base = mixed_rule_set(veh, c)["combined"]
+    ctx = BuildContext("full_vehicle", veh, source, "controllers[0]")
     grid_ctrls = [
-        eqx.tree_at(lambda m: (m.rho, m.mu), base, (float(r), float(u))) for r in rhos for u in mus
+        build_controller({**c, "rho": float(r), "mu": float(u)}, ctx) for r in rhos for u in mus
     ]
     peaks = np.zeros((cfg["seeds"], len(rhos), len(mus)))
     rmss = np.zeros_like(peaks)
@@ -949,11 +1009,12 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     # difference to the paper's point is much less noisy than each value
     diff = peaks[:, i, j] - peaks[:, ip, jp]
     diff_se = diff.std(ddof=1) / math.sqrt(n_s) if n_s > 1 else float("nan")
+    label = f"`{c['name']}` (type `{c['type']}`)" if c["name"] else f"type `{c['type']}`"
     report = "\n".join(
         [
             f"## {cfg['title'] or 'Appendix D: rho/mu grid'}",
             "",
-            f"{len(rhos)} x {len(mus)} grid of the mixed rule, {cfg['f_lo_hz']:g}-"
+            f"{len(rhos)} x {len(mus)} grid of rho and mu of {label}, {cfg['f_lo_hz']:g}-"
             f"{cfg['f_hi_hz']:g} Hz white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
             f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
             f"{cfg['duration_s']:g} s, {cfg['seeds']} seed(s); index = peak body acceleration "

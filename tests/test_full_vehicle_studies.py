@@ -183,6 +183,68 @@ def test_appendix_d_grid_runs_batched(tmp_path):
     assert (folder / "heat_map.png").stat().st_size > 1000
 
 
+APPENDIX_D = """
+kind = "full_vehicle_appendix_d"
+duration_s = 0.5
+n_rho = 2
+n_mu = 2
+seeds = 1
+{extra}
+"""
+
+
+def _appendix_d(tmp_path, extra):
+    p = tmp_path / "d.toml"
+    p.write_text(textwrap.dedent(APPENDIX_D.format(extra=extra)))
+    return p
+
+
+def test_appendix_d_grid_reads_its_controller_table(tmp_path):
+    # i_max_a = 0 in the [[controllers]] table: every grid point is the MR damper at 0 A
+    path = _appendix_d(tmp_path, '[[controllers]]\nname = "off"\ntype = "mixed"\ni_max_a = 0.0\n')
+    res = run_config(path, tmp_path / "out")
+    grid = json.loads((tmp_path / "out" / "d" / "grid.json").read_text())
+    peak = np.asarray(grid["mean_peak_body_acc"])
+    assert peak.shape == (2, 2) and peak[0, 0] > 0
+    assert np.all(peak == peak[0, 0])
+    assert "grid of rho and mu of `off` (type `mixed`)" in res.report_md
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (
+            '[[controllers]]\ntype = "mixed"\nrho = 0.5\n',
+            r"key 'controllers\[0\]\.rho' = 0.5 is set by the grid",
+        ),
+        (
+            '[[controllers]]\ntype = "mixed"\nmu = 0.2\n',
+            r"key 'controllers\[0\]\.mu' = 0.2 is set by the grid",
+        ),
+        (
+            '[[controllers]]\ntype = "skyhook"\n',
+            r"key 'controllers\[0\]\.type' = 'skyhook' is not allowed; allowed: 'mixed'",
+        ),
+        (
+            '[[controllers]]\ntype = "mixed"\n\n[[controllers]]\ntype = "mixed"\n',
+            r"key 'controllers' takes one \[\[controllers\]\] table .*; got 2",
+        ),
+        (
+            '[controller]\neq7 = "principle"\ni_max_a = 3.0\n',
+            r"key 'controller' is no longer read: give the mixed rule as one "
+            r"\[\[controllers\]\] table with type = 'mixed' .*; see CHANGELOG\.md$",
+        ),
+    ],
+)
+def test_appendix_d_controller_errors_name_the_key(tmp_path, extra, message):
+    path = _appendix_d(tmp_path, extra)
+    with pytest.raises(ConfigError, match=message) as info:
+        run_config(path, tmp_path / "out")
+    assert str(path) in str(info.value)
+    assert "\n" not in str(info.value)
+    assert not (tmp_path / "out").exists()
+
+
 def test_damper_sets_by_name_and_alpha_override():
     names = damper_set_names()
     assert {"table1_printed", "table1_corrected", "section22_linear"} <= set(names)
