@@ -1,18 +1,26 @@
 """Experiment kind ``full_vehicle_estimation``: the Kalman filter against the paper's
 estimator on the full vehicle, open loop (estimation error) and closed loop.
 
-For every ``[[cases]]`` entry (a track and a speed) and every seed, one ``vmap``-ed
-batch runs four closed loops on the same road and the same sensor noise and bias
-draws: the original passive damper, and the combined controller (section 3.4) fed by
-the true states, by the paper's estimator (:class:`estimation.baseline.PaperEstimator`)
-and by the Kalman filter (:class:`estimation.full_vehicle_kf.FullVehicleKalman`). From
-the Kalman-fed run, both estimators are re-run on the recorded sensor samples and
-compared with the simulated truth: RMS error of the damper relative velocity, the
-body velocity above each damper, pitch and roll (after ``settle_s``); seed 0 is also
-smoothed offline (RTS, filterpy). Sensor biases are drawn per seed with the
-configured standard deviations.
+The controllers are ``[[controllers]]`` tables (any registered type, as in the road
+tests): one on the original passive damper (``damper = "passive"``) runs once, on the
+true states, under its ``name``; one on the MR damper runs three times, fed by the true
+states (``<name>_truth``), by the paper's estimator
+(:class:`estimation.baseline.PaperEstimator`, ``<name>_baseline``) and by the Kalman
+filter (:class:`estimation.full_vehicle_kf.FullVehicleKalman`, ``<name>_kalman``).
+Without tables: ``passive`` and the combined controller (section 3.4), that is the
+runs ``passive``, ``combined_truth``, ``combined_baseline``, ``combined_kalman``.
+Reductions (eq. 13) are taken against ``reference`` (its true-state run when it is on
+the MR damper).
 
-Writes ``metrics.json`` (estimator or controller -> ``<case>/<metric>`` -> SI value),
+For every ``[[cases]]`` entry (a track and a speed) and every seed, one ``vmap``-ed
+batch runs all these closed loops on the same road and the same sensor noise and bias
+draws. From the Kalman-fed run of the first controller on the MR damper, both
+estimators are re-run on the recorded sensor samples and compared with the simulated
+truth: RMS error of the damper relative velocity, the body velocity above each damper,
+pitch and roll (after ``settle_s``); seed 0 is also smoothed offline (RTS, filterpy).
+Sensor biases are drawn per seed with the configured standard deviations.
+
+Writes ``metrics.json`` (estimator or controller run -> ``<case>/<metric>`` -> SI value),
 ``cases.json`` (per-seed values), ``estimation_time_history.png``,
 ``estimation_errors.png``, ``closed_loop.png`` and a report block with the tables of
 the estimation error and of the closed-loop performance.
@@ -22,7 +30,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -44,15 +52,19 @@ from estimation.full_vehicle_kf import (
 from estimation.kalman import rts_smooth
 from experiments.config import ConfigError, Field
 from experiments.full_vehicle import (
-    MIXED_RULE_SCHEMA,
+    CONTROLLER_TABLE,
+    PAPER_CONTROLLERS,
+    REMOVED_CONTROLLER,
     SIM_SCHEMA,
     build_vehicle,
-    mixed_rule_set,
+    check_reference,
+    controller_tables,
+    refuse_controller_table,
     vehicle_schema,
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench.batch import Batched, run_batch, stack_trees
+from workbench.batch import Batched, run_batch, stack_controllers, stack_trees
 from workbench.full_vehicle import FullVehicle, FullVehicleParams
 from workbench.metrics import reduction_ratio, rms, wk_weighted_rms
 from workbench.roads import ISO8608_CLASSES
@@ -64,9 +76,14 @@ from workbench.simulate import Observer, check_rates
 from workbench.tracks import TABLE5_SPEEDS_KMH, TRACK_NAMES, four_wheel_road, make_track
 from workbench.validate import ParameterError
 
-__all__ = ["ESTIMATORS", "VARIANTS", "run_estimation"]
+__all__ = ["DEFAULT_CONTROLLERS", "ESTIMATORS", "FEEDS", "LoopRun", "loop_runs", "run_estimation"]
 
-VARIANTS = ("passive", "combined_truth", "combined_baseline", "combined_kalman")
+# Without [[controllers]] tables: the passive damper and the combined controller, that is
+# the runs passive, combined_truth, combined_baseline and combined_kalman.
+DEFAULT_CONTROLLERS = tuple(c for c in PAPER_CONTROLLERS if c["name"] in ("passive", "combined"))
+# What a controller on the MR damper is fed: the true states, the paper's estimator and the
+# Kalman filter (``_EvalObserver.source`` 0, 1, 2).
+FEEDS = ("truth", "baseline", "kalman")
 ESTIMATORS = ("baseline", "kalman", "kalman_rts", "imu")
 ERROR_METRICS = (
     "rms_error_v_rel",
@@ -127,12 +144,63 @@ SCHEMA = {
     "smoother": Field((bool,), default=True, doc="RTS smoother on seed 0 of every case"),
     "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True),
     "cases": [CASE_SCHEMA],
+    "reference": Field(
+        (str,),
+        default="passive",
+        doc="controller that eq. (13) compares the others with (on the MR damper: its "
+        "true-state run)",
+    ),
     "vehicle": vehicle_schema(),
-    "controller": MIXED_RULE_SCHEMA,
+    "controller": REMOVED_CONTROLLER,
+    "controllers": [CONTROLLER_TABLE],
     "sensors": SENSOR_SCHEMA,
     "kalman": KALMAN_SCHEMA,
     "simulation": SIM_SCHEMA,
 }
+
+
+class LoopRun(NamedTuple):
+    """One closed loop of a case: its metrics name, the controller table it comes from,
+    the damper and vehicle, the controller and what it is fed (one of :data:`FEEDS`)."""
+
+    name: str
+    controller: str
+    damper: str
+    feed: str
+    params: FullVehicleParams
+    ctrl: Any
+
+
+def loop_runs(cfg: dict, source: str, veh, passive) -> tuple[list[LoopRun], str]:
+    """The closed loops of the ``[[controllers]]`` tables, and the name of the run that
+    the reductions compare with (``reference``)."""
+    refuse_controller_table(
+        cfg,
+        source,
+        "list the controllers as [[controllers]] tables with name and type ('passive' with "
+        "damper = 'passive', and 'mixed' with rho, mu, theta_threshold_deg, "
+        "phi_threshold_deg, eq7, i_max_a for the combined controller)",
+    )
+    tables = controller_tables(cfg, source, veh, passive, DEFAULT_CONTROLLERS)
+    check_reference(cfg, source, tables)
+    runs: list[LoopRun] = []
+    for i, (name, (damper, vehicle, ctrl)) in enumerate(tables.items()):
+        for feed in FEEDS if damper == "mr" else ("truth",):
+            run = f"{name}_{feed}" if damper == "mr" else name
+            taken = [*ESTIMATORS, *(r.name for r in runs)]
+            if run in taken:
+                raise ConfigError(
+                    f"{source}: key 'controllers[{i}].name' = {name!r} gives the run name "
+                    f"{run!r}, which is taken; taken: " + ", ".join(repr(n) for n in taken)
+                )
+            runs.append(LoopRun(run, name, damper, feed, vehicle, ctrl))
+    if not any(r.damper == "mr" for r in runs):
+        raise ConfigError(
+            f"{source}: key 'controllers' needs a controller with damper = 'mr': the "
+            "estimators are compared on its loop fed by the Kalman filter"
+        )
+    ref = cfg["reference"]
+    return runs, ref if tables[ref][0] == "passive" else f"{ref}_truth"
 
 
 class _EvalObserver(Observer):
@@ -282,7 +350,7 @@ def _loop_metrics(sig: dict, i: int, tail: slice, fs: float) -> dict[str, float]
     }
 
 
-def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
+def _run_case(cfg, source, case, veh, loops, plant, baseline):
     s, k, sim = cfg["sensors"], cfg["kalman"], cfg["simulation"]
     name = case["track"]
     if case["road_class"] is not None and name != "iso8608":
@@ -324,19 +392,16 @@ def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
         np.asarray(jax.random.normal(jax.random.PRNGKey(cfg["seed"] * 7919 + r), (n_steps, 11)))
         for r in range(n_seeds)
     ]
-    runs = [(v, r) for v in VARIANTS for r in range(n_seeds)]
-    src = {"passive": 0, "combined_truth": 0, "combined_baseline": 1, "combined_kalman": 2}
+    runs = [(lr, r) for lr in loops for r in range(n_seeds)]
     sig, currents = _batched(
         plant,
-        stack_trees([_as_float_leaves(passive if v == "passive" else veh) for v, _ in runs]),
-        stack_trees(
-            [_as_float_leaves(ctrls[v if v == "passive" else "combined"]) for v, _ in runs]
-        ),
+        stack_trees([_as_float_leaves(lr.params) for lr, _ in runs]),
+        stack_controllers([lr.ctrl for lr, _ in runs]),
         stack_trees([roads[r] for _, r in runs]),
         jnp.stack([jax.random.PRNGKey(cfg["seed"] * 1000 + r) for _, r in runs]),
         stack_trees([_sensor_spec(s, biases[r]) for _, r in runs]),
         jnp.stack([jnp.asarray(noise[r]) for _, r in runs]),
-        jnp.asarray([src[v] for v, _ in runs]),
+        jnp.asarray([FEEDS.index(lr.feed) for lr, _ in runs]),
         baseline,
         kalman,
         (float(T), float(sim["control_rate_hz"]), float(sim["integration_rate_hz"]), k["input"]),
@@ -347,9 +412,11 @@ def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
         if not np.all(np.isfinite(val)):
             raise ParameterError(f"case {cid}: simulation diverged (signal {key!r})")
     tail = slice(round(cfg["settle_s"] * rate), None)
-    loop = {v: [] for v in VARIANTS}
-    for i, (v, _) in enumerate(runs):
-        loop[v].append(_loop_metrics(sig, i, tail, rate))
+    loop: dict[str, list[dict[str, float]]] = {lr.name: [] for lr in loops}
+    for i, (lr, _) in enumerate(runs):
+        loop[lr.name].append(_loop_metrics(sig, i, tail, rate))
+    kal = next(lr.name for lr in loops if lr.feed == "kalman")
+    kal_run = {r: i for i, (lr, r) in enumerate(runs) if lr.name == kal}
     # Open-loop comparison on the samples the Kalman-fed loop recorded.
     errs: dict[str, list[dict[str, float]]] = {e: [] for e in ESTIMATORS}
     nominal = _sensor_spec(s)
@@ -357,7 +424,7 @@ def _run_case(cfg, source, case, veh, passive, ctrls, plant, baseline):
     b, a = nominal.lowpass_coefficients()
     history = None
     for r in range(n_seeds):
-        i = runs.index(("combined_kalman", r))
+        i = kal_run[r]
         bias = biases[r]
         bias_vec = np.concatenate(
             [bias["acc"], bias["acc"], [bias["imu"], bias["angle"], bias["angle"]]]
@@ -405,13 +472,11 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
     return {m: float(np.mean([row[m] for row in rows])) for m in rows[0]}
 
 
-def _kept(loop_mean: dict, metric: str) -> tuple[float, float, float]:
-    """Reductions (eq. 13) vs passive on truth, baseline and Kalman feeds [%]."""
-    p0 = loop_mean["passive"][metric]
-    return tuple(
-        reduction_ratio(p0, loop_mean[v][metric])
-        for v in ("combined_truth", "combined_baseline", "combined_kalman")
-    )
+def _kept(loop_mean: dict, metric: str, ref: str, name: str) -> tuple[float, float, float]:
+    """Reductions (eq. 13) vs the run ``ref`` of the controller ``name`` (on the MR
+    damper) on the truth, baseline and Kalman feeds [%]."""
+    p0 = loop_mean[ref][metric]
+    return tuple(reduction_ratio(p0, loop_mean[f"{name}_{f}"][metric]) for f in FEEDS)
 
 
 @register_kind("full_vehicle_estimation", SCHEMA)
@@ -436,17 +501,15 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             f"{source}: key 'simulation.integration_rate_hz' = {sim['integration_rate_hz']:g} "
             f"is not an integer multiple of the sensor rate {s['rate_hz']:g} Hz"
         )
-    ctrls = mixed_rule_set(veh, cfg["controller"])
+    loops, ref = loop_runs(cfg, source, veh, passive)
     plant = FullVehicle.for_params(veh, signal_set="full")
     if FullVehicle.for_params(passive).bw_n != plant.bw_n:
         plant = FullVehicle(signal_set="full")
-    metrics: dict[str, dict[str, float]] = {n: {} for n in (*ESTIMATORS, *VARIANTS)}
+    metrics: dict[str, dict[str, float]] = {n: {} for n in (*ESTIMATORS, *(r.name for r in loops))}
     per_case: dict[str, Any] = {}
     histories = {}
     for case in cfg["cases"]:
-        cid, speed, loop, errs, hist = _run_case(
-            cfg, source, case, veh, passive, ctrls, plant, baseline
-        )
+        cid, speed, loop, errs, hist = _run_case(cfg, source, case, veh, loops, plant, baseline)
         per_case[cid] = {"speed_kmh": speed, "closed_loop": loop, "estimation": errs}
         for est, rows in errs.items():
             for m, val in _mean(rows).items():
@@ -457,8 +520,8 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         if hist is not None:
             histories[cid] = hist
     write_json(out_dir / "cases.json", per_case)
-    _plots(out_dir, per_case, histories)
-    return ExperimentResult(cfg["name"], _report(cfg, per_case), metrics)
+    _plots(out_dir, per_case, histories, loops)
+    return ExperimentResult(cfg["name"], _report(cfg, per_case, loops, ref), metrics)
 
 
 def _pct(new: float, old: float) -> str:
@@ -467,8 +530,14 @@ def _pct(new: float, old: float) -> str:
     return f"{abs(red):.0f} % {'lower' if red >= 0 else 'higher'}"
 
 
-def _report(cfg: dict, per_case: dict) -> str:
+def _controllers(loops: list[LoopRun]) -> dict[str, str]:
+    """``{controller name: damper}`` in the order of the tables."""
+    return {lr.controller: lr.damper for lr in loops}
+
+
+def _report(cfg: dict, per_case: dict, loops: list[LoopRun], ref: str) -> str:
     s = cfg["sensors"]
+    kal = next(lr.name for lr in loops if lr.feed == "kalman")
     lines = [f"## {cfg['title'] or 'Full vehicle: Kalman filter vs the paper estimator'}", ""]
     lines.append(
         f"{cfg['seeds']} seed(s) per case (road, sensor noise and bias), {cfg['duration_s']:g} s "
@@ -478,7 +547,7 @@ def _report(cfg: dict, per_case: dict) -> str:
         f"{s['angle_noise_deg']:g} / {s['angle_bias_deg']:g} deg (noise std / bias std). "
         f"Kalman input: `{cfg['kalman']['input']}` samples; road model class "
         f"{cfg['kalman']['road_class']}. Estimation errors are computed on the samples of the "
-        "loop fed by the Kalman filter."
+        f"loop fed by the Kalman filter (`{kal}`)."
     )
     lines += [
         "",
@@ -534,54 +603,64 @@ def _report(cfg: dict, per_case: dict) -> str:
         )
     lines += ["", *verdicts, ""]
     lines += [
-        "### Closed loop: combined controller fed by truth, the paper's estimator and the "
-        "Kalman filter",
+        "### Closed loop: the controllers on the MR damper fed by truth, the paper's "
+        "estimator and the Kalman filter",
         "",
-        "Γ: reduction vs the passive damper (eq. 13); kept: Γ(estimate) / Γ(truth) where "
+        f"Γ: reduction vs `{ref}` (eq. 13); kept: Γ(estimate) / Γ(truth) where "
         "Γ(truth) > 2 %. `body band`: body acceleration band-passed "
-        f"{BODY_BAND_HZ[0]:g}-{BODY_BAND_HZ[1]:g} Hz (the body modes); `Wk`: ISO 2631-1.",
+        f"{BODY_BAND_HZ[0]:g}-{BODY_BAND_HZ[1]:g} Hz (the body modes); `Wk`: ISO 2631-1. "
+        "Controllers on the passive damper run on true states only.",
         "",
-        "| case | metric | passive | truth | paper est. | Kalman | Γ truth | Γ paper | "
-        "Γ Kalman | kept paper | kept Kalman |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| case | controller | metric | {ref} | truth | paper est. | Kalman | Γ truth | "
+        "Γ paper | Γ Kalman | kept paper | kept Kalman |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    ctrls = _controllers(loops)
     for cid, c in per_case.items():
         lm = {v: _mean(rows) for v, rows in c["closed_loop"].items()}
-        for m in LOOP_METRICS:
-            g_t, g_b, g_k = _kept(lm, m)
-            scale = 180.0 / math.pi if m.endswith("_rad") else 1.0
-            unit = m.replace("_rad", " [deg]") if m.endswith("_rad") else f"{m} [m/s²]"
-            kept_b = f"{100 * g_b / g_t:.0f} %" if g_t > 2.0 else "n/a"
-            kept_k = f"{100 * g_k / g_t:.0f} %" if g_t > 2.0 else "n/a"
-            lines.append(
-                f"| {cid} | {unit} | {scale * lm['passive'][m]:.4g} | "
-                f"{scale * lm['combined_truth'][m]:.4g} | "
-                f"{scale * lm['combined_baseline'][m]:.4g} | "
-                f"{scale * lm['combined_kalman'][m]:.4g} | {g_t:+.1f} % | {g_b:+.1f} % | "
-                f"{g_k:+.1f} % | {kept_b} | {kept_k} |"
-            )
+        for name, damper in ctrls.items():
+            if name == ref and damper == "passive":
+                continue
+            for m in LOOP_METRICS:
+                scale = 180.0 / math.pi if m.endswith("_rad") else 1.0
+                unit = m.replace("_rad", " [deg]") if m.endswith("_rad") else f"{m} [m/s²]"
+                head = f"| {cid} | {name} | {unit} | {scale * lm[ref][m]:.4g} | "
+                if damper == "passive":
+                    g = reduction_ratio(lm[ref][m], lm[name][m])
+                    lines.append(
+                        head + f"{scale * lm[name][m]:.4g} | - | - | {g:+.1f} % | - | - | - | - |"
+                    )
+                    continue
+                g_t, g_b, g_k = _kept(lm, m, ref, name)
+                kept_b = f"{100 * g_b / g_t:.0f} %" if g_t > 2.0 else "n/a"
+                kept_k = f"{100 * g_k / g_t:.0f} %" if g_t > 2.0 else "n/a"
+                lines.append(
+                    head + " | ".join(f"{scale * lm[f'{name}_{f}'][m]:.4g}" for f in FEEDS) + " | "
+                    f"{g_t:+.1f} % | {g_b:+.1f} % | {g_k:+.1f} % | {kept_b} | {kept_k} |"
+                )
     lines.append("")
     for cid, c in per_case.items():
         lm = {v: _mean(rows) for v, rows in c["closed_loop"].items()}
-        g_t, g_b, g_k = _kept(lm, "rms_body_acc")
-        truth = lm["combined_truth"]["rms_body_acc"]
-        d_b = 100.0 * (lm["combined_baseline"]["rms_body_acc"] / truth - 1.0)
-        d_k = 100.0 * (lm["combined_kalman"]["rms_body_acc"] / truth - 1.0)
-        if g_t > 2.0:
-            verdict = (
-                f"the Kalman-fed loop keeps {100 * g_k / g_t:.0f} % of the true-state "
-                f"reduction of RMS body acceleration (target >= 95 %: "
-                f"{'yes' if g_k >= 0.95 * g_t else 'NO'}), the paper's estimator "
-                f"{100 * g_b / g_t:.0f} %"
-            )
-        else:
-            verdict = (
-                f"on true states the combined controller does not reduce the RMS body "
-                f"acceleration (Γ = {g_t:+.1f} %), so a kept fraction is not defined; the "
-                "loops' RMS body acceleration differs from the true-state loop's by "
-                f"{d_k:+.2f} % (Kalman) and {d_b:+.2f} % (paper's estimator)"
-            )
-        lines.append(f"- {cid}: {verdict}")
+        for name in (n for n, d in ctrls.items() if d == "mr"):
+            g_t, g_b, g_k = _kept(lm, "rms_body_acc", ref, name)
+            truth = lm[f"{name}_truth"]["rms_body_acc"]
+            d_b = 100.0 * (lm[f"{name}_baseline"]["rms_body_acc"] / truth - 1.0)
+            d_k = 100.0 * (lm[f"{name}_kalman"]["rms_body_acc"] / truth - 1.0)
+            if g_t > 2.0:
+                verdict = (
+                    f"the Kalman-fed loop keeps {100 * g_k / g_t:.0f} % of the true-state "
+                    f"reduction of RMS body acceleration (target >= 95 %: "
+                    f"{'yes' if g_k >= 0.95 * g_t else 'NO'}), the paper's estimator "
+                    f"{100 * g_b / g_t:.0f} %"
+                )
+            else:
+                verdict = (
+                    f"on true states `{name}` does not reduce the RMS body acceleration "
+                    f"against `{ref}` (Γ = {g_t:+.1f} %), so a kept fraction is not defined; "
+                    "the loops' RMS body acceleration differs from the true-state loop's by "
+                    f"{d_k:+.2f} % (Kalman) and {d_b:+.2f} % (paper's estimator)"
+                )
+            lines.append(f"- {cid}, `{name}`: {verdict}")
     lines += [
         "",
         "Plots: `estimation_time_history.png`, `estimation_errors.png`, `closed_loop.png`.",
@@ -590,7 +669,7 @@ def _report(cfg: dict, per_case: dict) -> str:
     return "\n".join(lines)
 
 
-def _plots(out_dir: Path, per_case: dict, histories: dict) -> None:
+def _plots(out_dir: Path, per_case: dict, histories: dict, loops: list[LoopRun]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -638,11 +717,26 @@ def _plots(out_dir: Path, per_case: dict, histories: dict) -> None:
     fig.savefig(out_dir / "estimation_errors.png", dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(max(5, 2 + 1.6 * len(cids)), 3.8))
-    colours = ("0.5", "k", "tab:orange", "tab:blue")
-    for j, (v, col) in enumerate(zip(VARIANTS, colours, strict=True)):
-        vals = [_mean(per_case[c]["closed_loop"][v])["rms_body_acc"] for c in cids]
-        ax.bar(x + (j - 1.5) * 0.2, vals, 0.2, color=col, label=v)
+    # the colour says the feed (grey: passive damper), the hatch which controller among
+    # those on the same damper
+    n = len(loops)
+    width = 0.8 / n
+    fig, ax = plt.subplots(figsize=(max(5, 2 + 0.4 * n * len(cids)), 3.8))
+    feed_colour = {"truth": "k", "baseline": "tab:orange", "kalman": "tab:blue"}
+    hatches = ("", "//", "..", "xx", "\\\\", "oo", "--", "++")
+    ctrls = _controllers(loops)
+    rank = {n: [m for m, d in ctrls.items() if d == ctrls[n]].index(n) for n in ctrls}
+    for j, lr in enumerate(loops):
+        vals = [_mean(per_case[c]["closed_loop"][lr.name])["rms_body_acc"] for c in cids]
+        ax.bar(
+            x + (j - (n - 1) / 2) * width,
+            vals,
+            width,
+            color="0.5" if lr.damper == "passive" else feed_colour[lr.feed],
+            hatch=hatches[rank[lr.controller] % len(hatches)],
+            edgecolor="w",
+            label=lr.name,
+        )
     ax.set_xticks(x, cids, fontsize=8)
     ax.set_ylabel("RMS body acc. [m/s²]")
     ax.legend(fontsize=8)

@@ -34,7 +34,6 @@ from experiments.controllers import (
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench import damper as damper_module
-from workbench.attitude import EQ7_READINGS, MixedController
 from workbench.batch import run_batch as run_closed_loops
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import (
@@ -218,15 +217,6 @@ def build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicl
     return veh, passive
 
 
-MIXED_RULE_SCHEMA = {
-    "rho": Field((float,), default=0.70, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
-    "mu": Field((float,), default=0.10, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
-    "theta_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
-    "phi_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
-    "eq7": Field((str,), default="principle", choices=EQ7_READINGS, doc="eq. (7) reading"),
-    "i_max_a": Field((float,), default=3.0, lo=0.0, hi=3.0, doc="maximum current [A]"),
-}
-
 SENSOR_SCHEMA = {
     "enabled": Field((bool,), default=True, doc="sensors + paper estimator (else true states)"),
     "rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True, doc="sampling rate"),
@@ -383,25 +373,6 @@ def band_rms(x: np.ndarray, rate_hz: float, bands=ACC_BANDS_HZ) -> np.ndarray:
     return np.stack(
         [np.sqrt(np.sum(power[..., (f >= lo) & (f < hi)], axis=-1)) for lo, hi in bands], axis=-1
     )
-
-
-def mixed_rule_set(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
-    """Passive (0 A), sky-hook and the combined controller as three instances of the
-    mixed rule (section 3.4) from a ``[controller]`` table, so that one compiled loop
-    ``vmap``s over them (``rho = 1, mu = 0`` is eq. (4); ``i_max = 0`` is 0 A)."""
-    common = dict(
-        theta_threshold=math.radians(c["theta_threshold_deg"]),
-        phi_threshold=math.radians(c["phi_threshold_deg"]),
-        eq7=c["eq7"],
-    )
-    i_max = c["i_max_a"]
-    return {
-        "passive": MixedController.for_vehicle(veh, rho=1.0, mu=0.0, i_max=0.0, **common),
-        "skyhook": MixedController.for_vehicle(veh, rho=1.0, mu=0.0, i_max=i_max, **common),
-        "combined": MixedController.for_vehicle(
-            veh, rho=c["rho"], mu=c["mu"], i_max=i_max, **common
-        ),
-    }
 
 
 # -- road tests ------------------------------------------------------------------------
