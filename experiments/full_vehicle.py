@@ -20,13 +20,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import equinox as eqx
 import jax
 import numpy as np
 
 from estimation.baseline import PaperEstimator, SensorObserver
-from experiments.config import ConfigError, Field, validate
-from experiments.controllers import BuildContext, build_controller, controller_schema
+from experiments.config import ConfigError, Field, Tagged, validate
+from experiments.controllers import (
+    BuildContext,
+    build_controller,
+    controller_schema,
+    controller_types,
+)
 from experiments.plants import (
     SIMULATION_SCHEMA,
     build_full_vehicle,
@@ -35,7 +39,6 @@ from experiments.plants import (
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
-from workbench.attitude import EQ7_READINGS, MixedController
 from workbench.batch import run_batch as run_closed_loops
 from workbench.damper import MRDamperParams
 from workbench.full_vehicle import (
@@ -101,15 +104,6 @@ def build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicl
     (:func:`experiments.plants.build_full_vehicle`)."""
     return build_full_vehicle(cfg, source)
 
-
-MIXED_RULE_SCHEMA = {
-    "rho": Field((float,), default=0.70, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
-    "mu": Field((float,), default=0.10, lo=0.0, hi=1.0, doc="mixed rule, section 3.4"),
-    "theta_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
-    "phi_threshold_deg": Field((float,), default=0.1, lo=0.0, doc="attitude trigger [deg]"),
-    "eq7": Field((str,), default="principle", choices=EQ7_READINGS, doc="eq. (7) reading"),
-    "i_max_a": Field((float,), default=3.0, lo=0.0, hi=3.0, doc="maximum current [A]"),
-}
 
 SENSOR_SCHEMA = {
     "enabled": Field((bool,), default=True, doc="sensors + paper estimator (else true states)"),
@@ -261,25 +255,6 @@ def band_rms(x: np.ndarray, rate_hz: float, bands=ACC_BANDS_HZ) -> np.ndarray:
     )
 
 
-def mixed_rule_set(veh: FullVehicleParams, c: dict) -> dict[str, MixedController]:
-    """Passive (0 A), sky-hook and the combined controller as three instances of the
-    mixed rule (section 3.4) from a ``[controller]`` table, so that one compiled loop
-    ``vmap``s over them (``rho = 1, mu = 0`` is eq. (4); ``i_max = 0`` is 0 A)."""
-    common = dict(
-        theta_threshold=math.radians(c["theta_threshold_deg"]),
-        phi_threshold=math.radians(c["phi_threshold_deg"]),
-        eq7=c["eq7"],
-    )
-    i_max = c["i_max_a"]
-    return {
-        "passive": MixedController.for_vehicle(veh, rho=1.0, mu=0.0, i_max=0.0, **common),
-        "skyhook": MixedController.for_vehicle(veh, rho=1.0, mu=0.0, i_max=i_max, **common),
-        "combined": MixedController.for_vehicle(
-            veh, rho=c["rho"], mu=c["mu"], i_max=i_max, **common
-        ),
-    }
-
-
 # -- road tests ------------------------------------------------------------------------
 ROAD_TEST_DAMPER = Field(
     (str,),
@@ -287,6 +262,11 @@ ROAD_TEST_DAMPER = Field(
     choices=("mr", "passive"),
     doc="'mr': the [vehicle] damper; 'passive': the original passive damper (section 2.2)",
 )
+# One [[controllers]] table of the full-vehicle kinds: name, type, the type's keys, damper.
+CONTROLLER_TABLE = controller_schema({"damper": ROAD_TEST_DAMPER})
+# The [controller] table of earlier versions: still a known key, so that it is refused
+# with a message saying how to migrate (refuse_controller_table).
+REMOVED_CONTROLLER = Field((dict,), default=None, doc="removed: use [[controllers]] tables")
 # Without [[controllers]] tables a road test runs the paper's three (Tables 6-10).
 PAPER_CONTROLLERS = (
     {"name": "passive", "type": "passive", "damper": "passive"},
@@ -306,8 +286,8 @@ ROAD_TEST_SCHEMA = {
         (str,), default="passive", doc="controller that eq. (13) compares the others with"
     ),
     "plant": plant_schema("full_vehicle"),
-    "controller": Field((dict,), default=None, doc="removed: use [[controllers]] tables"),
-    "controllers": [controller_schema({"damper": ROAD_TEST_DAMPER})],
+    "controller": REMOVED_CONTROLLER,
+    "controllers": [CONTROLLER_TABLE],
     "sensors": SENSOR_SCHEMA,
     "simulation": SIM_SCHEMA,
     "track": track_schema(),
@@ -332,32 +312,56 @@ def _scaled_force(d: MRDamperParams, g: float) -> MRDamperParams:
     )
 
 
-def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tuple]:
-    """``{name: (vehicle, controller)}`` from the ``[[controllers]]`` tables."""
+def refuse_controller_table(cfg: dict, source: str, how: str) -> None:
+    """Refuse the ``[controller]`` table of earlier versions; ``how`` says what to write."""
     if cfg.get("controller") is not None:
-        raise ConfigError(
-            f"{source}: key 'controller' is no longer read: list the controllers as "
-            "[[controllers]] tables with name and type ('passive' with damper = 'passive', "
-            "'skyhook', and 'mixed' with rho, mu, theta_threshold_deg, phi_threshold_deg, "
-            "eq7, i_max_a for the combined controller); see CHANGELOG.md"
-        )
+        raise ConfigError(f"{source}: key 'controller' is no longer read: {how}; see CHANGELOG.md")
+
+
+def controller_tables(
+    cfg: dict, source: str, veh, passive, defaults: tuple[dict, ...]
+) -> dict[str, tuple[str, FullVehicleParams, Any]]:
+    """``{name: (damper, vehicle, controller)}`` from the ``[[controllers]]`` tables.
+
+    ``damper`` is the table's ``'mr'`` (``veh``) or ``'passive'`` (``passive``), the
+    vehicle the controller runs on; ``defaults`` are the tables used when the config
+    gives none. A repeated name is refused.
+    """
     tables = cfg["controllers"] or [
-        validate(t, controller_schema({"damper": ROAD_TEST_DAMPER}), source, "controllers.")
-        for t in PAPER_CONTROLLERS
+        validate(t, CONTROLLER_TABLE, source, "controllers.") for t in defaults
     ]
-    runs: dict[str, tuple] = {}
+    runs: dict[str, tuple[str, FullVehicleParams, Any]] = {}
     for i, c in enumerate(tables):
         where = f"controllers[{i}]"
         if c["name"] in runs:
             raise ConfigError(f"{source}: key '{where}.name' = {c['name']!r} repeats")
         vehicle = passive if c["damper"] == "passive" else veh
         ctx = BuildContext("full_vehicle", vehicle, source, where)
-        runs[c["name"]] = (vehicle, build_controller(c, ctx))
-    if cfg["reference"] not in runs:
+        runs[c["name"]] = (c["damper"], vehicle, build_controller(c, ctx))
+    return runs
+
+
+def check_reference(cfg: dict, source: str, names) -> None:
+    """The ``reference`` key must name one of ``names`` (the controllers)."""
+    if cfg["reference"] not in names:
         raise ConfigError(
             f"{source}: key 'reference' = {cfg['reference']!r} names no controller; allowed: "
-            + ", ".join(repr(n) for n in runs)
+            + ", ".join(repr(n) for n in names)
         )
+
+
+def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tuple]:
+    """``{name: (vehicle, controller)}`` from the ``[[controllers]]`` tables."""
+    refuse_controller_table(
+        cfg,
+        source,
+        "list the controllers as [[controllers]] tables with name and type ('passive' with "
+        "damper = 'passive', 'skyhook', and 'mixed' with rho, mu, theta_threshold_deg, "
+        "phi_threshold_deg, eq7, i_max_a for the combined controller)",
+    )
+    tables = controller_tables(cfg, source, veh, passive, PAPER_CONTROLLERS)
+    runs = {name: (vehicle, ctrl) for name, (_, vehicle, ctrl) in tables.items()}
+    check_reference(cfg, source, runs)
     return runs
 
 
@@ -700,6 +704,61 @@ def _road_plots(out_dir: Path, sig, n_rep, cfg, track_name, names) -> None:
 
 
 # -- Appendix D ------------------------------------------------------------------------
+GRID_KEYS = ("rho", "mu")
+
+
+def _grid_types() -> dict[str, dict]:
+    """The registered types with ``rho`` and ``mu`` keys, those keys left unset (the grid
+    sets them: a value given in the table is refused by :func:`appendix_d_table`)."""
+    unset = Field((float,), default=None, doc="set by the grid (n_rho, n_mu); do not give")
+    return {
+        name: {**t.schema, **dict.fromkeys(GRID_KEYS, unset)}
+        for name, t in controller_types().items()
+        if all(k in t.schema for k in GRID_KEYS)
+    }
+
+
+# The one [[controllers]] table of Appendix D: a type with rho and mu keys (mixed);
+# its name is optional (a label in the report).
+APPENDIX_D_CONTROLLER = Tagged(
+    tag="type",
+    common={
+        **controller_schema(named=False).common,
+        "name": Field((str,), default=None, doc="label in the report"),
+    },
+    variants=_grid_types,
+)
+APPENDIX_D_DEFAULT = {"type": "mixed"}
+
+
+def appendix_d_table(cfg: dict, source: str) -> dict:
+    """The validated controller table of Appendix D (``rho``/``mu`` still unset)."""
+    refuse_controller_table(
+        cfg,
+        source,
+        "give the mixed rule as one [[controllers]] table with type = 'mixed' and "
+        "theta_threshold_deg, phi_threshold_deg, eq7, i_max_a (the grid sets rho and mu)",
+    )
+    tables = cfg["controllers"]
+    if len(tables) > 1:
+        raise ConfigError(
+            f"{source}: key 'controllers' takes one [[controllers]] table (the controller "
+            f"whose rho and mu the grid sets); got {len(tables)}"
+        )
+    c = (
+        tables[0]
+        if tables
+        else validate(APPENDIX_D_DEFAULT, APPENDIX_D_CONTROLLER, source, "controllers[0].")
+    )
+    for key in GRID_KEYS:
+        if c[key] is not None:
+            raise ConfigError(
+                f"{source}: key 'controllers[0].{key}' = {c[key]!r} is set by the grid "
+                f"(n_rho x n_mu points in [0, 1]); remove it from the table"
+            )
+    return c
+
+
 APPENDIX_D_SCHEMA = {
     "duration_s": Field((float,), default=10.0, lo=0.0, lo_open=True),
     "n_rho": Field((int,), default=11, lo=2, hi=101),
@@ -712,7 +771,8 @@ APPENDIX_D_SCHEMA = {
     "independent_wheels": Field((bool,), default=True, doc="four independent inputs"),
     "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
     "plant": plant_schema("full_vehicle"),
-    "controller": MIXED_RULE_SCHEMA,
+    "controller": REMOVED_CONTROLLER,
+    "controllers": [APPENDIX_D_CONTROLLER],
     "sensors": {**SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
     "simulation": SIM_SCHEMA,
 }
@@ -723,7 +783,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Peak body acceleration over a rho x mu grid (Appendix D)."""
     veh, _ = build_vehicle(cfg, source)
     observer, _ = build_observer(cfg, source)
-    sim, c = cfg["simulation"], cfg["controller"]
+    sim, c = cfg["simulation"], appendix_d_table(cfg, source)
     rhos = np.linspace(0.0, 1.0, cfg["n_rho"])
     mus = np.linspace(0.0, 1.0, cfg["n_mu"])
     try:
@@ -742,9 +802,9 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     except ParameterError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
     plant = FullVehicle.for_params(veh, signal_set="body_acc")
-    base = mixed_rule_set(veh, c)["combined"]
+    ctx = BuildContext("full_vehicle", veh, source, "controllers[0]")
     grid_ctrls = [
-        eqx.tree_at(lambda m: (m.rho, m.mu), base, (float(r), float(u))) for r in rhos for u in mus
+        build_controller({**c, "rho": float(r), "mu": float(u)}, ctx) for r in rhos for u in mus
     ]
     peaks = np.zeros((cfg["seeds"], len(rhos), len(mus)))
     rmss = np.zeros_like(peaks)
@@ -800,11 +860,12 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     # difference to the paper's point is much less noisy than each value
     diff = peaks[:, i, j] - peaks[:, ip, jp]
     diff_se = diff.std(ddof=1) / math.sqrt(n_s) if n_s > 1 else float("nan")
+    label = f"`{c['name']}` (type `{c['type']}`)" if c["name"] else f"type `{c['type']}`"
     report = "\n".join(
         [
             f"## {cfg['title'] or 'Appendix D: rho/mu grid'}",
             "",
-            f"{len(rhos)} x {len(mus)} grid of the mixed rule, {cfg['f_lo_hz']:g}-"
+            f"{len(rhos)} x {len(mus)} grid of rho and mu of {label}, {cfg['f_lo_hz']:g}-"
             f"{cfg['f_hi_hz']:g} Hz white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
             f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
             f"{cfg['duration_s']:g} s, {cfg['seeds']} seed(s); index = peak body acceleration "
