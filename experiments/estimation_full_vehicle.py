@@ -61,12 +61,14 @@ from experiments.full_vehicle import (
     controller_tables,
     refuse_controller_table,
 )
+from experiments.full_vehicle import SENSOR_SCHEMA as ROAD_TEST_SENSORS
 from experiments.plants import integration_substeps, plant_schema
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.batch import Batched, run_batch, stack_controllers, stack_trees
 from workbench.full_vehicle import FullVehicle, FullVehicleParams
 from workbench.metrics import reduction_ratio, rms, wk_weighted_rms
+from workbench.paper import SECTION42_ROAD
 from workbench.roads import ISO8608_CLASSES
 from workbench.sensors import (
     Measurements,
@@ -100,25 +102,22 @@ LOOP_METRICS = (
 )
 BODY_BAND_HZ = (0.5, 2.0)  # heave, pitch and roll modes at 1.15-1.39 Hz (Appendix A)
 
+# The road test's sensor keys; here the biases are the std of a per-seed draw.
 SENSOR_SCHEMA = {
-    "rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True, doc="sampling rate"),
-    "lowpass_hz": Field((float,), default=100.0, lo=0.0, lo_open=True, doc="low-pass cut-off"),
-    "acc_noise_ms2": Field((float,), default=0.05, lo=0.0, doc="accelerometer noise std"),
+    **{k: v for k, v in ROAD_TEST_SENSORS.items() if k != "enabled"},
     "acc_bias_ms2": Field(
         (float,), default=0.05, lo=0.0, doc="std of the per-corner accelerometer bias draw"
     ),
-    "imu_acc_noise_ms2": Field((float,), default=0.02, lo=0.0, doc="IMU acceleration noise std"),
     "imu_acc_bias_ms2": Field((float,), default=0.02, lo=0.0, doc="std of the IMU bias draw"),
-    "angle_noise_deg": Field((float,), default=0.02, lo=0.0, doc="IMU angle noise std"),
     "angle_bias_deg": Field((float,), default=0.05, lo=0.0, doc="std of the IMU angle bias draw"),
-    "integrator_highpass_hz": Field(
-        (float,), default=0.1, lo=0.0, lo_open=True, doc="paper estimator's integrator cut-off"
-    ),
 }
 KALMAN_SCHEMA = {
     "input": Field((str,), default="raw", choices=INPUTS, doc="samples before/after low-pass"),
     "road_class": Field(
-        (str,), default="B", choices=tuple(ISO8608_CLASSES), doc="ISO 8608 class of the road model"
+        (str,),
+        default=SECTION42_ROAD["road_class"],
+        choices=tuple(ISO8608_CLASSES),
+        doc="ISO 8608 class of the road model",
     ),
     "n1_per_m": Field((float,), default=0.011, lo=0.0, lo_open=True, doc="eq. (12) cut-off"),
     "force_noise_n": Field((float,), default=20.0, lo=0.0, doc="damper-force model error std"),

@@ -45,6 +45,7 @@ from experiments.quarter_car import ROAD_SCHEMA, make_roads
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.metrics import psd, reduction_ratio, rms
+from workbench.paper import CURRENT_LIMITS_A, SECTION51_SENSORS
 from workbench.quarter_car import QuarterCarObs
 from workbench.roads import iso8608_gd
 from workbench.sensors import (
@@ -59,10 +60,18 @@ __all__ = ["ESTIMATION_QC_SCHEMA", "build_sensors", "run_estimation_quarter_car"
 
 SEMI_ACTIVE_TYPES = ("skyhook", "smooth_skyhook", "groundhook", "hybrid", "add", "fuzzy")
 _num = (float,)
+_I_MIN, _I_MAX = CURRENT_LIMITS_A
 _pos = {"lo": 0.0, "lo_open": True}
 SENSOR_SCHEMA = {
-    "rate_hz": Field(_num, default=400.0, **_pos, doc="sampling rate (section 5.1)"),
-    "lowpass_hz": Field(_num, default=100.0, **_pos, doc="anti-alias cut-off (section 5.1)"),
+    "rate_hz": Field(
+        _num, default=SECTION51_SENSORS["rate_hz"], **_pos, doc="sampling rate (section 5.1)"
+    ),
+    "lowpass_hz": Field(
+        _num,
+        default=SECTION51_SENSORS["lowpass_hz"],
+        **_pos,
+        doc="anti-alias cut-off (section 5.1)",
+    ),
     "lowpass_order": Field((int,), default=2, lo=1, hi=8),
     "noise_density_ug_per_sqrt_hz": Field(_num, default=100.0, lo=0.0),
     "bias_sprung_m_per_s2": Field(_num, default=QC_BIAS_DEFAULT[0]),
@@ -80,7 +89,7 @@ KALMAN_SCHEMA = {
     "design_gd_m3": Field(_num, default=None, **_pos, doc="default: the road's G_d"),
     "design_speed_kmh": Field(_num, default=None, **_pos, doc="default: the road's speed"),
     "bias_drift_m_per_s2_per_sqrt_s": Field(_num, default=BIAS_DRIFT_DEFAULT, lo=0.0),
-    "nominal_current_a": Field(_num, default=0.0, lo=0.0, hi=3.0),
+    "nominal_current_a": Field(_num, default=0.0, lo=_I_MIN, hi=_I_MAX),
 }
 BASELINE_SCHEMA = {
     "highpass_hz": Field(_num, default=BASELINE_CORNER_HZ, **_pos),

@@ -49,6 +49,7 @@ from workbench.full_vehicle import (
 )
 from workbench.metrics import peak, psd, reduction_ratio, rms
 from workbench.paper import ROAD_TEST_TABLES as PAPER_TABLES
+from workbench.paper import SECTION34_MIXED_RULE, SECTION51_SENSORS
 from workbench.sensors import SensorSpec
 from workbench.simulate import check_rates
 from workbench.tracks import (
@@ -107,8 +108,16 @@ def build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicl
 
 SENSOR_SCHEMA = {
     "enabled": Field((bool,), default=True, doc="sensors + paper estimator (else true states)"),
-    "rate_hz": Field((float,), default=400.0, lo=0.0, lo_open=True, doc="sampling rate"),
-    "lowpass_hz": Field((float,), default=100.0, lo=0.0, lo_open=True, doc="low-pass cut-off"),
+    "rate_hz": Field(
+        (float,), default=SECTION51_SENSORS["rate_hz"], lo=0.0, lo_open=True, doc="sampling rate"
+    ),
+    "lowpass_hz": Field(
+        (float,),
+        default=SECTION51_SENSORS["lowpass_hz"],
+        lo=0.0,
+        lo_open=True,
+        doc="low-pass cut-off",
+    ),
     "acc_noise_ms2": Field((float,), default=0.05, lo=0.0, doc="accelerometer noise std"),
     "acc_bias_ms2": Field((float,), default=0.0, doc="accelerometer bias"),
     "imu_acc_noise_ms2": Field((float,), default=0.02, lo=0.0, doc="IMU acceleration noise"),
@@ -826,7 +835,8 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         rmss[s] = np.sqrt(np.mean(acc**2, axis=1)).reshape(len(rhos), len(mus))
     mean_peak = peaks.mean(axis=0)
     i, j = np.unravel_index(np.argmin(mean_peak), mean_peak.shape)
-    ip, jp = int(np.argmin(np.abs(rhos - 0.70))), int(np.argmin(np.abs(mus - 0.10)))
+    rho_p, mu_p = SECTION34_MIXED_RULE["rho"], SECTION34_MIXED_RULE["mu"]
+    ip, jp = int(np.argmin(np.abs(rhos - rho_p))), int(np.argmin(np.abs(mus - mu_p)))
     metrics = {
         f"argmin_rho{rhos[i]:.2f}_mu{mus[j]:.2f}": {
             "peak_body_acc": float(mean_peak[i, j]),
@@ -875,7 +885,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "|---|---|---|---|---|",
             f"| our argmin | {rhos[i]:.2f} | {mus[j]:.2f} | {mean_peak[i, j]:.4f} | "
             f"{rmss.mean(0)[i, j]:.4f} |",
-            f"| paper (Appendix D) | 0.70 | 0.10 | {mean_peak[ip, jp]:.4f} | "
+            f"| paper (Appendix D) | {rho_p:.2f} | {mu_p:.2f} | {mean_peak[ip, jp]:.4f} | "
             f"{rmss.mean(0)[ip, jp]:.4f} |",
             f"| sky-hook (rho 1, mu 0) | 1.00 | 0.00 | {mean_peak[-1, 0]:.4f} | "
             f"{rmss.mean(0)[-1, 0]:.4f} |",
@@ -925,7 +935,14 @@ def _heat_map(out_dir, rhos, mus, z, best, paper) -> None:
     )
     fig.colorbar(im, ax=ax, label="peak body acceleration [m/s²]")
     ax.plot(mus[best[1]], rhos[best[0]], "w*", ms=14, label="our argmin")
-    ax.plot(mus[paper[1]], rhos[paper[0]], "rx", ms=10, mew=2, label="paper 0.70/0.10")
+    ax.plot(
+        mus[paper[1]],
+        rhos[paper[0]],
+        "rx",
+        ms=10,
+        mew=2,
+        label="paper {rho:.2f}/{mu:.2f}".format(**SECTION34_MIXED_RULE),
+    )
     ax.set_xlabel("μ")
     ax.set_ylabel("ρ")
     ax.legend(loc="upper right", fontsize=8)
