@@ -269,7 +269,7 @@ ROAD_TEST_DAMPER = Field(
     (str,),
     default="mr",
     choices=("mr", "passive"),
-    doc="'mr': the [vehicle] damper; 'passive': the original passive damper (section 2.2)",
+    doc="'mr': the [plant] damper; 'passive': the original passive damper (section 2.2)",
 )
 # One [[controllers]] table of the full-vehicle kinds: name, type, the type's keys, damper.
 CONTROLLER_TABLE = controller_schema({"damper": ROAD_TEST_DAMPER})

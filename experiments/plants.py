@@ -151,10 +151,13 @@ def _damper_schema(plant_type: str) -> dict:
         ),
     }
     s.update(
-        {k: Field((float,), default=None, doc=f"override of {v}") for k, v in DAMPER_KEYS.items()}
+        {
+            k: Field((float,), default=None, doc=f"override of MRDamperParams.{v}")
+            for k, v in DAMPER_KEYS.items()
+        }
     )
     s["tau_coil_s"] = Field(
-        (float,), default=None, **_pos, doc="override of the coil time constant"
+        (float,), default=None, **_pos, doc="override of the coil time constant tau_coil"
     )
     s["i_min_a"] = Field((float,), default=None, lo=_I_MIN, hi=_I_MAX, doc="override of i_min")
     s["i_max_a"] = Field((float,), default=None, lo=_I_MIN, hi=_I_MAX, doc="override of i_max")
