@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import re
 import shutil
 import sys
 import time
@@ -15,13 +17,17 @@ from experiments.plants import integration_substeps, upgrade_legacy_tables
 from experiments.registry import commands, load_kinds, runners
 from experiments.results import (
     ExperimentResult,
-    atomic_write_text,
     commit_dir,
+    merge_report,
+    results_lock,
     staging_dir,
     write_json,
 )
 
-__all__ = ["main", "run_config", "run_configs"]
+__all__ = ["NAME_PATTERN", "main", "run_config", "run_configs"]
+
+# An experiment name is a plain folder name in the results folder.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
 
 COMMON = {
     "kind": Field((str,), required=True, doc="experiment kind"),
@@ -56,16 +62,37 @@ def parse_config(path: Path) -> tuple[dict, str]:
         integration_substeps(cfg["simulation"], source)
     if cfg["name"] is None:
         cfg["name"] = path.stem
+    if not NAME_PATTERN.fullmatch(cfg["name"]):
+        raise ConfigError(
+            f"{source}: key 'name' = {cfg['name']!r} is not allowed: an experiment name is a "
+            "folder name of letters, digits, '_', '-', '.' and '+', not starting with '.', "
+            "'-' or '+' (for a config without 'name', its file stem)"
+        )
     return cfg, source
 
 
-def run_configs(paths: list[Path], out: Path, *, report_title: str) -> list[ExperimentResult]:
+def run_configs(
+    paths: list[Path], out: Path, *, report_title: str, retitle: bool = False
+) -> list[ExperimentResult]:
     """Run configs into ``out``; each experiment folder appears only once complete.
 
-    If ``out`` did not exist and any run fails, nothing is left behind.
+    Every config is validated, and the experiment names checked for repeats, before
+    anything runs. Each finished experiment is committed and its section merged into
+    ``out/report.md`` (:func:`experiments.results.merge_report`) at once, so a run
+    that fails later keeps it; the failing config is named on stderr and in the
+    error. Other experiments and sections already in ``out`` are kept. If ``out`` did
+    not exist and nothing finished, nothing is left behind.
     """
     load_kinds()
     parsed = [parse_config(p) for p in paths]  # validate everything before running anything
+    seen: dict[str, str] = {}
+    for cfg, source in parsed:
+        if cfg["name"] in seen:
+            raise ConfigError(
+                f"{source}: key 'name' = {cfg['name']!r} is also the name of {seen[cfg['name']]}; "
+                "experiment names must differ (each is a folder of the results)"
+            )
+        seen[cfg["name"]] = source
     parsed.sort(key=lambda cs: (cs[0]["order"], cs[0]["name"]))
     created = not out.exists()
     results: list[ExperimentResult] = []
@@ -78,19 +105,25 @@ def run_configs(paths: list[Path], out: Path, *, report_title: str) -> list[Expe
                 res = runner(cfg, source, stage)
                 # The one writer of the metrics contract (README, "Results").
                 write_json(stage / "metrics.json", res.metrics)
-            except BaseException:
+            except BaseException as exc:
                 shutil.rmtree(stage, ignore_errors=True)
+                kept = f"; kept: {', '.join(r.name for r in results)}" if results else ""
+                print(f"[workbench] {cfg['name']}: failed ({source}){kept}", file=sys.stderr)
+                exc.add_note(f"while running {source}")
                 raise
-            commit_dir(stage, out / cfg["name"])
+            section = (cfg["name"], cfg["order"], res.report_md)
+            with results_lock(out):
+                commit_dir(stage, out / cfg["name"])
+                merge_report(out / "report.md", report_title, [section], retitle=retitle)
             print(
                 f"[workbench] {cfg['name']}: done in {time.perf_counter() - t0:.1f} s", flush=True
             )
             results.append(res)
-        blocks = [f"# {report_title}\n"] + [r.report_md.rstrip() + "\n" for r in results]
-        atomic_write_text(out / "report.md", "\n".join(blocks))
     except BaseException:
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
+        if created and not results:
+            # only if still empty: a concurrent run may have committed into it meanwhile
+            with contextlib.suppress(OSError):
+                out.rmdir()
         raise
     return results
 
@@ -158,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                 data = load_toml(p)
                 if data.get("reproduce", True):
                     keep.append(p)
-            run_configs(keep, args.out, report_title="Reproduction of the seed paper")
+            run_configs(keep, args.out, report_title="Reproduction of the seed paper", retitle=True)
             print(f"[workbench] report written to {args.out / 'report.md'}")
         elif args.command == "kinds":
             for name, (_, schema) in sorted(runners().items()):

@@ -3,21 +3,39 @@
 Each experiment writes ``DIR/<experiment>/metrics.json`` (controller name ->
 metric name -> SI value; identification kinds: ``params.json`` as well), PNG
 plots, and a markdown block that ``DIR/report.md`` collects.
+
+``report.md`` holds one marked section per experiment (:func:`merge_report`): a run
+adds or replaces its own sections and keeps every other one, and text of the file
+that is not in a marked section (a report written by an older version) is kept
+after the title. Commits into one folder and the report update hold an exclusive
+lock on the folder (:func:`results_lock`), so concurrent runs cannot interleave.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
+import re
 import shutil
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ExperimentResult", "atomic_write_text", "commit_dir", "staging_dir", "write_json"]
+__all__ = [
+    "ExperimentResult",
+    "atomic_write_text",
+    "commit_dir",
+    "merge_report",
+    "results_lock",
+    "staging_dir",
+    "write_json",
+]
 
 
 @dataclass
@@ -77,3 +95,53 @@ def commit_dir(staging: Path, final: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(staging, final)
+
+
+@contextlib.contextmanager
+def results_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``folder`` (``flock`` on the folder itself, so no lock
+    file is left behind) while the block runs."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+_BEGIN = "<!-- workbench: begin {name} order={order} -->"
+_END = "<!-- workbench: end {name} -->"
+_SECTION = re.compile(
+    r"<!-- workbench: begin (?P<name>[^ ]+) order=(?P<order>-?\d+) -->\n"
+    r"(?P<body>.*?)<!-- workbench: end (?P=name) -->\n?",
+    re.S,
+)
+
+
+def merge_report(
+    path: Path, title: str, sections: list[tuple[str, int, str]], *, retitle: bool = False
+) -> None:
+    """Add or replace ``sections`` (``(name, order, markdown)``) in the report at
+    ``path``, keeping its other sections, in ``(order, name)`` order.
+
+    The title of an existing report is kept unless ``retitle``; unmarked text of an
+    existing report (an older version's report) is kept after the title. Call it
+    inside :func:`results_lock` of the folder.
+    """
+    path = Path(path)
+    old = path.read_text() if path.exists() else ""
+    found = {m["name"]: (int(m["order"]), m["body"]) for m in _SECTION.finditer(old)}
+    rest = _SECTION.sub("", old).strip("\n")
+    head, _, legacy = rest.partition("\n") if rest.startswith("# ") else ("", "", rest)
+    if head and not retitle:
+        title = head[2:]
+    for name, order, text in sections:
+        found[name] = (order, text.rstrip() + "\n")
+    blocks = [f"# {title}\n"]
+    if legacy.strip():
+        blocks.append(legacy.strip("\n") + "\n")
+    for name, (order, body) in sorted(found.items(), key=lambda kv: (kv[1][0], kv[0])):
+        blocks.append(
+            _BEGIN.format(name=name, order=order) + "\n" + body + _END.format(name=name) + "\n"
+        )
+    atomic_write_text(path, "\n".join(blocks))

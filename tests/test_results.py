@@ -1,0 +1,189 @@
+"""Results folders: no run loses or overwrites results it did not produce (issue 10, item 1)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments.cli import main, parse_config, run_configs
+from experiments.config import ConfigError
+from experiments.registry import load_kinds
+from workbench.simulate import SimulationDiverged
+
+load_kinds()
+ROOT = Path(__file__).resolve().parents[1]
+
+CONFIG = """
+kind = "quarter_car"
+title = "{title}"
+order = {order}
+{name}
+[road]
+duration_s = 0.5
+seeds = [0]
+[[controllers]]
+name = "sky-hook"
+type = "skyhook"
+{extra}
+"""
+# 10 Hz control with one RK4 step per period: unstable for the 7 Hz wheel mode
+# (tests/test_config.py), so the run diverges.
+DIVERGES = "[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
+
+
+def write(folder: Path, stem: str, *, title="t", order=100, name=None, extra="") -> Path:
+    p = folder / f"{stem}.toml"
+    line = "" if name is None else f"name = {json.dumps(name)}"  # a TOML basic string
+    p.write_text(textwrap.dedent(CONFIG.format(title=title, order=order, name=line, extra=extra)))
+    return p
+
+
+def sections(report: str) -> list[str]:
+    return [ln.split()[3] for ln in report.splitlines() if ln.startswith("<!-- workbench: begin")]
+
+
+@pytest.mark.parametrize("name", ["", ".", "..", "../x", ".hidden", "a/b", "a\\b", "-x", "a b"])
+def test_names_are_plain_folder_names(tmp_path, name):
+    path = write(tmp_path, "case", name=name)
+    with pytest.raises(ConfigError) as info:
+        parse_config(path)
+    msg = str(info.value)
+    assert str(path) in msg and f"key 'name' = {name!r} is not allowed" in msg
+
+
+def test_repeated_names_are_refused_before_anything_runs(tmp_path):
+    a = write(tmp_path, "a", name="same")
+    b = write(tmp_path, "b", name="same")
+    out = tmp_path / "results"
+    with pytest.raises(
+        ConfigError, match=r"b\.toml: key 'name' = 'same' is also the name of .*a\.toml"
+    ):
+        run_configs([a, b], out, report_title="r")
+    assert not out.exists()
+
+
+def test_a_run_keeps_the_other_sections_and_replaces_its_own(tmp_path):
+    out = tmp_path / "results"
+    run_configs([write(tmp_path, "b", title="B first", order=20)], out, report_title="Mine")
+    run_configs([write(tmp_path, "a", title="A first", order=10)], out, report_title="Other")
+    report = (out / "report.md").read_text()
+    assert report.startswith("# Mine\n")  # a run keeps the folder's title
+    assert sections(report) == ["a", "b"]  # in (order, name) order
+    run_configs([write(tmp_path, "a", title="A again", order=10)], out, report_title="x")
+    report = (out / "report.md").read_text()
+    assert sections(report) == ["a", "b"]
+    assert "## A again" in report and "## A first" not in report and "## B first" in report
+    assert sorted(p.name for p in out.iterdir()) == ["a", "b", "report.md"]
+
+
+def test_text_of_an_older_report_is_kept(tmp_path):
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "report.md").write_text("# Reproduction of the seed paper\n\n## Table 3\n\nold text\n")
+    run_configs([write(tmp_path, "a", title="A")], out, report_title="x")
+    report = (out / "report.md").read_text()
+    assert report.startswith("# Reproduction of the seed paper\n\n## Table 3\n\nold text\n")
+    assert sections(report) == ["a"] and "## A" in report
+
+
+def test_a_failing_config_keeps_the_finished_experiments_and_is_named(tmp_path, capsys):
+    good = write(tmp_path, "good", title="Good", order=1)
+    bad = write(tmp_path, "bad", order=2, extra=DIVERGES).read_text()
+    bad_path = tmp_path / "bad.toml"
+    bad_path.write_text(bad.replace("duration_s = 0.5", "duration_s = 20.0"))
+    out = tmp_path / "results"
+    with pytest.raises(SimulationDiverged) as info:
+        run_configs([good, bad_path], out, report_title="r")
+    assert f"while running {bad_path}" in info.value.__notes__
+    err = capsys.readouterr().err
+    assert f"bad: failed ({bad_path}); kept: good" in err
+    assert (out / "good" / "metrics.json").exists() and not (out / "bad").exists()
+    assert sections((out / "report.md").read_text()) == ["good"]
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_concurrent_runs_into_one_folder(tmp_path):
+    """Three processes run into one folder at once: every folder and every section
+    arrives, once, and nothing is left half-written."""
+    out = tmp_path / "results"
+    code = "import sys; from experiments.cli import main; sys.exit(main(sys.argv[1:]))"
+    paths = [write(tmp_path, f"run{i}", title=f"Run {i}", order=i) for i in range(3)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, "run", str(p), "--out", str(out)],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for p in paths
+    ]
+    for proc in procs:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
+    report = (out / "report.md").read_text()
+    assert sections(report) == ["run0", "run1", "run2"]
+    assert sorted(p.name for p in out.iterdir()) == ["report.md", "run0", "run1", "run2"]
+    for i in range(3):
+        assert (out / f"run{i}" / "metrics.json").exists()
+        assert report.count(f"## Run {i}\n") == 1
+
+
+def test_cli_run_into_a_reproduction_keeps_its_sections(tmp_path):
+    out = tmp_path / "results"
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    write(folder, "x", title="X", order=1)
+    write(folder, "y", title="Y", order=2)
+    assert main(["reproduce", "--experiments", str(folder), "--out", str(out)]) == 0
+    assert main(["run", str(write(tmp_path, "z", title="Z", order=3)), "--out", str(out)]) == 0
+    report = (out / "report.md").read_text()
+    assert report.startswith("# Reproduction of the seed paper\n")
+    assert sections(report) == ["x", "y", "z"]
+
+
+RACE = """
+import sys, time
+from pathlib import Path
+from experiments.results import merge_report, results_lock
+folder, k = Path(sys.argv[1]), int(sys.argv[2])
+locked, start = sys.argv[3] == "1", float(sys.argv[4])
+while time.time() < start:
+    pass
+for j in range(5):
+    if locked:
+        with results_lock(folder):
+            merge_report(folder / "report.md", "r", [(f"s{k}", k, f"## {k} {j}")])
+    else:
+        merge_report(folder / "report.md", "r", [(f"s{k}", k, f"## {k} {j}")])
+"""
+
+
+def _race(folder: Path, locked: bool, n: int = 6) -> str:
+    """``n`` processes that start together, each merging its own section five times."""
+    start = time.time() + 2.0  # all interpreters are up by then
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", RACE, str(folder), str(k), "1" if locked else "0", str(start)],
+            cwd=ROOT,
+        )
+        for k in range(n)
+    ]
+    assert all(p.wait(60) == 0 for p in procs)
+    return (folder / "report.md").read_text()
+
+
+def test_report_updates_under_the_lock_lose_nothing(tmp_path):
+    """Six processes merge their sections at the same moment: under
+    :func:`results_lock` every last update survives. (Without the lock the
+    read-merge-write updates overwrite each other: ``_race(..., locked=False)``
+    loses sections on most tries.)"""
+    text = _race(tmp_path, locked=True)
+    assert sections(text) == [f"s{k}" for k in range(6)]
+    assert all(f"## {k} 4\n" in text for k in range(6))
