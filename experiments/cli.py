@@ -109,7 +109,8 @@ def run_configs(
                 shutil.rmtree(stage, ignore_errors=True)
                 kept = f"; kept: {', '.join(r.name for r in results)}" if results else ""
                 print(f"[workbench] {cfg['name']}: failed ({source}){kept}", file=sys.stderr)
-                exc.add_note(f"while running {source}")
+                if not isinstance(exc, ConfigError):  # a config error names its file
+                    exc.add_note(f"while running {source}")
                 raise
             section = (cfg["name"], cfg["order"], res.report_md)
             with results_lock(out):
