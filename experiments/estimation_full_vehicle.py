@@ -55,14 +55,17 @@ from experiments.full_vehicle import (
     CONTROLLER_TABLE,
     PAPER_CONTROLLERS,
     REMOVED_CONTROLLER,
-    SIM_SCHEMA,
-    build_vehicle,
     check_reference,
     controller_tables,
     refuse_controller_table,
 )
 from experiments.full_vehicle import SENSOR_SCHEMA as ROAD_TEST_SENSORS
-from experiments.plants import integration_substeps, plant_schema
+from experiments.plants import (
+    SIMULATION_SCHEMA,
+    build_full_vehicle,
+    integration_substeps,
+    plant_schema,
+)
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.batch import Batched, run_batch, stack_controllers, stack_trees
@@ -154,7 +157,7 @@ SCHEMA = {
     "controllers": [CONTROLLER_TABLE],
     "sensors": SENSOR_SCHEMA,
     "kalman": KALMAN_SCHEMA,
-    "simulation": SIM_SCHEMA,
+    "simulation": SIMULATION_SCHEMA,
 }
 
 
@@ -487,7 +490,7 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         raise ConfigError(
             f"{source}: key 'settle_s' = {cfg['settle_s']} must be shorter than duration_s"
         )
-    veh, passive = build_vehicle(cfg, source)
+    veh, passive = build_full_vehicle(cfg, source)
     s, sim = cfg["sensors"], cfg["simulation"]
     try:
         check_rates(s["rate_hz"], sim["control_rate_hz"])

@@ -68,7 +68,6 @@ __all__ = [
     "METRIC_NAMES",
     "PAPER_TABLES",
     "band_rms",
-    "build_vehicle",
     "run_appendix_d",
     "run_road_test",
     "simulate_road_test",
@@ -100,12 +99,6 @@ def _floor(metric: str) -> float:
     return NOT_EXCITED["travel"] if "travel" in metric else NOT_EXCITED["load"]
 
 
-def build_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullVehicleParams]:
-    """Semi-active and passive vehicles from the ``[plant]`` table
-    (:func:`experiments.plants.build_full_vehicle`)."""
-    return build_full_vehicle(cfg, source)
-
-
 SENSOR_SCHEMA = {
     "enabled": Field((bool,), default=True, doc="sensors + paper estimator (else true states)"),
     "rate_hz": Field(
@@ -132,8 +125,6 @@ SENSOR_SCHEMA = {
         doc="cut-off of the estimator's band-limited integrator",
     ),
 }
-
-SIM_SCHEMA = SIMULATION_SCHEMA
 
 
 def track_schema() -> dict:
@@ -298,7 +289,7 @@ ROAD_TEST_SCHEMA = {
     "controller": REMOVED_CONTROLLER,
     "controllers": [CONTROLLER_TABLE],
     "sensors": SENSOR_SCHEMA,
-    "simulation": SIM_SCHEMA,
+    "simulation": SIMULATION_SCHEMA,
     "track": track_schema(),
 }
 
@@ -393,7 +384,7 @@ def simulate_road_test(
     """
     track = build_track(cfg["track"], source)
     speed = _speed(cfg, track.name, source)
-    veh, passive = build_vehicle(cfg, source)
+    veh, passive = build_full_vehicle(cfg, source)
     if not (math.isfinite(damper_scale) and damper_scale > 0):
         raise ParameterError(f"damper_scale = {damper_scale!r} must be > 0")
     if damper_scale != 1.0:
@@ -783,14 +774,14 @@ APPENDIX_D_SCHEMA = {
     "controller": REMOVED_CONTROLLER,
     "controllers": [APPENDIX_D_CONTROLLER],
     "sensors": {**SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
-    "simulation": SIM_SCHEMA,
+    "simulation": SIMULATION_SCHEMA,
 }
 
 
 @register_kind("full_vehicle_appendix_d", APPENDIX_D_SCHEMA)
 def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Peak body acceleration over a rho x mu grid (Appendix D)."""
-    veh, _ = build_vehicle(cfg, source)
+    veh, _ = build_full_vehicle(cfg, source)
     observer, _ = build_observer(cfg, source)
     sim, c = cfg["simulation"], appendix_d_table(cfg, source)
     rhos = np.linspace(0.0, 1.0, cfg["n_rho"])

@@ -1,4 +1,4 @@
-"""The ``[plant]`` and ``[simulation]`` tables: one schema and one builder for both plants.
+"""The ``[plant]`` and ``[simulation]`` tables: one schema for both plants and their builders.
 
 Every kind that simulates a car reads
 
@@ -32,21 +32,19 @@ from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED, MRDamperParams
 from workbench.full_vehicle import (
     SECTION22_LINEAR,
     SUV_DEFAULT,
-    FullVehicle,
     FullVehicleParams,
     passive_damper,
     section22_damper,
 )
 from workbench.paper import CURRENT_LIMITS_A, SECTION22_DAMPING, SECTION51_SENSORS
-from workbench.plant import Plant
 from workbench.quarter_car import (
     CALIBRATED,
     CALIBRATED_DAMPER,
     SECTION41_PRINTED,
     SECTION41_SWAPPED,
-    QuarterCar,
     QuarterCarParams,
 )
+from workbench.simulate import INTEGRATION_RATE_HZ
 
 __all__ = [
     "DAMPER_KEYS",
@@ -56,7 +54,6 @@ __all__ = [
     "SIMULATION_SCHEMA",
     "build_damper",
     "build_full_vehicle",
-    "build_plant",
     "build_quarter_car",
     "damper_set",
     "damper_set_names",
@@ -215,7 +212,10 @@ SIMULATION_SCHEMA = {
         (float,), default=SECTION51_SENSORS["rate_hz"], **_pos, doc="controller rate"
     ),
     "integration_rate_hz": Field(
-        (float,), default=2000.0, **_pos, doc="RK4 rate, an integer multiple of the control rate"
+        (float,),
+        default=INTEGRATION_RATE_HZ,
+        **_pos,
+        doc="RK4 rate, an integer multiple of the control rate",
     ),
 }
 
@@ -285,14 +285,6 @@ def build_full_vehicle(cfg: dict, source: str) -> tuple[FullVehicleParams, FullV
     veh = _wrap(source, base.replace, **changes, damper=mr, tyre_liftoff=p["tyre_liftoff"])
     passive = _wrap(source, veh.with_damper, passive_damper(p["passive_c_ns_per_m"]))
     return veh, passive
-
-
-def build_plant(cfg: dict, source: str) -> tuple[Plant, Any]:
-    """``(plant, params)`` of a validated ``[plant]`` table, either type."""
-    if cfg["plant"]["type"] == "quarter_car":
-        return QuarterCar(), build_quarter_car(cfg, source)
-    veh, _ = build_full_vehicle(cfg, source)
-    return FullVehicle.for_params(veh), veh
 
 
 def _table(cfg: dict, plant_type: str, source: str) -> dict:

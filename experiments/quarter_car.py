@@ -50,7 +50,6 @@ from workbench.roads import (
 
 __all__ = [
     "QUARTER_CAR_SCHEMA",
-    "build_quarter_car_params",
     "make_roads",
     "quarter_car_metrics",
     "run_quarter_car_batch",
@@ -87,12 +86,6 @@ QUARTER_CAR_SCHEMA = {
     "simulation": SIMULATION_SCHEMA,
     "controllers": [controller_schema()],
 }
-
-
-def build_quarter_car_params(cfg: dict, source: str) -> QuarterCarParams:
-    """Quarter-car parameters from the ``[plant]`` table
-    (:func:`experiments.plants.build_quarter_car`)."""
-    return build_quarter_car(cfg, source)
 
 
 def make_roads(road: dict, seeds: list[int] | None = None) -> SampledRoad:
@@ -256,7 +249,7 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
         raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]] table")
     if not cfg["road"]["seeds"]:
         raise ConfigError(f"{source}: key 'road.seeds' must list at least one seed")
-    params = build_quarter_car_params(cfg, source) if params is None else params
+    params = build_quarter_car(cfg, source) if params is None else params
     controllers = {}
     for i, c in enumerate(cfg["controllers"]):
         if c["name"] in controllers:

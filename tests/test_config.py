@@ -120,10 +120,10 @@ def test_damper_override_checked_by_model(tmp_path):
         ),
     )
     cfg, source = parse_config(path)
-    from experiments.quarter_car import build_quarter_car_params
+    from experiments.plants import build_quarter_car
 
     with pytest.raises(ConfigError, match=r"key 'plant'.*MRDamperParams.n = 50"):
-        build_quarter_car_params(cfg, source)
+        build_quarter_car(cfg, source)
 
 
 def test_toml_syntax_error_names_file(tmp_path):
@@ -207,9 +207,9 @@ def test_legacy_tables_are_translated_with_one_line_each(tmp_path):
     assert "integration_rate_hz = 800" in lines[1]
     new_cfg, _ = parse_config(write(tmp_path, new, "case.toml"))
     assert old_cfg == new_cfg
-    from experiments.quarter_car import build_quarter_car_params
+    from experiments.plants import build_quarter_car
 
-    p = build_quarter_car_params(new_cfg, "x")
+    p = build_quarter_car(new_cfg, "x")
     assert (float(p.m_s), float(p.damper.alpha)) == (500.0, 80.0)
 
 

@@ -14,7 +14,7 @@ import pytest
 from experiments.cli import parse_config, run_config
 from experiments.config import ConfigError
 from experiments.estimation_full_vehicle import loop_runs
-from experiments.full_vehicle import build_vehicle
+from experiments.plants import build_full_vehicle
 from experiments.registry import load_kinds
 from tests.conftest import assert_config_rejected, edited_config
 
@@ -63,7 +63,7 @@ def test_shipped_config_is_valid():
 
 def _runs(path: Path):
     cfg, src = parse_config(path)
-    veh, passive = build_vehicle(cfg, src)
+    veh, passive = build_full_vehicle(cfg, src)
     return loop_runs(cfg, src, veh, passive)
 
 

@@ -259,12 +259,12 @@ def test_damper_sets_by_name_and_alpha_override():
 def test_yield_share_builds_the_section22_yield_damper(tmp_path):
     """``[plant] yield_share`` gives the MR vehicle section22_damper(share); the passive
     vehicle keeps the original 1800 N s/m damper."""
-    from experiments.full_vehicle import build_vehicle
+    from experiments.plants import build_full_vehicle
     from workbench.full_vehicle import section22_damper
 
     load_kinds()
     cfg, src = parse_config(write(tmp_path, extra="[plant]\nyield_share = 0.5\n"))
-    veh, passive = build_vehicle(cfg, src)
+    veh, passive = build_full_vehicle(cfg, src)
     ref = section22_damper(0.5)
     for name in ("c0", "c1", "alpha", "alpha1", "gamma", "zeta", "A"):
         assert float(getattr(veh.damper, name)) == float(getattr(ref, name)), name

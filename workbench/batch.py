@@ -20,6 +20,7 @@ import numpy as np
 
 from workbench.paper import SECTION51_SENSORS
 from workbench.simulate import (
+    INTEGRATION_RATE_HZ,
     ControlContext,
     Trajectory,
     closed_loop,
@@ -231,7 +232,7 @@ def run_batch(
     *,
     duration_s: float,
     control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
-    integration_rate_hz: float = 2000.0,
+    integration_rate_hz: float = INTEGRATION_RATE_HZ,
     observers=None,
     keys=None,
     x0=None,

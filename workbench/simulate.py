@@ -41,6 +41,7 @@ from workbench.paper import SECTION51_SENSORS
 from workbench.validate import ParameterError
 
 __all__ = [
+    "INTEGRATION_RATE_HZ",
     "ControlContext",
     "HeldController",
     "LoopTiming",
@@ -57,6 +58,9 @@ __all__ = [
     "rk4_step",
     "simulate",
 ]
+
+# Default RK4 rate [Hz]: 5 steps per 400 Hz control period.
+INTEGRATION_RATE_HZ = 2000.0
 
 STATE_LIMIT = 1e3  # |state| beyond this is taken as divergence (m, m/s, A)
 SUBSTEP_UNROLL = 1  # unrolling substeps: no faster, reverse mode compiles ~10x slower
@@ -282,7 +286,7 @@ def closed_loop(
     *,
     duration_s: float,
     control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
-    integration_rate_hz: float = 2000.0,
+    integration_rate_hz: float = INTEGRATION_RATE_HZ,
     observer=None,
     key: jax.Array | None = None,
     x0: jax.Array | None = None,
