@@ -147,14 +147,16 @@ def run_observed_batch(
     observer=None,
     control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     substeps: int = 5,
+    labels=None,
 ) -> Trajectory:
     """Quarter-car closed loops over a batch of roads, each with its own sensor noise.
 
     Run ``i`` uses ``observer.with_seed(sensor_seeds[i])`` and the loop key
     ``PRNGKey(0)``. The car starts at rest on each road's first height; ``observer``
-    ``None`` feeds the controller the true states. Raises :class:`ParameterError` when the
-    observer's sensor rate is not ``control_rate_hz`` and
-    :class:`workbench.simulate.SimulationDiverged` when a run blows up.
+    ``None`` feeds the controller the true states; ``labels`` name the runs in the error
+    of a run that blows up (see :func:`workbench.batch.run_batch`). Raises
+    :class:`ParameterError` when the observer's sensor rate is not ``control_rate_hz``
+    and :class:`workbench.simulate.SimulationDiverged` when a run blows up.
     """
     if observer is not None:
         check_observer_rate(observer, control_rate_hz)
@@ -172,6 +174,7 @@ def run_observed_batch(
         control_rate_hz=rate,
         integration_rate_hz=rate * substeps,
         observers=None if observer is None else _seeded(observer, seeds),
+        labels=labels,
     )
     return traj
 

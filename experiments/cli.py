@@ -1,4 +1,11 @@
-"""Command line: ``workbench run CONFIG --out DIR``, ``workbench reproduce [--out DIR]``."""
+"""The ``workbench`` command: run experiment configs and compare results folders.
+
+``workbench run CONFIG``, ``workbench reproduce``, ``workbench identify CONFIG ...``,
+``workbench compare A B``, ``workbench kinds [KIND]``. Errors a user can cause (a
+config, data file or argument) print one line and exit with code 2; a run that fails
+at run time (a diverged simulation) exits with code 1. ``--debug`` shows the
+traceback instead.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +18,15 @@ import time
 import warnings
 from pathlib import Path
 
+# Only light modules at import time: JAX and the experiment kinds load when a command
+# needs them, so that `workbench --help` returns at once.
 from experiments.compare import CompareError, add_compare_command
-from experiments.config import ConfigError, Field, Tagged, load_toml, validate
-from experiments.plants import integration_substeps, upgrade_legacy_tables
-from experiments.registry import commands, load_kinds, runners
+from experiments.config import ConfigError, Field, RunError, Tagged, load_toml, validate
+from experiments.identify_cli import add_identify_command
+from experiments.registry import load_kinds, runners
 from experiments.results import (
     ExperimentResult,
+    clean_leftovers,
     commit_dir,
     merge_report,
     results_lock,
@@ -40,6 +50,8 @@ COMMON = {
 
 def parse_config(path: Path) -> tuple[dict, str]:
     """Load and validate one config; returns ``(cfg, source)``."""
+    from experiments.plants import integration_substeps, upgrade_legacy_tables
+
     source = str(path)
     data = load_toml(path)
     kinds = runners()
@@ -82,7 +94,20 @@ def run_configs(
     that fails later keeps it; the failing config is named on stderr and in the
     error. Other experiments and sections already in ``out`` are kept. If ``out`` did
     not exist and nothing finished, nothing is left behind.
+
+    Raises
+    ------
+    ConfigError
+        For a bad config, data file or parameter (model and simulation parameter
+        errors, the memory limit, raised while running, are named with the config).
+    RunError
+        For a simulation that diverged; names the config, the experiment, the run
+        (controller, seed), the time and the state.
     """
+    from identification.data import DataError
+    from workbench.simulate import SimulationDiverged
+    from workbench.validate import ParameterError
+
     load_kinds()
     parsed = [parse_config(p) for p in paths]  # validate everything before running anything
     seen: dict[str, str] = {}
@@ -95,6 +120,15 @@ def run_configs(
         seen[cfg["name"]] = source
     parsed.sort(key=lambda cs: (cs[0]["order"], cs[0]["name"]))
     created = not out.exists()
+    removed, reported = clean_leftovers(out)
+    for name in removed:
+        print(f"[workbench] removed {out / name}, left by a run that was killed", file=sys.stderr)
+    for name in reported:
+        print(
+            f"[workbench] note: {out / name} looks left by an interrupted run; remove it by "
+            "hand once no run writes into this folder",
+            file=sys.stderr,
+        )
     results: list[ExperimentResult] = []
     try:
         for cfg, source in parsed:
@@ -103,12 +137,19 @@ def run_configs(
             t0 = time.perf_counter()
             try:
                 res = runner(cfg, source, stage)
-                # The one writer of the metrics contract (README, "Results").
+                # The one writer of the metrics contract (README, "Results"); wall-clock
+                # times apart, so that metrics.json depends only on config and seeds.
                 write_json(stage / "metrics.json", res.metrics)
+                timing = {"run_s": time.perf_counter() - t0, **res.timing}
+                write_json(stage / "timing.json", timing)
             except BaseException as exc:
                 shutil.rmtree(stage, ignore_errors=True)
                 kept = f"; kept: {', '.join(r.name for r in results)}" if results else ""
                 print(f"[workbench] {cfg['name']}: failed ({source}){kept}", file=sys.stderr)
+                if isinstance(exc, SimulationDiverged):
+                    raise RunError(f"{source}: experiment {cfg['name']!r}: {exc}") from exc
+                if isinstance(exc, ParameterError | DataError) and not isinstance(exc, ConfigError):
+                    raise ConfigError(f"{source}: {exc}") from exc
                 if not isinstance(exc, ConfigError):  # a config error names its file
                     exc.add_note(f"while running {source}")
                 raise
@@ -158,47 +199,97 @@ def _default_experiments() -> Path:
     return Path.cwd() / "experiments"
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``workbench`` console command."""
-    import jax
+_OUT_HELP = (
+    "results folder (default: results/ in the current folder); the run adds or replaces "
+    "its own experiment folders and report.md sections and keeps everything else"
+)
 
-    # The workbench's references and calibrations are float64 throughout.
-    jax.config.update("jax_enable_x64", True)
-    load_kinds()
-    ap = argparse.ArgumentParser(prog="workbench", description=__doc__)
-    sub = ap.add_subparsers(dest="command", required=True)
-    p_run = sub.add_parser("run", help="run one config file")
-    p_run.add_argument("config", type=Path)
-    p_run.add_argument("--out", type=Path, default=Path("results"))
-    p_rep = sub.add_parser("reproduce", help="run every reproduction config of the paper")
-    p_rep.add_argument("--out", type=Path, default=Path("results"))
-    p_rep.add_argument("--experiments", type=Path, default=None, help="folder of configs")
-    p_kinds = sub.add_parser("kinds", help="list experiment kinds and their config keys")
-    p_kinds.add_argument("kind", nargs="?", default=None)
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (imports nothing heavy, so ``--help`` is fast)."""
+    ap = argparse.ArgumentParser(
+        prog="workbench",
+        description="Run experiment configs of the MR-suspension workbench and compare "
+        "results folders.",
+        epilog="Exit codes: 0 done, 1 a run failed at run time, 2 bad input (config, data "
+        "file, argument). `workbench COMMAND --help` explains each command.",
+    )
+    ap.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p_run = sub.add_parser(
+        "run",
+        help="run one experiment config",
+        description="Run one experiment config (TOML) into a results folder; "
+        "`workbench kinds` lists the kinds and their keys.",
+    )
+    p_run.add_argument("config", type=Path, help="experiment config file (TOML)")
+    p_run.add_argument("--out", type=Path, default=Path("results"), help=_OUT_HELP)
+    p_rep = sub.add_parser(
+        "reproduce",
+        help="run every reproduction config of the paper",
+        description="Run every config of a folder whose 'reproduce' is true (the "
+        "paper's studies), in their 'order'; report.md collects one section each.",
+    )
+    p_rep.add_argument("--out", type=Path, default=Path("results"), help=_OUT_HELP)
+    p_rep.add_argument(
+        "--experiments",
+        type=Path,
+        default=None,
+        help="folder of *.toml configs (default: experiments/ in the current folder)",
+    )
+    p_kinds = sub.add_parser(
+        "kinds",
+        help="list experiment kinds and their config keys",
+        description="List every experiment kind with its config keys, allowed values and defaults.",
+    )
+    p_kinds.add_argument(
+        "kind", nargs="?", default=None, help="the one kind to describe (default: all)"
+    )
     add_compare_command(sub)
-    for add in commands().values():
-        add(sub)
-    args = ap.parse_args(argv)
+    add_identify_command(sub)
+    return ap
+
+
+def _reproduce(args: argparse.Namespace) -> None:
+    folder = args.experiments or _default_experiments()
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: no such folder of configs (option --experiments)")
+    paths = sorted(folder.glob("*.toml"))
+    if not paths:
+        raise ConfigError(f"{folder}: no *.toml configs found")
+    keep = [p for p in paths if load_toml(p).get("reproduce", True)]
+    run_configs(keep, args.out, report_title="Reproduction of the seed paper", retitle=True)
+    print(f"[workbench] report written to {args.out / 'report.md'}")
+
+
+def _kinds(args: argparse.Namespace) -> None:
+    load_kinds()
+    kinds = runners()
+    if args.kind is not None and args.kind not in kinds:
+        raise ConfigError(
+            f"kind {args.kind!r} is not known; known kinds: {', '.join(sorted(kinds))}"
+        )
+    for name, (_, schema) in sorted(kinds.items()):
+        if args.kind in (None, name):
+            print(f"kind = {name!r}")
+            print("\n".join(describe_schema({**COMMON, **schema})))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``workbench`` console command; returns the exit code."""
+    args = build_parser().parse_args(argv)
     try:
+        if args.command in ("run", "reproduce", "identify", "kinds"):
+            import jax
+
+            # The workbench's references and calibrations are float64 throughout.
+            jax.config.update("jax_enable_x64", True)
         if args.command == "run":
             run_config(args.config, args.out)
         elif args.command == "reproduce":
-            folder = args.experiments or _default_experiments()
-            paths = sorted(folder.glob("*.toml"))
-            if not paths:
-                raise ConfigError(f"{folder}: no *.toml configs found")
-            keep = []
-            for p in paths:
-                data = load_toml(p)
-                if data.get("reproduce", True):
-                    keep.append(p)
-            run_configs(keep, args.out, report_title="Reproduction of the seed paper", retitle=True)
-            print(f"[workbench] report written to {args.out / 'report.md'}")
+            _reproduce(args)
         elif args.command == "kinds":
-            for name, (_, schema) in sorted(runners().items()):
-                if args.kind in (None, name):
-                    print(f"kind = {name!r}")
-                    print("\n".join(describe_schema({**COMMON, **schema})))
+            _kinds(args)
         else:
             return int(args.func(args) or 0)
     except BrokenPipeError:
@@ -206,8 +297,15 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         return 0
     except (ConfigError, CompareError) as exc:
+        if args.debug:
+            raise
         print(f"workbench: error: {exc}", file=sys.stderr)
         return 2
+    except RunError as exc:
+        if args.debug:
+            raise
+        print(f"workbench: run failed: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

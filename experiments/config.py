@@ -14,11 +14,29 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ConfigError", "Field", "Tagged", "load_toml", "validate"]
+__all__ = [
+    "MAX_DURATION_S",
+    "ConfigError",
+    "Field",
+    "RunError",
+    "Tagged",
+    "duration_field",
+    "load_toml",
+    "validate",
+]
+
+# Longest simulated run a config may ask for [s] (an hour of driving); the memory a run
+# needs is checked as well, before it starts (workbench.simulate.check_memory).
+MAX_DURATION_S = 3600.0
 
 
 class ConfigError(ValueError):
     """A config file is malformed; the message names the file and the key."""
+
+
+class RunError(RuntimeError):
+    """A run failed at run time (a diverged simulation); the message names the config,
+    the experiment and what failed. The command line exits with code 1."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +71,11 @@ class Field:
         if not parts:
             parts.append(" or ".join(_type_name(t) for t in self.types))
         return "; ".join(parts)
+
+
+def duration_field(default: float, doc: str = "run length") -> Field:
+    """A simulated duration [s] in (0, :data:`MAX_DURATION_S`]."""
+    return Field((float,), default=default, lo=0.0, lo_open=True, hi=MAX_DURATION_S, doc=doc)
 
 
 @dataclass(frozen=True)
@@ -189,5 +212,16 @@ def load_toml(path: str | Path) -> dict:
             return tomllib.load(fh)
     except FileNotFoundError as exc:
         raise ConfigError(f"{path}: config file not found") from exc
+    except IsADirectoryError as exc:
+        raise ConfigError(f"{path}: is a folder; a config is a TOML file") from exc
+    except PermissionError as exc:
+        raise ConfigError(f"{path}: config file not readable (permission denied)") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}); "
+            "a config is a UTF-8 TOML file"
+        ) from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"{path}: config file cannot be read: {exc.strerror or exc}") from exc

@@ -50,7 +50,7 @@ from estimation.full_vehicle_kf import (
     run_scheduled,
 )
 from estimation.kalman import rts_smooth
-from experiments.config import ConfigError, Field
+from experiments.config import ConfigError, Field, duration_field
 from experiments.full_vehicle import (
     CONTROLLER_TABLE,
     PAPER_CONTROLLERS,
@@ -63,6 +63,7 @@ from experiments.full_vehicle import SENSOR_SCHEMA as ROAD_TEST_SENSORS
 from experiments.plants import (
     SIMULATION_SCHEMA,
     build_full_vehicle,
+    check_step,
     integration_substeps,
     plant_schema,
 )
@@ -139,7 +140,7 @@ CASE_SCHEMA = {
     ),
 }
 SCHEMA = {
-    "duration_s": Field((float,), default=20.0, lo=0.0, lo_open=True, doc="run length"),
+    "duration_s": duration_field(20.0),
     "settle_s": Field((float,), default=2.0, lo=0.0, doc="start excluded from every RMS"),
     "seeds": Field((int,), default=3, lo=1, hi=32, doc="road, noise and bias realisations"),
     "seed": Field((int,), default=0, lo=0, doc="base seed"),
@@ -249,7 +250,9 @@ class _EvalObserver(Observer):
         return (params, s_state, b_state, k_state), obs
 
 
-def _batched(plant, params, ctrls, roads, keys, specs, noises, sources, baseline, kalman, setup):
+def _batched(
+    plant, params, ctrls, roads, keys, specs, noises, sources, baseline, kalman, setup, labels
+):
     """The runs of one case through the one batched runner; the Kalman filter and the
     paper's estimator are shared (not batched), the sensors and their noise per run."""
     duration, control, integration, kalman_input = setup
@@ -265,6 +268,7 @@ def _batched(plant, params, ctrls, roads, keys, specs, noises, sources, baseline
         integration_rate_hz=integration,
         observers=Batched(observers, axes),
         keys=list(keys),
+        labels=labels,
     )
     return traj.signals, traj.states[..., 18:22]
 
@@ -407,6 +411,7 @@ def _run_case(cfg, source, case, veh, loops, plant, baseline):
         baseline,
         kalman,
         (float(T), float(sim["control_rate_hz"]), float(sim["integration_rate_hz"]), k["input"]),
+        [f"case {cid}, controller {lr.name!r}, road seed {cfg['seed'] + r}" for lr, r in runs],
     )
     sig = {key: np.asarray(val) for key, val in sig.items()}
     currents = np.asarray(currents)
@@ -502,6 +507,7 @@ def run_estimation(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     plant = FullVehicle.for_params(veh, signal_set="full")
     if FullVehicle.for_params(passive).bw_n != plant.bw_n:
         plant = FullVehicle(signal_set="full")
+    check_step(plant, [veh, passive], sim, source, s["rate_hz"])
     metrics: dict[str, dict[str, float]] = {n: {} for n in (*ESTIMATORS, *(r.name for r in loops))}
     per_case: dict[str, Any] = {}
     histories = {}

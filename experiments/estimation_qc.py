@@ -38,15 +38,17 @@ from experiments.controllers import BuildContext, build_controller, controller_s
 from experiments.plants import (
     SIMULATION_SCHEMA,
     build_quarter_car,
+    check_step,
     integration_substeps,
     plant_schema,
+    run_labels,
 )
 from experiments.quarter_car import ROAD_SCHEMA, make_roads
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.metrics import psd, reduction_ratio, rms
 from workbench.paper import CURRENT_LIMITS_A, SECTION51_SENSORS
-from workbench.quarter_car import QuarterCarObs
+from workbench.quarter_car import QuarterCar, QuarterCarObs
 from workbench.roads import iso8608_gd
 from workbench.sensors import (
     G0,
@@ -221,6 +223,7 @@ def run_estimation_quarter_car(cfg: dict, source: str):
             f"period); allowed: {rate}"
         )
     params = build_quarter_car(cfg, source)
+    check_step(QuarterCar(), params, sim, source)
     sensors = build_sensors(cfg["sensors"], source)
     gd = road_cfg["gd_m3"] if road_cfg["gd_m3"] is not None else iso8608_gd(road_cfg["class"])
     k = cfg["kalman"]
@@ -260,15 +263,30 @@ def run_estimation_quarter_car(cfg: dict, source: str):
     # compiled loop as the controlled one.
     first_name, (first_cfg, _) = next(iter(controllers.items()))
     passive = build_controller(dict(first_cfg, i_min_a=0.0, i_max_a=0.0), ctx)
-    tr_passive = run_observed_batch(params, passive, roads, seeds, duration, **run)
+    road_seeds = road_cfg["seeds"]
+    tr_passive = run_observed_batch(
+        params,
+        passive,
+        roads,
+        seeds,
+        duration,
+        labels=run_labels("passive", road_seeds, "road seed"),
+        **run,
+    )
     loops = {}
     for name, (_, controller) in controllers.items():
-        loops[name] = (
-            run_observed_batch(params, controller, roads, seeds, duration, **run),
+        loops[name] = tuple(
             run_observed_batch(
-                params, controller, roads, seeds, duration, observer=baseline, **run
-            ),
-            run_observed_batch(params, controller, roads, seeds, duration, observer=kalman, **run),
+                params,
+                controller,
+                roads,
+                seeds,
+                duration,
+                observer=obs,
+                labels=run_labels(f"{name}_{fed}", road_seeds, "road seed"),
+                **run,
+            )
+            for fed, obs in (("true", None), ("baseline", baseline), ("kalman", kalman))
         )
     # estimation errors on the motion of the first controller fed by the true states
     tr_true = loops[first_name][0]

@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from estimation.baseline import PaperEstimator, SensorObserver
-from experiments.config import ConfigError, Field, Tagged, validate
+from experiments.config import ConfigError, Field, Tagged, duration_field, validate
 from experiments.controllers import (
     BuildContext,
     build_controller,
@@ -34,6 +34,7 @@ from experiments.controllers import (
 from experiments.plants import (
     SIMULATION_SCHEMA,
     build_full_vehicle,
+    check_step,
     integration_substeps,
     plant_schema,
 )
@@ -191,13 +192,22 @@ def build_observer(cfg: dict, source: str) -> tuple[Any, float]:
 
 # -- batched simulation ----------------------------------------------------------------
 def run_batch(
-    plant, params_list, controllers, roads, keys, observer, duration_s, control, integration
+    plant,
+    params_list,
+    controllers,
+    roads,
+    keys,
+    observer,
+    duration_s,
+    control,
+    integration,
+    labels=None,
 ):
     """Simulate ``len(params_list)`` closed loops in one ``vmap``; returns numpy signals.
 
     A thin wrapper of :func:`workbench.batch.run_batch` (the one batched runner) that
     keeps only the signals (states are not stored); every run starts in static
-    equilibrium on its road.
+    equilibrium on its road; ``labels`` name the runs in a divergence error.
     """
     traj = run_closed_loops(
         plant,
@@ -210,6 +220,7 @@ def run_batch(
         observers=observer,
         keys=list(keys),
         keep_states=False,
+        labels=labels,
     )
     return {k: np.asarray(v) for k, v in traj.signals.items()}
 
@@ -274,7 +285,7 @@ PAPER_CONTROLLERS = (
     {"name": "combined", "type": "mixed"},
 )
 ROAD_TEST_SCHEMA = {
-    "duration_s": Field((float,), default=20.0, lo=0.0, lo_open=True, doc="run length"),
+    "duration_s": duration_field(20.0),
     "speed_kmh": Field((float,), default=None, doc="vehicle speed; default Table 5"),
     "repetitions": Field((int,), default=5, lo=1, hi=64, doc="road/noise realisations"),
     "seed": Field((int,), default=0, lo=0, doc="base seed"),
@@ -390,7 +401,7 @@ def simulate_road_test(
     if damper_scale != 1.0:
         veh = veh.replace(damper=_scaled_force(veh.damper, damper_scale))
         passive = passive.replace(damper=_scaled_force(passive.damper, damper_scale))
-    observer, _ = build_observer(cfg, source)
+    observer, sensor_rate = build_observer(cfg, source)
     sim = cfg["simulation"]
     n_rep = cfg["repetitions"]
     try:
@@ -413,13 +424,15 @@ def simulate_road_test(
     plant = FullVehicle.for_params(veh, signal_set="full")
     if FullVehicle.for_params(passive).bw_n != plant.bw_n:
         plant = FullVehicle(signal_set="full")
-    p_list, c_list, r_list, k_list = [], [], [], []
-    for vehicle, ctrl in runs.values():
+    check_step(plant, [veh, passive], sim, source, sensor_rate)
+    p_list, c_list, r_list, k_list, labels = [], [], [], [], []
+    for name, (vehicle, ctrl) in runs.items():
         for r in range(n_rep):
             p_list.append(vehicle)
             c_list.append(ctrl)
             r_list.append(roads[r])
             k_list.append(jax.random.PRNGKey(cfg["seed"] * 1000 + r))
+            labels.append(f"controller {name!r}, repetition {r} (road seed {cfg['seed'] + r})")
     sig = run_batch(
         plant,
         p_list,
@@ -430,6 +443,7 @@ def simulate_road_test(
         cfg["duration_s"],
         sim["control_rate_hz"],
         sim["integration_rate_hz"],
+        labels,
     )
     per_rep = {
         name: [trajectory_metrics(sig, i * n_rep + r) for r in range(n_rep)]
@@ -760,7 +774,7 @@ def appendix_d_table(cfg: dict, source: str) -> dict:
 
 
 APPENDIX_D_SCHEMA = {
-    "duration_s": Field((float,), default=10.0, lo=0.0, lo_open=True),
+    "duration_s": duration_field(10.0),
     "n_rho": Field((int,), default=11, lo=2, hi=101),
     "n_mu": Field((int,), default=11, lo=2, hi=101),
     "seeds": Field((int,), default=3, lo=1, hi=32, doc="white-noise realisations"),
@@ -782,7 +796,7 @@ APPENDIX_D_SCHEMA = {
 def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Peak body acceleration over a rho x mu grid (Appendix D)."""
     veh, _ = build_full_vehicle(cfg, source)
-    observer, _ = build_observer(cfg, source)
+    observer, sensor_rate = build_observer(cfg, source)
     sim, c = cfg["simulation"], appendix_d_table(cfg, source)
     rhos = np.linspace(0.0, 1.0, cfg["n_rho"])
     mus = np.linspace(0.0, 1.0, cfg["n_mu"])
@@ -802,6 +816,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     except ParameterError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
     plant = FullVehicle.for_params(veh, signal_set="body_acc")
+    check_step(plant, veh, sim, source, sensor_rate)
     ctx = BuildContext("full_vehicle", veh, source, "controllers[0]")
     grid_ctrls = [
         build_controller({**c, "rho": float(r), "mu": float(u)}, ctx) for r in rhos for u in mus
@@ -820,6 +835,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             cfg["duration_s"],
             sim["control_rate_hz"],
             sim["integration_rate_hz"],
+            [f"rho = {r:g}, mu = {u:g}, road seed {cfg['seed'] + s}" for r in rhos for u in mus],
         )
         acc = sig["body_acc"]
         peaks[s] = np.max(np.abs(acc), axis=1).reshape(len(rhos), len(mus))

@@ -267,6 +267,11 @@ def _loop_metrics(ds: Dataset, yhat: np.ndarray, thr: float) -> dict[str, float]
     }
 
 
+def _timing(t_start: float, res: FitResult, **others: float) -> dict[str, float]:
+    """Wall-clock times [s] of the kind and its fits (``timing.json``, not the metrics)."""
+    return {"identify_s": time.perf_counter() - t_start, "fit_s": res.time_s, **others}
+
+
 @register_kind("identify_rig_synthetic", RIG_SCHEMA)
 @_in_x64
 def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
@@ -329,30 +334,31 @@ def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
     recovered = all(abs(e) <= tol for e in rel_err.values())
 
     fits: dict[str, Any] = {}
+    fit_times: dict[str, float] = {}
     if cfg["fit_n_free"] and "n" not in fcfg["free"]:
         fcfg_n = dict(fcfg, free=[*fcfg["free"], "n"], start={})
         init_n = _start_values(model, truth, fcfg_n, cfg["start_offset_pct"], source)
         init_n["n"] = truth["n"] * (1.0 + cfg["start_offset_pct"] / 100.0)
         res_n, _ = _run_fit(model, data, fcfg_n, source, init_n)
         err_n = {k: 100.0 * (res_n.params[k] - truth[k]) / abs(truth[k]) for k in res_n.free}
+        fit_times["fit_n_free_s"] = res_n.time_s
         fits["n_free"] = {
             "params": res_n.params,
             "stderr": res_n.stderr,
             "rel_error_pct": err_n,
             "recovered": all(abs(e) <= tol for e in err_n.values()),
-            "time_s": res_n.time_s,
             "start": {k: init_n[k] for k in res_n.free},
         }
     if cfg["compare_tanh"]:
         tanh = HyperbolicTangent()
         res_t, prob_t = fit(tanh, data, weighting=fcfg["weighting"], max_iter=200)
+        fit_times["fit_hyperbolic_tangent_s"] = res_t.time_s
         preds_t = prob_t.predictions(prob_t.space.vector(res_t.params))
         loops_t = [_loop_metrics(d, preds_t[d.name], thr) for d in data]
         fits["hyperbolic_tangent"] = {
             "params": res_t.params,
             "stderr": res_t.stderr,
             "loops": loops_t,
-            "time_s": res_t.time_s,
         }
 
     # Table 2 has no unit; compare with both readings: fraction (x100 %) and percent.
@@ -414,7 +420,6 @@ def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
             "force_noise_rel_peak": protocol.force_noise_rel,
             "n_samples": int(sum(d.n for d in data)),
         },
-        "time_s": time.perf_counter() - t_start,
     }
 
     md = [f"## {cfg['title'] or cfg['name']}\n"]
@@ -483,7 +488,7 @@ def run_rig_synthetic(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
             "(it has no hysteretic state, so it cannot follow the Bouc-Wen loops as closely).\n"
         )
     md.append("\n![loops](loops.png)\n\n![residuals](residuals.png)\n")
-    return ExperimentResult(cfg["name"], "\n".join(md), metrics)
+    return ExperimentResult(cfg["name"], "\n".join(md), metrics, _timing(t_start, res, **fit_times))
 
 
 # ============================================================== Bouc-Wen benchmark
@@ -530,11 +535,18 @@ def _multisine_steady(
 
 @_in_x64
 def evaluate_boucwen_benchmark(
-    folder: Path, model: BoucWenOscillator, values: dict, warmup: int
+    folder: Path,
+    model: BoucWenOscillator,
+    values: dict,
+    warmup: int,
+    tests: dict[str, Dataset] | None = None,
 ) -> dict[str, Any]:
-    """Free-run e_RMS on the two test records (benchmark spec, section 5)."""
-    ms = load_boucwen_test(folder, "multisine")
-    sw = load_boucwen_test(folder, "sinesweep")
+    """Free-run e_RMS on the two test records (benchmark spec, section 5); ``tests`` are
+    the records already loaded (``{"multisine": ..., "sinesweep": ...}``), else they are
+    read from ``folder``."""
+    if tests is None:
+        tests = {w: load_boucwen_test(folder, w) for w in ("multisine", "sinesweep")}
+    ms, sw = tests["multisine"], tests["sinesweep"]
     y_ms = _multisine_steady(model, values, ms, warmup)
     y_sw = model.predict(values, sw)
     return {
@@ -551,6 +563,11 @@ def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
     folder = _data_path(source, cfg["data_dir"])
     if not (folder / "dynonet_train_multisine.npz").is_file():
         raise ConfigError(f"{source}: key 'data_dir': {folder} has no dynonet_train_multisine.npz")
+    # The test records are read and checked before the fit and used only after it.
+    try:
+        tests = {w: load_boucwen_test(folder, w) for w in ("multisine", "sinesweep")}
+    except DataError as exc:
+        raise ConfigError(f"{source}: key 'data_dir': {exc}") from exc
     res, prob, model, init = estimate_boucwen_benchmark(folder, cfg, source)
     truth = model.defaults()
     # beta scales gamma and delta: only beta*gamma and beta*delta are identifiable.
@@ -562,9 +579,10 @@ def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
         if "beta" not in res.free
         else None
     )
-    # Only now, with the estimate fixed, are the test records read.
-    ev = evaluate_boucwen_benchmark(folder, model, res.params, cfg["warmup_periods"])
-    ev_true = evaluate_boucwen_benchmark(folder, model, truth, cfg["warmup_periods"])
+    # Only now, with the estimate fixed, are the test records used.
+    warmup = cfg["warmup_periods"]
+    ev = evaluate_boucwen_benchmark(folder, model, res.params, warmup, tests=tests)
+    ev_true = evaluate_boucwen_benchmark(folder, model, truth, warmup, tests=tests)
     est = prob.datasets[0]
     y_est = prob.predictions(prob.space.vector(res.params))[est.name]
     e_ms, e_sw = ev["multisine"]["e_rms_m"], ev["sinesweep"]["e_rms_m"]
@@ -621,7 +639,6 @@ def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
         "fit": res.summary(),
         "identifiability_beta_free": ident,
         "n_estimation_samples": est.n,
-        "time_s": time.perf_counter() - t_start,
     }
     md = [f"## {cfg['title'] or cfg['name']}\n"]
     md.append(
@@ -664,7 +681,7 @@ def run_boucwen_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
             f"{ident['singular_values_rel'][-1]:.2e}, null direction {_null_text(ident)}.\n"
         )
     md.append("\n![multisine](test_multisine.png)\n\n![sweep](test_sinesweep.png)\n")
-    return ExperimentResult(cfg["name"], "\n".join(md), metrics)
+    return ExperimentResult(cfg["name"], "\n".join(md), metrics, _timing(t_start, res))
 
 
 # ============================================================== measured damper
@@ -701,19 +718,20 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
             raise ConfigError(f"{source}: key '{key}': file {p} not found")
     model = SpencerBoucWen(substeps=cfg["substeps"], command=cfg["command"])
     _check_fit_cfg(model, cfg["fit"], source)
-    try:
-        est = _load_measured(p_est, cfg["format"])
-    except DataError as exc:
-        raise ConfigError(f"{source}: key 'estimation': {exc}") from exc
+    # Both records are read and checked before the fit; the validation one is used only
+    # after it.
+    loaded = {}
+    for key, p in (("estimation", p_est), ("validation", p_val)):
+        try:
+            loaded[key] = _load_measured(p, cfg["format"])
+            loaded[key].require((*model.inputs(), model.output), f"{p}: {type(model).__name__}")
+        except DataError as exc:
+            raise ConfigError(f"{source}: key '{key}': {exc}") from exc
+    est, val = loaded["estimation"], loaded["validation"]
     published = model.defaults()
     init = dict(published)
     init.update({k: float(v) for k, v in cfg["fit"]["start"].items()})
     res, _ = _run_fit(model, [est], dict(cfg["fit"], start={}), source, init)
-    # The validation record is read only after the fit.
-    try:
-        val = _load_measured(p_val, cfg["format"])
-    except DataError as exc:
-        raise ConfigError(f"{source}: key 'validation': {exc}") from exc
     rows = {}
     preds = {}
     for label, values in (("identified", res.params), ("published", published)):
@@ -784,7 +802,6 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
         "validation_fit_ceiling_exact_before_clean_window": ceiling,
         "published_params": published,
         "fit": res.summary(),
-        "time_s": time.perf_counter() - t_start,
     }
     md = [f"## {cfg['title'] or cfg['name']}\n"]
     md.append(
@@ -833,7 +850,7 @@ def run_measured_damper(cfg: dict, source: str, out_dir: Path) -> ExperimentResu
     md.append("\n![estimation](force_estimation.png)\n\n![validation](force_validation.png)\n")
     if tail_share is not None:
         md.append("\n![validation end](force_validation_end.png)\n")
-    return ExperimentResult(cfg["name"], "\n".join(md), metrics)
+    return ExperimentResult(cfg["name"], "\n".join(md), metrics, _timing(t_start, res))
 
 
 IDENTIFY_KINDS = (

@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 from experiments.config import ConfigError, load_toml
-from experiments.registry import register_command
 
 __all__ = ["add_identify_command", "identify"]
 
@@ -28,7 +27,6 @@ def identify(args: argparse.Namespace) -> int:
     return 0
 
 
-@register_command("identify")
 def add_identify_command(subparsers) -> None:
     """Add the ``identify`` sub-command to the workbench CLI."""
     p = subparsers.add_parser("identify", help="fit damper / benchmark models to data")

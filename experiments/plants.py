@@ -44,7 +44,7 @@ from workbench.quarter_car import (
     SECTION41_SWAPPED,
     QuarterCarParams,
 )
-from workbench.simulate import INTEGRATION_RATE_HZ
+from workbench.simulate import INTEGRATION_RATE_HZ, StepTooCoarse, check_integration_step
 
 __all__ = [
     "DAMPER_KEYS",
@@ -55,10 +55,12 @@ __all__ = [
     "build_damper",
     "build_full_vehicle",
     "build_quarter_car",
+    "check_step",
     "damper_set",
     "damper_set_names",
     "integration_substeps",
     "plant_schema",
+    "run_labels",
     "upgrade_legacy_tables",
 ]
 
@@ -235,6 +237,31 @@ def integration_substeps(
             f"is not an integer multiple of {what} = {rate:g} Hz"
         )
     return n
+
+
+def check_step(plant, params: Any, sim: dict, source: str, sensor_rate_hz: float | None = None):
+    """The integration rate of ``[simulation]`` against the plant's fastest mode at each
+    of ``params`` (one set or a list): RK4 stable at
+    :data:`workbench.simulate.RK4_STEP_MARGIN` times the step, else a config error naming
+    the key and the smallest rate that works (:func:`workbench.simulate.check_integration_step`)."""
+    rate = sim["control_rate_hz"] if sensor_rate_hz is None else sensor_rate_hz
+    for par in params if isinstance(params, list | tuple) else [params]:
+        try:
+            check_integration_step(
+                plant,
+                par,
+                sim["integration_rate_hz"],
+                sensor_rate_hz=rate,
+                rate_name="'simulation.integration_rate_hz'",
+            )
+        except StepTooCoarse as exc:
+            raise ConfigError(f"{source}: key {exc}") from exc
+
+
+def run_labels(controller: str, seeds, what: str = "seed") -> list[str]:
+    """One name per run of ``controller`` over ``seeds``, for the error of a run that
+    blows up (``run_batch(labels=...)``)."""
+    return [f"controller {controller!r}, {what} {s}" for s in seeds]
 
 
 def _wrap(source: str, fn, *args, **kw):

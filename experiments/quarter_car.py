@@ -20,13 +20,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from estimation.evaluate import run_observed_batch
-from experiments.config import ConfigError, Field
+from experiments.config import ConfigError, Field, duration_field
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.plants import (
     SIMULATION_SCHEMA,
     build_quarter_car,
+    check_step,
     integration_substeps,
     plant_schema,
+    run_labels,
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
@@ -38,6 +40,7 @@ from workbench.paper import (
     SECTION51_SENSORS,
 )
 from workbench.quarter_car import (
+    QuarterCar,
     QuarterCarParams,
 )
 from workbench.roads import (
@@ -72,7 +75,7 @@ ROAD_SCHEMA = {
     "class": Field((str,), default=SECTION42_ROAD["road_class"], choices=tuple(ISO8608_CLASSES)),
     "gd_m3": Field(_num, default=None, **_pos, doc="overrides the class value"),
     "speed_kmh": Field(_num, default=SECTION42_ROAD["speed_kmh"], **_pos),
-    "duration_s": Field(_num, default=20.0, **_pos),
+    "duration_s": duration_field(20.0),
     "method": Field((str,), default="white_noise", choices=("white_noise", "harmonics")),
     "n1_per_m": Field(_num, default=0.011, **_pos),
     "paper_eq12_scaling": Field((bool,), default=False),
@@ -122,10 +125,12 @@ def run_quarter_car_batch(
     *,
     control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     substeps: int = 5,
+    labels=None,
 ):
     """Closed loops over the batch of roads (``roads.values`` stacked on the first axis);
     the car starts in static equilibrium on each road's first height (true states:
-    :func:`estimation.evaluate.run_observed_batch` without an observer)."""
+    :func:`estimation.evaluate.run_observed_batch` without an observer); ``labels`` name
+    the runs in a divergence error."""
     n = roads.values.shape[0]
     return run_observed_batch(
         params,
@@ -135,6 +140,7 @@ def run_quarter_car_batch(
         duration,
         control_rate_hz=control_rate_hz,
         substeps=substeps,
+        labels=labels,
     )
 
 
@@ -256,8 +262,9 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
             raise ConfigError(f"{source}: key 'controllers[{i}].name' = {c['name']!r} repeats")
         ctx = BuildContext("quarter_car", params, source, f"controllers[{i}]")
         controllers[c["name"]] = build_controller(c, ctx)
-    roads = make_roads(cfg["road"])
     sim = cfg["simulation"]
+    check_step(QuarterCar(), params, sim, source)
+    roads = make_roads(cfg["road"])
     fs = sim["control_rate_hz"]
     metrics, trajs = {}, {}
     for name, ctrl in controllers.items():
@@ -268,6 +275,7 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
             cfg["road"]["duration_s"],
             control_rate_hz=fs,
             substeps=integration_substeps(sim, source),
+            labels=run_labels(name, cfg["road"]["seeds"], "road seed"),
         )
         trajs[name] = tr
         metrics[name] = batch_metrics(tr, fs)

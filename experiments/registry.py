@@ -1,4 +1,4 @@
-"""Experiment kinds and extra CLI sub-commands.
+"""Experiment kinds.
 
 A config file names its ``kind``; the runner registered under that name turns
 the validated config into a results folder. Each kind module of this package
@@ -12,10 +12,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["commands", "load_kinds", "register_command", "register_kind", "runners"]
+__all__ = ["load_kinds", "register_kind", "runners"]
 
 _KINDS: dict[str, tuple[Callable[..., Any], dict]] = {}
-_COMMANDS: dict[str, Callable[[Any], None]] = {}
 
 
 def register_kind(name: str, schema: dict):
@@ -32,25 +31,14 @@ def register_kind(name: str, schema: dict):
     return deco
 
 
-def register_command(name: str):
-    """Decorator: register ``add(subparsers)`` that adds a CLI sub-command."""
-
-    def deco(fn):
-        _COMMANDS[name] = fn
-        return fn
-
-    return deco
-
-
 def load_kinds() -> None:
-    """Import every experiment-kind module, which registers its kinds and commands."""
+    """Import every experiment-kind module, which registers its kinds."""
     # Imported here, not at the top: each of these modules imports this one.
     from experiments import (  # noqa: F401
         estimation_full_vehicle,
         estimation_qc,
         full_vehicle,
         identify,
-        identify_cli,
         quarter_car,
         table3,
     )
@@ -59,8 +47,3 @@ def load_kinds() -> None:
 def runners() -> dict[str, tuple[Callable[..., Any], dict]]:
     """Registered experiment kinds."""
     return dict(_KINDS)
-
-
-def commands() -> dict[str, Callable[[Any], None]]:
-    """Registered extra CLI sub-commands."""
-    return dict(_COMMANDS)

@@ -30,6 +30,7 @@ import numpy as np
 __all__ = [
     "ExperimentResult",
     "atomic_write_text",
+    "clean_leftovers",
     "commit_dir",
     "merge_report",
     "results_lock",
@@ -40,11 +41,29 @@ __all__ = [
 
 @dataclass
 class ExperimentResult:
-    """What a runner hands back: its name, a report block and its metrics."""
+    """What a runner hands back: its name, a report block, its metrics and timings.
+
+    ``metrics`` (written to ``metrics.json``) depend only on the config and the seeds, so
+    two runs give identical files; wall-clock times [s] go to ``timing`` (written to
+    ``timing.json`` with the experiment's total ``run_s``).
+    """
 
     name: str
     report_md: str
     metrics: dict[str, Any] = field(default_factory=dict)
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _apply_umask(path: Path, mode: int) -> None:
+    """``tempfile`` creates private files (0600) and folders (0700); results get the
+    permissions any other file of the user gets."""
+    os.chmod(path, mode & ~_umask())
 
 
 def _jsonable(obj: Any) -> Any:
@@ -67,8 +86,9 @@ def atomic_write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as fh:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
+        _apply_umask(Path(tmp), 0o666)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -81,9 +101,49 @@ def write_json(path: Path, obj: Any) -> None:
 
 
 def staging_dir(parent: Path, name: str) -> Path:
-    """A fresh hidden folder in ``parent`` to build ``name`` in."""
+    """A fresh hidden folder ``.NAME.partial-PID-XXXX`` in ``parent`` to build ``name`` in
+    (the process id lets a later run tell a leftover from a folder still being written)."""
     parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{name}.partial-", dir=parent))
+    stage = Path(tempfile.mkdtemp(prefix=f".{name}.partial-{os.getpid()}-", dir=parent))
+    _apply_umask(stage, 0o777)
+    return stage
+
+
+_LEFTOVER = re.compile(r"^\..+\.(?:partial|old)-(?P<pid>\d+)(?:-.*)?$")
+_LEGACY_PARTIAL = re.compile(r"^\..+\.partial-[^-]*$")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def clean_leftovers(folder: Path) -> tuple[list[str], list[str]]:
+    """Remove the staging folders that killed runs left in ``folder``.
+
+    A ``.NAME.partial-PID-*`` or ``.NAME.old-PID`` folder whose process ``PID`` no longer
+    runs is removed; one of a process that still runs is kept (it may be writing). A
+    staging folder without a process id (an older version's) is only reported.
+    Returns ``(removed, reported)`` folder names.
+    """
+    removed, reported = [], []
+    if not folder.is_dir():
+        return removed, reported
+    for entry in sorted(folder.iterdir()):
+        if not entry.is_dir() or entry.is_symlink():
+            continue
+        m = _LEFTOVER.match(entry.name)
+        if m and int(m["pid"]) != os.getpid() and not _alive(int(m["pid"])):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry.name)
+        elif not m and _LEGACY_PARTIAL.match(entry.name):
+            reported.append(entry.name)
+    return removed, reported
 
 
 def commit_dir(staging: Path, final: Path) -> None:

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import ConfigError, Field
-from experiments.plants import SIMULATION_SCHEMA, integration_substeps
+from experiments.plants import SIMULATION_SCHEMA, check_step, integration_substeps, run_labels
 from experiments.quarter_car import (
     METRIC_NAMES,
     ROAD_SCHEMA,
@@ -240,6 +240,7 @@ def _evaluate(params, gd, road_cfg, seeds, sim) -> tuple[dict, dict]:
             road_cfg["duration_s"],
             control_rate_hz=sim["control_rate_hz"],
             substeps=sim["substeps"],
+            labels=run_labels(name, seeds, "road seed"),
         )
         out[name] = batch_metrics(tr, sim["control_rate_hz"])
         trajs[name] = tr
@@ -277,6 +278,10 @@ def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
         jnp.array([cal["gd_bounds_m3"][0], cal["alpha_bounds_n"][0], cal["tau_bounds_s"][0]]),
         jnp.array([cal["gd_bounds_m3"][1], cal["alpha_bounds_n"][1], cal["tau_bounds_s"][1]]),
     )
+    # the fastest coil lag the calibration may reach
+    for a in cal["assignments"]:
+        fastest = _params(ASSIGNMENTS[a], cal["alpha_bounds_n"][1], cal["tau_bounds_s"][0])
+        check_step(QuarterCar(), fastest, cfg["simulation"], source)
     unit = _unit_roads(road, road["seeds"])
     fits = {}
     for a in cal["assignments"]:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import csv
 import math
 import re
+import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -252,9 +254,18 @@ def _build(
             )
         arr = np.asarray(raw[key], dtype=float).squeeze()
         data[col] = arr * unit_factor(col, units.get(col, SI_UNITS[col]))
+    if not data:
+        raise DataError(
+            f"{source}: no column of the dataset found; the file has: "
+            f"{', '.join(sorted(raw)) or 'nothing'}; allowed names: {', '.join(SI_UNITS)} "
+            "(units in brackets in a CSV header, such as 'x [mm]')"
+        )
     if "t" not in data:
         if fs is None:
-            raise DataError(f"{source}: no time column and no sampling rate fs given")
+            raise DataError(
+                f"{source}: no time column 't' and no sampling rate fs given; the file has: "
+                f"{', '.join(sorted(raw))}; allowed names: {', '.join(SI_UNITS)}"
+            )
         n = max((a.size for a in data.values()), default=0)
         data["t"] = np.arange(n) / float(fs)
     return Dataset(fs=fs, name=name, meta={"source": source}, **data)
@@ -287,8 +298,13 @@ def load_npz(
         Sampling rate [Hz]; taken from a scalar ``fs`` array in the file when omitted.
     """
     path = _existing(path)
-    with np.load(path) as npz:
-        raw = {k: np.asarray(npz[k]) for k in npz.files}
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            raw = {k: np.asarray(npz[k]) for k in npz.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise DataError(f"{path}: not a readable .npz file (truncated or corrupt?): {exc}") from exc
+    if not isinstance(raw, dict):  # pragma: no cover - np.load of a plain .npy
+        raise DataError(f"{path}: not an .npz archive")
     if columns is None:
         columns = {c: c for c in SI_UNITS if c in raw}
     if fs is None and "fs" in raw and np.asarray(raw["fs"]).size == 1:
@@ -306,7 +322,10 @@ def load_mat(
 ) -> Dataset:
     """Load a MATLAB ``.mat`` file (arguments as :func:`load_npz`)."""
     path = _existing(path)
-    mat = scipy.io.loadmat(path)
+    try:
+        mat = scipy.io.loadmat(path)
+    except (OSError, ValueError, TypeError, EOFError, zlib.error) as exc:
+        raise DataError(f"{path}: not a readable .mat file (truncated or corrupt?): {exc}") from exc
     raw = {k: np.asarray(v) for k, v in mat.items() if not k.startswith("__")}
     if columns is None:
         columns = {c: c for c in SI_UNITS if c in raw}
@@ -316,6 +335,14 @@ def load_mat(
 
 
 _HEADER_UNIT = re.compile(r"^\s*([^\[\]]+?)\s*\[\s*([^\[\]]+?)\s*\]\s*$")
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def load_csv(
@@ -333,11 +360,18 @@ def load_csv(
     ``units`` take precedence. Other arguments as :func:`load_npz`.
     """
     path = _existing(path)
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh, delimiter=delimiter))
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh, delimiter=delimiter))
+    except UnicodeDecodeError as exc:
+        raise DataError(
+            f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})"
+        ) from exc
+    except (OSError, csv.Error) as exc:
+        raise DataError(f"{path}: cannot be read as CSV: {exc}") from exc
     if len(rows) < 2:
         raise DataError(f"{path}: a CSV needs a header row and at least one data row")
-    header, body = rows[0], [r for r in rows[1:] if r]
+    header = rows[0]
     names, header_units = [], {}
     for h in header:
         m = _HEADER_UNIT.match(h)
@@ -345,12 +379,25 @@ def load_csv(
         names.append(key)
         if m:
             header_units[key] = m.group(2)
-    try:
-        table = np.array([[float(c) for c in r] for r in body], dtype=float)
-    except ValueError as exc:
-        raise DataError(f"{path}: non-numeric entry in the data rows: {exc}") from exc
-    if table.ndim != 2 or table.shape[1] != len(names):
-        raise DataError(f"{path}: every row needs {len(names)} fields like the header")
+    table_rows = []
+    for line, r in enumerate(rows[1:], start=2):  # line 1 is the header
+        if not r:
+            continue
+        if len(r) != len(names):
+            raise DataError(
+                f"{path}: row {line} has {len(r)} fields; the header has {len(names)} "
+                f"({', '.join(names)})"
+            )
+        try:
+            table_rows.append([float(c) for c in r])
+        except ValueError:
+            col = next(i for i, c in enumerate(r) if not _is_float(c))
+            raise DataError(
+                f"{path}: row {line}, column {names[col]!r}: {r[col]!r} is not a number"
+            ) from None
+    if not table_rows:
+        raise DataError(f"{path}: a CSV needs a header row and at least one data row")
+    table = np.array(table_rows, dtype=float)
     raw = {k: table[:, i] for i, k in enumerate(names)}
     if columns is None:
         columns = {c: c for c in SI_UNITS if c in raw}

@@ -463,7 +463,8 @@ class FitResult:
     at_bound: tuple[str, ...] = ()
 
     def summary(self) -> dict:
-        """JSON-ready summary (no arrays larger than p x p)."""
+        """JSON-ready summary (no arrays larger than p x p); deterministic: the wall-clock
+        ``time_s`` is left out."""
         cov = self.covariance
         out = {
             "model": self.model,
@@ -475,7 +476,6 @@ class FitResult:
             "n_fev": self.n_fev,
             "n_jev": self.n_jev,
             "message": self.message,
-            "time_s": self.time_s,
             "start_costs": self.start_costs,
             "best_start": self.best_start,
             "stderr": self.stderr,

@@ -9,9 +9,8 @@ from pathlib import Path
 import pytest
 
 from experiments.cli import main, parse_config, run_config
-from experiments.config import ConfigError
+from experiments.config import ConfigError, RunError
 from experiments.registry import load_kinds
-from workbench.simulate import SimulationDiverged
 
 load_kinds()
 
@@ -154,24 +153,52 @@ def test_run_writes_output_contract(tmp_path):
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
 
 
+# A road a thousand times rougher than class H (G_d = 100 m^3 against 4.2e-2 m^3 at the
+# top of ISO 8608's class H): its stationary height has a standard deviation of about
+# 12 m, so the body leaves its 2 m state limit (QuarterCar.state_limits) within the run.
+ROUGH = edit('class = "B"', 'class = "B"\ngd_m3 = 100.0').replace(
+    "duration_s = 1.0", "duration_s = 5.0"
+)
+
+
 def test_failed_run_leaves_no_results_folder(tmp_path):
-    # 10 Hz control with one RK4 step per period: h = 0.1 s is outside RK4's stability
-    # region for the 7 Hz wheel mode (omega h = 4.4 > 2.8), so the loop blows up.
-    text = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
-    text = text.replace("duration_s = 1.0", "duration_s = 20.0")
     out = tmp_path / "results"
-    with pytest.raises(SimulationDiverged, match=r"diverged at t = .* s .*state = "):
-        run_config(write(tmp_path, text), out)
+    with pytest.raises(
+        RunError,
+        match=r"experiment 'case'.*controller 'passive', road seed 0.*"
+        r"diverged at t = .* s .*limit \|z_[su]\| <= 2.*state = ",
+    ):
+        run_config(write(tmp_path, ROUGH), out)
     assert not out.exists()
+
+
+def test_step_too_coarse_for_the_wheel_mode_is_a_config_error(tmp_path):
+    # 10 Hz control with one RK4 step per period: h = 0.1 s is outside RK4's stability
+    # region for the 7 Hz wheel mode (omega h = 4.4 > 2.8). With the margin of 8
+    # (RK4_STEP_MARGIN) the rate must reach 8 |lambda| / 2.94 = 121 Hz (2.94: RK4's bound
+    # on this damped mode's ray): 130 Hz is the smallest whole multiple of the 10 Hz
+    # control rate.
+    text = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
+    out = tmp_path / "results"
+    with pytest.raises(ConfigError) as info:
+        run_config(write(tmp_path, text), out)
+    msg = str(info.value)
+    assert "case.toml: key 'simulation.integration_rate_hz' = 10 Hz is too low" in msg
+    assert "7.078 Hz" in msg and "allowed: 'simulation.integration_rate_hz' >= 130" in msg
+    assert not out.exists()
+    run_config(
+        write(tmp_path, text.replace("integration_rate_hz = 10.0", "integration_rate_hz = 130.0")),
+        out,
+    )
+    assert (out / "case" / "metrics.json").is_file()
 
 
 def test_failed_run_keeps_older_results_untouched(tmp_path):
     out = tmp_path / "results"
     run_config(write(tmp_path, BASE), out)
     before = (out / "case" / "metrics.json").read_text()
-    bad = BASE + "\n[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
-    with pytest.raises(SimulationDiverged):
-        run_config(write(tmp_path, bad.replace("duration_s = 1.0", "duration_s = 20.0")), out)
+    with pytest.raises(RunError):
+        run_config(write(tmp_path, ROUGH), out)
     assert (out / "case" / "metrics.json").read_text() == before
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
 

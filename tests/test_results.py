@@ -12,9 +12,8 @@ from pathlib import Path
 import pytest
 
 from experiments.cli import main, parse_config, run_configs
-from experiments.config import ConfigError
+from experiments.config import ConfigError, RunError
 from experiments.registry import load_kinds
-from workbench.simulate import SimulationDiverged
 
 load_kinds()
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,9 +31,6 @@ name = "sky-hook"
 type = "skyhook"
 {extra}
 """
-# 10 Hz control with one RK4 step per period: unstable for the 7 Hz wheel mode
-# (tests/test_config.py), so the run diverges.
-DIVERGES = "[simulation]\ncontrol_rate_hz = 10.0\nintegration_rate_hz = 10.0\n"
 
 
 def write(folder: Path, stem: str, *, title="t", order=100, name=None, extra="") -> Path:
@@ -94,13 +90,14 @@ def test_text_of_an_older_report_is_kept(tmp_path):
 
 def test_a_failing_config_keeps_the_finished_experiments_and_is_named(tmp_path, capsys):
     good = write(tmp_path, "good", title="Good", order=1)
-    bad = write(tmp_path, "bad", order=2, extra=DIVERGES).read_text()
+    bad = write(tmp_path, "bad", order=2).read_text()
     bad_path = tmp_path / "bad.toml"
-    bad_path.write_text(bad.replace("duration_s = 0.5", "duration_s = 20.0"))
+    # a road far rougher than ISO class H (tests/test_config.py, ROUGH): the run diverges
+    rough = bad.replace("[road]\n", "[road]\ngd_m3 = 100.0\n").replace("= 0.5", "= 5.0")
+    bad_path.write_text(rough)
     out = tmp_path / "results"
-    with pytest.raises(SimulationDiverged) as info:
+    with pytest.raises(RunError, match=f"{bad_path}: experiment 'bad': controller 'sky-hook'"):
         run_configs([good, bad_path], out, report_title="r")
-    assert f"while running {bad_path}" in info.value.__notes__
     err = capsys.readouterr().err
     assert f"bad: failed ({bad_path}); kept: good" in err
     assert (out / "good" / "metrics.json").exists() and not (out / "bad").exists()

@@ -23,9 +23,13 @@ from workbench.simulate import (
     INTEGRATION_RATE_HZ,
     ControlContext,
     Trajectory,
+    check_memory,
     closed_loop,
     diverged_error,
     first_bad_step,
+    loop_timing,
+    state_limits,
+    warn_if_not_x64,
 )
 from workbench.validate import ParameterError
 
@@ -154,7 +158,7 @@ def _vmapped(plant, values, axes, setup):
             x0=x0,
             preview=preview,
         )
-        bad = first_bad_step(traj)
+        bad = first_bad_step(traj, state_limits(plant))
         at = (traj.states[jnp.maximum(bad, 0)], traj.states[jnp.maximum(bad - 1, 0)])
         if not keep_states:
             traj = traj._replace(states=None)
@@ -204,6 +208,25 @@ def _prepare(params, controllers, roads, observers, keys, x0, n):
     return tuple(vals), tuple(axes)
 
 
+def _n_runs(vals, axes) -> int:
+    sizes = _batch_sizes(Batched(vals, axes))
+    return int(sizes[0]) if sizes else 1
+
+
+def _first(tree, axes):
+    """Run 0's part of a (partly) batched pytree."""
+    if axes is None:
+        return tree
+    if axes == 0:
+        return jax.tree_util.tree_map(lambda v: v[0], tree)
+    return jax.tree_util.tree_map(
+        lambda ax, sub: sub if ax is None else jax.tree_util.tree_map(lambda v: v[0], sub),
+        axes,
+        tree,
+        is_leaf=lambda a: a is None,
+    )
+
+
 def _batch_sizes(item: Batched) -> list[int]:
     """Leading sizes of the batched parts of ``item`` (its axes are a tree prefix)."""
     axes, treedef = jax.tree_util.tree_flatten(item.axes, is_leaf=lambda a: a is None)
@@ -240,6 +263,7 @@ def run_batch(
     preview: bool = True,
     keep_states: bool = True,
     check: bool = True,
+    labels: Sequence[str] | None = None,
 ) -> Trajectory:
     """Closed loops over a batch; the trajectory has a leading run axis.
 
@@ -258,8 +282,24 @@ def run_batch(
     check : raise :class:`workbench.simulate.SimulationDiverged` naming the run, time
         and state when a run blows up. ``check=False`` makes the call pure (traceable),
         for use inside ``jax.grad``, ``jax.jacfwd`` or a user's ``jit``.
+    labels : one name per run for that error (such as ``"controller 'skyhook', seed
+        3"``); default ``"run i"``.
+
+    Raises
+    ------
+    ParameterError
+        For rates, durations or batch sizes that do not fit;
+        :class:`workbench.simulate.MemoryLimitError` for a batch past
+        :func:`workbench.simulate.memory_limit_bytes` (checked before anything runs).
     """
     vals, axes = _prepare(params, controllers, roads, observers, keys, x0, n)
+    n_runs = _n_runs(vals, axes)
+    if labels is not None and len(labels) != n_runs:
+        raise ParameterError(f"run_batch: labels has {len(labels)} items; expected {n_runs}")
+    observer0 = _first(vals[3], axes[3])
+    timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer0)
+    warn_if_not_x64()
+    check_memory(plant, _first(vals[0], axes[0]), timing.n_steps, n_runs)
     setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states)
     traj, bad, (x_bad, x_prev) = _run(plant, vals, axes, setup)
     if not check:
@@ -270,5 +310,6 @@ def run_batch(
         i = int(runs[0])
         k = int(bad[i])
         t = float(np.asarray(traj.t)[i, k])
-        raise diverged_error(t, k, x_bad[i], x_prev[i], plant, prefix=f"run {i}: ")
+        name = f"run {i}" if labels is None else labels[i]
+        raise diverged_error(t, k, x_bad[i], x_prev[i], plant, prefix=f"{name}: ")
     return traj

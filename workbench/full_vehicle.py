@@ -549,6 +549,11 @@ class FullVehicle(Plant):
         if self.bw_n is not None and not (isinstance(self.bw_n, int) and 1 <= self.bw_n <= 10):
             raise ParameterError(f"FullVehicle.bw_n = {self.bw_n!r} must be None or an int 1..10")
 
+    def state_limits(self) -> tuple[float, ...]:
+        """Heave and wheel travel 2 m, pitch and roll 1 rad (57 deg), velocities 50 m/s,
+        angular rates 50 rad/s, Bouc-Wen states 1e3, coil currents 100 A."""
+        return (2.0, 1.0, 1.0, *(2.0,) * 4, *(50.0,) * 7, *(1e3,) * 4, *(100.0,) * 4)
+
     @classmethod
     def for_params(cls, params: FullVehicleParams, signal_set: str = "full") -> FullVehicle:
         """A plant with ``bw_n`` set when the (concrete) damper exponent is an integer."""

@@ -26,7 +26,9 @@ import jax.numpy as jnp
 from workbench.linear import LinearModel
 from workbench.validate import ParameterError
 
-__all__ = ["Plant"]
+__all__ = ["STATE_LIMIT", "Plant"]
+
+STATE_LIMIT = 1e3  # default |state| bound (m, m/s, rad, A) of a plant without its own
 
 
 class Plant(eqx.Module):
@@ -86,6 +88,12 @@ class Plant(eqx.Module):
     @property
     def n_states(self) -> int:
         return len(self.state_names)
+
+    def state_limits(self) -> tuple[float, ...]:
+        """Bound on ``|x|`` per state entry (SI): a state beyond it, well outside anything a
+        car on a road can reach, is taken as a diverged integration. Concrete plants set
+        their own; the default is ``STATE_LIMIT`` = 1e3 for every entry."""
+        return (STATE_LIMIT,) * len(self.state_names)
 
     def state_index(self, name: str) -> int:
         """Position of the state called ``name`` in ``x``."""

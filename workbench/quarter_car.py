@@ -119,6 +119,10 @@ class QuarterCar(Plant):
     input_names: ClassVar[tuple[str, ...]] = ("current",)
     road_names: ClassVar[tuple[str, ...]] = ("road",)
 
+    def state_limits(self) -> tuple[float, ...]:
+        """2 m, 50 m/s, 1e3 for the Bouc-Wen state (its envelope is ~1.5), 100 A."""
+        return (2.0, 2.0, 50.0, 50.0, 1e3, 100.0)
+
     def rest_state(self, params: QuarterCarParams) -> jax.Array:
         """Static equilibrium, zero Bouc-Wen state, current at ``i_min``."""
         return jnp.zeros(6).at[5].set(params.damper.i_min)

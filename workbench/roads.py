@@ -61,12 +61,14 @@ def iso8608_band(road_class: str) -> tuple[float, float]:
 class SampledRoad(eqx.Module):
     """Road displacement sampled every ``dt`` seconds, linearly interpolated.
 
-    ``values`` has shape ``(n,)`` for one track or ``(n, k)`` for ``k`` wheels.
-    Beyond the last sample the last value is held.
+    ``values`` has shape ``(n,)`` for one track or ``(n, k)`` for ``k`` wheels. The
+    simulator refuses a run longer than :attr:`duration` unless ``extend`` is true,
+    which holds the last value beyond the last sample.
     """
 
     values: jax.Array
     dt: float = eqx.field(static=True)
+    extend: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t: jax.Array) -> jax.Array:
         s = t / self.dt

@@ -29,6 +29,8 @@ from __future__ import annotations
 import functools
 import inspect
 import math
+import os
+import warnings
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -38,36 +40,69 @@ import numpy as np
 
 import workbench._xla_flags  # noqa: F401  (must precede the first JAX computation)
 from workbench.paper import SECTION51_SENSORS
+from workbench.plant import STATE_LIMIT
 from workbench.validate import ParameterError
 
 __all__ = [
     "INTEGRATION_RATE_HZ",
+    "RK4_STEP_MARGIN",
     "ControlContext",
     "HeldController",
     "LoopTiming",
+    "MemoryLimitError",
     "Observer",
     "SimulationDiverged",
+    "StepTooCoarse",
     "Trajectory",
     "TrueStateObserver",
     "check_finite",
+    "check_integration_step",
+    "check_memory",
     "check_rates",
+    "check_road_length",
     "closed_loop",
     "diverged_error",
+    "estimate_memory_bytes",
     "first_bad_step",
     "loop_timing",
+    "memory_limit_bytes",
     "rk4_step",
+    "rk4_step_limit",
     "simulate",
+    "state_limits",
+    "warn_if_not_x64",
 ]
 
 # Default RK4 rate [Hz]: 5 steps per 400 Hz control period.
 INTEGRATION_RATE_HZ = 2000.0
 
-STATE_LIMIT = 1e3  # |state| beyond this is taken as divergence (m, m/s, A)
+# The RK4 step must stay stable at this many times its length for every mode of the
+# linearisation: |h lambda| <= 0.35 for a lightly damped mode, which then loses under
+# 0.03 % of its amplitude per cycle to the integrator (at the stability bound itself,
+# RK4 damps such a mode by tens of percent per cycle and the results are silently wrong).
+RK4_STEP_MARGIN = 8.0
 SUBSTEP_UNROLL = 1  # unrolling substeps: no faster, reverse mode compiles ~10x slower
 
 
 class SimulationDiverged(RuntimeError):
     """The integration blew up; the message names the time and the state."""
+
+
+class StepTooCoarse(ParameterError):
+    """The integration step is too long for the plant's fastest mode.
+
+    ``min_rate_hz`` is the smallest integration rate [Hz] that passes
+    :func:`check_integration_step` (a whole multiple of the sensor rate when one
+    was given).
+    """
+
+    def __init__(self, message: str, min_rate_hz: float):
+        super().__init__(message)
+        self.min_rate_hz = min_rate_hz
+
+
+class MemoryLimitError(ParameterError):
+    """A run would need more memory than :func:`memory_limit_bytes` allows."""
 
 
 class Trajectory(NamedTuple):
@@ -148,6 +183,7 @@ class HeldController(eqx.Module):
     def step(self, state, obs, ctx: ControlContext):
         c_state, count, last = state
         new_c, u = self.inner.step(c_state, obs, ctx)
+        _check_command_shape(u, self.input_shape, type(self.inner).__name__)
         u = jnp.broadcast_to(jnp.asarray(u, dtype=jnp.result_type(obs.v_s)), self.input_shape)
         if self.hold == 1:
             return (new_c, count, u), u
@@ -262,6 +298,141 @@ def loop_timing(
     return LoopTiming(n_steps, dt, n_sub, hold, 1.0 / control)
 
 
+def rk4_step_limit(eigenvalues: Any) -> float:
+    """Longest step ``h`` [s] with ``|R(h lambda)| <= 1`` for every eigenvalue [1/s].
+
+    ``R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24`` is the stability function of classical
+    RK4. Eigenvalues in the right half-plane are taken on the imaginary axis (their
+    growth is the plant's, not the integrator's) and zero eigenvalues impose no
+    limit; ``inf`` when none does. Resolution: 1e-3 in ``|h lambda|``.
+    """
+    lam = np.ravel(np.asarray(eigenvalues, dtype=complex))
+    lam = np.minimum(lam.real, 0.0) + 1j * lam.imag
+    lam = lam[np.abs(lam) > 1e-9]
+    if lam.size == 0:
+        return math.inf
+    s = np.linspace(0.0, 4.0, 4001)[1:]  # |z| along each eigenvalue's ray
+    z = s[None, :] * (lam / np.abs(lam))[:, None]
+    bad = np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24) > 1.0 + 1e-12
+    k = np.argmax(bad, axis=1)
+    reach = np.where(bad.any(axis=1), np.where(k > 0, s[np.maximum(k - 1, 0)], 0.0), s[-1])
+    return float(np.min(reach / np.abs(lam)))
+
+
+def check_integration_step(
+    plant,
+    params,
+    integration_rate_hz: float,
+    *,
+    sensor_rate_hz: float | None = None,
+    margin: float = RK4_STEP_MARGIN,
+    rate_name: str = "integration_rate_hz",
+) -> float:
+    """Check the RK4 step against the plant's fastest mode; returns the smallest rate.
+
+    The modes are the eigenvalues of :meth:`Plant.linearize` at ``params`` (static
+    equilibrium on a level road, current at its initial value). The step
+    ``1 / integration_rate_hz`` must keep RK4 stable at ``margin`` times its length
+    (:data:`RK4_STEP_MARGIN`, 8). State-dependent rates that the linearisation at rest
+    does not see (the Bouc-Wen state at speed, tyre lift-off) are left to the state
+    limit of the loop.
+
+    Returns
+    -------
+    The smallest integration rate [Hz] that passes (rounded up to a whole multiple of
+    ``sensor_rate_hz`` when given).
+
+    Raises
+    ------
+    StepTooCoarse
+        If ``integration_rate_hz`` is below that rate; the message names
+        ``rate_name``, the mode and the smallest rate that works.
+    """
+    rate = _check_rate(rate_name, integration_rate_hz)
+    if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 1):
+        raise ParameterError(f"margin = {margin!r} must be a number >= 1")
+    lam = np.linalg.eigvals(np.asarray(plant.linearize(params).A, dtype=float))
+    h_lim = rk4_step_limit(lam)
+    need = margin / h_lim if math.isfinite(h_lim) else 0.0
+    base = None if sensor_rate_hz is None else _check_rate("sensor_rate_hz", sensor_rate_hz)
+    min_rate = need if base is None else base * max(1, math.ceil(need / base * (1 - 1e-12)))
+    if rate < need * (1 - 1e-12):
+        limits = [rk4_step_limit([v]) for v in lam]
+        fast = lam[int(np.argmin(limits))]
+        raise StepTooCoarse(
+            f"{rate_name} = {rate:g} Hz is too low for the fastest mode of the plant "
+            f"({abs(fast) / (2 * math.pi):.4g} Hz, eigenvalue {fast:.4g} 1/s of the "
+            f"linearisation at rest): RK4 must stay stable at {margin:g} times its step, "
+            f"which needs >= {need:.4g} Hz; allowed: {rate_name} >= {min_rate:g}"
+            + ("" if base is None else f" (a whole multiple of the sensor rate {base:g} Hz)"),
+            min_rate,
+        )
+    return min_rate
+
+
+_MEMORY_ENV = "WORKBENCH_MEMORY_LIMIT_GB"
+
+
+def memory_limit_bytes() -> int:
+    """Memory a run may take [bytes]: ``$WORKBENCH_MEMORY_LIMIT_GB`` GB if set, else half
+    of the machine's physical memory."""
+    env = os.environ.get(_MEMORY_ENV)
+    if env is not None:
+        try:
+            gb = float(env)
+        except ValueError:
+            gb = math.nan
+        if not (math.isfinite(gb) and gb > 0):
+            raise ParameterError(f"{_MEMORY_ENV} = {env!r} must be a number of GB > 0")
+        return int(gb * 1e9)
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2)
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return 8 * 10**9
+
+
+@functools.lru_cache(maxsize=256)
+def _values_per_step(plant, treedef, shapes) -> int:
+    params = jax.tree_util.tree_unflatten(treedef, [jax.ShapeDtypeStruct(s, float) for s in shapes])
+    n_x = len(plant.state_names)
+    x = jax.ShapeDtypeStruct((n_x,), float)
+    r = jax.ShapeDtypeStruct(jnp.shape(plant.road_array(0.0)), float)
+    sig = jax.eval_shape(plant.signals, x, x, r, params)
+    n_sig = sum(math.prod(v.shape) for v in jax.tree_util.tree_leaves(sig))
+    # states, their derivatives, commands, roads and signals, each stored per step
+    return 2 * n_x + len(plant.input_names) + 4 * len(plant.road_names) + n_sig
+
+
+def estimate_memory_bytes(plant, params, n_steps: int, n_runs: int = 1) -> int:
+    """Estimated peak memory [bytes] of ``n_runs`` closed loops of ``n_steps`` samples.
+
+    Counts the float64 arrays stored per sample (states, derivatives, commands, road
+    samples, output signals) and doubles them for the compiler's temporaries; good to
+    a factor of about 2.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    shapes = tuple(tuple(jnp.shape(v)) for v in leaves)
+    try:
+        per_step = _values_per_step(plant, treedef, shapes)
+    except TypeError:  # an unhashable plant: no cache
+        per_step = _values_per_step.__wrapped__(plant, treedef, shapes)
+    return int(2 * 8 * per_step * int(n_steps) * int(n_runs))
+
+
+def check_memory(plant, params, n_steps: int, n_runs: int = 1) -> int:
+    """The estimate of :func:`estimate_memory_bytes`; raises :class:`MemoryLimitError`
+    past :func:`memory_limit_bytes`, naming both and what sets them."""
+    need = estimate_memory_bytes(plant, params, n_steps, n_runs)
+    limit = memory_limit_bytes()
+    if need > limit:
+        raise MemoryLimitError(
+            f"{n_runs} run(s) of {n_steps} samples need about {need / 1e9:.3g} GB; the limit is "
+            f"{limit / 1e9:.3g} GB (half the physical memory, or ${_MEMORY_ENV}); shorten "
+            f"duration_s or run fewer cases at once"
+        )
+    return need
+
+
 def _input_shape(plant) -> tuple[int, ...]:
     names = getattr(plant, "input_names", ("current",))
     return () if len(names) == 1 else (len(names),)
@@ -298,7 +469,73 @@ def closed_loop(
     (Python numbers); everything else may be traced.
     """
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
+    check_road_length(road, duration_s)
     return _scan(plant, params, controller, road, timing, x0, observer, key, preview)
+
+
+_X64_WARNED = False
+
+
+def warn_if_not_x64() -> None:
+    """Warn once when 64-bit JAX was turned off after ``import workbench`` (which turns
+    it on): float32 runs give other numbers for the same seed."""
+    global _X64_WARNED
+    if not jax.config.jax_enable_x64 and not _X64_WARNED:
+        _X64_WARNED = True
+        warnings.warn(
+            "64-bit JAX is off (jax_enable_x64 = False): the workbench's models and "
+            "references are float64, and float32 runs give other numbers for the same "
+            "seed; turn it back on with jax.config.update('jax_enable_x64', True)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
+def check_road_length(road, duration_s: float) -> None:
+    """Refuse a road with a :attr:`duration` shorter than the run (unless it says
+    ``extend``); the simulator calls it for every run."""
+    covered = getattr(road, "duration", None)
+    if covered is None or getattr(road, "extend", False):
+        return
+    covered = float(covered)
+    if covered < duration_s * (1.0 - 1e-9):
+        raise ParameterError(
+            f"the road covers {covered:g} s but the run lasts duration_s = {duration_s:g} s; "
+            "give a longer road, or SampledRoad(..., extend=True) to hold its last value"
+        )
+
+
+def _check_shapes(plant, x0, r0) -> None:
+    name = type(plant).__name__
+    names = getattr(plant, "state_names", None)
+    if x0 is not None and names is not None and jnp.shape(x0) != (len(names),):
+        raise ParameterError(
+            f"x0 has shape {jnp.shape(x0)}; {name} expects ({len(names)},): {', '.join(names)}"
+        )
+    roads = getattr(plant, "road_names", None)
+    if roads is not None:
+        expected = () if len(roads) == 1 else (len(roads),)
+        shape = jnp.shape(r0)
+        try:
+            ok = jnp.broadcast_shapes(shape, expected) == expected
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ParameterError(
+                f"road(t) has shape {shape}; {name} expects {expected} ({', '.join(roads)})"
+            )
+
+
+def _check_command_shape(u, expected: tuple[int, ...], who: str) -> None:
+    try:
+        ok = jnp.broadcast_shapes(jnp.shape(u), expected) == expected
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ParameterError(
+            f"the controller's command has shape {jnp.shape(u)}; the plant expects "
+            f"{expected} (one current per damper) from {who}.step"
+        )
 
 
 def _preview(road, t, n: int, dt: float, on: bool):
@@ -314,7 +551,9 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
     n_steps, dt_control, n_substeps = timing.n_steps, timing.dt, timing.n_substeps
     # On the road: static equilibrium at the road's first height (a car at rest on a
     # level reference while the road starts elsewhere would take a tyre-force step).
-    x0 = plant.initial_state(params, road(0.0)) if x0 is None else x0
+    r0 = road(0.0)
+    _check_shapes(plant, x0, r0)
+    x0 = plant.initial_state(params, r0) if x0 is None else jnp.asarray(x0)
     h = dt_control / n_substeps
     road_at = jax.vmap(road)
     n_preview = int(getattr(controller, "preview_steps", 0))
@@ -328,6 +567,7 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
         o_state, obs = observer.step(o_state, plant, x, xdot, r, t, jax.random.fold_in(key, k))
         ctx = ControlContext(t, _preview(road, t, n_preview, timing.control_dt, preview))
         c_state, u = controller.step(c_state, obs, ctx)
+        _check_command_shape(u, _input_shape(plant), type(controller).__name__)
         u = jnp.asarray(u, dtype=x.dtype)
 
         def substep(xj, r3):
@@ -350,8 +590,19 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
     return Trajectory(t, xs, us, sigs)
 
 
-def first_bad_step(traj: Trajectory, limit: float = STATE_LIMIT) -> jax.Array:
-    """Index of the first control step with a non-finite or huge state or signal, else -1."""
+def state_limits(plant) -> np.ndarray:
+    """Bound on ``|x|`` per state entry (:meth:`Plant.state_limits`; ``STATE_LIMIT`` for a
+    plant without its own)."""
+    own = getattr(plant, "state_limits", None)
+    if callable(own):
+        return np.asarray(own(), dtype=float)
+    n = len(getattr(plant, "state_names", ())) or 1
+    return np.full(n, STATE_LIMIT)
+
+
+def first_bad_step(traj: Trajectory, limit: Any = STATE_LIMIT) -> jax.Array:
+    """Index of the first control step with a non-finite state or signal, or a state
+    beyond ``limit`` (a number, or one bound per state entry), else -1."""
     n = traj.states.shape[0]
     flat = traj.states.reshape(n, -1)
     bad = ~jnp.all(jnp.isfinite(flat), axis=1) | jnp.any(~(jnp.abs(flat) <= limit), axis=1)
@@ -364,7 +615,7 @@ def first_bad_step(traj: Trajectory, limit: float = STATE_LIMIT) -> jax.Array:
 def _jitted_loop(dynamic, static, timing, preview):
     plant, params, controller, road, x0, observer, key = eqx.combine(dynamic, static)
     traj = _scan(plant, params, controller, road, timing, x0, observer, key, preview)
-    return traj, first_bad_step(traj)
+    return traj, first_bad_step(traj, state_limits(plant))
 
 
 def diverged_error(
@@ -376,10 +627,13 @@ def diverged_error(
     names = getattr(plant, "state_names", None)
     worst = ""
     if names is not None and len(names) == x.size:
-        bad = ~np.isfinite(x) | ~(np.abs(x) <= STATE_LIMIT)
+        limits = state_limits(plant)
+        bad = ~np.isfinite(x) | ~(np.abs(x) <= limits)
         if bad.any():
             j = int(np.argmax(bad))
-            worst = f" ({names[j]} = {x[j]:.4g}; limit |x| <= {STATE_LIMIT:g})"
+            worst = f" ({names[j]} = {x[j]:.4g}; limit |{names[j]}| <= {limits[j]:g})"
+        else:  # the state is bounded: a signal went non-finite
+            worst = " (a non-finite output signal)"
     return SimulationDiverged(
         f"{prefix}simulation diverged at t = {t:.6g} s (control step {i}){worst}; state = "
         f"{np.array2string(x, precision=4)}; previous state = "
@@ -393,11 +647,12 @@ def _raise_diverged(traj: Trajectory, i: int, plant=None) -> None:
     raise diverged_error(t, i, flat[i], flat[max(i - 1, 0)], plant)
 
 
-def check_finite(traj: Trajectory, limit: float = STATE_LIMIT) -> None:
-    """Raise :class:`SimulationDiverged` at the first non-finite or huge state."""
-    i = int(first_bad_step(traj, limit))
+def check_finite(traj: Trajectory, limit: Any = STATE_LIMIT, plant=None) -> None:
+    """Raise :class:`SimulationDiverged` at the first non-finite or huge state (bounds:
+    ``plant``'s :func:`state_limits` when given, else ``limit``)."""
+    i = int(first_bad_step(traj, limit if plant is None else state_limits(plant)))
     if i >= 0:
-        _raise_diverged(traj, i)
+        _raise_diverged(traj, i, plant)
 
 
 def simulate(plant, params, controller, road, duration_s: float, **options) -> Trajectory:
@@ -425,9 +680,11 @@ def simulate(plant, params, controller, road, duration_s: float, **options) -> T
     Raises
     ------
     SimulationDiverged
-        If any state becomes non-finite or exceeds ``STATE_LIMIT``.
+        If any state or signal becomes non-finite or a state leaves its bound
+        (:meth:`Plant.state_limits`); names the time and the state.
     ParameterError
-        For rates, durations or ratios that do not fit (see :func:`loop_timing`).
+        For rates, durations or ratios that do not fit (see :func:`loop_timing`);
+        :class:`MemoryLimitError` for a run past :func:`memory_limit_bytes`.
     """
     bound = _CLOSED_LOOP.bind(plant, params, controller, road, duration_s=duration_s, **options)
     bound.apply_defaults()
@@ -435,6 +692,9 @@ def simulate(plant, params, controller, road, duration_s: float, **options) -> T
     control_rate_hz, integration_rate_hz = a["control_rate_hz"], a["integration_rate_hz"]
     observer, key, x0, preview = a["observer"], a["key"], a["x0"], a["preview"]
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
+    warn_if_not_x64()
+    check_road_length(road, duration_s)
+    check_memory(plant, params, timing.n_steps)
     # Numbers (Python or array) are traced, so new values reuse the compiled loop; anything
     # else (static fields, callables) is part of the cache key. jax.jit converts Python
     # scalars itself, far faster than converting every leaf here.
