@@ -345,6 +345,22 @@ def test_identify_missing_model_column(tmp_path, capsys, monkeypatch):
     _identify(tmp_path, capsys, text, ["SpencerBoucWen needs column(s) 'voltage' [V]"], monkeypatch)
 
 
+@pytest.mark.parametrize("bad", ["folder", "non-utf8", "missing"])
+def test_identify_unreadable_config(tmp_path, capsys, bad):
+    path = tmp_path / "cfg.toml"
+    if bad == "folder":
+        path.mkdir()
+    elif bad == "non-utf8":
+        path.write_bytes(b"kind = '\xe9'\n")
+    expected = {
+        "folder": "cfg.toml: is a folder",
+        "non-utf8": "cfg.toml: not UTF-8",
+        "missing": "cfg.toml: config file not found",
+    }[bad]
+    _fails(["identify", str(path), "--out", str(tmp_path / "r")], capsys, 2, [expected])
+    assert not (tmp_path / "r").exists()
+
+
 def test_identify_refuses_other_kinds(tmp_path, capsys):
     _fails(
         ["identify", str(_write(tmp_path, QUARTER_CAR)), "--out", str(tmp_path / "r")],

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import stat
 import subprocess
 import sys
 import textwrap
@@ -184,3 +187,75 @@ def test_report_updates_under_the_lock_lose_nothing(tmp_path):
     text = _race(tmp_path, locked=True)
     assert sections(text) == [f"s{k}" for k in range(6)]
     assert all(f"## {k} 4\n" in text for k in range(6))
+
+
+# -- clean-up, determinism and permissions (issue 10, item 5) ---------------------------
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_leftovers_of_killed_runs_are_removed_and_live_ones_kept(tmp_path, capsys):
+    out = tmp_path / "results"
+    out.mkdir()
+    dead = out / f".old.partial-{_dead_pid()}-abc123"
+    live = out / f".other.partial-{os.getppid()}-def456"  # pytest's parent: still running
+    legacy = out / ".older.partial-k2j4h5g6"  # an older version's name: no process id
+    for d in (dead, live, legacy):
+        d.mkdir()
+        (d / "metrics.json").write_text("{}")
+    run_configs([write(tmp_path, "case")], out, report_title="r")
+    err = capsys.readouterr().err
+    assert not dead.exists() and f"removed {dead}, left by a run that was killed" in err
+    assert live.exists() and legacy.exists()
+    assert f"note: {legacy} looks left by an interrupted run" in err
+    assert (out / "case" / "metrics.json").is_file()
+
+
+def test_a_run_killed_with_sigkill_is_cleaned_up_by_the_next(tmp_path):
+    out = tmp_path / "results"
+    slow = write(tmp_path, "slow").read_text().replace("duration_s = 0.5", "duration_s = 60.0")
+    (tmp_path / "slow.toml").write_text(slow)
+    code = "import sys; from experiments.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "run", str(tmp_path / "slow.toml"), "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    while not (out.is_dir() and any(p.name.startswith(".slow.partial-") for p in out.iterdir())):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    left = [p for p in out.iterdir() if p.name.startswith(".slow.partial-")]
+    assert left and f"partial-{proc.pid}-" in left[0].name
+    run_configs([write(tmp_path, "case")], out, report_title="r")
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_metrics_are_byte_identical_across_runs_and_times_apart(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    cfg = write(tmp_path, "case")
+    run_configs([cfg], a, report_title="r")
+    run_configs([cfg], b, report_title="r")
+    assert (a / "case" / "metrics.json").read_bytes() == (b / "case" / "metrics.json").read_bytes()
+    timing = json.loads((a / "case" / "timing.json").read_text())
+    assert set(timing) == {"run_s"} and timing["run_s"] > 0
+
+
+def test_results_follow_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        run_configs([write(tmp_path, "case")], tmp_path / "results", report_title="r")
+    finally:
+        os.umask(old)
+    out = tmp_path / "results"
+    assert stat.S_IMODE((out / "report.md").stat().st_mode) == 0o640
+    assert stat.S_IMODE((out / "case").stat().st_mode) == 0o750
+    for f in (out / "case").iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o640, f.name
