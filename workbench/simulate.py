@@ -411,7 +411,7 @@ def estimate_memory_bytes(plant, params, n_steps: int, n_runs: int = 1) -> int:
     a factor of about 2.
     """
     leaves, treedef = jax.tree_util.tree_flatten(params)
-    shapes = tuple(tuple(jnp.shape(v)) for v in leaves)
+    shapes = tuple(getattr(v, "shape", ()) for v in leaves)
     try:
         per_step = _values_per_step(plant, treedef, shapes)
     except TypeError:  # an unhashable plant: no cache
