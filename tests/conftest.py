@@ -16,6 +16,21 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("WORKBENCH_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 
+def run_python(*lines: str) -> str:
+    """Stdout of a fresh Python process running ``lines`` from the repository root (for
+    what must not leak between tests: imported modules, JAX's global config)."""
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-c", "\n".join(lines)],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+    ).stdout
+
+
 def assert_allclose(actual, desired, *, rtol: float = 1e-7, atol: float = 0.0, err_msg: str = ""):
     """The one tolerance check used across the suite (numpy semantics, arrays or scalars)."""
     np.testing.assert_allclose(

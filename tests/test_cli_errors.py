@@ -8,8 +8,6 @@ results folder are left.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
@@ -19,7 +17,7 @@ import pytest
 import experiments.identify
 from experiments.cli import main
 from experiments.config import ConfigError
-from tests.conftest import ROOT, edited_config
+from tests.conftest import ROOT, edited_config, run_python
 
 QUARTER_CAR = """
 kind = "quarter_car"
@@ -397,19 +395,16 @@ def test_kinds_unknown_lists_the_known(capsys):
 
 
 def test_help_loads_no_jax_and_explains_the_defaults():
-    code = (
-        "import sys, contextlib, io\n"
-        "from experiments.cli import main\n"
-        "for argv in (['--help'], ['run', '--help'], ['reproduce', '--help']):\n"
-        "    buf = io.StringIO()\n"
-        "    with contextlib.redirect_stdout(buf), contextlib.suppress(SystemExit):\n"
-        "        main(argv)\n"
-        "    print(buf.getvalue())\n"
-        "print('jax loaded:', 'jax' in sys.modules)\n"
+    out = run_python(
+        "import sys, contextlib, io",
+        "from experiments.cli import main",
+        "for argv in (['--help'], ['run', '--help'], ['reproduce', '--help']):",
+        "    buf = io.StringIO()",
+        "    with contextlib.redirect_stdout(buf), contextlib.suppress(SystemExit):",
+        "        main(argv)",
+        "    print(buf.getvalue())",
+        "print('jax loaded:', 'jax' in sys.modules)",
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
-    ).stdout
     assert "jax loaded: False" in out
     for fragment in (
         "--debug",

@@ -4,15 +4,13 @@ and 64-bit mode."""
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT, assert_allclose
+from tests.conftest import assert_allclose, run_python
 from workbench.batch import run_batch
 from workbench.controllers import Passive, SkyHook
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicle
@@ -194,19 +192,16 @@ def test_shapes_that_do_not_fit_the_plant_are_named():
 
 
 def test_import_turns_on_x64_and_a_later_switch_off_warns_once():
-    code = (
-        "import warnings, jax\n"
-        "import workbench\n"
-        "from workbench.simulate import warn_if_not_x64\n"
-        "print('x64 on import:', jax.config.jax_enable_x64)\n"
-        "jax.config.update('jax_enable_x64', False)\n"
-        "with warnings.catch_warnings(record=True) as w:\n"
-        "    warnings.simplefilter('always')\n"
-        "    warn_if_not_x64(); warn_if_not_x64()\n"
-        "print('warnings:', len(w), w[0].category.__name__)\n"
+    out = run_python(
+        "import warnings, jax",
+        "import workbench",
+        "from workbench.simulate import warn_if_not_x64",
+        "print('x64 on import:', jax.config.jax_enable_x64)",
+        "jax.config.update('jax_enable_x64', False)",
+        "with warnings.catch_warnings(record=True) as w:",
+        "    warnings.simplefilter('always')",
+        "    warn_if_not_x64(); warn_if_not_x64()",
+        "print('warnings:', len(w), w[0].category.__name__)",
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
-    ).stdout
     assert "x64 on import: True" in out
     assert "warnings: 1 RuntimeWarning" in out
