@@ -25,6 +25,7 @@ from experiments.config import ConfigError, Field, RunError, Tagged, load_toml, 
 from experiments.identify_cli import add_identify_command
 from experiments.registry import load_kinds, runners
 from experiments.results import (
+    OUT_HELP,
     ExperimentResult,
     clean_leftovers,
     commit_dir,
@@ -199,12 +200,6 @@ def _default_experiments() -> Path:
     return Path.cwd() / "experiments"
 
 
-_OUT_HELP = (
-    "results folder (default: results/ in the current folder); the run adds or replaces "
-    "its own experiment folders and report.md sections and keeps everything else"
-)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (imports nothing heavy, so ``--help`` is fast)."""
     ap = argparse.ArgumentParser(
@@ -223,14 +218,14 @@ def build_parser() -> argparse.ArgumentParser:
         "`workbench kinds` lists the kinds and their keys.",
     )
     p_run.add_argument("config", type=Path, help="experiment config file (TOML)")
-    p_run.add_argument("--out", type=Path, default=Path("results"), help=_OUT_HELP)
+    p_run.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
     p_rep = sub.add_parser(
         "reproduce",
         help="run every reproduction config of the paper",
         description="Run every config of a folder whose 'reproduce' is true (the "
         "paper's studies), in their 'order'; report.md collects one section each.",
     )
-    p_rep.add_argument("--out", type=Path, default=Path("results"), help=_OUT_HELP)
+    p_rep.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
     p_rep.add_argument(
         "--experiments",
         type=Path,

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from experiments.config import ConfigError, load_toml
+from experiments.results import OUT_HELP
 
 __all__ = ["add_identify_command", "identify"]
 
@@ -29,7 +30,12 @@ def identify(args: argparse.Namespace) -> int:
 
 def add_identify_command(subparsers) -> None:
     """Add the ``identify`` sub-command to the workbench CLI."""
-    p = subparsers.add_parser("identify", help="fit damper / benchmark models to data")
-    p.add_argument("config", type=Path, nargs="+", help="identification config file(s)")
-    p.add_argument("--out", type=Path, default=Path("results"), help="results folder")
+    p = subparsers.add_parser(
+        "identify",
+        help="fit damper / benchmark models to data",
+        description="Run identification configs (kinds identify_*); every data file is "
+        "read and checked before any fit.",
+    )
+    p.add_argument("config", type=Path, nargs="+", help="identification config file(s) (TOML)")
+    p.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
     p.set_defaults(func=identify)

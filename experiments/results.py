@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "OUT_HELP",
     "ExperimentResult",
     "atomic_write_text",
     "clean_leftovers",
@@ -37,6 +38,13 @@ __all__ = [
     "staging_dir",
     "write_json",
 ]
+
+
+# The command line's --out option, the same for every command that writes results.
+OUT_HELP = (
+    "results folder (default: results/ in the current folder); the run adds or replaces "
+    "its own experiment folders and report.md sections and keeps everything else"
+)
 
 
 @dataclass
