@@ -100,7 +100,7 @@ class SelectController(eqx.Module):
         for b, s in zip(self.branches, state, strict=True):
             n = int(getattr(b, "preview_steps", 0))
             outs.append(b.step(s, obs, ctx._replace(preview=ctx.preview[:n])))
-        us = [jnp.asarray(u, dtype=jnp.result_type(obs.v_s)) for _, u in outs]
+        us = [jnp.asarray(u, dtype=jnp.result_type(float)) for _, u in outs]
         shape = jnp.broadcast_shapes(*(jnp.shape(u) for u in us))
         us = [jnp.broadcast_to(u, shape) for u in us]
         u = us[0]

@@ -71,7 +71,7 @@ class Passive(Controller):
         check_range("Passive", "current", self.current, 0.0, 3.0)
 
     def step(self, state, obs, ctx):
-        return state, jnp.asarray(self.current, dtype=jnp.result_type(obs.v_s))
+        return state, jnp.asarray(self.current, dtype=jnp.result_type(float))
 
 
 def skyhook_on(v_s, v_rel):

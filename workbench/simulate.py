@@ -47,11 +47,13 @@ __all__ = [
     "INTEGRATION_RATE_HZ",
     "RK4_STEP_MARGIN",
     "ControlContext",
+    "FullStateObserver",
     "HeldController",
     "LoopTiming",
     "MemoryLimitError",
     "Observer",
     "SimulationDiverged",
+    "StateObs",
     "StepTooCoarse",
     "Trajectory",
     "TrueStateObserver",
@@ -154,6 +156,26 @@ class TrueStateObserver(Observer):
         return state, plant.observe(x, xdot, road, state)
 
 
+class StateObs(NamedTuple):
+    """The whole plant state and the road under each tyre, for state-feedback design
+    (:class:`FullStateObserver`)."""
+
+    x: jax.Array
+    road: jax.Array
+
+
+class FullStateObserver(Observer):
+    """Hands the controller the plant state ``x`` and the road heights as a
+    :class:`StateObs` (for model-based controllers such as clipped LQR; rule controllers
+    read :meth:`Plant.observe`'s signals from :class:`TrueStateObserver`)."""
+
+    def init(self, plant, params) -> Any:
+        return ()
+
+    def step(self, state, plant, x, xdot, road, t, key):
+        return state, StateObs(x, plant.road_array(road))
+
+
 class HeldController(eqx.Module):
     """Runs ``inner`` every ``hold`` calls and holds its command in between.
 
@@ -184,7 +206,7 @@ class HeldController(eqx.Module):
         c_state, count, last = state
         new_c, u = self.inner.step(c_state, obs, ctx)
         _check_command_shape(u, self.input_shape, type(self.inner).__name__)
-        u = jnp.broadcast_to(jnp.asarray(u, dtype=jnp.result_type(obs.v_s)), self.input_shape)
+        u = jnp.broadcast_to(jnp.asarray(u, dtype=jnp.result_type(float)), self.input_shape)
         if self.hold == 1:
             return (new_c, count, u), u
         fire = count % self.hold == 0
