@@ -184,7 +184,7 @@ def test_run_diverged_simulation_exits_1_naming_the_run(tmp_path, capsys):
             "workbench: run failed: ",
             "case.toml: experiment 'case': controller 'passive', road seed 0: ",
             "simulation diverged at t = ",
-            "limit |z_",
+            "from static equilibrium on the road; limit 2)",
         ],
     )
     assert not out.exists()

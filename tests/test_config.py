@@ -166,7 +166,8 @@ def test_failed_run_leaves_no_results_folder(tmp_path):
     with pytest.raises(
         RunError,
         match=r"experiment 'case'.*controller 'passive', road seed 0.*"
-        r"diverged at t = .* s .*limit \|z_[su]\| <= 2.*state = ",
+        r"diverged at t = .* s .*z_[su] = .* from static equilibrium on the road; "
+        r"limit 2\).*state = ",
     ):
         run_config(write(tmp_path, ROUGH), out)
     assert not out.exists()

@@ -28,6 +28,7 @@ from workbench.simulate import (
     estimate_memory_bytes,
     first_bad_step,
     rk4_step_limit,
+    road_reference,
     simulate,
     state_limits,
 )
@@ -104,9 +105,21 @@ def test_full_vehicle_divergence_names_time_and_state():
             integration_rate_hz=200.0,
         )
     msg = str(info.value)
-    assert "simulation diverged at t = " in msg and "limit |" in msg and "previous state" in msg
+    assert "simulation diverged at t = " in msg and "previous state" in msg
+    assert "from static equilibrium on the road; limit " in msg
     t = float(msg.split("t = ")[1].split()[0])
     assert t < 0.5
+
+
+def test_limits_are_measured_from_the_static_equilibrium_on_the_road():
+    # A car on a road 5 m up and sloping (a hill): far from the level-road rest state but
+    # at rest on the road, so nothing diverges; the reference follows the road exactly.
+    road = SampledRoad(5.0 + jnp.linspace(0.0, 0.5, 2001), 1 / 400)
+    tr = simulate(QuarterCar(), CALIBRATED, Passive(0.0), road, 5.0)
+    ref = road_reference(QuarterCar(), CALIBRATED, road, tr.t)
+    x_static = jax.vmap(lambda r: QuarterCar().initial_state(CALIBRATED, r))(road(tr.t))
+    assert_allclose(ref, x_static, rtol=1e-12, atol=1e-12)
+    assert float(np.max(np.abs(np.asarray(tr.states)[:, 0]))) > 5.0
 
 
 def test_full_vehicle_state_limit_catches_a_finite_runaway():
@@ -119,14 +132,16 @@ def test_full_vehicle_state_limit_catches_a_finite_runaway():
     traj = Trajectory(jnp.arange(10) / 400, states, jnp.zeros((10, 4)), {})
     assert int(first_bad_step(traj, state_limits(plant))) == 6
     assert int(first_bad_step(traj)) == -1  # the default bound, 1e3, misses it
-    with pytest.raises(SimulationDiverged, match=r"theta = 15; limit \|theta\| <= 1\b"):
+    with pytest.raises(SimulationDiverged, match=r"theta = 15; limit 1\)"):
         check_finite(traj, plant=plant)
 
 
 def test_batch_divergence_names_the_run_label():
     road = iso8608_white_noise(jax.random.PRNGKey(1), 100.0, 20 / 3.6, 5.0, 1 / 2000)
     ok = iso8608_white_noise(jax.random.PRNGKey(1), 4.4e-5, 20 / 3.6, 5.0, 1 / 2000)
-    with pytest.raises(SimulationDiverged, match=r"^controller 'sky', seed 1: .*limit \|z_"):
+    with pytest.raises(
+        SimulationDiverged, match=r"^controller 'sky', seed 1: .*z_[su] = .*; limit 2\)"
+    ):
         run_batch(
             QuarterCar(),
             CALIBRATED,

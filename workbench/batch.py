@@ -28,6 +28,7 @@ from workbench.simulate import (
     diverged_error,
     first_bad_step,
     loop_timing,
+    road_reference,
     state_limits,
     warn_if_not_x64,
 )
@@ -158,8 +159,10 @@ def _vmapped(plant, values, axes, setup):
             x0=x0,
             preview=preview,
         )
-        bad = first_bad_step(traj, state_limits(plant))
-        at = (traj.states[jnp.maximum(bad, 0)], traj.states[jnp.maximum(bad - 1, 0)])
+        ref = road_reference(plant, params, road, traj.t)
+        bad = first_bad_step(traj, state_limits(plant), ref)
+        i = jnp.maximum(bad, 0)
+        at = (traj.states[i], traj.states[jnp.maximum(bad - 1, 0)], ref[i])
         if not keep_states:
             traj = traj._replace(states=None)
         return traj, bad, at
@@ -301,7 +304,7 @@ def run_batch(
     warn_if_not_x64()
     check_memory(plant, _first(vals[0], axes[0]), timing.n_steps, n_runs)
     setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states)
-    traj, bad, (x_bad, x_prev) = _run(plant, vals, axes, setup)
+    traj, bad, (x_bad, x_prev, ref_bad) = _run(plant, vals, axes, setup)
     if not check:
         return traj
     bad = np.asarray(bad)
@@ -311,5 +314,7 @@ def run_batch(
         k = int(bad[i])
         t = float(np.asarray(traj.t)[i, k])
         name = f"run {i}" if labels is None else labels[i]
-        raise diverged_error(t, k, x_bad[i], x_prev[i], plant, prefix=f"{name}: ")
+        raise diverged_error(
+            t, k, x_bad[i], x_prev[i], plant, prefix=f"{name}: ", reference=ref_bad[i]
+        )
     return traj

@@ -90,9 +90,11 @@ class Plant(eqx.Module):
         return len(self.state_names)
 
     def state_limits(self) -> tuple[float, ...]:
-        """Bound on ``|x|`` per state entry (SI): a state beyond it, well outside anything a
-        car on a road can reach, is taken as a diverged integration. Concrete plants set
-        their own; the default is ``STATE_LIMIT`` = 1e3 for every entry."""
+        """Bound per state entry (SI) on the distance from the static equilibrium on the
+        road under the tyres (:func:`workbench.simulate.road_reference`): a state beyond
+        it, well outside anything a car on a road can reach, is taken as a diverged
+        integration. Concrete plants set their own; the default is ``STATE_LIMIT`` =
+        1e3 for every entry."""
         return (STATE_LIMIT,) * len(self.state_names)
 
     def state_index(self, name: str) -> int:

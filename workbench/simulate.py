@@ -70,6 +70,7 @@ __all__ = [
     "memory_limit_bytes",
     "rk4_step",
     "rk4_step_limit",
+    "road_reference",
     "simulate",
     "state_limits",
     "warn_if_not_x64",
@@ -622,11 +623,33 @@ def state_limits(plant) -> np.ndarray:
     return np.full(n, STATE_LIMIT)
 
 
-def first_bad_step(traj: Trajectory, limit: Any = STATE_LIMIT) -> jax.Array:
+def road_reference(plant, params, road, t: jax.Array) -> jax.Array:
+    """Static equilibrium on the road at each time ``t`` [s], shape ``(len(t), n_states)``
+    (traceable): the state the limits of :meth:`Plant.state_limits` are measured from,
+    so that a car on a high or sloping road is not taken for a diverged one.
+
+    The equilibrium is affine in the road heights (tyres in contact), so it is the rest
+    state plus ``S r(t)`` with ``S`` its derivative with respect to the road. Zeros
+    for a plant without :meth:`Plant.initial_state`.
+    """
+    names = getattr(plant, "state_names", None)
+    if names is None or not hasattr(plant, "initial_state"):
+        return jnp.zeros((jnp.shape(t)[0], 1))
+    r0 = plant.road_array(0.0)
+    x_rest = plant.initial_state(params, r0)
+    sens = jax.jacfwd(lambda r: plant.initial_state(params, r))(r0).reshape(len(names), -1)
+    r_t = jax.vmap(lambda tk: plant.road_array(road(tk)))(t).reshape(jnp.shape(t)[0], -1)
+    return x_rest + r_t @ sens.T
+
+
+def first_bad_step(traj: Trajectory, limit: Any = STATE_LIMIT, reference=None) -> jax.Array:
     """Index of the first control step with a non-finite state or signal, or a state
-    beyond ``limit`` (a number, or one bound per state entry), else -1."""
+    farther than ``limit`` (a number, or one bound per state entry) from ``reference``
+    (default 0; :func:`road_reference` in the simulator), else -1."""
     n = traj.states.shape[0]
     flat = traj.states.reshape(n, -1)
+    if reference is not None:
+        flat = flat - reference
     bad = ~jnp.all(jnp.isfinite(flat), axis=1) | jnp.any(~(jnp.abs(flat) <= limit), axis=1)
     for s in traj.signals.values():
         bad = bad | ~jnp.all(jnp.isfinite(s.reshape(n, -1)), axis=1)
@@ -637,23 +660,31 @@ def first_bad_step(traj: Trajectory, limit: Any = STATE_LIMIT) -> jax.Array:
 def _jitted_loop(dynamic, static, timing, preview):
     plant, params, controller, road, x0, observer, key = eqx.combine(dynamic, static)
     traj = _scan(plant, params, controller, road, timing, x0, observer, key, preview)
-    return traj, first_bad_step(traj, state_limits(plant))
+    ref = road_reference(plant, params, road, traj.t)
+    bad = first_bad_step(traj, state_limits(plant), ref)
+    return traj, bad, ref[jnp.maximum(bad, 0)]
 
 
 def diverged_error(
-    t: float, i: int, state, previous, plant=None, prefix: str = ""
+    t: float, i: int, state, previous, plant=None, prefix: str = "", reference=None
 ) -> SimulationDiverged:
     """The :class:`SimulationDiverged` for a run that blew up at step ``i`` (time ``t``),
-    naming the state (by entry name when ``plant`` is given) and the one before."""
+    naming the state (by entry name when ``plant`` is given; its distance from
+    ``reference``, the static equilibrium on the road, when given) and the one before."""
     x, xp = np.ravel(np.asarray(state)), np.ravel(np.asarray(previous))
     names = getattr(plant, "state_names", None)
     worst = ""
     if names is not None and len(names) == x.size:
         limits = state_limits(plant)
-        bad = ~np.isfinite(x) | ~(np.abs(x) <= limits)
+        ref = np.zeros_like(x) if reference is None else np.ravel(np.asarray(reference))
+        dev = x - ref
+        bad = ~np.isfinite(dev) | ~(np.abs(dev) <= limits)
         if bad.any():
             j = int(np.argmax(bad))
-            worst = f" ({names[j]} = {x[j]:.4g}; limit |{names[j]}| <= {limits[j]:g})"
+            where = (
+                "" if reference is None else f", {dev[j]:+.4g} from static equilibrium on the road"
+            )
+            worst = f" ({names[j]} = {x[j]:.4g}{where}; limit {limits[j]:g})"
         else:  # the state is bounded: a signal went non-finite
             worst = " (a non-finite output signal)"
     return SimulationDiverged(
@@ -663,15 +694,16 @@ def diverged_error(
     )
 
 
-def _raise_diverged(traj: Trajectory, i: int, plant=None) -> None:
+def _raise_diverged(traj: Trajectory, i: int, plant=None, reference=None) -> None:
     flat = np.asarray(traj.states).reshape(traj.states.shape[0], -1)
     t = float(np.asarray(traj.t)[i])
-    raise diverged_error(t, i, flat[i], flat[max(i - 1, 0)], plant)
+    raise diverged_error(t, i, flat[i], flat[max(i - 1, 0)], plant, reference=reference)
 
 
 def check_finite(traj: Trajectory, limit: Any = STATE_LIMIT, plant=None) -> None:
     """Raise :class:`SimulationDiverged` at the first non-finite or huge state (bounds:
-    ``plant``'s :func:`state_limits` when given, else ``limit``)."""
+    ``plant``'s :func:`state_limits` when given, else ``limit``; measured from 0, as the
+    trajectory alone does not say the road)."""
     i = int(first_bad_step(traj, limit if plant is None else state_limits(plant)))
     if i >= 0:
         _raise_diverged(traj, i, plant)
@@ -723,10 +755,10 @@ def simulate(plant, params, controller, road, duration_s: float, **options) -> T
     dynamic, static = eqx.partition(
         (plant, params, controller, road, x0, observer, key), eqx.is_array_like
     )
-    traj, bad = _jitted_loop(dynamic, static, timing, bool(preview))
+    traj, bad, ref_bad = _jitted_loop(dynamic, static, timing, bool(preview))
     i = int(bad)
     if i >= 0:
-        _raise_diverged(traj, i, plant)
+        _raise_diverged(traj, i, plant, ref_bad)
     return traj
 
 
