@@ -3,8 +3,8 @@
 ``workbench run CONFIG``, ``workbench reproduce``, ``workbench identify CONFIG ...``,
 ``workbench compare A B``, ``workbench kinds [KIND]``. Errors a user can cause (a
 config, data file or argument) print one line and exit with code 2; a run that fails
-at run time (a diverged simulation) exits with code 1. ``--debug`` shows the
-traceback instead.
+at run time (a diverged simulation) exits with code 1; Ctrl-C exits with 130 and keeps
+the experiments that had finished. ``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -291,6 +291,11 @@ def main(argv: list[str] | None = None) -> int:
         # Output piped into a reader that stopped (``| head``): not an error of ours.
         sys.stderr.close()
         return 0
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print("workbench: interrupted; experiments that had finished are kept", file=sys.stderr)
+        return 130
     except (ConfigError, CompareError) as exc:
         if args.debug:
             raise

@@ -238,6 +238,33 @@ def test_a_run_killed_with_sigkill_is_cleaned_up_by_the_next(tmp_path):
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
 
 
+def test_ctrl_c_exits_130_without_a_traceback_and_leaves_nothing_half_written(tmp_path):
+    out = tmp_path / "results"
+    run_configs([write(tmp_path, "done")], out, report_title="r")
+    before = (out / "done" / "metrics.json").read_bytes()
+    slow = write(tmp_path, "slow").read_text().replace("duration_s = 0.5", "duration_s = 60.0")
+    (tmp_path / "slow.toml").write_text(slow)
+    code = "import sys; from experiments.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "run", str(tmp_path / "slow.toml"), "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while not any(p.name.startswith(".slow.partial-") for p in out.iterdir()):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    assert "Traceback" not in err and "workbench: interrupted" in err
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    assert not (out / "slow").exists()
+    assert (out / "done" / "metrics.json").read_bytes() == before
+
+
 def test_metrics_are_byte_identical_across_runs_and_times_apart(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     cfg = write(tmp_path, "case")
