@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -93,7 +93,7 @@ def lqr_design(
         raise ParameterError(f"force_weight = {force_weight!r} must be a finite number >= 0")
     if force_weight < 0:
         raise ParameterError(f"force_weight = {force_weight!r} must be >= 0")
-    lin = plant.linearize(params, input="force")
+    lin = _force_model(plant, params)
     disc = lin.discretize(dt)
     w = output_weights(lin.output_names, weights)
     C, D = np.asarray(lin.C), np.asarray(lin.D)
@@ -112,12 +112,20 @@ def lqr_design(
     return LQRDesign(K, P, F, B, Q, R, N)
 
 
+@eqx.filter_jit
+def _force_model(plant, params):
+    # jitted: op-by-op jacfwd of the full vehicle takes ~10 s, compiled ~2 s once
+    return plant.linearize(params, input="force")
+
+
 class ClippedLQR(Controller):
     """Clipped-optimal controller: LQR force on the deviation from the static
     equilibrium on the road, turned into currents by the damper's inverse.
 
     Needs the plant state and the road (:class:`workbench.simulate.FullStateObserver`).
     """
+
+    observation: ClassVar[str] = "state"
 
     gain: jax.Array  # (n_dampers, 2 n_positions)
     plant: Any = eqx.field(static=True)

@@ -173,7 +173,7 @@ def run_observed_batch(
         duration_s=float(duration),
         control_rate_hz=rate,
         integration_rate_hz=rate * substeps,
-        observers=None if observer is None else _seeded(observer, seeds),
+        observers=_seeded(observer, seeds) if hasattr(observer, "with_seed") else observer,
         labels=labels,
     )
     return traj

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from design.lqr import clipped_lqr
 from experiments.config import ConfigError, Field, Tagged
 from workbench.attitude import EQ7_READINGS, AttitudeCompensation, CornerSkyHook, MixedController
 from workbench.controllers import (
@@ -32,7 +33,9 @@ from workbench.controllers import (
     SkyHook,
     SmoothSkyHook,
 )
-from workbench.paper import CURRENT_LIMITS_A, SECTION34_MIXED_RULE
+from workbench.full_vehicle import FullVehicle
+from workbench.paper import CURRENT_LIMITS_A, SECTION34_MIXED_RULE, SECTION51_SENSORS
+from workbench.quarter_car import QuarterCar
 
 __all__ = [
     "PLANTS",
@@ -49,12 +52,24 @@ PLANTS = ("quarter_car", "full_vehicle")
 
 @dataclass(frozen=True)
 class BuildContext:
-    """What a builder may use: the plant's name and parameters, where the table is."""
+    """What a builder may use: the plant's name and parameters, where the table is, the
+    control rate [Hz], and whether the kind can feed a controller the plant state
+    (``state_feedback``: only kinds that run true states with
+    :class:`workbench.simulate.FullStateObserver`)."""
 
     plant: str
     params: Any
     source: str = ""
     where: str = "controllers"
+    control_rate_hz: float = SECTION51_SENSORS["rate_hz"]
+    state_feedback: bool = False
+
+    @property
+    def plant_model(self) -> Any:
+        """The plant object (``QuarterCar()`` or ``FullVehicle`` for the parameters)."""
+        if self.plant == "quarter_car":
+            return QuarterCar()
+        return FullVehicle.for_params(self.params)
 
 
 @dataclass(frozen=True)
@@ -141,9 +156,16 @@ def build_controller(c: dict, ctx: BuildContext):
             f"{ctx.plant.replace('_', ' ')}; allowed: {', '.join(allowed)}"
         )
     try:
-        return t.build(c, ctx)
+        ctrl = t.build(c, ctx)
     except ValueError as exc:
         raise ConfigError(f"{ctx.source}: key '{ctx.where}': {exc}") from exc
+    if getattr(ctrl, "observation", "signals") == "state" and not ctx.state_feedback:
+        raise ConfigError(
+            f"{ctx.source}: key '{ctx.where}.type' = {c['type']!r} feeds back the plant state, "
+            "which this kind does not give its controllers (they see sensor, estimated or "
+            "named signals); it runs in kind 'quarter_car'"
+        )
+    return ctrl
 
 
 # -- the shipped types -------------------------------------------------------------------
@@ -255,3 +277,45 @@ def _mixed(c, ctx):
 )
 def _attitude(c, ctx):
     return AttitudeCompensation.for_vehicle(ctx.params, **_att(c), **_lim(c))
+
+
+_LQR_WEIGHTS = {
+    # config key -> linear output of Plant.linearize (design.lqr.output_weights)
+    "weight_body_acc_s4_per_m2": "body_acc",
+    "weight_suspension_travel_per_m2": "suspension_travel",
+    "weight_tyre_load_per_n2": "tyre_load",
+    "weight_pitch_acc_s4_per_rad2": "pitch_acc",
+    "weight_roll_acc_s4_per_rad2": "roll_acc",
+}
+_LQR_DEFAULTS = {
+    "weight_body_acc_s4_per_m2": 1.0,
+    "weight_suspension_travel_per_m2": 100.0,
+    "weight_tyre_load_per_n2": 1e-6,
+    "weight_pitch_acc_s4_per_rad2": 0.0,
+    "weight_roll_acc_s4_per_rad2": 0.0,
+}
+
+
+@register_controller(
+    "clipped_lqr",
+    {
+        **{
+            k: Field((float,), default=_LQR_DEFAULTS[k], lo=0.0, doc=f"LQR weight on {v}")
+            for k, v in _LQR_WEIGHTS.items()
+        },
+        "force_weight_per_n2": Field(
+            (float,), default=1e-8, lo=0.0, doc="LQR weight on each damper force"
+        ),
+    },
+    doc="clipped-optimal LQR on the force model (design.lqr), fed the plant state; "
+    "currents within the damper's limits",
+)
+def _clipped_lqr(c, ctx):
+    weights = {v: c[k] for k, v in _LQR_WEIGHTS.items() if c[k] > 0.0}
+    return clipped_lqr(
+        ctx.plant_model,
+        ctx.params,
+        weights=weights,
+        force_weight=c["force_weight_per_n2"],
+        control_rate_hz=ctx.control_rate_hz,
+    )

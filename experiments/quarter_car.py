@@ -50,6 +50,7 @@ from workbench.roads import (
     iso8608_harmonics,
     iso8608_white_noise,
 )
+from workbench.simulate import FullStateObserver
 
 __all__ = [
     "QUARTER_CAR_SCHEMA",
@@ -126,11 +127,12 @@ def run_quarter_car_batch(
     control_rate_hz: float = SECTION51_SENSORS["rate_hz"],
     substeps: int = 5,
     labels=None,
+    observer=None,
 ):
     """Closed loops over the batch of roads (``roads.values`` stacked on the first axis);
     the car starts in static equilibrium on each road's first height (true states:
-    :func:`estimation.evaluate.run_observed_batch` without an observer); ``labels`` name
-    the runs in a divergence error."""
+    :func:`estimation.evaluate.run_observed_batch` without an observer, or with
+    ``observer``); ``labels`` name the runs in a divergence error."""
     n = roads.values.shape[0]
     return run_observed_batch(
         params,
@@ -141,6 +143,7 @@ def run_quarter_car_batch(
         control_rate_hz=control_rate_hz,
         substeps=substeps,
         labels=labels,
+        observer=observer,
     )
 
 
@@ -260,7 +263,14 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
     for i, c in enumerate(cfg["controllers"]):
         if c["name"] in controllers:
             raise ConfigError(f"{source}: key 'controllers[{i}].name' = {c['name']!r} repeats")
-        ctx = BuildContext("quarter_car", params, source, f"controllers[{i}]")
+        ctx = BuildContext(
+            "quarter_car",
+            params,
+            source,
+            f"controllers[{i}]",
+            control_rate_hz=cfg["simulation"]["control_rate_hz"],
+            state_feedback=True,
+        )
         controllers[c["name"]] = build_controller(c, ctx)
     sim = cfg["simulation"]
     check_step(QuarterCar(), params, sim, source)
@@ -276,6 +286,8 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
             control_rate_hz=fs,
             substeps=integration_substeps(sim, source),
             labels=run_labels(name, cfg["road"]["seeds"], "road seed"),
+            # true signals, or the true state for state feedback (design.lqr)
+            observer=FullStateObserver() if ctrl.observation == "state" else None,
         )
         trajs[name] = tr
         metrics[name] = batch_metrics(tr, fs)

@@ -1,12 +1,15 @@
 """One contract over every plant x registered controller x observer.
 
-For each plant and observer, all the controllers that run on that plant go through
-one compiled, vmapped loop (:func:`workbench.batch.run_batch`, four road/noise seeds
-per controller). Each parametrised case checks its controller's slice: finite
+For each plant and observer, all the controllers that run on that plant with that
+observer go through one compiled, vmapped loop (:func:`workbench.batch.run_batch`, four
+road/noise seeds per controller). Each parametrised case checks its controller's slice: finite
 outputs of the right shape, different seeds giving different runs, and the batched
 run equal to a single run of that controller alone. The batch compiles once and a
 second call with other seeds reuses it. For the smooth law (``smooth_skyhook``),
-``jax.grad`` through the loop matches central finite differences.
+``jax.grad`` through the loop matches central finite differences. Controllers that read
+signals run with the true, the paper's and the Kalman observer; those that feed back
+the plant state (``observation = "state"``, such as clipped LQR) with the full-state
+observer.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
 from workbench.quarter_car import CALIBRATED, QuarterCar
 from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
 from workbench.sensors import AccelerometerSpec, QuarterCarSensors, SensorSpec
-from workbench.simulate import TrueStateObserver, closed_loop
+from workbench.simulate import FullStateObserver, TrueStateObserver, closed_loop
 from workbench.tracks import four_wheel_road, make_track
 
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -55,6 +58,8 @@ def _fv_road(seed):
 @functools.cache
 def _qc_observer(name, smooth=False):
     sensors = QuarterCarSensors()
+    if name == "state":
+        return FullStateObserver()
     if name == "true":
         return TrueStateObserver()
     if name == "paper":
@@ -74,6 +79,8 @@ def _qc_observer(name, smooth=False):
 
 @functools.cache
 def _fv_observer(name, smooth=False):
+    if name == "state":
+        return FullStateObserver()
     if name == "true":
         return TrueStateObserver()
     if name == "paper":
@@ -85,27 +92,42 @@ PLANTS = {
     "quarter_car": (QuarterCar(), CALIBRATED, _qc_road, _qc_observer),
     "full_vehicle": (FullVehicle.for_params(VEH, "metrics"), VEH, _fv_road, _fv_observer),
 }
-OBSERVERS = ("true", "paper", "kalman")
+SIGNAL_OBSERVERS = ("true", "paper", "kalman")
 
 
-def _types(plant: str) -> list[str]:
-    return sorted(k for k, t in registered().items() if plant in t.plants)
+@functools.cache
+def _default_controller(plant: str, type_name: str):
+    return _controller(plant, type_name)
+
+
+def _observation(plant: str, type_name: str) -> str:
+    return getattr(_default_controller(plant, type_name), "observation", "signals")
+
+
+def _types(plant: str, observer: str | None = None) -> list[str]:
+    """Registered types of ``plant`` (that read what ``observer`` gives, when named)."""
+    names = sorted(k for k, t in registered().items() if plant in t.plants)
+    if observer is None:
+        return names
+    want = "state" if observer == "state" else "signals"
+    return [n for n in names if _observation(plant, n) == want]
 
 
 def _controller(plant: str, type_name: str, **keys):
     """The registered type with its config defaults (built as a config would build it)."""
     table = {"name": type_name, "type": type_name, **keys}
     cfg = validate(table, controller_schema(), "test", "controllers[0].")
-    return build_controller(cfg, BuildContext(plant, PLANTS[plant][1], "test"))
+    ctx = BuildContext(plant, PLANTS[plant][1], "test", state_feedback=True)
+    return build_controller(cfg, ctx)
 
 
 def _runs(plant: str, observer: str, seeds):
     p, params, road, make_obs = PLANTS[plant]
-    names = _types(plant)
+    names = _types(plant, observer)
     ctrls, roads, obs, keys = [], [], [], []
     for n in names:
         for s in seeds:
-            ctrls.append(_controller(plant, n))
+            ctrls.append(_default_controller(plant, n))
             roads.append(road(s))
             o = make_obs(observer)
             obs.append(o.with_seed(s) if hasattr(o, "with_seed") else o)
@@ -146,7 +168,12 @@ def _batch(plant: str, observer: str):
     return names, out, [c for c in compiles if "_run" in c]
 
 
-CASES = [(plant, ctrl, obs) for plant in PLANTS for ctrl in _types(plant) for obs in OBSERVERS]
+CASES = [
+    (plant, ctrl, obs)
+    for plant in PLANTS
+    for obs in (*SIGNAL_OBSERVERS, "state")
+    for ctrl in _types(plant, obs)
+]
 
 
 @pytest.mark.parametrize(("plant", "controller", "observer"), CASES)
@@ -165,8 +192,8 @@ def test_contract(plant, controller, observer):
     # Four seeds, four different runs; the second batch differs from the first.
     assert len({float(np.sqrt(np.mean(a**2))) for a in acc}) == len(SEEDS)
     assert not np.array_equal(acc, second.signals["body_acc"][rows])
-    types = _types(plant)
-    if observer != "true" or controller not in (types[0], types[-1]):
+    types = _types(plant, observer)
+    if observer not in ("true", "state") or controller not in (types[0], types[-1]):
         return  # one compile per case: the first and the last branch of the batch suffice
     # The batched run of this controller equals a run of it alone (seed 0).
     p, params, road, make_obs = PLANTS[plant]
@@ -177,7 +204,7 @@ def test_contract(plant, controller, observer):
         lambda: closed_loop(
             p,
             params,
-            _controller(plant, controller),
+            _default_controller(plant, controller),
             r0,
             duration_s=DURATION,
             observer=o,

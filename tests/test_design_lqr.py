@@ -10,13 +10,17 @@ in discrete time), which the SDP maximises trace(P) over.
 
 from __future__ import annotations
 
+import json
+
 import cvxpy as cp
 import jax
 import numpy as np
 import pytest
 
 from design.lqr import clipped_lqr, lqr_design, output_weights
-from tests.conftest import assert_allclose
+from experiments.cli import run_config
+from experiments.config import ConfigError
+from tests.conftest import ROOT, assert_allclose, edited_config
 from workbench.controllers import Passive
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicle
 from workbench.metrics import rms
@@ -111,3 +115,54 @@ def test_bad_weights_are_named():
         )
     with pytest.raises(ParameterError, match="force_weight = -1"):
         lqr_design(QuarterCar(), CALIBRATED, weights=QC_WEIGHTS, force_weight=-1.0, dt=1 / 400)
+
+
+QC_CONFIG = """
+kind = "quarter_car"
+name = "lqr"
+[road]
+class = "B"
+gd_m3 = 4.372e-5
+speed_kmh = 20.0
+duration_s = 20.0
+seeds = [3]
+[plant]
+type = "quarter_car"
+[[controllers]]
+name = "passive"
+type = "passive"
+current_a = 0.0
+[[controllers]]
+name = "lqr"
+type = "clipped_lqr"
+force_weight_per_n2 = 0.0
+"""
+
+
+def test_clipped_lqr_runs_from_a_quarter_car_config(tmp_path):
+    """The config type (default weights, the kind's own road for seed 3) lowers RMS body
+    acceleration against the damper at 0 A, as the library loop above does."""
+    path = tmp_path / "lqr.toml"
+    path.write_text(QC_CONFIG)
+    run_config(path, tmp_path / "r")
+    m = json.loads((tmp_path / "r" / "lqr" / "metrics.json").read_text())
+    assert m["lqr"]["rms_body_acc"] < 0.95 * m["passive"]["rms_body_acc"]
+
+
+def test_state_feedback_is_refused_where_the_kind_feeds_signals(tmp_path):
+    path = edited_config(
+        ROOT / "experiments" / "road_washboard.toml",
+        tmp_path,
+        [
+            (
+                'name = "skyhook"\ntype = "skyhook"\ni_max_a = 3.0',
+                'name = "lqr"\ntype = "clipped_lqr"',
+            )
+        ],
+    )
+    with pytest.raises(ConfigError) as info:
+        run_config(path, tmp_path / "r")
+    msg = str(info.value)
+    assert "road_washboard.toml: key 'controllers[1].type' = 'clipped_lqr' feeds back" in msg
+    assert "it runs in kind 'quarter_car'" in msg
+    assert not (tmp_path / "r").exists()

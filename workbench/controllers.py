@@ -41,10 +41,15 @@ class Controller(eqx.Module):
     currents [A] are a scalar or one per damper. Per-corner laws read ``obs.v_s``,
     ``obs.v_u`` and ``obs.a_s``, which are scalars on the quarter car and (4,) arrays
     on the full vehicle, so the same law runs on both. ``preview_steps`` is the number
-    of road samples ahead the controller wants in ``ctx.preview``.
+    of road samples ahead the controller wants in ``ctx.preview``; ``observation`` says
+    whether it reads signals (every observer) or the plant state (``"state"``: fed by
+    :class:`workbench.simulate.FullStateObserver`).
     """
 
     preview_steps: ClassVar[int] = 0
+    # What the controller reads: "signals" (Plant.observe's named signals, true or
+    # estimated) or "state" (the plant state and the road, workbench.simulate.StateObs).
+    observation: ClassVar[str] = "signals"
 
     def init(self, plant: Any, params: Any) -> Any:
         return ()
