@@ -215,23 +215,43 @@ def test_leftovers_of_killed_runs_are_removed_and_live_ones_kept(tmp_path, capsy
     assert (out / "case" / "metrics.json").is_file()
 
 
-def test_a_run_killed_with_sigkill_is_cleaned_up_by_the_next(tmp_path):
-    out = tmp_path / "results"
-    slow = write(tmp_path, "slow").read_text().replace("duration_s = 0.5", "duration_s = 60.0")
-    (tmp_path / "slow.toml").write_text(slow)
-    code = "import sys; from experiments.cli import main; sys.exit(main(sys.argv[1:]))"
+# A `workbench run` whose quarter-car runner first sleeps for two minutes: the test can
+# signal it while it is surely inside the run (its staging folder exists), with no race
+# against a run that finishes first.
+SLOW_RUN = """
+import sys, time
+import experiments.quarter_car as qc
+real = qc.run_study
+def slow(*args, **kwargs):
+    time.sleep(120)
+    return real(*args, **kwargs)
+qc.run_study = slow
+from experiments.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _start_slow_run(tmp_path: Path, out: Path) -> subprocess.Popen:
+    cfg = write(tmp_path, "slow")
     proc = subprocess.Popen(
-        [sys.executable, "-c", code, "run", str(tmp_path / "slow.toml"), "--out", str(out)],
+        [sys.executable, "-c", SLOW_RUN, "run", str(cfg), "--out", str(out)],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     deadline = time.monotonic() + 120
     while not (out.is_dir() and any(p.name.startswith(".slow.partial-") for p in out.iterdir())):
         assert proc.poll() is None and time.monotonic() < deadline
         time.sleep(0.05)
+    return proc
+
+
+def test_a_run_killed_with_sigkill_is_cleaned_up_by_the_next(tmp_path):
+    out = tmp_path / "results"
+    proc = _start_slow_run(tmp_path, out)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.communicate(timeout=60)
     left = [p for p in out.iterdir() if p.name.startswith(".slow.partial-")]
     assert left and f"partial-{proc.pid}-" in left[0].name
     run_configs([write(tmp_path, "case")], out, report_title="r")
@@ -242,23 +262,10 @@ def test_ctrl_c_exits_130_without_a_traceback_and_leaves_nothing_half_written(tm
     out = tmp_path / "results"
     run_configs([write(tmp_path, "done")], out, report_title="r")
     before = (out / "done" / "metrics.json").read_bytes()
-    slow = write(tmp_path, "slow").read_text().replace("duration_s = 0.5", "duration_s = 60.0")
-    (tmp_path / "slow.toml").write_text(slow)
-    code = "import sys; from experiments.cli import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code, "run", str(tmp_path / "slow.toml"), "--out", str(out)],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + 120
-    while not any(p.name.startswith(".slow.partial-") for p in out.iterdir()):
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
+    proc = _start_slow_run(tmp_path, out)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
     assert "Traceback" not in err and "workbench: interrupted" in err
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
     assert not (out / "slow").exists()
