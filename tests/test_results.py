@@ -217,9 +217,11 @@ def test_leftovers_of_killed_runs_are_removed_and_live_ones_kept(tmp_path, capsy
 
 # A `workbench run` whose quarter-car runner first sleeps for two minutes: the test can
 # signal it while it is surely inside the run (its staging folder exists), with no race
-# against a run that finishes first.
+# against a run that finishes first. Ctrl-C's handler is set as a shell would leave it:
+# test runners (pytest-xdist's workers) may start their children with SIGINT ignored.
 SLOW_RUN = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import experiments.quarter_car as qc
 real = qc.run_study
 def slow(*args, **kwargs):
