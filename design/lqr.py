@@ -123,21 +123,24 @@ class ClippedLQR(Controller):
     equilibrium on the road, turned into currents by the damper's inverse.
 
     Needs the plant state and the road (:class:`workbench.simulate.FullStateObserver`).
+    ``x_rest`` and ``sens`` give that equilibrium, ``x_rest + sens @ road``
+    (:meth:`Plant.static_response`), so a step costs no Newton solve.
     """
 
     observation: ClassVar[str] = "state"
 
     gain: jax.Array  # (n_dampers, 2 n_positions)
+    x_rest: jax.Array  # (n_states,)
+    sens: jax.Array  # (n_states, n_roads)
     plant: Any = eqx.field(static=True)
     params: Any
 
     def step(self, state, obs, ctx):
         n2 = self.gain.shape[1]
-        x_static = self.plant.initial_state(self.params, obs.road)
+        x_static = self.x_rest + self.sens @ jnp.reshape(obs.road, (-1,))
         delta = obs.x[:n2] - x_static[:n2]
         f_eq = self.plant.damper_force(x_static, self.params)
-        force = jnp.reshape(f_eq, (-1,)) - self.gain @ delta
-        force = force.reshape(()) if force.size == 1 else force
+        force = f_eq - jnp.reshape(self.gain @ delta, jnp.shape(f_eq))
         return state, current_for_force(self.plant, self.params, obs.x, force)
 
 
@@ -155,4 +158,5 @@ def clipped_lqr(
     d = lqr_design(
         plant, params, weights=weights, force_weight=force_weight, dt=1.0 / control_rate_hz
     )
-    return ClippedLQR(jnp.asarray(d.K), plant, params)
+    x_rest, sens = plant.static_response(params)
+    return ClippedLQR(jnp.asarray(d.K), x_rest, sens, plant, params)

@@ -208,20 +208,11 @@ def _prepare(params, controllers, roads, observers, keys, x0, n):
     axes.append(ax)
     if all(a is None for a in axes):
         raise ParameterError(f"run_batch: n = {n} runs but no argument is a list or Batched")
-    return tuple(vals), tuple(axes)
-
-
-def _n_runs(vals, axes) -> int:
-    sizes = _batch_sizes(Batched(vals, axes))
-    return int(sizes[0]) if sizes else 1
+    return tuple(vals), tuple(axes), int(n)
 
 
 def _first(tree, axes):
-    """Run 0's part of a (partly) batched pytree."""
-    if axes is None:
-        return tree
-    if axes == 0:
-        return jax.tree_util.tree_map(lambda v: v[0], tree)
+    """Run 0's part of a (partly) batched pytree (``axes`` a tree prefix of ``tree``)."""
     return jax.tree_util.tree_map(
         lambda ax, sub: sub if ax is None else jax.tree_util.tree_map(lambda v: v[0], sub),
         axes,
@@ -295,8 +286,7 @@ def run_batch(
         :class:`workbench.simulate.MemoryLimitError` for a batch past
         :func:`workbench.simulate.memory_limit_bytes` (checked before anything runs).
     """
-    vals, axes = _prepare(params, controllers, roads, observers, keys, x0, n)
-    n_runs = _n_runs(vals, axes)
+    vals, axes, n_runs = _prepare(params, controllers, roads, observers, keys, x0, n)
     if labels is not None and len(labels) != n_runs:
         raise ParameterError(f"run_batch: labels has {len(labels)} items; expected {n_runs}")
     observer0 = _first(vals[3], axes[3])

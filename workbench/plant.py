@@ -136,6 +136,16 @@ class Plant(eqx.Module):
         shift = -jnp.linalg.solve(jac, acc(q0, r0) - acc(q0, jnp.zeros_like(r0)))
         return x.at[:n].add(shift)
 
+    def static_response(self, params) -> tuple[jax.Array, jax.Array]:
+        """``(x_rest, S)`` with ``initial_state(params, r) = x_rest + S r`` for road heights
+        ``r`` (the equilibrium is affine in the road while the tyres touch it); ``S`` has
+        shape ``(n_states, n_roads)``. For quantities needed at every instant (the state
+        limits, state feedback) without a Newton step each time."""
+        r0 = self.road_array(0.0)
+        x_rest = self.initial_state(params, r0)
+        sens = jax.jacfwd(lambda r: self.initial_state(params, r))(r0)
+        return x_rest, sens.reshape(self.n_states, -1)
+
     def _flat_outputs(self, x, acc, f, road, params) -> jax.Array:
         out = self.linear_outputs(x, acc, f, road, params)
         return jnp.concatenate([jnp.atleast_1d(v) for v in out.values()])

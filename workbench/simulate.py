@@ -528,6 +528,13 @@ def check_road_length(road, duration_s: float) -> None:
         )
 
 
+def _broadcasts_to(shape: tuple[int, ...], expected: tuple[int, ...]) -> bool:
+    try:
+        return jnp.broadcast_shapes(shape, expected) == expected
+    except ValueError:
+        return False
+
+
 def _check_shapes(plant, x0, r0) -> None:
     name = type(plant).__name__
     names = getattr(plant, "state_names", None)
@@ -538,23 +545,14 @@ def _check_shapes(plant, x0, r0) -> None:
     roads = getattr(plant, "road_names", None)
     if roads is not None:
         expected = () if len(roads) == 1 else (len(roads),)
-        shape = jnp.shape(r0)
-        try:
-            ok = jnp.broadcast_shapes(shape, expected) == expected
-        except ValueError:
-            ok = False
-        if not ok:
+        if not _broadcasts_to(jnp.shape(r0), expected):
             raise ParameterError(
-                f"road(t) has shape {shape}; {name} expects {expected} ({', '.join(roads)})"
+                f"road(t) has shape {jnp.shape(r0)}; {name} expects {expected} ({', '.join(roads)})"
             )
 
 
 def _check_command_shape(u, expected: tuple[int, ...], who: str) -> None:
-    try:
-        ok = jnp.broadcast_shapes(jnp.shape(u), expected) == expected
-    except ValueError:
-        ok = False
-    if not ok:
+    if not _broadcasts_to(jnp.shape(u), expected):
         raise ParameterError(
             f"the controller's command has shape {jnp.shape(u)}; the plant expects "
             f"{expected} (one current per damper) from {who}.step"
@@ -626,18 +624,12 @@ def state_limits(plant) -> np.ndarray:
 def road_reference(plant, params, road, t: jax.Array) -> jax.Array:
     """Static equilibrium on the road at each time ``t`` [s], shape ``(len(t), n_states)``
     (traceable): the state the limits of :meth:`Plant.state_limits` are measured from,
-    so that a car on a high or sloping road is not taken for a diverged one.
-
-    The equilibrium is affine in the road heights (tyres in contact), so it is the rest
-    state plus ``S r(t)`` with ``S`` its derivative with respect to the road. Zeros
-    for a plant without :meth:`Plant.initial_state`.
+    so that a car on a high or sloping road is not taken for a diverged one
+    (:meth:`Plant.static_response`). Zeros for a plant without it.
     """
-    names = getattr(plant, "state_names", None)
-    if names is None or not hasattr(plant, "initial_state"):
+    if not hasattr(plant, "static_response"):
         return jnp.zeros((jnp.shape(t)[0], 1))
-    r0 = plant.road_array(0.0)
-    x_rest = plant.initial_state(params, r0)
-    sens = jax.jacfwd(lambda r: plant.initial_state(params, r))(r0).reshape(len(names), -1)
+    x_rest, sens = plant.static_response(params)
     r_t = jax.vmap(lambda tk: plant.road_array(road(tk)))(t).reshape(jnp.shape(t)[0], -1)
     return x_rest + r_t @ sens.T
 
