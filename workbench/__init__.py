@@ -63,6 +63,7 @@ from workbench.geometry import (
     lower_arm_angle,
     upper_arm_angle,
 )
+from workbench.host import HostController, HostRun, simulate_host
 from workbench.linear import DiscreteLinearModel, LinearModel
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_response, wk_weighted_rms
 from workbench.plant import Plant
@@ -147,6 +148,8 @@ __all__ = [
     "FuzzyController",
     "Groundhook",
     "HeldController",
+    "HostController",
+    "HostRun",
     "HybridSkyGround",
     "LinearModel",
     "MRDamperParams",
@@ -205,6 +208,7 @@ __all__ = [
     "rms",
     "section22_damper",
     "simulate",
+    "simulate_host",
     "sinusoid_loop",
     "static_equilibrium",
     "upper_arm_angle",

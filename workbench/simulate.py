@@ -57,6 +57,7 @@ __all__ = [
     "StepTooCoarse",
     "Trajectory",
     "TrueStateObserver",
+    "advance",
     "check_finite",
     "check_integration_step",
     "check_memory",
@@ -72,6 +73,7 @@ __all__ = [
     "rk4_step_limit",
     "road_reference",
     "simulate",
+    "stage_times",
     "state_limits",
     "warn_if_not_x64",
 ]
@@ -230,7 +232,7 @@ def rk4_step(rhs, x, u, road, params, t, h):
     return _rk4(rhs, x, u, road(t), road(t + 0.5 * h), road(t + h), params, h)
 
 
-def _stage_times(t: jax.Array, dt_control: float, n_substeps: int) -> jax.Array:
+def stage_times(t: jax.Array, dt_control: float, n_substeps: int) -> jax.Array:
     """Road sample times of the RK4 stages of one period, shape ``(n_substeps, 3)`` [s].
 
     Row ``j`` is ``(t_j, t_j + h/2, t_j + h)`` with ``t_j = t + j h``, rounded exactly
@@ -239,6 +241,19 @@ def _stage_times(t: jax.Array, dt_control: float, n_substeps: int) -> jax.Array:
     h = dt_control / n_substeps
     t_j = t + jnp.asarray([j * h for j in range(n_substeps)])
     return jnp.stack([t_j, t_j + 0.5 * h, t_j + h], axis=-1)
+
+
+def advance(plant, params, x: jax.Array, u: jax.Array, rs: jax.Array, h: float) -> jax.Array:
+    """The state after ``len(rs)`` RK4 steps of length ``h`` [s] with the command ``u`` held
+    and the road at the stage times of :func:`stage_times` (``rs``, shape
+    ``(n_substeps, 3, ...)``); the one integrator of the scan and the host loop."""
+
+    def substep(xj, r3):
+        return _rk4(plant.rhs, xj, u, r3[0], r3[1], r3[2], params, h), None
+
+    # A loop, not an unrolled body: compile time stays flat in n_substeps.
+    xn, _ = jax.lax.scan(substep, x, rs, unroll=min(rs.shape[0], SUBSTEP_UNROLL))
+    return xn
 
 
 class LoopTiming(NamedTuple):
@@ -582,7 +597,7 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
     def period(carry, k):
         x, u_prev, c_state, o_state = carry
         t = k * dt_control
-        rs = jax.vmap(road_at)(_stage_times(t, dt_control, n_substeps))  # (n_substeps, 3, ...)
+        rs = jax.vmap(road_at)(stage_times(t, dt_control, n_substeps))  # (n_substeps, 3, ...)
         r = rs[0, 0]  # road at t (first stage of the first substep)
         xdot = plant.rhs(x, u_prev, r, params)
         o_state, obs = observer.step(o_state, plant, x, xdot, r, t, jax.random.fold_in(key, k))
@@ -590,12 +605,7 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
         c_state, u = controller.step(c_state, obs, ctx)
         _check_command_shape(u, _input_shape(plant), type(controller).__name__)
         u = jnp.asarray(u, dtype=x.dtype)
-
-        def substep(xj, r3):
-            return _rk4(plant.rhs, xj, u, r3[0], r3[1], r3[2], params, h), None
-
-        # A loop, not an unrolled body: compile time stays flat in n_substeps.
-        xn, _ = jax.lax.scan(substep, x, rs, unroll=min(n_substeps, SUBSTEP_UNROLL))
+        xn = advance(plant, params, x, u, rs, h)
         return (xn, u, c_state, o_state), (x, u)
 
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
