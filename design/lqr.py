@@ -34,7 +34,14 @@ from design.semiactive import current_for_force
 from workbench.controllers import Controller
 from workbench.validate import ParameterError
 
-__all__ = ["ClippedLQR", "LQRDesign", "clipped_lqr", "lqr_design", "output_weights"]
+__all__ = [
+    "ClippedLQR",
+    "LQRDesign",
+    "clipped_lqr",
+    "force_model",
+    "lqr_design",
+    "output_weights",
+]
 
 
 class LQRDesign(NamedTuple):
@@ -93,7 +100,7 @@ def lqr_design(
         raise ParameterError(f"force_weight = {force_weight!r} must be a finite number >= 0")
     if force_weight < 0:
         raise ParameterError(f"force_weight = {force_weight!r} must be >= 0")
-    lin = _force_model(plant, params)
+    lin = force_model(plant, params)
     disc = lin.discretize(dt)
     w = output_weights(lin.output_names, weights)
     C, D = np.asarray(lin.C), np.asarray(lin.D)
@@ -113,7 +120,8 @@ def lqr_design(
 
 
 @eqx.filter_jit
-def _force_model(plant, params):
+def force_model(plant, params):
+    """``plant.linearize(params, input="force")``, jitted."""
     # jitted: op-by-op jacfwd of the full vehicle takes ~10 s, compiled ~2 s once
     return plant.linearize(params, input="force")
 

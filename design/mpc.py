@@ -1,0 +1,537 @@
+"""QP model-predictive control of the semi-active dampers (OSQP, DAQP, ProxQP).
+
+Prediction model: :meth:`Plant.linearize` with ``input="force"`` (the mechanical states
+with the damper forces as inputs; exact for the quarter car, whose mechanics are
+linear), with the coil lag carried over to the force: the force each damper gives
+follows the commanded force through the first-order lag ``tau_coil`` (eq. 3's current
+lags its command; at a given state the force is affine in that current, so the force
+lags with the same time constant while the damper's velocity changes slowly on that
+scale). The augmented continuous model ``[q, dq/dt, f]`` is discretised exactly at the
+control period, the commanded force held.
+
+Objective, over the horizon ``N``: ``sum_{k<N} |e_k|_W^2 + rho |u_k|^2 + |d_N|_P^2`` with
+``e = C d + D u`` the linear outputs (``body_acc``, ``suspension_travel``,
+``tyre_load``...) about their static values on the road at step ``k``, ``d_k`` the
+state's deviation from the static equilibrium on that road, ``u_k`` the commanded force
+about its static value [N], and ``P`` the infinite-horizon cost of the same problem
+(the discrete Riccati equation with the cross term; with ``N = 1`` and no constraint the
+law is the clipped LQR's). The road over the horizon is the preview (the road heights
+at the next ``N`` control instants) when the controller has one, else the road under the
+tyres now held: a measured disturbance either way.
+
+Semi-active constraint, made convex per step: the commanded force of each damper must
+lie in the interval the damper can give (:func:`design.semiactive.force_interval`),
+which depends on the state. At the first step it is the exact interval at the measured
+state; along the rest of the horizon it is the interval at the states predicted by the
+previous solution shifted by one step (the damper's own states, Bouc-Wen ``z`` and the
+coil current, frozen at their measured values). This gives box constraints: the QP is
+built once, with fixed matrices (the Hessian is constant, the constraint matrix the
+identity), and each step updates only the vectors ``q``, ``l``, ``u`` and warm-starts.
+Forces are scaled to kN inside the QP. The first commanded force goes to the damper
+through the exact inverse (:func:`design.semiactive.current_for_force`'s affine law).
+
+A solver failure (status other than solved, or a non-finite solution) never gives a
+NaN current: the step falls back to on/off sky-hook (eq. 4) and counts it
+(``stats()["fallbacks"]``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from design.lqr import force_model, output_weights
+from design.semiactive import coil_state_indices
+from workbench.host import HostController, skyhook_fallback
+from workbench.validate import ParameterError
+
+__all__ = ["QPMPC", "QP_SOLVERS", "QPData", "qp_mpc"]
+
+QP_SOLVERS = ("osqp", "daqp", "proxqp")
+_KN = 1e3  # forces in kN inside the QP
+
+
+@dataclass(frozen=True)
+class QPData:
+    """The condensed QP of one step, ``min 1/2 U'HU + q'U`` s.t. ``lo <= U <= hi``, in kN."""
+
+    H: np.ndarray
+    q: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Model:
+    """What a step needs, all NumPy (built once by :func:`qp_mpc`)."""
+
+    n_mech: int
+    m: int
+    n_s: int
+    lag: bool
+    x_eq: np.ndarray  # full operating state
+    f_eq: np.ndarray  # damper forces there [N]
+    r_eq: np.ndarray
+    s_rest: np.ndarray  # augmented static state on a road at 0 (deviation from x_eq/f_eq)
+    s_sens: np.ndarray  # its sensitivity to the road heights, (n_s, n_r)
+    uf_sens: np.ndarray  # static force sensitivity to the road, (m, n_r)
+    phi: np.ndarray  # (N n_s, n_s): s_1..s_N from s_0
+    gam: np.ndarray  # (N n_s, N m): ... from the commanded forces
+    psi: np.ndarray  # (N n_s, (N + 1) n_r): ... from the roads r_0..r_N (ZOH)
+    H: np.ndarray  # (N m, N m), kN
+    q_s: np.ndarray  # q = q_s s_0 + q_r r + q_c, kN
+    q_r: np.ndarray
+    q_c: np.ndarray
+    # affine damper force at each current limit: f(I) = a(I) + J(I) (x - x_eq)
+    f_at_min: np.ndarray
+    f_at_max: np.ndarray
+    j_at_min: np.ndarray
+    j_at_max: np.ndarray
+    i_min: np.ndarray
+    i_max: np.ndarray
+    mech_idx: np.ndarray
+    coil_idx: np.ndarray
+    damp_idx: np.ndarray
+    n_qz: int
+    q_z: np.ndarray  # q = q_z [s_0, r] + q_c
+    # force limits along the plan: b + K z + Jd (damper states - eq.), (N m,)
+    b_min: np.ndarray
+    k_min: np.ndarray
+    jd_min: np.ndarray
+    b_max: np.ndarray
+    k_max: np.ndarray
+    jd_max: np.ndarray
+    f_eq_n: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class QPMPC(HostController):
+    """QP-MPC of the semi-active dampers (module docstring); built by :func:`qp_mpc`.
+
+    Reads the plant state and the road (:class:`workbench.simulate.FullStateObserver`).
+    """
+
+    plant: Any
+    params: Any
+    horizon: int
+    preview: bool
+    solver: str
+    model: _Model = field(repr=False)
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def preview_steps(self) -> int:  # type: ignore[override]
+        return self.horizon if self.preview else 0
+
+    # -- the QP of one step ----------------------------------------------------------
+
+    def _s0(self, x: np.ndarray) -> np.ndarray:
+        md = self.model
+        dx = x[md.mech_idx] - md.x_eq[md.mech_idx]
+        if not md.lag:
+            return dx
+        return np.concatenate([dx, self._force(x) - md.f_eq])
+
+    def _force(self, x: np.ndarray) -> np.ndarray:
+        """Damper forces at ``x`` with its own coil currents (affine in the current)."""
+        md = self.model
+        lo, hi = self._at_limits(x)
+        i = x[md.coil_idx]
+        span = np.where(md.i_max > md.i_min, md.i_max - md.i_min, 1.0)
+        return lo + (hi - lo) * (i - md.i_min) / span
+
+    def _at_limits(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forces at ``I_min`` and ``I_max`` at the state(s) ``x`` (..., n_states)."""
+        md = self.model
+        dx = x - md.x_eq
+        return md.f_at_min + dx @ md.j_at_min.T, md.f_at_max + dx @ md.j_at_max.T
+
+    def _roads(self, obs, ctx) -> np.ndarray:
+        md, n = self.model, self.horizon
+        r0 = np.reshape(np.asarray(obs.road, dtype=float), (-1,)) - md.r_eq
+        if self.preview:
+            ahead = np.reshape(np.asarray(ctx.preview, dtype=float), (n, -1)) - md.r_eq
+        else:
+            ahead = np.broadcast_to(r0, (n, r0.size))
+        return np.concatenate([r0[None], ahead]).ravel()
+
+    def qp_data(self, state, obs, ctx) -> QPData:
+        """The QP the step solves at ``obs`` (for checks against other solvers)."""
+        return self._qp(state, np.asarray(obs.x, dtype=float), self._roads(obs, ctx))[0]
+
+    def _qp(self, state, x, rr):
+        md, m = self.model, self.model.m
+        s0 = self._s0(x)
+        u_prev = state["u"]
+        # the previous plan shifted by one step, in N: it sets the predicted states at
+        # which the force interval of steps 1..N-1 is evaluated
+        z = np.concatenate([s0, rr, u_prev[m:], u_prev[-m:]])
+        q = md.q_z @ z[: md.n_qz] + md.q_c
+        dxd = x[md.damp_idx] - md.x_eq[md.damp_idx]
+        f0 = md.b_min + md.k_min @ z + md.jd_min @ dxd
+        f1 = md.b_max + md.k_max @ z + md.jd_max @ dxd
+        lo, hi = np.minimum(f0, f1), np.maximum(f0, f1)
+        return QPData(md.H, q, (lo - md.f_eq_n) / _KN, (hi - md.f_eq_n) / _KN), f0[:m], f1[:m]
+
+    # -- HostController --------------------------------------------------------------
+
+    def init(self, plant, params) -> dict:
+        md, n = self.model, self.horizon
+        nu = n * md.m
+        state: dict[str, Any] = {
+            "u": np.zeros(nu),
+            "fallbacks": 0,
+            "solves": 0,
+            "iterations": 0,
+            "solve_time_s": 0.0,
+        }
+        lo, hi = -np.ones(nu), np.ones(nu)
+        if self.solver == "osqp":
+            import osqp
+
+            prob = osqp.OSQP()
+            opts = {
+                "verbose": False,
+                "eps_abs": 1e-7,
+                "eps_rel": 1e-7,
+                "polishing": True,
+                "max_iter": 4000,
+                "warm_starting": True,
+                "adaptive_rho": True,
+            }
+            opts.update(self.settings)
+            prob.setup(
+                sp.csc_matrix(np.triu(md.H)),
+                np.zeros(nu),
+                sp.identity(nu, format="csc"),
+                lo,
+                hi,
+                **opts,
+            )
+            state["osqp"] = prob
+        elif self.solver == "proxqp":
+            import proxsuite
+
+            qp = proxsuite.proxqp.dense.QP(nu, 0, 0, True)
+            qp.settings.eps_abs = float(self.settings.get("eps_abs", 1e-9))
+            qp.settings.eps_rel = 0.0
+            qp.settings.max_iter = int(self.settings.get("max_iter", 1000))
+            qp.settings.verbose = False
+            qp.init(md.H, np.zeros(nu), None, None, None, None, None, lo, hi)
+            qp.solve()
+            # set after the first solve: before init, proxsuite 0.8.0 crashes in update()
+            guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            qp.settings.initial_guess = guess
+            state["proxqp"] = qp
+        return state
+
+    def _solve(self, state, data: QPData) -> tuple[np.ndarray | None, int]:
+        if self.solver == "osqp":
+            prob = state["osqp"]
+            prob.update(q=data.q, l=data.lo, u=data.hi)
+            prob.warm_start(
+                x=np.concatenate([state["u"][self.model.m :], state["u"][-self.model.m :]])
+            )
+            res = prob.solve()
+            ok = res.info.status_val == 1
+            return (res.x if ok else None), int(res.info.iter)
+        if self.solver == "daqp":
+            import daqp
+
+            empty = np.zeros((0, data.q.size))
+            sense = np.zeros(data.q.size, dtype=np.int32)
+            x, _, flag, info = daqp.solve(data.H, data.q, empty, data.hi, data.lo, sense)
+            return (np.asarray(x) if flag >= 1 else None), int(info.get("iterations", 0))
+        qp = state["proxqp"]
+        qp.update(g=data.q, l_box=data.lo, u_box=data.hi)
+        qp.solve()
+        import proxsuite
+
+        ok = qp.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        return (np.array(qp.results.x) if ok else None), int(qp.results.info.iter)
+
+    def step(self, state, obs, ctx):
+        md = self.model
+        x = np.asarray(obs.x, dtype=float)
+        data, f0, f1 = self._qp(state, x, self._roads(obs, ctx))
+        start = time.perf_counter()
+        sol, iters = self._solve(state, data)
+        state["solve_time_s"] += time.perf_counter() - start
+        state["solves"] += 1
+        state["iterations"] += iters
+        if sol is None or not np.all(np.isfinite(sol)):
+            state["fallbacks"] += 1
+            u = skyhook_fallback(
+                self.plant, self.params, x, obs.road, float(md.i_min[0]), float(md.i_max[0])
+            )
+            return state, _shape(u, md.m)
+        state["u"] = np.asarray(sol, dtype=float)
+        force = md.f_eq + sol[: md.m] * _KN
+        span = np.where(np.abs(f1 - f0) > 1e-9 * (1.0 + np.abs(f0)), f1 - f0, np.inf)
+        i = md.i_min + (force - f0) / span * (md.i_max - md.i_min)
+        return state, _shape(np.clip(i, md.i_min, md.i_max), md.m)
+
+    def stats(self, state) -> dict[str, float]:
+        solves = max(state["solves"], 1)
+        return {
+            "fallbacks": float(state["fallbacks"]),
+            "solves": float(state["solves"]),
+            "mean_iterations": state["iterations"] / solves,
+            "mean_solve_time_s": state["solve_time_s"] / solves,
+        }
+
+
+def _shape(u: np.ndarray, m: int) -> np.ndarray:
+    u = np.asarray(u, dtype=float).reshape(m)
+    return u.reshape(()) if m == 1 else u
+
+
+def _check_int(name: str, value: Any, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ParameterError(f"{name} = {value!r} must be an integer >= {lo}")
+    return value
+
+
+def _affine_damper(plant, params, x_eq, current):
+    """``f(I) = a + J (x - x_eq)`` of every damper at the fixed current ``I`` (the force
+    is affine in the state for the workbench's dampers at fixed current and Bouc-Wen
+    state; checked in the tests against the damper model)."""
+    idx = jnp.asarray(coil_state_indices(plant))
+
+    def f(x):
+        xc = x.at[idx].set(jnp.broadcast_to(current, idx.shape))
+        return jnp.reshape(plant.damper_force(xc, params), (-1,))
+
+    return np.asarray(f(x_eq)), np.asarray(jax.jacfwd(f)(x_eq))
+
+
+def qp_mpc(
+    plant,
+    params,
+    *,
+    weights: Mapping[str, float],
+    force_weight: float = 0.0,
+    horizon: int = 20,
+    control_rate_hz: float = 400.0,
+    preview: bool = False,
+    solver: str = "osqp",
+    coil_lag: bool = True,
+    settings: Mapping[str, Any] | None = None,
+) -> QPMPC:
+    """A :class:`QPMPC` for ``plant`` at ``params``.
+
+    Parameters
+    ----------
+    weights : output name -> weight on its square (1/unit^2), as :func:`design.lqr.
+        output_weights`; ``force_weight`` [1/N^2] on each commanded force.
+    horizon : prediction steps N (>= 1) at the control period ``1/control_rate_hz``.
+    preview : use the road ahead (``ctx.preview``, N samples) as a known disturbance.
+    solver : ``"osqp"`` (default), ``"daqp"`` or ``"proxqp"``; ``settings`` go to it.
+    coil_lag : model the coil lag on the force (else the force follows at once).
+    """
+    horizon = _check_int("horizon", horizon, 1)
+    if solver not in QP_SOLVERS:
+        raise ParameterError(f"solver = {solver!r}; allowed: {', '.join(QP_SOLVERS)}")
+    if not (isinstance(control_rate_hz, int | float) and control_rate_hz > 0):
+        raise ParameterError(f"control_rate_hz = {control_rate_hz!r} must be a number > 0")
+    ok = isinstance(force_weight, int | float) and math.isfinite(force_weight)
+    if not (ok and force_weight >= 0):
+        raise ParameterError(f"force_weight = {force_weight!r} must be a finite number >= 0")
+    dt = 1.0 / float(control_rate_hz)
+    lin = force_model(plant, params)
+    w = output_weights(lin.output_names, weights)
+    n2 = 2 * plant.n_positions
+    m = len(plant.input_names)
+    A, B, G = (np.asarray(a) for a in (lin.A, lin.B, lin.G))
+    # D_road cancels: the outputs are taken about their static values on the road
+    C, D = np.asarray(lin.C), np.asarray(lin.D)
+    n_r = G.shape[1]
+    x_eq = np.asarray(plant.initial_state(params, plant.road_array(0.0)))  # lin's point
+    f_eq = np.asarray(lin.u_eq, dtype=float).reshape(m)
+    damper = params.damper
+    i_min = np.broadcast_to(np.asarray(damper.i_min, dtype=float), (m,)).copy()
+    i_max = np.broadcast_to(np.asarray(damper.i_max, dtype=float), (m,)).copy()
+    tau = np.broadcast_to(np.asarray(damper.tau_coil, dtype=float), (m,))
+
+    # static equilibrium on a road at height r: mechanical state and damper force
+    x_rest, sens = (np.asarray(a) for a in plant.static_response(params))
+    idx = np.asarray(coil_state_indices(plant))
+
+    def static_force(r):
+        xs = jnp.asarray(x_rest) + jnp.asarray(sens) @ r
+        return jnp.reshape(plant.damper_force(xs, params), (-1,))
+
+    r_zero = jnp.zeros(n_r)
+    uf_sens = np.asarray(jax.jacfwd(static_force)(r_zero))
+    f_rest = np.asarray(static_force(r_zero))
+
+    if coil_lag:
+        n_s = n2 + m
+        Ac = np.zeros((n_s, n_s))
+        Ac[:n2, :n2], Ac[:n2, n2:] = A, B
+        Ac[n2:, n2:] = -np.diag(1.0 / tau)
+        Bc = np.zeros((n_s, m))
+        Bc[n2:] = np.diag(1.0 / tau)
+        Gc = np.vstack([G, np.zeros((m, n_r))])
+        Cs = np.hstack([C, D])
+        Du = np.zeros_like(D)
+        s_rest = np.concatenate([x_rest[:n2] - x_eq[:n2], f_rest - f_eq])
+        s_sens = np.vstack([sens[:n2], uf_sens])
+    else:
+        n_s = n2
+        Ac, Bc, Gc, Cs, Du = A, B, G, C, D
+        s_rest = x_rest[:n2] - x_eq[:n2]
+        s_sens = sens[:n2]
+    big = np.zeros((n_s + m + n_r, n_s + m + n_r))
+    big[:n_s, :n_s], big[:n_s, n_s : n_s + m], big[:n_s, n_s + m :] = Ac, Bc, Gc
+    e = scipy.linalg.expm(big * dt)
+    Fd, Bd, Gd = e[:n_s, :n_s], e[:n_s, n_s : n_s + m], e[:n_s, n_s + m :]
+
+    # Stage cost |C d + D u|_W^2 + rho |u|^2 on deviations from the static state and
+    # force on the road: d = s - s_rest - s_sens r, u = f_cmd - f_rest - uf_sens r.
+    Q = Cs.T @ (w[:, None] * Cs)
+    Nx = Cs.T @ (w[:, None] * Du)
+    R = Du.T @ (w[:, None] * Du) + force_weight * np.eye(m)
+    R_reg = R + 1e-12 * max(1.0, float(np.max(np.abs(Q)))) * np.eye(m)
+    try:
+        P = scipy.linalg.solve_discrete_are(Fd, Bd, Q, R_reg, s=Nx)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ParameterError(
+            f"no terminal cost: the Riccati equation of the prediction model has no "
+            f"stabilising solution with these weights ({exc})"
+        ) from exc
+
+    n = horizon
+    # s_{k+1} = Fd s_k + Bd u_k + Gd r_k;  stack s_1..s_N
+    phi = np.zeros((n * n_s, n_s))
+    gam = np.zeros((n * n_s, n * m))
+    psi = np.zeros((n * n_s, (n + 1) * n_r))
+    powers = [np.eye(n_s)]
+    for _ in range(n):
+        powers.append(Fd @ powers[-1])
+    for k in range(1, n + 1):
+        rows = slice((k - 1) * n_s, k * n_s)
+        phi[rows] = powers[k]
+        for j in range(k):
+            gam[rows, j * m : (j + 1) * m] = powers[k - 1 - j] @ Bd
+            psi[rows, j * n_r : (j + 1) * n_r] = powers[k - 1 - j] @ Gd
+
+    # The cost as |M_u U + M_s s_0 + M_r r + M_c|^2 (U in N)
+    wh = np.sqrt(w)
+    L = np.linalg.cholesky(P + 1e-12 * np.eye(n_s) * max(1.0, np.trace(P))).T
+    n_e = len(w)
+    rows_e = n * n_e + n_s + n * m
+    M_u = np.zeros((rows_e, n * m))
+    M_s = np.zeros((rows_e, n_s))
+    M_r = np.zeros((rows_e, (n + 1) * n_r))
+    M_c = np.zeros(rows_e)
+
+    def s_k_maps(k):
+        if k == 0:
+            return np.eye(n_s), np.zeros((n_s, n * m)), np.zeros((n_s, (n + 1) * n_r))
+        rows = slice((k - 1) * n_s, k * n_s)
+        return phi[rows], gam[rows], psi[rows]
+
+    for k in range(n + 1):
+        ms, mu_, mr = s_k_maps(k)
+        rk = np.zeros((n_r, (n + 1) * n_r))
+        rk[:, k * n_r : (k + 1) * n_r] = np.eye(n_r)
+        # d_k = s_k - s_rest - s_sens r_k
+        ds, du, dr, dc = ms, mu_, mr - s_sens @ rk, -s_rest
+        if k < n:
+            uk = np.zeros((m, n * m))
+            uk[:, k * m : (k + 1) * m] = np.eye(m)
+            ur, uc = -uf_sens @ rk, -(f_rest - f_eq)
+            rows = slice(k * n_e, (k + 1) * n_e)
+            M_s[rows] = wh[:, None] * (Cs @ ds)
+            M_u[rows] = wh[:, None] * (Cs @ du + Du @ uk)
+            M_r[rows] = wh[:, None] * (Cs @ dr + Du @ ur)
+            M_c[rows] = wh * (Cs @ dc + Du @ uc)
+            if force_weight > 0:
+                rows = slice(n * n_e + n_s + k * m, n * n_e + n_s + (k + 1) * m)
+                sq = math.sqrt(force_weight)
+                M_u[rows] = sq * uk
+                M_r[rows] = sq * ur
+                M_c[rows] = sq * uc
+        else:
+            rows = slice(n * n_e, n * n_e + n_s)
+            M_s[rows], M_u[rows], M_r[rows], M_c[rows] = L @ ds, L @ du, L @ dr, L @ dc
+    H = 2.0 * M_u.T @ M_u * _KN**2
+    H = 0.5 * (H + H.T)
+    if np.min(np.linalg.eigvalsh(H)) <= 1e-12 * np.max(np.abs(np.diag(H))):
+        raise ParameterError(
+            "the QP's Hessian is singular: give force_weight > 0 or weigh an output that "
+            "every damper force reaches (body_acc)"
+        )
+    q_s = 2.0 * M_u.T @ M_s * _KN
+    q_r = 2.0 * M_u.T @ M_r * _KN
+    q_c = 2.0 * M_u.T @ M_c * _KN
+
+    mech_idx = np.arange(n2)
+    damp_idx = np.arange(n2, plant.n_states)
+    # z = [s_0, r_0..r_N, U_guess]: q and the force limits along the plan as maps of z
+    n_z = n_s + (n + 1) * n_r + n * m
+    mx = np.zeros((n, n2, n_z))
+    mx[0, :, :n2] = np.eye(n2)
+    for k in range(1, n):
+        ms, mu_, mr = s_k_maps(k)
+        mx[k, :, :n_s] = ms[:n2]
+        mx[k, :, n_s : n_s + (n + 1) * n_r] = mr[:n2]
+        mx[k, :, n_s + (n + 1) * n_r :] = mu_[:n2]
+    f_min, j_min = _affine_damper(plant, params, jnp.asarray(x_eq), i_min)
+    f_max, j_max = _affine_damper(plant, params, jnp.asarray(x_eq), i_max)
+
+    def limit_maps(f_lim, j_lim):
+        jm, jd = j_lim[:, :n2], j_lim[:, n2:]
+        k_lim = np.concatenate([jm @ mx[k] for k in range(n)])
+        return np.tile(f_lim, n), k_lim, np.tile(jd, (n, 1))
+
+    b_min, k_min, jd_min = limit_maps(f_min, j_min)
+    b_max, k_max, jd_max = limit_maps(f_max, j_max)
+    model = _Model(
+        n_mech=n2,
+        m=m,
+        n_s=n_s,
+        lag=coil_lag,
+        x_eq=x_eq,
+        f_eq=f_eq,
+        r_eq=np.asarray(lin.r_eq, dtype=float).reshape(-1),
+        s_rest=s_rest,
+        s_sens=s_sens,
+        uf_sens=uf_sens,
+        phi=phi,
+        gam=gam,
+        psi=psi,
+        H=H,
+        q_s=q_s,
+        q_r=q_r,
+        q_c=q_c,
+        f_at_min=f_min,
+        f_at_max=f_max,
+        j_at_min=j_min,
+        j_at_max=j_max,
+        i_min=i_min,
+        i_max=i_max,
+        mech_idx=mech_idx,
+        coil_idx=idx,
+        damp_idx=damp_idx,
+        n_qz=n_s + (n + 1) * n_r,
+        q_z=np.hstack([q_s, q_r]),
+        b_min=b_min,
+        k_min=k_min,
+        jd_min=jd_min,
+        b_max=b_max,
+        k_max=k_max,
+        jd_max=jd_max,
+        f_eq_n=np.tile(f_eq, n),
+    )
+    return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
