@@ -234,14 +234,17 @@ class QPMPC(HostController):
             state["proxqp"] = qp
         return state
 
-    def _solve(self, state, data: QPData) -> tuple[np.ndarray | None, int]:
+    def solve(self, state, data: QPData) -> tuple[np.ndarray | None, int]:
+        """Solve ``data`` with the configured solver, warm-started from the plan in
+        ``state``: the solution [kN] (``None`` when the solver did not report success)
+        and its iteration count."""
         if self.solver == "osqp":
             prob = state["osqp"]
             prob.update(q=data.q, l=data.lo, u=data.hi)
             prob.warm_start(
                 x=np.concatenate([state["u"][self.model.m :], state["u"][-self.model.m :]])
             )
-            res = prob.solve()
+            res = prob.solve(raise_error=False)
             ok = res.info.status_val == 1
             return (res.x if ok else None), int(res.info.iter)
         if self.solver == "daqp":
@@ -264,7 +267,7 @@ class QPMPC(HostController):
         x = np.asarray(obs.x, dtype=float)
         data, f0, f1 = self._qp(state, x, self._roads(obs, ctx))
         start = time.perf_counter()
-        sol, iters = self._solve(state, data)
+        sol, iters = self.solve(state, data)
         state["solve_time_s"] += time.perf_counter() - start
         state["solves"] += 1
         state["iterations"] += iters
@@ -319,7 +322,7 @@ def qp_mpc(
     params,
     *,
     weights: Mapping[str, float],
-    force_weight: float = 0.0,
+    force_weight: float = 1e-8,
     horizon: int = 20,
     control_rate_hz: float = 400.0,
     preview: bool = False,
@@ -401,9 +404,13 @@ def qp_mpc(
     Q = Cs.T @ (w[:, None] * Cs)
     Nx = Cs.T @ (w[:, None] * Du)
     R = Du.T @ (w[:, None] * Du) + force_weight * np.eye(m)
-    R_reg = R + 1e-12 * max(1.0, float(np.max(np.abs(Q)))) * np.eye(m)
+    if np.min(np.linalg.eigvalsh(R)) <= 1e-12 * max(1.0, float(np.max(np.abs(R)))):
+        raise ParameterError(
+            "the force weighting R = D'WD + force_weight I is singular: give force_weight > 0"
+            + (" (with the coil lag the force reaches no output directly)" if coil_lag else "")
+        )
     try:
-        P = scipy.linalg.solve_discrete_are(Fd, Bd, Q, R_reg, s=Nx)
+        P = scipy.linalg.solve_discrete_are(Fd, Bd, Q, R, s=Nx)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ParameterError(
             f"no terminal cost: the Riccati equation of the prediction model has no "
@@ -427,7 +434,8 @@ def qp_mpc(
 
     # The cost as |M_u U + M_s s_0 + M_r r + M_c|^2 (U in N)
     wh = np.sqrt(w)
-    L = np.linalg.cholesky(P + 1e-12 * np.eye(n_s) * max(1.0, np.trace(P))).T
+    ev, V = np.linalg.eigh(0.5 * (P + P.T))
+    L = np.sqrt(np.maximum(ev, 0.0))[:, None] * V.T  # L'L = P (P may be singular)
     n_e = len(w)
     rows_e = n * n_e + n_s + n * m
     M_u = np.zeros((rows_e, n * m))
@@ -472,9 +480,12 @@ def qp_mpc(
             "the QP's Hessian is singular: give force_weight > 0 or weigh an output that "
             "every damper force reaches (body_acc)"
         )
-    q_s = 2.0 * M_u.T @ M_s * _KN
-    q_r = 2.0 * M_u.T @ M_r * _KN
-    q_c = 2.0 * M_u.T @ M_c * _KN
+    # the cost scaled to a unit Hessian diagonal: the solvers' tolerances are absolute
+    scale = float(np.max(np.diag(H)))
+    H = H / scale
+    q_s = 2.0 * M_u.T @ M_s * _KN / scale
+    q_r = 2.0 * M_u.T @ M_r * _KN / scale
+    q_c = 2.0 * M_u.T @ M_c * _KN / scale
 
     mech_idx = np.arange(n2)
     damp_idx = np.arange(n2, plant.n_states)

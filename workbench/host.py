@@ -42,6 +42,7 @@ from workbench.simulate import (
     check_road_length,
     diverged_error,
     loop_timing,
+    preview_seconds,
     road_reference,
     stage_times,
     state_limits,
@@ -207,7 +208,7 @@ def simulate_host(
     """
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     warn_if_not_x64()
-    check_road_length(road, duration_s)
+    check_road_length(road, duration_s, preview_seconds(controller, control_rate_hz, preview))
     check_memory(plant, params, timing.n_steps)
     observer = TrueStateObserver() if observer is None else observer
     key = jax.random.PRNGKey(0) if key is None else key

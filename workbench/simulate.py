@@ -69,6 +69,7 @@ __all__ = [
     "first_bad_step",
     "loop_timing",
     "memory_limit_bytes",
+    "preview_seconds",
     "rk4_step",
     "rk4_step_limit",
     "road_reference",
@@ -529,9 +530,10 @@ def warn_if_not_x64() -> None:
         )
 
 
-def check_road_length(road, duration_s: float) -> None:
-    """Refuse a road with a :attr:`duration` shorter than the run (unless it says
-    ``extend``); the simulator calls it for every run."""
+def check_road_length(road, duration_s: float, preview_s: float = 0.0) -> None:
+    """Refuse a road with a :attr:`duration` shorter than the run, or than the run and
+    the controller's road preview ``preview_s`` [s] (unless it says ``extend``); the
+    simulator calls it for every run."""
     covered = getattr(road, "duration", None)
     if covered is None or getattr(road, "extend", False):
         return
@@ -541,6 +543,19 @@ def check_road_length(road, duration_s: float) -> None:
             f"the road covers {covered:g} s but the run lasts duration_s = {duration_s:g} s; "
             "give a longer road, or SampledRoad(..., extend=True) to hold its last value"
         )
+    need = duration_s + preview_s
+    if preview_s > 0 and covered < need * (1.0 - 1e-9):
+        raise ParameterError(
+            f"the road covers {covered:g} s but the run (duration_s = {duration_s:g} s) and "
+            f"the controller's preview ({preview_s:g} s ahead) need {need:g} s; give a "
+            "longer road, a shorter preview (horizon), or run without preview"
+        )
+
+
+def preview_seconds(controller, control_rate_hz: float, preview: bool = True) -> float:
+    """How far ahead [s] the controller reads the road (0 without preview)."""
+    n = int(getattr(controller, "preview_steps", 0))
+    return n / float(control_rate_hz) if (preview and n > 0) else 0.0
 
 
 def _broadcasts_to(shape: tuple[int, ...], expected: tuple[int, ...]) -> bool:
@@ -749,7 +764,7 @@ def simulate(plant, params, controller, road, duration_s: float, **options) -> T
     observer, key, x0, preview = a["observer"], a["key"], a["x0"], a["preview"]
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     warn_if_not_x64()
-    check_road_length(road, duration_s)
+    check_road_length(road, duration_s, preview_seconds(controller, control_rate_hz, preview))
     check_memory(plant, params, timing.n_steps)
     # Numbers (Python or array) are traced, so new values reuse the compiled loop; anything
     # else (static fields, callables) is part of the cache key. jax.jit converts Python

@@ -1,0 +1,170 @@
+"""QP-MPC (design.mpc): the condensed QP against cvxpy with Clarabel on recorded states,
+the three QP solvers against each other, the horizon-1 unconstrained law against the
+LQR gain of design.lqr, the damper's affine force map against the damper model, the
+road handling at a static equilibrium, the fallback on solver failure, and bad input.
+
+References: the Riccati/LQR identity (a horizon-1 MPC with the infinite-horizon cost
+as terminal cost is the LQR, Bemporad et al. 2002, Automatica 38(1), sec. 3); Clarabel
+(interior point) is an independent QP solver.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from design.lqr import lqr_design
+from design.mpc import QPMPC, qp_mpc
+from design.semiactive import force_interval
+from tests.conftest import assert_allclose
+from workbench.controllers import Passive
+from workbench.full_vehicle import SUV_DEFAULT, FullVehicle
+from workbench.host import simulate_host
+from workbench.metrics import rms
+from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar
+from workbench.roads import iso8608_white_noise, kmh_to_ms
+from workbench.simulate import ControlContext, FullStateObserver, StateObs, simulate
+from workbench.validate import ParameterError
+
+W = {"body_acc": 1.0, "suspension_travel": 1e2, "tyre_load": 1e-6}
+DT = 1 / 400
+
+
+def _road(seed: int, duration: float):
+    return iso8608_white_noise(
+        jax.random.PRNGKey(seed), CALIBRATED_GD, kmh_to_ms(20.0), duration + 0.1, 1 / 2000
+    )
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    """States of a short MPC run (the QPs the controller meets on the road)."""
+    ctrl = qp_mpc(QuarterCar(), CALIBRATED, weights=W, force_weight=1e-8, preview=True)
+    run = simulate_host(
+        QuarterCar(), CALIBRATED, ctrl, _road(11, 0.5), 0.5, observer=FullStateObserver()
+    )
+    xs = np.asarray(run.trajectory.states)
+    return xs[20::20], np.asarray(run.trajectory.signals["road"])[20::20], run
+
+
+def _obs_ctx(x, r, n):
+    return StateObs(np.asarray(x), np.asarray(r)), ControlContext(0.0, np.full(n, float(r)))
+
+
+def test_osqp_daqp_proxqp_and_clarabel_agree_on_recorded_problems(recorded):
+    xs, rs, _ = recorded
+    ctrls = {
+        s: qp_mpc(QuarterCar(), CALIBRATED, weights=W, force_weight=1e-8, preview=True, solver=s)
+        for s in ("osqp", "daqp", "proxqp")
+    }
+    states = {s: c.init(QuarterCar(), CALIBRATED) for s, c in ctrls.items()}
+    n_active = 0
+    for x, r in zip(xs, rs, strict=True):
+        obs, ctx = _obs_ctx(x, r, 20)
+        data = ctrls["osqp"].qp_data(states["osqp"], obs, ctx)
+        u = cp.Variable(data.q.size)
+        prob = cp.Problem(
+            cp.Minimize(0.5 * cp.quad_form(u, cp.psd_wrap(data.H)) + data.q @ u),
+            [u >= data.lo, u <= data.hi],
+        )
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        ref = np.asarray(u.value)
+        n_active += int(np.sum(np.isclose(ref, data.lo, atol=1e-7) | np.isclose(ref, data.hi)))
+        for s, c in ctrls.items():
+            sol, _ = c.solve(states[s], data)
+            assert sol is not None, s
+            assert_allclose(sol, ref, atol=1e-5, err_msg=s)  # kN
+    assert n_active > 0  # the constraints were active on some of them
+
+
+def test_horizon_one_without_constraints_is_the_lqr():
+    plant = QuarterCar()
+    ctrl = qp_mpc(plant, CALIBRATED, weights=W, force_weight=1e-7, horizon=1, coil_lag=False)
+    lqr = lqr_design(plant, CALIBRATED, weights=W, force_weight=1e-7, dt=DT)
+    rng = np.random.default_rng(5)
+    state = ctrl.init(plant, CALIBRATED)
+    for _ in range(5):
+        x = np.asarray(plant.initial_state(CALIBRATED)).copy()
+        x[:4] = rng.normal(0, [0.01, 0.005, 0.1, 0.3])
+        obs, ctx = _obs_ctx(x, 0.0, 0)
+        data = ctrl.qp_data(state, obs, ctx)
+        u = -np.linalg.solve(data.H, data.q) * 1e3  # N
+        assert_allclose(u, -lqr.K @ x[:4], rtol=1e-8)
+
+
+@pytest.mark.parametrize("plant,params", [(QuarterCar(), CALIBRATED), (FullVehicle(), SUV_DEFAULT)])
+def test_the_affine_force_limits_match_the_damper_model(plant, params):
+    ctrl = qp_mpc(plant, params, weights={"body_acc": 1.0}, force_weight=1e-8, horizon=2)
+    rng = np.random.default_rng(1)
+    x0 = np.asarray(plant.initial_state(params))
+    for _ in range(5):
+        x = x0 + rng.normal(0, 0.02, x0.shape) * np.where(np.abs(x0) > 1, 0, 1)
+        fi = force_interval(plant, params, jnp.asarray(x))
+        f0, f1 = ctrl._at_limits(x)
+        assert_allclose(f0, fi.at_i_min, rtol=1e-10, atol=1e-8)
+        assert_allclose(f1, fi.at_i_max, rtol=1e-10, atol=1e-8)
+
+
+def test_no_action_at_the_static_equilibrium_on_a_raised_road():
+    plant = QuarterCar()
+    ctrl = qp_mpc(plant, CALIBRATED, weights=W, force_weight=1e-8, preview=True)
+    x = np.asarray(plant.initial_state(CALIBRATED, 0.07))
+    data = ctrl.qp_data(ctrl.init(plant, CALIBRATED), *_obs_ctx(x, 0.07, 20))
+    assert np.max(np.abs(data.q)) < 1e-9 * np.max(np.abs(data.H))
+
+
+def test_mpc_beats_passive_and_reports_no_fallback(recorded):
+    _, _, run = recorded
+    passive = simulate(QuarterCar(), CALIBRATED, Passive(), _road(11, 0.5), 0.5)
+    assert rms(run.trajectory.signals["body_acc"]) < rms(passive.signals["body_acc"])
+    assert run.stats["fallbacks"] == 0
+    assert run.stats["solves"] == 200
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _EveryThirdFails(QPMPC):
+    def solve(self, state, data):
+        if state["solves"] % 3 == 0:
+            return None, 0
+        return super().solve(state, data)
+
+
+def test_a_solver_failure_falls_back_to_skyhook_and_is_counted():
+    plant = QuarterCar()
+    base = qp_mpc(plant, CALIBRATED, weights=W, force_weight=1e-8)
+    ctrl = _EveryThirdFails(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    run = simulate_host(plant, CALIBRATED, ctrl, _road(3, 0.3), 0.3, observer=FullStateObserver())
+    assert run.stats["fallbacks"] == 40 and run.stats["solves"] == 120
+    x, u = np.asarray(run.trajectory.states), np.asarray(run.trajectory.commands)
+    on = x[0::3, 2] * (x[0::3, 2] - x[0::3, 3]) >= 0
+    assert_allclose(u[0::3], np.where(on, 3.0, 0.0))
+    # a real solver stopped at its iteration limit: fallbacks, never a NaN current
+    limited = qp_mpc(plant, CALIBRATED, weights=W, force_weight=1e-8, settings={"max_iter": 1})
+    run = simulate_host(
+        plant, CALIBRATED, limited, _road(3, 0.3), 0.3, observer=FullStateObserver()
+    )
+    assert run.stats["fallbacks"] >= 100
+    assert np.all(np.isfinite(np.asarray(run.trajectory.commands)))
+
+
+@pytest.mark.parametrize(
+    "kwargs,fragment",
+    [
+        ({"horizon": 0}, "horizon = 0 must be an integer >= 1"),
+        ({"horizon": 2.5}, "horizon = 2.5"),
+        ({"solver": "cplex"}, "solver = 'cplex'; allowed: osqp, daqp, proxqp"),
+        ({"weights": {"body_acc": -1.0}}, "'body_acc' = -1.0 must be a finite number >= 0"),
+        ({"weights": {"comfort": 1.0}}, "'comfort' names no output"),
+        ({"force_weight": -1e-6}, "force_weight = -1e-06"),
+        ({"control_rate_hz": 0.0}, "control_rate_hz = 0.0"),
+    ],
+)
+def test_bad_input_is_refused(kwargs, fragment):
+    args = {"weights": W, "force_weight": 1e-8, **kwargs}
+    with pytest.raises(ParameterError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+        qp_mpc(QuarterCar(), CALIBRATED, **args)
