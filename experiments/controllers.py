@@ -22,10 +22,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from design.lqr import clipped_lqr
+from design.mpc import QP_SOLVERS, qp_mpc
 from experiments.config import ConfigError, Field, Tagged
 from workbench.attitude import EQ7_READINGS, AttitudeCompensation, CornerSkyHook, MixedController
 from workbench.controllers import (
     ADD,
+    SHADD,
     FuzzyController,
     Groundhook,
     HybridSkyGround,
@@ -241,6 +243,16 @@ def _add(c, ctx):
 
 
 @register_controller(
+    "sh_add",
+    {"alpha_hz": Field((float,), default=2.0, **_pos, doc="crossover frequency [Hz]"), **_LIMITS},
+    plants=("quarter_car",),
+    doc="mixed sky-hook / ADD (Savaresi & Spelta 2007)",
+)
+def _sh_add(c, ctx):
+    return SHADD(2.0 * math.pi * c["alpha_hz"], **_lim(c))
+
+
+@register_controller(
     "fuzzy",
     {
         "v_s_scale_m_per_s": Field((float,), default=0.1, **_pos),
@@ -318,4 +330,42 @@ def _clipped_lqr(c, ctx):
         weights=weights,
         force_weight=c["force_weight_per_n2"],
         control_rate_hz=ctx.control_rate_hz,
+    )
+
+
+def _weights(c: dict) -> dict:
+    return {v: c[k] for k, v in _LQR_WEIGHTS.items() if c[k] > 0.0}
+
+
+_WEIGHT_FIELDS = {
+    k: Field((float,), default=_LQR_DEFAULTS[k], lo=0.0, doc=f"weight on {v}")
+    for k, v in _LQR_WEIGHTS.items()
+}
+
+
+@register_controller(
+    "qp_mpc",
+    {
+        **_WEIGHT_FIELDS,
+        "force_weight_per_n2": Field(
+            (float,), default=1e-8, lo=0.0, lo_open=True, doc="weight on each commanded force"
+        ),
+        "horizon": Field((int,), default=20, lo=1, doc="prediction steps N"),
+        "preview": Field((bool,), default=False, doc="the road ahead as a known disturbance"),
+        "solver": Field((str,), default="osqp", choices=QP_SOLVERS, doc="QP solver"),
+        "coil_lag": Field((bool,), default=True, doc="model the coil lag on the force"),
+    },
+    doc="QP-MPC on the force model (design.mpc), fed the plant state; host loop",
+)
+def _qp_mpc(c, ctx):
+    return qp_mpc(
+        ctx.plant_model,
+        ctx.params,
+        weights=_weights(c),
+        force_weight=c["force_weight_per_n2"],
+        horizon=c["horizon"],
+        control_rate_hz=ctx.control_rate_hz,
+        preview=c["preview"],
+        solver=c["solver"],
+        coil_lag=c["coil_lag"],
     )

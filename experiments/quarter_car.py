@@ -32,6 +32,7 @@ from experiments.plants import (
 )
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
+from workbench.host import is_traceable, simulate_host
 from workbench.metrics import peak, psd, reduction_ratio, rms, wk_weighted_rms
 from workbench.paper import (
     CURRENT_LIMITS_A,
@@ -50,12 +51,13 @@ from workbench.roads import (
     iso8608_harmonics,
     iso8608_white_noise,
 )
-from workbench.simulate import FullStateObserver
+from workbench.simulate import FullStateObserver, SimulationDiverged
 
 __all__ = [
     "QUARTER_CAR_SCHEMA",
     "make_roads",
     "quarter_car_metrics",
+    "run_controller",
     "run_quarter_car_batch",
 ]
 
@@ -145,6 +147,59 @@ def run_quarter_car_batch(
         labels=labels,
         observer=observer,
     )
+
+
+def run_controller(
+    params: QuarterCarParams,
+    controller,
+    roads: SampledRoad,
+    duration: float,
+    *,
+    control_rate_hz: float,
+    substeps: int,
+    labels,
+):
+    """Every road of the batch with ``controller``: ``(trajectories, host_runs)``.
+
+    A traceable controller runs batched in the jitted loop (true signals, or the true
+    state for state feedback) and ``host_runs`` is ``None``; a solver-based one
+    (:class:`workbench.host.HostController`) runs road by road in the host loop, and
+    ``host_runs`` lists each run's :class:`workbench.host.HostRun` (step times, counters).
+    The trajectories are stacked on a leading run axis either way.
+    """
+    observer = FullStateObserver() if controller.observation == "state" else None
+    if is_traceable(controller):
+        traj = run_quarter_car_batch(
+            params,
+            controller,
+            roads,
+            duration,
+            control_rate_hz=control_rate_hz,
+            substeps=substeps,
+            labels=labels,
+            observer=observer,
+        )
+        return traj, None
+    runs = []
+    for i, values in enumerate(roads.values):
+        try:
+            runs.append(
+                simulate_host(
+                    QuarterCar(),
+                    params,
+                    controller,
+                    SampledRoad(values, roads.dt),
+                    duration,
+                    control_rate_hz=control_rate_hz,
+                    integration_rate_hz=control_rate_hz * substeps,
+                    observer=observer,
+                )
+            )
+        except SimulationDiverged as exc:
+            label = labels[i] if labels is not None else f"run {i}"
+            raise SimulationDiverged(f"{label}: {exc}") from exc
+    traj = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[r.trajectory for r in runs])
+    return traj, runs
 
 
 def quarter_car_metrics(signals: dict[str, Any], fs: float) -> dict[str, float]:
@@ -278,7 +333,7 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
     fs = sim["control_rate_hz"]
     metrics, trajs = {}, {}
     for name, ctrl in controllers.items():
-        tr = run_quarter_car_batch(
+        tr, _ = run_controller(
             params,
             ctrl,
             roads,
@@ -286,8 +341,6 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
             control_rate_hz=fs,
             substeps=integration_substeps(sim, source),
             labels=run_labels(name, cfg["road"]["seeds"], "road seed"),
-            # true signals, or the true state for state feedback (design.lqr)
-            observer=FullStateObserver() if ctrl.observation == "state" else None,
         )
         trajs[name] = tr
         metrics[name] = batch_metrics(tr, fs)

@@ -19,6 +19,7 @@ from workbench.attitude import (
 )
 from workbench.controllers import (
     ADD,
+    SHADD,
     Controller,
     FuzzyController,
     Groundhook,
@@ -128,6 +129,7 @@ __all__ = [
     "SECTION22_LINEAR",
     "SECTION41_PRINTED",
     "SECTION41_SWAPPED",
+    "SHADD",
     "SUV_DEFAULT",
     "TABLE1_CORRECTED",
     "TABLE1_PRINTED",

@@ -21,6 +21,7 @@ from workbench.validate import ParameterError, check_positive, check_range, is_c
 __all__ = [
     "ADD",
     "FUZZY_TABLE_C1",
+    "SHADD",
     "Controller",
     "FuzzyController",
     "Groundhook",
@@ -167,6 +168,29 @@ class ADD(Controller):
 
     def step(self, state, obs, ctx):
         on = obs.a_s * (obs.v_s - obs.v_u) > 0.0
+        return state, jnp.where(on, self.i_max, self.i_min)
+
+
+class SHADD(Controller):
+    """Mixed sky-hook / ADD (Savaresi & Spelta 2007, J. Dyn. Syst. Meas. Control 129(4),
+    eq. 7): ``I_max`` when ``a_s^2 <= alpha^2 v_s^2`` and ``v_s (v_s - v_u) > 0`` (sky-hook
+    below the crossover) or ``a_s^2 > alpha^2 v_s^2`` and ``a_s (v_s - v_u) > 0`` (ADD
+    above it), else ``I_min``. ``alpha_rad_s`` [rad/s] is the crossover frequency, the
+    rule's one tuning parameter (the paper tunes it; the default, 2 pi x 2 Hz, lies
+    between the body and wheel-hop modes of a passenger car)."""
+
+    alpha_rad_s: float = 2.0 * np.pi * 2.0
+    i_min: float = 0.0
+    i_max: float = CURRENT_LIMITS_A[1]
+
+    def __check_init__(self) -> None:
+        check_positive("SHADD", "alpha_rad_s", self.alpha_rad_s)
+        _check_limits("SHADD", self.i_min, self.i_max)
+
+    def step(self, state, obs, ctx):
+        v_rel = obs.v_s - obs.v_u
+        low = obs.a_s**2 <= (self.alpha_rad_s * obs.v_s) ** 2
+        on = jnp.where(low, obs.v_s * v_rel > 0.0, obs.a_s * v_rel > 0.0)
         return state, jnp.where(on, self.i_max, self.i_min)
 
 
