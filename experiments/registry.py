@@ -35,6 +35,7 @@ def load_kinds() -> None:
     """Import every experiment-kind module, which registers its kinds."""
     # Imported here, not at the top: each of these modules imports this one.
     from experiments import (  # noqa: F401
+        control_benchmark,
         estimation_full_vehicle,
         estimation_qc,
         full_vehicle,
