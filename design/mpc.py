@@ -111,6 +111,10 @@ class _Model:
     k_max: np.ndarray
     jd_max: np.ndarray
     f_eq_n: np.ndarray
+    f_both: np.ndarray  # [f(I_min), f(I_max)] at x_eq, (2 m,)
+    j_both: np.ndarray  # their state Jacobians, (2 m, n_states)
+    inv_span: np.ndarray  # 1 / (I_max - I_min), 0 where they coincide
+    r_eq_n: np.ndarray  # r_eq tiled over the preview
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,20 +138,14 @@ class QPMPC(HostController):
 
     # -- the QP of one step ----------------------------------------------------------
 
-    def _s0(self, x: np.ndarray) -> np.ndarray:
+    def _s0(self, dx: np.ndarray, x: np.ndarray, f0: np.ndarray, f1: np.ndarray) -> np.ndarray:
+        """The prediction model's state: mechanical deviation (and the damper forces at
+        the coil's own current, affine in it, with the coil lag)."""
         md = self.model
-        dx = x[md.mech_idx] - md.x_eq[md.mech_idx]
         if not md.lag:
-            return dx
-        return np.concatenate([dx, self._force(x) - md.f_eq])
-
-    def _force(self, x: np.ndarray) -> np.ndarray:
-        """Damper forces at ``x`` with its own coil currents (affine in the current)."""
-        md = self.model
-        lo, hi = self._at_limits(x)
-        i = x[md.coil_idx]
-        span = np.where(md.i_max > md.i_min, md.i_max - md.i_min, 1.0)
-        return lo + (hi - lo) * (i - md.i_min) / span
+            return dx[: md.n_mech]
+        force = f0 + (f1 - f0) * ((x[md.coil_idx] - md.i_min) * md.inv_span)
+        return np.concatenate([dx[: md.n_mech], force - md.f_eq])
 
     def _at_limits(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Forces at ``I_min`` and ``I_max`` at the state(s) ``x`` (..., n_states)."""
@@ -156,13 +154,12 @@ class QPMPC(HostController):
         return md.f_at_min + dx @ md.j_at_min.T, md.f_at_max + dx @ md.j_at_max.T
 
     def _roads(self, obs, ctx) -> np.ndarray:
-        md, n = self.model, self.horizon
-        r0 = np.reshape(np.asarray(obs.road, dtype=float), (-1,)) - md.r_eq
+        """Road heights r_0..r_N about the operating point, flattened."""
+        md = self.model
+        r0 = np.ravel(obs.road) - md.r_eq
         if self.preview:
-            ahead = np.reshape(np.asarray(ctx.preview, dtype=float), (n, -1)) - md.r_eq
-        else:
-            ahead = np.broadcast_to(r0, (n, r0.size))
-        return np.concatenate([r0[None], ahead]).ravel()
+            return np.concatenate([r0, np.ravel(ctx.preview) - md.r_eq_n])
+        return np.tile(r0, self.horizon + 1)
 
     def qp_data(self, state, obs, ctx) -> QPData:
         """The QP the step solves at ``obs`` (for checks against other solvers)."""
@@ -170,17 +167,20 @@ class QPMPC(HostController):
 
     def _qp(self, state, x, rr):
         md, m = self.model, self.model.m
-        s0 = self._s0(x)
+        dx = x - md.x_eq
+        fb = md.f_both + md.j_both @ dx
+        f0, f1 = fb[:m], fb[m:]
         u_prev = state["u"]
         # the previous plan shifted by one step, in N: it sets the predicted states at
         # which the force interval of steps 1..N-1 is evaluated
-        z = np.concatenate([s0, rr, u_prev[m:], u_prev[-m:]])
+        z = np.concatenate([self._s0(dx, x, f0, f1), rr, u_prev[m:], u_prev[-m:]])
         q = md.q_z @ z[: md.n_qz] + md.q_c
-        dxd = x[md.damp_idx] - md.x_eq[md.damp_idx]
-        f0 = md.b_min + md.k_min @ z + md.jd_min @ dxd
-        f1 = md.b_max + md.k_max @ z + md.jd_max @ dxd
-        lo, hi = np.minimum(f0, f1), np.maximum(f0, f1)
-        return QPData(md.H, q, (lo - md.f_eq_n) / _KN, (hi - md.f_eq_n) / _KN), f0[:m], f1[:m]
+        dxd = dx[md.n_mech :]
+        f0s = md.b_min + md.k_min @ z + md.jd_min @ dxd
+        f1s = md.b_max + md.k_max @ z + md.jd_max @ dxd
+        lo = (np.minimum(f0s, f1s) - md.f_eq_n) * (1.0 / _KN)
+        hi = (np.maximum(f0s, f1s) - md.f_eq_n) * (1.0 / _KN)
+        return QPData(md.H, q, lo, hi), f0, f1
 
     # -- HostController --------------------------------------------------------------
 
@@ -279,8 +279,10 @@ class QPMPC(HostController):
             return state, _shape(u, md.m)
         state["u"] = np.asarray(sol, dtype=float)
         force = md.f_eq + sol[: md.m] * _KN
-        span = np.where(np.abs(f1 - f0) > 1e-9 * (1.0 + np.abs(f0)), f1 - f0, np.inf)
-        i = md.i_min + (force - f0) / span * (md.i_max - md.i_min)
+        # the affine law solved for the current; no authority (f0 = f1): I_min
+        d = f1 - f0
+        flat = np.abs(d) <= 1e-9 * (1.0 + np.abs(f0))
+        i = md.i_min + (force - f0) / np.where(flat, np.inf, d) * (md.i_max - md.i_min)
         return state, _shape(np.clip(i, md.i_min, md.i_max), md.m)
 
     def stats(self, state) -> dict[str, float]:
@@ -544,5 +546,9 @@ def qp_mpc(
         k_max=k_max,
         jd_max=jd_max,
         f_eq_n=np.tile(f_eq, n),
+        f_both=np.concatenate([f_min, f_max]),
+        j_both=np.vstack([j_min, j_max]),
+        inv_span=np.where(i_max > i_min, 1.0 / np.where(i_max > i_min, i_max - i_min, 1.0), 0.0),
+        r_eq_n=np.tile(np.asarray(lin.r_eq, dtype=float).reshape(-1), n),
     )
     return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
