@@ -2,33 +2,37 @@
 
 Prediction model: :meth:`Plant.linearize` with ``input="force"`` (the mechanical states
 with the damper forces as inputs; exact for the quarter car, whose mechanics are
-linear), with the coil lag carried over to the force: the force each damper gives
-follows the commanded force through the first-order lag ``tau_coil`` (eq. 3's current
-lags its command; at a given state the force is affine in that current, so the force
-lags with the same time constant while the damper's velocity changes slowly on that
-scale). The augmented continuous model ``[q, dq/dt, f]`` is discretised exactly at the
-control period, the commanded force held.
+linear). The damper force is split as eq. (1)-(3) give it, affine in the coil current
+at a given state: ``F = F(I_min, x) + f_c`` with ``F(I_min, x)`` the force at the
+lowest current, which responds to the state at once and is part of the prediction
+model's dynamics, and ``f_c`` the controllable part, between 0 and
+``F(I_max, x) - F(I_min, x)``. With the coil lag (default) ``f_c`` follows its command
+through the coil's first-order lag ``tau_coil`` (exact while the velocity that scales
+it changes slowly on that scale); without it, ``f_c`` is the decision itself. The
+augmented continuous model is discretised exactly at the control period, the commands
+held; the damper's own states (Bouc-Wen ``z``) enter ``F(I_min, x)`` as a constant
+over the horizon.
 
 Objective, over the horizon ``N``: ``sum_{k<N} |e_k|_W^2 + rho |u_k|^2 + |d_N|_P^2`` with
-``e = C d + D u`` the linear outputs (``body_acc``, ``suspension_travel``,
+``e = C x + D F`` the linear outputs (``body_acc``, ``suspension_travel``,
 ``tyre_load``...) about their static values on the road at step ``k``, ``d_k`` the
-state's deviation from the static equilibrium on that road, ``u_k`` the commanded force
-about its static value [N], and ``P`` the infinite-horizon cost of the same problem
-(the discrete Riccati equation with the cross term; with ``N = 1`` and no constraint the
-law is the clipped LQR's). The road over the horizon is the preview (the road heights
-at the next ``N`` control instants) when the controller has one, else the road under the
-tyres now held: a measured disturbance either way.
+state's deviation from the static equilibrium on that road, ``u_k`` the commanded
+controllable force [N] and ``P`` the infinite-horizon cost of the same problem (the
+discrete Riccati equation with the cross term; with ``N = 1``, no coil lag and no
+constraint the law is the clipped LQR's). The road over the horizon is the preview
+(the road heights at the next ``N`` control instants) when the controller has one,
+else the road under the tyres now, held: a measured disturbance either way.
 
-Semi-active constraint, made convex per step: the commanded force of each damper must
-lie in the interval the damper can give (:func:`design.semiactive.force_interval`),
-which depends on the state. At the first step it is the exact interval at the measured
-state; along the rest of the horizon it is the interval at the states predicted by the
-previous solution shifted by one step (the damper's own states, Bouc-Wen ``z`` and the
-coil current, frozen at their measured values). This gives box constraints: the QP is
-built once, with fixed matrices (the Hessian is constant, the constraint matrix the
-identity), and each step updates only the vectors ``q``, ``l``, ``u`` and warm-starts.
-Forces are scaled to kN inside the QP. The first commanded force goes to the damper
-through the exact inverse (:func:`design.semiactive.current_for_force`'s affine law).
+Semi-active constraint, made convex per step: ``u_k`` lies between 0 and
+``F(I_max, x_k) - F(I_min, x_k)``, which depends on the state. At the first step this
+is the exact interval at the measured state; along the rest of the horizon it is the
+interval at the states predicted by the previous solution shifted by one step (the
+damper's own states frozen at their measured values). This gives box constraints: the
+QP is built once, with fixed matrices (the Hessian is constant, the constraint matrix
+the identity), and each step updates only the vectors ``q``, ``l``, ``u`` and
+warm-starts. Forces are scaled to kN and the cost to a unit Hessian diagonal inside the
+QP. The first command goes to the damper through the exact inverse of the affine law
+(:func:`design.semiactive.current_for_force`).
 
 A solver failure (status other than solved, or a non-finite solution) never gives a
 NaN current: the step falls back to on/off sky-hook (eq. 4) and counts it
@@ -78,43 +82,31 @@ class _Model:
     m: int
     n_s: int
     lag: bool
-    x_eq: np.ndarray  # full operating state
+    x_eq: np.ndarray  # full operating state (static equilibrium on a level road)
     f_eq: np.ndarray  # damper forces there [N]
     r_eq: np.ndarray
-    s_rest: np.ndarray  # augmented static state on a road at 0 (deviation from x_eq/f_eq)
-    s_sens: np.ndarray  # its sensitivity to the road heights, (n_s, n_r)
-    uf_sens: np.ndarray  # static force sensitivity to the road, (m, n_r)
-    phi: np.ndarray  # (N n_s, n_s): s_1..s_N from s_0
-    gam: np.ndarray  # (N n_s, N m): ... from the commanded forces
-    psi: np.ndarray  # (N n_s, (N + 1) n_r): ... from the roads r_0..r_N (ZOH)
-    H: np.ndarray  # (N m, N m), kN
-    q_s: np.ndarray  # q = q_s s_0 + q_r r + q_c, kN
-    q_r: np.ndarray
+    r_eq_n: np.ndarray  # r_eq tiled over the preview
+    H: np.ndarray  # (N m, N m), kN, scaled
+    n_qz: int
+    q_z: np.ndarray  # q = q_z [s_0, r_0..r_N, w] + q_c
     q_c: np.ndarray
-    # affine damper force at each current limit: f(I) = a(I) + J(I) (x - x_eq)
+    # the damper force at I_min and I_max: f(I) = f_at(I) + J(I) (x - x_eq), and their
+    # difference stacked [f(I_min); f(I_max)] for one product per step
     f_at_min: np.ndarray
     f_at_max: np.ndarray
     j_at_min: np.ndarray
     j_at_max: np.ndarray
+    f_both: np.ndarray
+    j_both: np.ndarray
+    jd_min: np.ndarray  # d f(I_min) / d damper states, (m, n_damper_states)
+    # span of the controllable force along the plan: b + K z + Jd (damper states - eq.)
+    b_span: np.ndarray
+    k_span: np.ndarray
+    jd_span: np.ndarray
     i_min: np.ndarray
     i_max: np.ndarray
-    mech_idx: np.ndarray
-    coil_idx: np.ndarray
-    damp_idx: np.ndarray
-    n_qz: int
-    q_z: np.ndarray  # q = q_z [s_0, r] + q_c
-    # force limits along the plan: b + K z + Jd (damper states - eq.), (N m,)
-    b_min: np.ndarray
-    k_min: np.ndarray
-    jd_min: np.ndarray
-    b_max: np.ndarray
-    k_max: np.ndarray
-    jd_max: np.ndarray
-    f_eq_n: np.ndarray
-    f_both: np.ndarray  # [f(I_min), f(I_max)] at x_eq, (2 m,)
-    j_both: np.ndarray  # their state Jacobians, (2 m, n_states)
     inv_span: np.ndarray  # 1 / (I_max - I_min), 0 where they coincide
-    r_eq_n: np.ndarray  # r_eq tiled over the preview
+    coil_idx: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,15 +130,6 @@ class QPMPC(HostController):
 
     # -- the QP of one step ----------------------------------------------------------
 
-    def _s0(self, dx: np.ndarray, x: np.ndarray, f0: np.ndarray, f1: np.ndarray) -> np.ndarray:
-        """The prediction model's state: mechanical deviation (and the damper forces at
-        the coil's own current, affine in it, with the coil lag)."""
-        md = self.model
-        if not md.lag:
-            return dx[: md.n_mech]
-        force = f0 + (f1 - f0) * ((x[md.coil_idx] - md.i_min) * md.inv_span)
-        return np.concatenate([dx[: md.n_mech], force - md.f_eq])
-
     def _at_limits(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Forces at ``I_min`` and ``I_max`` at the state(s) ``x`` (..., n_states)."""
         md = self.model
@@ -166,20 +149,26 @@ class QPMPC(HostController):
         return self._qp(state, np.asarray(obs.x, dtype=float), self._roads(obs, ctx))[0]
 
     def _qp(self, state, x, rr):
-        md, m = self.model, self.model.m
+        md, m, n2 = self.model, self.model.m, self.model.n_mech
         dx = x - md.x_eq
         fb = md.f_both + md.j_both @ dx
         f0, f1 = fb[:m], fb[m:]
+        dxd = dx[n2:]
+        # F(I_min, x) about f_eq beyond the mechanical part: constant over the horizon
+        w = f0 - md.f_eq - md.j_at_min[:, :n2] @ dx[:n2]
+        if md.lag:  # the controllable force now, from the coil's own current
+            fc = (f1 - f0) * ((x[md.coil_idx] - md.i_min) * md.inv_span)
+            s0 = np.concatenate([dx[:n2], fc])
+        else:
+            s0 = dx[:n2]
         u_prev = state["u"]
-        # the previous plan shifted by one step, in N: it sets the predicted states at
-        # which the force interval of steps 1..N-1 is evaluated
-        z = np.concatenate([self._s0(dx, x, f0, f1), rr, u_prev[m:], u_prev[-m:]])
+        # the previous plan shifted by one step, in N: the predicted states at which the
+        # span of steps 1..N-1 is evaluated
+        z = np.concatenate([s0, rr, w, u_prev[m:], u_prev[-m:]])
         q = md.q_z @ z[: md.n_qz] + md.q_c
-        dxd = dx[md.n_mech :]
-        f0s = md.b_min + md.k_min @ z + md.jd_min @ dxd
-        f1s = md.b_max + md.k_max @ z + md.jd_max @ dxd
-        lo = (np.minimum(f0s, f1s) - md.f_eq_n) * (1.0 / _KN)
-        hi = (np.maximum(f0s, f1s) - md.f_eq_n) * (1.0 / _KN)
+        span = md.b_span + md.k_span @ z + md.jd_span @ dxd
+        lo = np.minimum(span, 0.0) * (1.0 / _KN)
+        hi = np.maximum(span, 0.0) * (1.0 / _KN)
         return QPData(md.H, q, lo, hi), f0, f1
 
     # -- HostController --------------------------------------------------------------
@@ -278,11 +267,10 @@ class QPMPC(HostController):
             )
             return state, _shape(u, md.m)
         state["u"] = np.asarray(sol, dtype=float)
-        force = md.f_eq + sol[: md.m] * _KN
         # the affine law solved for the current; no authority (f0 = f1): I_min
         d = f1 - f0
         flat = np.abs(d) <= 1e-9 * (1.0 + np.abs(f0))
-        i = md.i_min + (force - f0) / np.where(flat, np.inf, d) * (md.i_max - md.i_min)
+        i = md.i_min + sol[: md.m] * _KN / np.where(flat, np.inf, d) * (md.i_max - md.i_min)
         return state, _shape(np.clip(i, md.i_min, md.i_max), md.m)
 
     def stats(self, state) -> dict[str, float]:
@@ -375,34 +363,40 @@ def qp_mpc(
         xs = jnp.asarray(x_rest) + jnp.asarray(sens) @ r
         return jnp.reshape(plant.damper_force(xs, params), (-1,))
 
-    r_zero = jnp.zeros(n_r)
-    uf_sens = np.asarray(jax.jacfwd(static_force)(r_zero))
-    f_rest = np.asarray(static_force(r_zero))
+    uf_sens = np.asarray(jax.jacfwd(static_force)(jnp.zeros(n_r)))
+    f_min, j_min = _affine_damper(plant, params, jnp.asarray(x_eq), i_min)
+    f_max, j_max = _affine_damper(plant, params, jnp.asarray(x_eq), i_max)
+    jm_min = j_min[:, :n2]
 
+    # dx' = A dx + B dF + G dr with dF = jm_min dx + f_c + w: the force at I_min moves
+    # into the dynamics; u is the (commanded) controllable force f_c, w a disturbance
+    a_m = A + B @ jm_min
+    c_m = C + D @ jm_min
     if coil_lag:
         n_s = n2 + m
         Ac = np.zeros((n_s, n_s))
-        Ac[:n2, :n2], Ac[:n2, n2:] = A, B
+        Ac[:n2, :n2], Ac[:n2, n2:] = a_m, B
         Ac[n2:, n2:] = -np.diag(1.0 / tau)
-        Bc = np.zeros((n_s, m))
-        Bc[n2:] = np.diag(1.0 / tau)
+        Bc = np.vstack([np.zeros((n2, m)), np.diag(1.0 / tau)])
         Gc = np.vstack([G, np.zeros((m, n_r))])
-        Cs = np.hstack([C, D])
-        Du = np.zeros_like(D)
-        s_rest = np.concatenate([x_rest[:n2] - x_eq[:n2], f_rest - f_eq])
-        s_sens = np.vstack([sens[:n2], uf_sens])
+        Wc = np.vstack([B, np.zeros((m, m))])
+        Cs, Du = np.hstack([c_m, D]), np.zeros_like(D)
+        s_sens = np.vstack([sens[:n2], np.zeros((m, n_r))])
     else:
         n_s = n2
-        Ac, Bc, Gc, Cs, Du = A, B, G, C, D
-        s_rest = x_rest[:n2] - x_eq[:n2]
+        Ac, Bc, Gc, Wc, Cs, Du = a_m, B, G, B, c_m, D
         s_sens = sens[:n2]
-    big = np.zeros((n_s + m + n_r, n_s + m + n_r))
-    big[:n_s, :n_s], big[:n_s, n_s : n_s + m], big[:n_s, n_s + m :] = Ac, Bc, Gc
+    Dw = D
+    # outputs about their static values on the road: e = Cs s + Du u + Dw w - E r
+    E = C @ sens[:n2] + D @ uf_sens
+    n_in = m + n_r + m
+    big = np.zeros((n_s + n_in, n_s + n_in))
+    big[:n_s, :n_s] = Ac
+    big[:n_s, n_s:] = np.hstack([Bc, Gc, Wc])
     e = scipy.linalg.expm(big * dt)
-    Fd, Bd, Gd = e[:n_s, :n_s], e[:n_s, n_s : n_s + m], e[:n_s, n_s + m :]
+    Fd = e[:n_s, :n_s]
+    Bd, Gd, Wd = e[:n_s, n_s : n_s + m], e[:n_s, n_s + m : n_s + m + n_r], e[:n_s, n_s + m + n_r :]
 
-    # Stage cost |C d + D u|_W^2 + rho |u|^2 on deviations from the static state and
-    # force on the road: d = s - s_rest - s_sens r, u = f_cmd - f_rest - uf_sens r.
     Q = Cs.T @ (w[:, None] * Cs)
     Nx = Cs.T @ (w[:, None] * Du)
     R = Du.T @ (w[:, None] * Du) + force_weight * np.eye(m)
@@ -420,21 +414,24 @@ def qp_mpc(
         ) from exc
 
     n = horizon
-    # s_{k+1} = Fd s_k + Bd u_k + Gd r_k;  stack s_1..s_N
-    phi = np.zeros((n * n_s, n_s))
-    gam = np.zeros((n * n_s, n * m))
-    psi = np.zeros((n * n_s, (n + 1) * n_r))
+    n_rr = (n + 1) * n_r
+    # s_k = phi_k s_0 + gam_k U + psi_k r + om_k w
     powers = [np.eye(n_s)]
     for _ in range(n):
         powers.append(Fd @ powers[-1])
-    for k in range(1, n + 1):
-        rows = slice((k - 1) * n_s, k * n_s)
-        phi[rows] = powers[k]
-        for j in range(k):
-            gam[rows, j * m : (j + 1) * m] = powers[k - 1 - j] @ Bd
-            psi[rows, j * n_r : (j + 1) * n_r] = powers[k - 1 - j] @ Gd
 
-    # The cost as |M_u U + M_s s_0 + M_r r + M_c|^2 (U in N)
+    def s_k_maps(k):
+        gam = np.zeros((n_s, n * m))
+        psi = np.zeros((n_s, n_rr))
+        om = np.zeros((n_s, m))
+        for j in range(k):
+            pj = powers[k - 1 - j]
+            gam[:, j * m : (j + 1) * m] = pj @ Bd
+            psi[:, j * n_r : (j + 1) * n_r] = pj @ Gd
+            om += pj @ Wd
+        return powers[k], gam, psi, om
+
+    # the cost as |M_u U + M_s s_0 + M_r r + M_w w|^2 (U in N)
     wh = np.sqrt(w)
     ev, V = np.linalg.eigh(0.5 * (P + P.T))
     L = np.sqrt(np.maximum(ev, 0.0))[:, None] * V.T  # L'L = P (P may be singular)
@@ -442,39 +439,27 @@ def qp_mpc(
     rows_e = n * n_e + n_s + n * m
     M_u = np.zeros((rows_e, n * m))
     M_s = np.zeros((rows_e, n_s))
-    M_r = np.zeros((rows_e, (n + 1) * n_r))
-    M_c = np.zeros(rows_e)
-
-    def s_k_maps(k):
-        if k == 0:
-            return np.eye(n_s), np.zeros((n_s, n * m)), np.zeros((n_s, (n + 1) * n_r))
-        rows = slice((k - 1) * n_s, k * n_s)
-        return phi[rows], gam[rows], psi[rows]
-
-    for k in range(n + 1):
-        ms, mu_, mr = s_k_maps(k)
-        rk = np.zeros((n_r, (n + 1) * n_r))
+    M_r = np.zeros((rows_e, n_rr))
+    M_w = np.zeros((rows_e, m))
+    maps = [s_k_maps(k) for k in range(n + 1)]
+    for k, (ms, mu_, mr, mw) in enumerate(maps):
+        rk = np.zeros((n_r, n_rr))
         rk[:, k * n_r : (k + 1) * n_r] = np.eye(n_r)
-        # d_k = s_k - s_rest - s_sens r_k
-        ds, du, dr, dc = ms, mu_, mr - s_sens @ rk, -s_rest
         if k < n:
             uk = np.zeros((m, n * m))
             uk[:, k * m : (k + 1) * m] = np.eye(m)
-            ur, uc = -uf_sens @ rk, -(f_rest - f_eq)
             rows = slice(k * n_e, (k + 1) * n_e)
-            M_s[rows] = wh[:, None] * (Cs @ ds)
-            M_u[rows] = wh[:, None] * (Cs @ du + Du @ uk)
-            M_r[rows] = wh[:, None] * (Cs @ dr + Du @ ur)
-            M_c[rows] = wh * (Cs @ dc + Du @ uc)
+            M_s[rows] = wh[:, None] * (Cs @ ms)
+            M_u[rows] = wh[:, None] * (Cs @ mu_ + Du @ uk)
+            M_r[rows] = wh[:, None] * (Cs @ mr - E @ rk)
+            M_w[rows] = wh[:, None] * (Cs @ mw + Dw)
             if force_weight > 0:
                 rows = slice(n * n_e + n_s + k * m, n * n_e + n_s + (k + 1) * m)
-                sq = math.sqrt(force_weight)
-                M_u[rows] = sq * uk
-                M_r[rows] = sq * ur
-                M_c[rows] = sq * uc
-        else:
+                M_u[rows] = math.sqrt(force_weight) * uk
+        else:  # terminal: the deviation from the static equilibrium on r_N
             rows = slice(n * n_e, n * n_e + n_s)
-            M_s[rows], M_u[rows], M_r[rows], M_c[rows] = L @ ds, L @ du, L @ dr, L @ dc
+            M_s[rows], M_u[rows] = L @ ms, L @ mu_
+            M_r[rows], M_w[rows] = L @ (mr - s_sens @ rk), L @ mw
     H = 2.0 * M_u.T @ M_u * _KN**2
     H = 0.5 * (H + H.T)
     if np.min(np.linalg.eigvalsh(H)) <= 1e-12 * np.max(np.abs(np.diag(H))):
@@ -484,32 +469,18 @@ def qp_mpc(
         )
     # the cost scaled to a unit Hessian diagonal: the solvers' tolerances are absolute
     scale = float(np.max(np.diag(H)))
-    H = H / scale
-    q_s = 2.0 * M_u.T @ M_s * _KN / scale
-    q_r = 2.0 * M_u.T @ M_r * _KN / scale
-    q_c = 2.0 * M_u.T @ M_c * _KN / scale
+    q_z = 2.0 * M_u.T @ np.hstack([M_s, M_r, M_w]) * _KN / scale
 
-    mech_idx = np.arange(n2)
-    damp_idx = np.arange(n2, plant.n_states)
-    # z = [s_0, r_0..r_N, U_guess]: q and the force limits along the plan as maps of z
-    n_z = n_s + (n + 1) * n_r + n * m
-    mx = np.zeros((n, n2, n_z))
-    mx[0, :, :n2] = np.eye(n2)
+    # span of the controllable force at step k, at the mechanical state of the plan:
+    # z = [s_0, r_0..r_N, w, U_guess]
+    n_z = n_s + n_rr + m + n * m
+    j_span = (j_max - j_min)[:, :n2]
+    k_span = np.zeros((n * m, n_z))
+    k_span[:m, :n2] = j_span
     for k in range(1, n):
-        ms, mu_, mr = s_k_maps(k)
-        mx[k, :, :n_s] = ms[:n2]
-        mx[k, :, n_s : n_s + (n + 1) * n_r] = mr[:n2]
-        mx[k, :, n_s + (n + 1) * n_r :] = mu_[:n2]
-    f_min, j_min = _affine_damper(plant, params, jnp.asarray(x_eq), i_min)
-    f_max, j_max = _affine_damper(plant, params, jnp.asarray(x_eq), i_max)
-
-    def limit_maps(f_lim, j_lim):
-        jm, jd = j_lim[:, :n2], j_lim[:, n2:]
-        k_lim = np.concatenate([jm @ mx[k] for k in range(n)])
-        return np.tile(f_lim, n), k_lim, np.tile(jd, (n, 1))
-
-    b_min, k_min, jd_min = limit_maps(f_min, j_min)
-    b_max, k_max, jd_max = limit_maps(f_max, j_max)
+        ms, mu_, mr, mw = maps[k]
+        mech = np.hstack([ms[:n2], mr[:n2], mw[:n2], mu_[:n2]])
+        k_span[k * m : (k + 1) * m] = j_span @ mech
     model = _Model(
         n_mech=n2,
         m=m,
@@ -518,37 +489,24 @@ def qp_mpc(
         x_eq=x_eq,
         f_eq=f_eq,
         r_eq=np.asarray(lin.r_eq, dtype=float).reshape(-1),
-        s_rest=s_rest,
-        s_sens=s_sens,
-        uf_sens=uf_sens,
-        phi=phi,
-        gam=gam,
-        psi=psi,
-        H=H,
-        q_s=q_s,
-        q_r=q_r,
-        q_c=q_c,
+        r_eq_n=np.tile(np.asarray(lin.r_eq, dtype=float).reshape(-1), n),
+        H=H / scale,
+        n_qz=n_s + n_rr + m,
+        q_z=q_z,
+        q_c=np.zeros(n * m),
         f_at_min=f_min,
         f_at_max=f_max,
         j_at_min=j_min,
         j_at_max=j_max,
-        i_min=i_min,
-        i_max=i_max,
-        mech_idx=mech_idx,
-        coil_idx=idx,
-        damp_idx=damp_idx,
-        n_qz=n_s + (n + 1) * n_r,
-        q_z=np.hstack([q_s, q_r]),
-        b_min=b_min,
-        k_min=k_min,
-        jd_min=jd_min,
-        b_max=b_max,
-        k_max=k_max,
-        jd_max=jd_max,
-        f_eq_n=np.tile(f_eq, n),
         f_both=np.concatenate([f_min, f_max]),
         j_both=np.vstack([j_min, j_max]),
+        jd_min=j_min[:, n2:],
+        b_span=np.tile(f_max - f_min, n),
+        k_span=k_span,
+        jd_span=np.tile((j_max - j_min)[:, n2:], (n, 1)),
+        i_min=i_min,
+        i_max=i_max,
         inv_span=np.where(i_max > i_min, 1.0 / np.where(i_max > i_min, i_max - i_min, 1.0), 0.0),
-        r_eq_n=np.tile(np.asarray(lin.r_eq, dtype=float).reshape(-1), n),
+        coil_idx=idx,
     )
     return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))

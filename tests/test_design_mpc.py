@@ -17,8 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 
-from design.lqr import lqr_design
+from design.lqr import force_model, output_weights
 from design.mpc import QPMPC, qp_mpc
 from design.semiactive import force_interval
 from tests.conftest import assert_allclose
@@ -82,19 +83,34 @@ def test_osqp_daqp_proxqp_and_clarabel_agree_on_recorded_problems(recorded):
     assert n_active > 0  # the constraints were active on some of them
 
 
-def test_horizon_one_without_constraints_is_the_lqr():
+def test_horizon_one_without_constraints_is_the_lqr_of_its_model():
+    """N = 1 with the Riccati solution as terminal cost is the infinite-horizon LQR of the
+    same prediction model: the mechanics of Plant.linearize(input="force") with the
+    damper's force at I_min inside (it responds to the state), the controllable part of
+    the force as input, held over the period (no coil lag)."""
     plant = QuarterCar()
     ctrl = qp_mpc(plant, CALIBRATED, weights=W, force_weight=1e-7, horizon=1, coil_lag=False)
-    lqr = lqr_design(plant, CALIBRATED, weights=W, force_weight=1e-7, dt=DT)
+    lin = force_model(plant, CALIBRATED)
+    A, B, C, D = (np.asarray(v) for v in (lin.A, lin.B, lin.C, lin.D))
+    jm = np.asarray(ctrl.model.j_at_min)[:, :4]
+    a_m, c_m = A + B @ jm, C + D @ jm
+    big = np.zeros((5, 5))
+    big[:4, :4], big[:4, 4:] = a_m, B
+    e = scipy.linalg.expm(big * DT)
+    F, G = e[:4, :4], e[:4, 4:]
+    w = output_weights(lin.output_names, W)
+    Q, N = c_m.T @ (w[:, None] * c_m), c_m.T @ (w[:, None] * D)
+    R = D.T @ (w[:, None] * D) + 1e-7
+    P = scipy.linalg.solve_discrete_are(F, G, Q, R, s=N)
+    K = np.linalg.solve(R + G.T @ P @ G, G.T @ P @ F + N.T)
     rng = np.random.default_rng(5)
     state = ctrl.init(plant, CALIBRATED)
     for _ in range(5):
         x = np.asarray(plant.initial_state(CALIBRATED)).copy()
         x[:4] = rng.normal(0, [0.01, 0.005, 0.1, 0.3])
-        obs, ctx = _obs_ctx(x, 0.0, 0)
-        data = ctrl.qp_data(state, obs, ctx)
-        u = -np.linalg.solve(data.H, data.q) * 1e3  # N
-        assert_allclose(u, -lqr.K @ x[:4], rtol=1e-8)
+        data = ctrl.qp_data(state, *_obs_ctx(x, 0.0, 0))
+        u = -np.linalg.solve(data.H, data.q) * 1e3  # controllable force [N]
+        assert_allclose(u, -K @ x[:4], rtol=1e-8)
 
 
 @pytest.mark.parametrize("plant,params", [(QuarterCar(), CALIBRATED), (FullVehicle(), SUV_DEFAULT)])

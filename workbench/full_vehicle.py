@@ -664,8 +664,8 @@ class FullVehicle(Plant):
 
     def linear_outputs(self, x, acc, f_damper, road, params: FullVehicleParams) -> dict:
         """Heave, pitch and roll accelerations (m/s^2, rad/s^2), pitch and roll (rad),
-        suspension travel (4, m), dynamic tyre load (4, N), relative velocity (4, m/s)
-        and damper force (4, N)."""
+        their rates (m/s, rad/s: the sky-hook quantities), suspension travel (4, m),
+        dynamic tyre load (4, N), relative velocity (4, m/s) and damper force (4, N)."""
         _, _, defl, v_rel = self.corner_kinematics(x, params)
         return {
             "body_acc": acc[0],
@@ -673,6 +673,9 @@ class FullVehicle(Plant):
             "roll_acc": acc[2],
             "pitch": x[1],
             "roll": x[2],
+            "body_vel": x[7],
+            "pitch_rate": x[8],
+            "roll_rate": x[9],
             "suspension_travel": defl,
             "tyre_load": params.k_t * (road - x[3:7]),
             "relative_velocity": v_rel,

@@ -192,10 +192,12 @@ class QuarterCar(Plant):
         }
 
     def linear_outputs(self, x, acc, f_damper, road, params: QuarterCarParams) -> dict:
-        """Body acceleration [m/s^2], suspension travel [m], dynamic tyre load [N],
-        relative velocity [m/s] and damper force [N]."""
+        """Body acceleration [m/s^2], body velocity [m/s] (the sky-hook quantity),
+        suspension travel [m], dynamic tyre load [N], relative velocity [m/s] and damper
+        force [N]."""
         return {
             "body_acc": acc[0],
+            "body_vel": x[2],
             "suspension_travel": x[0] - x[1],
             "tyre_load": params.k_t * (road - x[1]),
             "relative_velocity": x[2] - x[3],
