@@ -3,12 +3,28 @@
 - :mod:`design.semiactive`: the feasible damper force at a plant state and the current
   that gives a desired force (the inverse damper model of clipped-optimal control);
 - :mod:`design.lqr`: clipped-optimal LQR on the plant's force model, both plants (fed
-  by :class:`workbench.simulate.FullStateObserver`).
+  by :class:`workbench.simulate.FullStateObserver`);
+- :mod:`design.objective`: the cost ``J`` shared by the MPCs, the bound and the
+  benchmark;
+- :mod:`design.mpc`: QP-MPC (OSQP, DAQP, ProxQP), both plants, in the host loop;
+- :mod:`design.nmpc`: nonlinear MPC on CasADi (quarter car), in the host loop;
+- :mod:`design.bound`: the offline optimal bound (whole road known), by CasADi/IPOPT
+  and by L-BFGS-B with JAX gradients.
 """
 
 # workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
 import workbench  # noqa: F401
-from design.lqr import ClippedLQR, LQRDesign, clipped_lqr, lqr_design, output_weights
+from design.lqr import (
+    ClippedLQR,
+    LQRDesign,
+    clipped_lqr,
+    force_model,
+    lqr_design,
+    output_weights,
+)
+from design.mpc import QP_SOLVERS, QPMPC, QPData, qp_mpc
+from design.nmpc import NMPCState, NonlinearMPC, casadi_outputs, casadi_rhs, nonlinear_mpc
+from design.objective import COMFORT, check_weights, objective
 from design.semiactive import (
     ForceInterval,
     coil_state_indices,
@@ -17,13 +33,26 @@ from design.semiactive import (
 )
 
 __all__ = [
+    "COMFORT",
+    "QPMPC",
+    "QP_SOLVERS",
     "ClippedLQR",
     "ForceInterval",
     "LQRDesign",
+    "NMPCState",
+    "NonlinearMPC",
+    "QPData",
+    "casadi_outputs",
+    "casadi_rhs",
+    "check_weights",
     "clipped_lqr",
     "coil_state_indices",
     "current_for_force",
     "force_interval",
+    "force_model",
     "lqr_design",
+    "nonlinear_mpc",
+    "objective",
     "output_weights",
+    "qp_mpc",
 ]

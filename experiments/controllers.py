@@ -23,6 +23,8 @@ from typing import Any
 
 from design.lqr import clipped_lqr
 from design.mpc import QP_SOLVERS, qp_mpc
+from design.nmpc import SOLVERS as NMPC_SOLVERS
+from design.nmpc import nonlinear_mpc
 from experiments.config import ConfigError, Field, Tagged
 from workbench.attitude import EQ7_READINGS, AttitudeCompensation, CornerSkyHook, MixedController
 from workbench.controllers import (
@@ -298,8 +300,14 @@ _LQR_WEIGHTS = {
     "weight_tyre_load_per_n2": "tyre_load",
     "weight_pitch_acc_s4_per_rad2": "pitch_acc",
     "weight_roll_acc_s4_per_rad2": "roll_acc",
+    "weight_body_vel_s2_per_m2": "body_vel",
+    "weight_pitch_rate_s2_per_rad2": "pitch_rate",
+    "weight_roll_rate_s2_per_rad2": "roll_rate",
 }
 _LQR_DEFAULTS = {
+    "weight_body_vel_s2_per_m2": 0.0,
+    "weight_pitch_rate_s2_per_rad2": 0.0,
+    "weight_roll_rate_s2_per_rad2": 0.0,
     "weight_body_acc_s4_per_m2": 1.0,
     "weight_suspension_travel_per_m2": 100.0,
     "weight_tyre_load_per_n2": 1e-6,
@@ -368,4 +376,47 @@ def _qp_mpc(c, ctx):
         preview=c["preview"],
         solver=c["solver"],
         coil_lag=c["coil_lag"],
+    )
+
+
+_NMPC_WEIGHTS = {
+    "weight_body_acc_s4_per_m2": "body_acc",
+    "weight_suspension_travel_per_m2": "suspension_travel",
+    "weight_tyre_load_per_n2": "tyre_load",
+}
+
+
+@register_controller(
+    "nmpc",
+    {
+        **{
+            k: Field((float,), default=1.0 if v == "body_acc" else 0.0, lo=0.0, doc=f"on {v}")
+            for k, v in _NMPC_WEIGHTS.items()
+        },
+        "current_weight_per_a2": Field((float,), default=1e-6, lo=0.0, doc="on each command"),
+        "horizon": Field((int,), default=20, lo=1, doc="prediction steps N"),
+        "interval_steps": Field(
+            (int,), default=1, lo=1, doc="control periods per prediction interval"
+        ),
+        "substeps": Field((int,), default=1, lo=1, doc="RK4 steps per prediction interval"),
+        "preview": Field((bool,), default=False, doc="the road ahead as a known disturbance"),
+        "solver": Field((str,), default="sqpmethod", choices=NMPC_SOLVERS, doc="NLP solver"),
+        "max_iter": Field((int,), default=50, lo=0, doc="iterations per solve"),
+    },
+    plants=("quarter_car",),
+    doc="nonlinear MPC on CasADi with the Bouc-Wen damper and coil lag (design.nmpc); host loop",
+)
+def _nmpc(c, ctx):
+    return nonlinear_mpc(
+        ctx.plant_model,
+        ctx.params,
+        weights={v: c[k] for k, v in _NMPC_WEIGHTS.items() if c[k] > 0.0},
+        horizon=c["horizon"],
+        control_rate_hz=ctx.control_rate_hz,
+        interval_steps=c["interval_steps"],
+        substeps=c["substeps"],
+        current_weight=c["current_weight_per_a2"],
+        preview=c["preview"],
+        solver=c["solver"],
+        max_iter=c["max_iter"],
     )
