@@ -14,6 +14,17 @@
 
 # workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
 import workbench  # noqa: F401
+from design.bound import (
+    BOUND_OUTPUTS,
+    BoundResult,
+    CommandSequence,
+    bound_casadi,
+    bound_jax,
+    sequence_cost,
+    stage_roads,
+    symbolic_period,
+    symbolic_rhs,
+)
 from design.lqr import (
     ClippedLQR,
     LQRDesign,
@@ -33,15 +44,20 @@ from design.semiactive import (
 )
 
 __all__ = [
+    "BOUND_OUTPUTS",
     "COMFORT",
     "QPMPC",
     "QP_SOLVERS",
+    "BoundResult",
     "ClippedLQR",
+    "CommandSequence",
     "ForceInterval",
     "LQRDesign",
     "NMPCState",
     "NonlinearMPC",
     "QPData",
+    "bound_casadi",
+    "bound_jax",
     "casadi_outputs",
     "casadi_rhs",
     "check_weights",
@@ -55,4 +71,8 @@ __all__ = [
     "objective",
     "output_weights",
     "qp_mpc",
+    "sequence_cost",
+    "stage_roads",
+    "symbolic_period",
+    "symbolic_rhs",
 ]

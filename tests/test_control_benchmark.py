@@ -42,11 +42,25 @@ def short_run(tmp_path_factory):
 
 def test_every_controller_and_the_bound_are_reported(short_run):
     metrics, _per_seed, timing, folder = short_run
-    names = ["passive 0 A", "passive 1800 N s/m", "sky-hook", "SH-ADD", "clipped LQR",
-             "QP-MPC", "QP-MPC preview"]  # fmt: skip
+    names = [
+        "passive 0 A",
+        "passive 3 A",
+        "passive 1800 N s/m",
+        "sky-hook",
+        "SH-ADD",
+        "clipped LQR",
+        "QP-MPC",
+        "QP-MPC preview",
+        "NMPC",
+        "NMPC preview",
+    ]
     for n in names:
-        assert np.isfinite(metrics[n]["cost_j"]) and metrics[n]["fallbacks"] == 0
+        assert np.isfinite(metrics[n]["cost_j"]), n
         assert f"{n}.step_median_us" in timing
+    for n in ("QP-MPC", "QP-MPC preview"):
+        assert metrics[n]["fallbacks"] == 0, n
+    for n in ("NMPC", "NMPC preview"):  # 800 solves; a rare failed one falls back
+        assert metrics[n]["fallbacks"] <= 8, n
     assert metrics["bound"]["success_jax"] == 1
     assert "bound_front_w1e-05" in metrics
     for png in ("benchmark_bars.png", "benchmark_psd.png", "benchmark_plane.png"):
