@@ -125,6 +125,10 @@ def test_fraction_of_the_bound_is_its_definition_and_no_controller_beats_the_bou
             ["bound.front_tyre_load_weights_per_n2", "-1e-06"],
         ),
         ([("duration_s = 20.0\nreference", "duration_s = 10.0\nreference")], ["road.duration_s"]),
+        (
+            [('damper = "calibrated"\n', 'damper = "calibrated"\ni_min_a = 2.0\ni_max_a = 1.0\n')],
+            ["i_min = 2.0 exceeds i_max = 1.0"],
+        ),
     ],
 )
 def test_bad_input_is_named(tmp_path, edits, fragments):

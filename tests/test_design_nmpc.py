@@ -232,6 +232,16 @@ def test_settings_and_preview_steps():
         ctrl.weights["body_acc"] = 2.0  # immutable
 
 
+def test_interval_steps_stretch_the_horizon_and_read_the_preview_at_interval_ends():
+    ctrl = NonlinearMPC(weights={"body_acc": 1.0}, horizon=4, interval_steps=3, preview=True)
+    assert ctrl.dt == pytest.approx(3 / 400) and ctrl.preview_steps == 12
+    x = np.zeros(6)
+    preview = np.arange(1, 13) * 1e-3  # road at t + k / 400, k = 1..12
+    p = ctrl.parameters(StateObs(x, np.asarray(0.0)), ControlContext(0.0, preview))
+    # p = [x, r_0, r_1..r_4] with r_j at t + 3 j / 400
+    assert_allclose(p[6:], np.r_[0.0, preview[[2, 5, 8, 11]]], rtol=0, atol=0)
+
+
 @pytest.mark.parametrize(
     ("settings", "match"),
     [
@@ -244,6 +254,7 @@ def test_settings_and_preview_steps():
         ({"weights": {"body_acc": 1.0}, "current_weight": -1e-3}, r"current_weight = -0\.001"),
         ({"weights": {"body_acc": 1.0}, "control_rate_hz": 0}, r"control_rate_hz = 0 must"),
         ({"weights": {"body_acc": 1.0}, "substeps": 0}, r"substeps = 0 must be"),
+        ({"weights": {"body_acc": 1.0}, "interval_steps": 0}, r"interval_steps = 0 must be"),
         ({"weights": {"body_acc": 1.0}, "solver": "snopt"}, r"solver = 'snopt'; allowed"),
         ({"weights": {"body_acc": 1.0}, "qpsol": "gurobi"}, r"qpsol = 'gurobi'; allowed"),
         (
