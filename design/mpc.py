@@ -86,10 +86,11 @@ class _Model:
     f_eq: np.ndarray  # damper forces there [N]
     r_eq: np.ndarray
     r_eq_n: np.ndarray  # r_eq tiled over the preview
+    hold_idx: np.ndarray  # indices that tile r_0 over r_0..r_N
     H: np.ndarray  # (N m, N m), kN, scaled
-    n_qz: int
-    q_z: np.ndarray  # q = q_z [s_0, r_0..r_N, w] + q_c
-    q_c: np.ndarray
+    n_u: int  # N m
+    g_z: np.ndarray  # [q; span] = g_c + g_z z (see QPMPC._qp)
+    g_c: np.ndarray
     # the damper force at I_min and I_max: f(I) = f_at(I) + J(I) (x - x_eq), and their
     # difference stacked [f(I_min); f(I_max)] for one product per step
     f_at_min: np.ndarray
@@ -98,14 +99,10 @@ class _Model:
     j_at_max: np.ndarray
     f_both: np.ndarray
     j_both: np.ndarray
-    jd_min: np.ndarray  # d f(I_min) / d damper states, (m, n_damper_states)
-    # span of the controllable force along the plan: b + K z + Jd (damper states - eq.)
-    b_span: np.ndarray
-    k_span: np.ndarray
-    jd_span: np.ndarray
     i_min: np.ndarray
     i_max: np.ndarray
     inv_span: np.ndarray  # 1 / (I_max - I_min), 0 where they coincide
+    i_span: np.ndarray  # I_max - I_min
     coil_idx: np.ndarray
 
 
@@ -142,31 +139,28 @@ class QPMPC(HostController):
         r0 = np.ravel(obs.road) - md.r_eq
         if self.preview:
             return np.concatenate([r0, np.ravel(ctx.preview) - md.r_eq_n])
-        return np.tile(r0, self.horizon + 1)
+        return r0[md.hold_idx]  # r_0 held over the horizon
 
     def qp_data(self, state, obs, ctx) -> QPData:
         """The QP the step solves at ``obs`` (for checks against other solvers)."""
         return self._qp(state, np.asarray(obs.x, dtype=float), self._roads(obs, ctx))[0]
 
     def _qp(self, state, x, rr):
-        md, m, n2 = self.model, self.model.m, self.model.n_mech
+        md, m = self.model, self.model.m
         dx = x - md.x_eq
         fb = md.f_both + md.j_both @ dx
         f0, f1 = fb[:m], fb[m:]
-        dxd = dx[n2:]
-        # F(I_min, x) about f_eq beyond the mechanical part: constant over the horizon
-        w = f0 - md.f_eq - md.j_at_min[:, :n2] @ dx[:n2]
+        u_prev = state["u"]
+        # z = [x - x_eq, f_c now (with the coil lag), r_0..r_N, the previous plan shifted
+        # by one step]: the plan sets the predicted states at which the span of steps
+        # 1..N-1 is evaluated; q and the spans are one product
         if md.lag:  # the controllable force now, from the coil's own current
             fc = (f1 - f0) * ((x[md.coil_idx] - md.i_min) * md.inv_span)
-            s0 = np.concatenate([dx[:n2], fc])
+            z = np.concatenate([dx, fc, rr, u_prev[m:], u_prev[-m:]])
         else:
-            s0 = dx[:n2]
-        u_prev = state["u"]
-        # the previous plan shifted by one step, in N: the predicted states at which the
-        # span of steps 1..N-1 is evaluated
-        z = np.concatenate([s0, rr, w, u_prev[m:], u_prev[-m:]])
-        q = md.q_z @ z[: md.n_qz] + md.q_c
-        span = md.b_span + md.k_span @ z + md.jd_span @ dxd
+            z = np.concatenate([dx, rr, u_prev[m:], u_prev[-m:]])
+        out = md.g_c + md.g_z @ z
+        q, span = out[: md.n_u], out[md.n_u :]
         lo = np.minimum(span, 0.0) * (1.0 / _KN)
         hi = np.maximum(span, 0.0) * (1.0 / _KN)
         return QPData(md.H, q, lo, hi), f0, f1
@@ -207,6 +201,13 @@ class QPMPC(HostController):
                 **opts,
             )
             state["osqp"] = prob
+        elif self.solver == "daqp":
+            import daqp
+
+            # no general constraints: every bound is a simple bound on one variable
+            state["daqp"] = daqp.solve
+            state["daqp_a"] = np.zeros((0, nu))
+            state["daqp_sense"] = np.zeros(nu, dtype=np.int32)
         elif self.solver == "proxqp":
             import proxsuite
 
@@ -237,11 +238,9 @@ class QPMPC(HostController):
             ok = res.info.status_val == 1
             return (res.x if ok else None), int(res.info.iter)
         if self.solver == "daqp":
-            import daqp
-
-            empty = np.zeros((0, data.q.size))
-            sense = np.zeros(data.q.size, dtype=np.int32)
-            x, _, flag, info = daqp.solve(data.H, data.q, empty, data.hi, data.lo, sense)
+            x, _, flag, info = state["daqp"](
+                data.H, data.q, state["daqp_a"], data.hi, data.lo, state["daqp_sense"]
+            )
             return (np.asarray(x) if flag >= 1 else None), int(info.get("iterations", 0))
         qp = state["proxqp"]
         qp.update(g=data.q, l_box=data.lo, u_box=data.hi)
@@ -260,17 +259,17 @@ class QPMPC(HostController):
         state["solve_time_s"] += time.perf_counter() - start
         state["solves"] += 1
         state["iterations"] += iters
-        if sol is None or not np.all(np.isfinite(sol)):
+        if sol is None or not np.isfinite(sol).all():
             state["fallbacks"] += 1
             u = skyhook_fallback(
                 self.plant, self.params, x, obs.road, float(md.i_min[0]), float(md.i_max[0])
             )
             return state, _shape(u, md.m)
-        state["u"] = np.asarray(sol, dtype=float)
+        state["u"] = sol
         # the affine law solved for the current; no authority (f0 = f1): I_min
         d = f1 - f0
-        flat = np.abs(d) <= 1e-9 * (1.0 + np.abs(f0))
-        i = md.i_min + sol[: md.m] * _KN / np.where(flat, np.inf, d) * (md.i_max - md.i_min)
+        safe = np.where(np.abs(d) > 1e-9 * (1.0 + np.abs(f0)), d, np.inf)
+        i = md.i_min + (sol[: md.m] * _KN / safe) * md.i_span
         return state, _shape(np.clip(i, md.i_min, md.i_max), md.m)
 
     def stats(self, state) -> dict[str, float]:
@@ -481,6 +480,24 @@ def qp_mpc(
         ms, mu_, mr, mw = maps[k]
         mech = np.hstack([ms[:n2], mr[:n2], mw[:n2], mu_[:n2]])
         k_span[k * m : (k + 1) * m] = j_span @ mech
+    # one map from z = [x - x_eq, f_c (lag), r, U_guess] to [q; span]: the old blocks
+    # read s_0 = [dx_mech, f_c], r, w = w0 + Jd dx_damp, U
+    n_st = plant.n_states
+    n_fc = m if coil_lag else 0
+    n_znew = n_st + n_fc + n_rr + n * m
+    T = np.zeros((n_z, n_znew))
+    t0 = np.zeros(n_z)
+    T[:n2, :n2] = np.eye(n2)
+    T[n2:n_s, n_st : n_st + n_fc] = np.eye(n_fc)
+    T[n_s : n_s + n_rr, n_st + n_fc : n_st + n_fc + n_rr] = np.eye(n_rr)
+    T[n_s + n_rr : n_s + n_rr + m, n2:n_st] = j_min[:, n2:]
+    t0[n_s + n_rr : n_s + n_rr + m] = f_min - f_eq
+    T[n_s + n_rr + m :, n_st + n_fc + n_rr :] = np.eye(n * m)
+    q_full = np.hstack([q_z, np.zeros((n * m, n * m))])
+    jd_span = np.zeros((n * m, n_znew))
+    jd_span[:, n2:n_st] = np.tile((j_max - j_min)[:, n2:], (n, 1))
+    g_z = np.vstack([q_full @ T, k_span @ T + jd_span])
+    g_c = np.concatenate([q_full @ t0, np.tile(f_max - f_min, n) + k_span @ t0])
     model = _Model(
         n_mech=n2,
         m=m,
@@ -490,23 +507,21 @@ def qp_mpc(
         f_eq=f_eq,
         r_eq=np.asarray(lin.r_eq, dtype=float).reshape(-1),
         r_eq_n=np.tile(np.asarray(lin.r_eq, dtype=float).reshape(-1), n),
+        hold_idx=np.tile(np.arange(n_r), n + 1),
         H=H / scale,
-        n_qz=n_s + n_rr + m,
-        q_z=q_z,
-        q_c=np.zeros(n * m),
+        n_u=n * m,
+        g_z=g_z,
+        g_c=g_c,
         f_at_min=f_min,
         f_at_max=f_max,
         j_at_min=j_min,
         j_at_max=j_max,
         f_both=np.concatenate([f_min, f_max]),
         j_both=np.vstack([j_min, j_max]),
-        jd_min=j_min[:, n2:],
-        b_span=np.tile(f_max - f_min, n),
-        k_span=k_span,
-        jd_span=np.tile((j_max - j_min)[:, n2:], (n, 1)),
         i_min=i_min,
         i_max=i_max,
         inv_span=np.where(i_max > i_min, 1.0 / np.where(i_max > i_min, i_max - i_min, 1.0), 0.0),
+        i_span=i_max - i_min,
         coil_idx=idx,
     )
     return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
