@@ -238,9 +238,13 @@ class QPMPC(HostController):
             ok = res.info.status_val == 1
             return (res.x if ok else None), int(res.info.iter)
         if self.solver == "daqp":
+            m = self.model.m
+            # warm start: the previous plan shifted by one step, inside the new box
+            start = np.clip(np.concatenate([state["u"][m:], state["u"][-m:]]), data.lo, data.hi)
             x, _, flag, info = state["daqp"](
-                data.H, data.q, state["daqp_a"], data.hi, data.lo, state["daqp_sense"]
-            )
+                data.H, data.q, state["daqp_a"], data.hi, data.lo, state["daqp_sense"],
+                primal_start=start,
+            )  # fmt: skip
             return (np.asarray(x) if flag >= 1 else None), int(info.get("iterations", 0))
         qp = state["proxqp"]
         qp.update(g=data.q, l_box=data.lo, u_box=data.hi)
