@@ -18,7 +18,15 @@ FV = ROOT / "experiments" / "control_benchmark_full_vehicle_torture_pits.toml"
 SHORT = [
     ("duration_s = 20.0\nreference", "duration_s = 1.0\nreference"),
     ("duration_s = 20.0\nmethod", "duration_s = 1.0\nmethod"),
-    ("seeds = [100, 101, 102]", "seeds = [100, 101]"),
+    ("seeds = [100, 101, 102]", "seeds = [100]"),
+    (
+        "horizon = 60\ninterval_steps = 2\nsubsteps = 2\n\n",
+        "horizon = 10\ninterval_steps = 2\nsubsteps = 2\n\n",
+    ),
+    (
+        "horizon = 60\ninterval_steps = 2\nsubsteps = 2\npreview",
+        "horizon = 10\ninterval_steps = 2\nsubsteps = 2\npreview",
+    ),
     ('methods = ["jax", "casadi"]', 'methods = ["jax"]'),
     ("front_tyre_load_weights_per_n2 = [1e-6, 1e-5]", "front_tyre_load_weights_per_n2 = [1e-5]"),
     ("max_iter = 300", "max_iter = 40"),
@@ -59,8 +67,8 @@ def test_every_controller_and_the_bound_are_reported(short_run):
         assert f"{n}.step_median_us" in timing
     for n in ("QP-MPC", "QP-MPC preview"):
         assert metrics[n]["fallbacks"] == 0, n
-    for n in ("NMPC", "NMPC preview"):  # 800 solves; a rare failed one falls back
-        assert metrics[n]["fallbacks"] <= 8, n
+    for n in ("NMPC", "NMPC preview"):  # 400 solves; a rare failed one falls back
+        assert metrics[n]["fallbacks"] <= 4, n
     assert metrics["bound"]["success_jax"] == 1
     assert "bound_front_w1e-05" in metrics
     for png in ("benchmark_bars.png", "benchmark_psd.png", "benchmark_plane.png"):
@@ -91,7 +99,7 @@ def test_fraction_of_the_bound_is_its_definition_and_no_controller_beats_the_bou
 @pytest.mark.parametrize(
     "edits,fragments",
     [
-        ([("horizon = 20\n", "horizon = 0\n")], ["controllers[5].horizon", "0"]),
+        ([("horizon = 20\n", "horizon = 0\n")], ["controllers[6].horizon", "0"]),
         (
             [
                 (
@@ -99,7 +107,7 @@ def test_fraction_of_the_bound_is_its_definition_and_no_controller_beats_the_bou
                     "weight_body_acc_s4_per_m2 = -1.0\nweight_suspension_travel_per_m2 = 1e4",
                 )
             ],
-            ["controllers[4].weight_body_acc_s4_per_m2", "-1.0"],
+            ["controllers[5].weight_body_acc_s4_per_m2", "-1.0"],
         ),
         (
             [('methods = ["jax", "casadi"]', 'methods = ["jax", "gurobi"]')],
