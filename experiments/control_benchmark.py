@@ -371,6 +371,7 @@ def run_control_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
             t_ref = results[ref][2] if results[ref][1] is None else results[name][2]
             inc = max(results[name][2] - t_ref, 0.0) / (n_steps * len(seeds))
             st = {"median_us": inc * 1e6, "p99_us": inc * 1e6}
+            timing[f"{name}.in_loop"] = 1.0
         timing[f"{name}.step_median_us"] = st["median_us"]
         timing[f"{name}.step_p99_us"] = st["p99_us"]
     if bound_rows:
@@ -511,8 +512,11 @@ def _report(cfg, kind, seeds, metrics, timing, ref, plots, weights) -> str:
         row = [n, *(_f(m[k]) for k in keys)]
         if has_bound:
             row.append(f"{m['fraction_of_bound']:.3f}")
-        row += [f"{m['fallbacks']:g}", _f(timing[f"{n}.step_median_us"]),
-                _f(timing[f"{n}.step_p99_us"])]  # fmt: skip
+        if timing.get(f"{n}.in_loop", 0.0):  # one number: the loop's increment per step
+            row += [f"{m['fallbacks']:g}", f"{timing[f'{n}.step_median_us']:.2f} (in loop)", ""]
+        else:
+            row += [f"{m['fallbacks']:g}", _f(timing[f"{n}.step_median_us"]),
+                    _f(timing[f"{n}.step_p99_us"])]  # fmt: skip
         lines.append("| " + " | ".join(row) + " |")
     if has_bound:
         b = metrics["bound"]
@@ -531,6 +535,13 @@ def _report(cfg, kind, seeds, metrics, timing, ref, plots, weights) -> str:
             lines.append(
                 f"- largest relative difference of the two: {b['methods_rel_diff_max']:.2%}"
             )
+        for k, f in metrics.items():
+            if k.startswith("bound_front"):
+                lines.append(
+                    f"- bound with tyre-load weight {f['tyre_load_weight_per_n2']:g} 1/N²: RMS "
+                    f"body acceleration {_f(f['rms_body_acc'])} m/s², RMS tyre load "
+                    f"{_f(f['rms_tyre_load'])} N"
+                )
         beaten = [n for n in names if metrics[n].get("beats_bound_on_seeds", 0)]
         lines.append(
             "- no controller beats the bound on any seed"

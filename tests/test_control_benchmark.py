@@ -20,12 +20,12 @@ SHORT = [
     ("duration_s = 20.0\nmethod", "duration_s = 1.0\nmethod"),
     ("seeds = [100, 101, 102]", "seeds = [100]"),
     (
-        "horizon = 60\ninterval_steps = 2\nsubsteps = 2\n\n",
-        "horizon = 10\ninterval_steps = 2\nsubsteps = 2\n\n",
+        "horizon = 40\ninterval_steps = 3\nsubsteps = 3\n\n",
+        "horizon = 8\ninterval_steps = 3\nsubsteps = 3\n\n",
     ),
     (
-        "horizon = 60\ninterval_steps = 2\nsubsteps = 2\npreview",
-        "horizon = 10\ninterval_steps = 2\nsubsteps = 2\npreview",
+        "horizon = 40\ninterval_steps = 3\nsubsteps = 3\npreview",
+        "horizon = 8\ninterval_steps = 3\nsubsteps = 3\npreview",
     ),
     ('methods = ["jax", "casadi"]', 'methods = ["jax"]'),
     ("front_tyre_load_weights_per_n2 = [1e-6, 1e-5]", "front_tyre_load_weights_per_n2 = [1e-5]"),
