@@ -31,6 +31,7 @@ from experiments.controllers import controller_types as registered
 from tests.conftest import assert_allclose
 from workbench.batch import run_batch
 from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
+from workbench.host import is_traceable, simulate_host
 from workbench.quarter_car import CALIBRATED, QuarterCar
 from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
 from workbench.sensors import AccelerometerSpec, QuarterCarSensors, SensorSpec
@@ -104,9 +105,17 @@ def _observation(plant: str, type_name: str) -> str:
     return getattr(_default_controller(plant, type_name), "observation", "signals")
 
 
-def _types(plant: str, observer: str | None = None) -> list[str]:
-    """Registered types of ``plant`` (that read what ``observer`` gives, when named)."""
-    names = sorted(k for k, t in registered().items() if plant in t.plants)
+@functools.cache
+def _traceable(plant: str, type_name: str) -> bool:
+    return is_traceable(_default_controller(plant, type_name))
+
+
+def _types(plant: str, observer: str | None = None, *, host: bool = False) -> list[str]:
+    """Registered types of ``plant`` (that read what ``observer`` gives, when named):
+    the traceable ones, or with ``host`` those that run in the host loop."""
+    names = sorted(
+        k for k, t in registered().items() if plant in t.plants and _traceable(plant, k) != host
+    )
     if observer is None:
         return names
     want = "state" if observer == "state" else "signals"
@@ -213,6 +222,34 @@ def test_contract(plant, controller, observer):
         )
     )()
     assert_allclose(acc[0], single.signals["body_acc"], rtol=1e-9, atol=1e-9)
+
+
+HOST_CASES = [(plant, ctrl) for plant in PLANTS for ctrl in _types(plant, "state", host=True)]
+
+
+@pytest.mark.parametrize(("plant", "controller"), HOST_CASES)
+def test_host_contract(plant, controller):
+    """Solver-based types (workbench.host): the host loop on two seeds with the full-state
+    observer gives finite signals and currents within the limits, no fallbacks, and
+    different runs for different roads; the runs are repeatable."""
+    p, params, road, _ = PLANTS[plant]
+    runs = [
+        simulate_host(
+            p, params, _default_controller(plant, controller), road(s), DURATION,
+            observer=FullStateObserver(),
+        )
+        for s in (0, 1, 0)
+    ]  # fmt: skip
+    for run in runs:
+        for k, v in run.trajectory.signals.items():
+            assert np.all(np.isfinite(np.asarray(v))), k
+        u = np.asarray(run.trajectory.commands)
+        assert np.all((u >= 0.0) & (u <= 3.0))
+        assert run.stats["fallbacks"] == 0
+        assert run.step_time_s.shape == (round(DURATION * 400),)
+    a0, a1, again = (np.asarray(r.trajectory.signals["body_acc"]) for r in runs)
+    assert not np.array_equal(a0, a1)
+    assert_allclose(again, a0, rtol=0, atol=0)
 
 
 def _rms_of_gain(plant: str, observer: str):
