@@ -99,7 +99,7 @@ def solver_table(plant, params, weights, road, duration, horizon=20):
     ref = qp_mpc(plant, params, weights=weights, horizon=horizon)
     run = simulate_host(plant, params, ref, road, duration, observer=FullStateObserver())
     xs = np.asarray(run.trajectory.states)
-    rs = np.asarray(run.trajectory.signals["road"])
+    rs = np.asarray(jax.vmap(road)(run.trajectory.t))  # the road under the tyres
     out = {}
     sols = {}
     for solver in QP_SOLVERS:
