@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from design.semiactive import force_interval
 from estimation.baseline import QuarterCarBaseline, SensorObserver
 from estimation.full_vehicle_kf import KalmanObserver, full_vehicle_kalman
 from estimation.kalman_qc import quarter_car_kalman
@@ -250,6 +251,13 @@ def test_host_contract(plant, controller):
     a0, a1, again = (np.asarray(r.trajectory.signals["body_acc"]) for r in runs)
     assert not np.array_equal(a0, a1)
     assert_allclose(again, a0, rtol=0, atol=0)
+    ctrl = _default_controller(plant, controller)
+    if hasattr(ctrl, "_at_limits"):  # QP-MPC: its affine force limits are the damper's
+        for x in np.asarray(runs[0].trajectory.states)[::50]:
+            fi = force_interval(p, params, jnp.asarray(x))
+            f0, f1 = ctrl._at_limits(x)
+            assert_allclose(f0, fi.at_i_min, rtol=1e-10, atol=1e-8)
+            assert_allclose(f1, fi.at_i_max, rtol=1e-10, atol=1e-8)
 
 
 def _rms_of_gain(plant: str, observer: str):

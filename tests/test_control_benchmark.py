@@ -28,6 +28,10 @@ SHORT = [
         "horizon = 8\ninterval_steps = 3\nsubsteps = 3\npreview",
     ),
     ('methods = ["jax", "casadi"]', 'methods = ["jax"]'),
+    (
+        '[[controllers]]\nname = "SH-ADD"\ntype = "sh_add"\nalpha_hz = 2.0\n\n',
+        "",
+    ),  # in loop, as sky-hook
     ("front_tyre_load_weights_per_n2 = [1e-6, 1e-5]", "front_tyre_load_weights_per_n2 = [1e-5]"),
     ("max_iter = 300", "max_iter = 40"),
 ]
@@ -55,7 +59,6 @@ def test_every_controller_and_the_bound_are_reported(short_run):
         "passive 3 A",
         "passive 1800 N s/m",
         "sky-hook",
-        "SH-ADD",
         "clipped LQR",
         "QP-MPC",
         "QP-MPC preview",

@@ -24,7 +24,6 @@ from design.mpc import QPMPC, qp_mpc
 from design.semiactive import force_interval
 from tests.conftest import assert_allclose
 from workbench.controllers import Passive
-from workbench.full_vehicle import SUV_DEFAULT, FullVehicle
 from workbench.host import simulate_host
 from workbench.metrics import rms
 from workbench.quarter_car import CALIBRATED, CALIBRATED_GD, QuarterCar
@@ -113,8 +112,10 @@ def test_horizon_one_without_constraints_is_the_lqr_of_its_model():
         assert_allclose(u, -K @ x[:4], rtol=1e-8)
 
 
-@pytest.mark.parametrize("plant,params", [(QuarterCar(), CALIBRATED), (FullVehicle(), SUV_DEFAULT)])
-def test_the_affine_force_limits_match_the_damper_model(plant, params):
+def test_the_affine_force_limits_match_the_damper_model():
+    """Quarter car here; the full vehicle's in tests/test_contract.py::test_host_contract
+    (which builds its QP-MPC anyway)."""
+    plant, params = QuarterCar(), CALIBRATED
     ctrl = qp_mpc(plant, params, weights={"body_acc": 1.0}, force_weight=1e-8, horizon=2)
     rng = np.random.default_rng(1)
     x0 = np.asarray(plant.initial_state(params))
