@@ -78,12 +78,9 @@ class QPData:
 class _Model:
     """What a step needs, all NumPy (built once by :func:`qp_mpc`)."""
 
-    n_mech: int
     m: int
-    n_s: int
     lag: bool
     x_eq: np.ndarray  # full operating state (static equilibrium on a level road)
-    f_eq: np.ndarray  # damper forces there [N]
     r_eq: np.ndarray
     r_eq_n: np.ndarray  # r_eq tiled over the preview
     hold_idx: np.ndarray  # indices that tile r_0 over r_0..r_N
@@ -503,12 +500,9 @@ def qp_mpc(
     g_z = np.vstack([q_full @ T, k_span @ T + jd_span])
     g_c = np.concatenate([q_full @ t0, np.tile(f_max - f_min, n) + k_span @ t0])
     model = _Model(
-        n_mech=n2,
         m=m,
-        n_s=n_s,
         lag=coil_lag,
         x_eq=x_eq,
-        f_eq=f_eq,
         r_eq=np.asarray(lin.r_eq, dtype=float).reshape(-1),
         r_eq_n=np.tile(np.asarray(lin.r_eq, dtype=float).reshape(-1), n),
         hold_idx=np.tile(np.arange(n_r), n + 1),

@@ -181,9 +181,12 @@ def _preview_s(controllers: dict, rate: float) -> float:
     return max(steps, default=0) / rate
 
 
-def _step_times(runs, traceable_s: float | None) -> dict[str, float]:
+def _step_times(runs, run_s: float, base_s: float, n_steps: int) -> dict[str, float]:
+    """Median and p99 [us] of the host loop's controller calls, or for a traceable
+    controller (``runs`` None) its compiled loop's time over the baseline's per step."""
     if runs is None:
-        return {"median_us": traceable_s * 1e6, "p99_us": traceable_s * 1e6}
+        inc = max(run_s - base_s, 0.0) / n_steps * 1e6
+        return {"median_us": inc, "p99_us": inc}
     t = np.concatenate([r.step_time_s for r in runs])
     return {"median_us": float(np.median(t) * 1e6), "p99_us": float(np.percentile(t, 99) * 1e6)}
 
@@ -267,7 +270,7 @@ def _fv_runs(cfg, source, veh, controllers, seeds):
                 raise SimulationDiverged(f"{labels[i]}: {exc}") from exc
         traj = jax.tree_util.tree_map(lambda *v: np.stack(v), *[r.trajectory for r in runs])
         out[name] = (traj, runs, sum(np.sum(r.step_time_s) for r in runs))
-    return track, plant, roads, out
+    return plant, roads, out
 
 
 def _bounds(cfg, params, roads, weights, seeds, rate, integ):
@@ -336,7 +339,7 @@ def run_control_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
     if kind == "quarter_car":
         roads, results = _qc_runs(cfg, source, controllers, seeds)
     else:
-        _, plant, roads, results = _fv_runs(cfg, source, params, controllers, seeds)
+        plant, roads, results = _fv_runs(cfg, source, params, controllers, seeds)
 
     # metrics per controller and seed
     per_seed: dict[str, list[dict]] = {}
@@ -366,11 +369,11 @@ def run_control_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
             m["beats_bound_on_seeds"] = int(np.sum(j < j_bound * (1 - 1e-9)))
         m["fallbacks"] = _fallbacks(results[name][1])
         metrics[name] = m
-        st = _step_times(results[name][1], None if results[name][1] else 0.0)
-        if results[name][1] is None:
-            t_ref = results[ref][2] if results[ref][1] is None else results[name][2]
-            inc = max(results[name][2] - t_ref, 0.0) / (n_steps * len(seeds))
-            st = {"median_us": inc * 1e6, "p99_us": inc * 1e6}
+        _, runs, run_s = results[name]
+        # baseline of an in-loop time: the reference's run when it too runs in the loop
+        base_s = results[ref][2] if results[ref][1] is None else run_s
+        st = _step_times(runs, run_s, base_s, n_steps * len(seeds))
+        if runs is None:
             timing[f"{name}.in_loop"] = 1.0
         timing[f"{name}.step_median_us"] = st["median_us"]
         timing[f"{name}.step_p99_us"] = st["p99_us"]
