@@ -45,7 +45,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,8 +64,7 @@ QP_SOLVERS = ("osqp", "daqp", "proxqp")
 _KN = 1e3  # forces in kN inside the QP
 
 
-@dataclass(frozen=True)
-class QPData:
+class QPData(NamedTuple):
     """The condensed QP of one step, ``min 1/2 U'HU + q'U`` s.t. ``lo <= U <= hi``, in kN."""
 
     H: np.ndarray
@@ -88,18 +87,20 @@ class _Model:
     n_u: int  # N m
     g_z: np.ndarray  # [q; span] = g_c + g_z z (see QPMPC._qp)
     g_c: np.ndarray
-    # the damper force at I_min and I_max: f(I) = f_at(I) + J(I) (x - x_eq), and their
-    # difference stacked [f(I_min); f(I_max)] for one product per step
+    # the damper force at I_min and I_max: f(I) = f_at(I) + J(I) (x - x_eq); their
+    # difference (the span of the controllable force) f_span + j_span (x - x_eq)
     f_at_min: np.ndarray
     f_at_max: np.ndarray
     j_at_min: np.ndarray
     j_at_max: np.ndarray
-    f_both: np.ndarray
-    j_both: np.ndarray
+    f_span: np.ndarray
+    j_span: np.ndarray
     i_min: np.ndarray
     i_max: np.ndarray
     inv_span: np.ndarray  # 1 / (I_max - I_min), 0 where they coincide
     i_span: np.ndarray  # I_max - I_min
+    i_gain: np.ndarray  # (I_max - I_min) * 1e3: the current per unit of span, from kN
+    span_tol: np.ndarray  # spans below this [N] leave the damper at I_min
     coil_idx: np.ndarray
 
 
@@ -143,24 +144,25 @@ class QPMPC(HostController):
         return self._qp(state, np.asarray(obs.x, dtype=float), self._roads(obs, ctx))[0]
 
     def _qp(self, state, x, rr):
+        """The QP at ``x`` and the span ``F(I_max) - F(I_min)`` [N] of each damper.
+
+        Few NumPy calls on purpose: at N = 20 each costs about as much as the arithmetic.
+        """
         md, m = self.model, self.model.m
         dx = x - md.x_eq
-        fb = md.f_both + md.j_both @ dx
-        f0, f1 = fb[:m], fb[m:]
+        span_now = md.f_span + md.j_span @ dx
         u_prev = state["u"]
         # z = [x - x_eq, f_c now (with the coil lag), r_0..r_N, the previous plan shifted
         # by one step]: the plan sets the predicted states at which the span of steps
-        # 1..N-1 is evaluated; q and the spans are one product
+        # 1..N-1 is evaluated; q and the spans [kN] are one product
         if md.lag:  # the controllable force now, from the coil's own current
-            fc = (f1 - f0) * ((x[md.coil_idx] - md.i_min) * md.inv_span)
+            fc = span_now * ((x[md.coil_idx] - md.i_min) * md.inv_span)
             z = np.concatenate([dx, fc, rr, u_prev[m:], u_prev[-m:]])
         else:
             z = np.concatenate([dx, rr, u_prev[m:], u_prev[-m:]])
         out = md.g_c + md.g_z @ z
         q, span = out[: md.n_u], out[md.n_u :]
-        lo = np.minimum(span, 0.0) * (1.0 / _KN)
-        hi = np.maximum(span, 0.0) * (1.0 / _KN)
-        return QPData(md.H, q, lo, hi), f0, f1
+        return QPData(md.H, q, np.minimum(span, 0.0), np.maximum(span, 0.0)), span_now
 
     # -- HostController --------------------------------------------------------------
 
@@ -201,10 +203,17 @@ class QPMPC(HostController):
         elif self.solver == "daqp":
             import daqp
 
-            # no general constraints: every bound is a simple bound on one variable
-            state["daqp"] = daqp.solve
-            state["daqp_a"] = np.zeros((0, nu))
-            state["daqp_sense"] = np.zeros(nu, dtype=np.int32)
+            # one workspace for the run: H is factorised once, each step updates the
+            # vectors, and the active set of the last solve is the warm start
+            model = daqp.Model()
+            flag, _ = model.setup(
+                md.H, np.zeros(nu), np.zeros((0, nu)), hi, lo, np.zeros(nu, dtype=np.int32)
+            )
+            if flag < 0:
+                raise ParameterError(f"DAQP refused the QP's Hessian (exit flag {flag})")
+            if self.settings:
+                model.settings = dict(self.settings)
+            state["daqp"] = model
         elif self.solver == "proxqp":
             import proxsuite
 
@@ -235,13 +244,9 @@ class QPMPC(HostController):
             ok = res.info.status_val == 1
             return (res.x if ok else None), int(res.info.iter)
         if self.solver == "daqp":
-            m = self.model.m
-            # warm start: the previous plan shifted by one step, inside the new box
-            start = np.clip(np.concatenate([state["u"][m:], state["u"][-m:]]), data.lo, data.hi)
-            x, _, flag, info = state["daqp"](
-                data.H, data.q, state["daqp_a"], data.hi, data.lo, state["daqp_sense"],
-                primal_start=start,
-            )  # fmt: skip
+            model = state["daqp"]
+            model.update(f=data.q, bupper=data.hi, blower=data.lo)
+            x, _, flag, info = model.solve()
             return (np.asarray(x) if flag >= 1 else None), int(info.get("iterations", 0))
         qp = state["proxqp"]
         qp.update(g=data.q, l_box=data.lo, u_box=data.hi)
@@ -254,7 +259,7 @@ class QPMPC(HostController):
     def step(self, state, obs, ctx):
         md = self.model
         x = np.asarray(obs.x, dtype=float)
-        data, f0, f1 = self._qp(state, x, self._roads(obs, ctx))
+        data, d = self._qp(state, x, self._roads(obs, ctx))
         start = time.perf_counter()
         sol, iters = self.solve(state, data)
         state["solve_time_s"] += time.perf_counter() - start
@@ -267,11 +272,10 @@ class QPMPC(HostController):
             )
             return state, _shape(u, md.m)
         state["u"] = sol
-        # the affine law solved for the current; no authority (f0 = f1): I_min
-        d = f1 - f0
-        safe = np.where(np.abs(d) > 1e-9 * (1.0 + np.abs(f0)), d, np.inf)
-        i = md.i_min + (sol[: md.m] * _KN / safe) * md.i_span
-        return state, _shape(np.clip(i, md.i_min, md.i_max), md.m)
+        # the affine law solved for the current; no authority (a zero span): I_min
+        i = md.i_min + sol[: md.m] * md.i_gain / np.where(np.abs(d) > md.span_tol, d, np.inf)
+        i = np.minimum(np.maximum(i, md.i_min), md.i_max)  # np.clip costs more at this size
+        return state, (i.reshape(()) if md.m == 1 else i)
 
     def stats(self, state) -> dict[str, float]:
         solves = max(state["solves"], 1)
@@ -499,6 +503,8 @@ def qp_mpc(
     jd_span[:, n2:n_st] = np.tile((j_max - j_min)[:, n2:], (n, 1))
     g_z = np.vstack([q_full @ T, k_span @ T + jd_span])
     g_c = np.concatenate([q_full @ t0, np.tile(f_max - f_min, n) + k_span @ t0])
+    g_z[n * m :] /= _KN  # the spans in kN, as the QP's bounds
+    g_c[n * m :] /= _KN
     model = _Model(
         m=m,
         lag=coil_lag,
@@ -514,12 +520,14 @@ def qp_mpc(
         f_at_max=f_max,
         j_at_min=j_min,
         j_at_max=j_max,
-        f_both=np.concatenate([f_min, f_max]),
-        j_both=np.vstack([j_min, j_max]),
+        f_span=f_max - f_min,
+        j_span=j_max - j_min,
         i_min=i_min,
         i_max=i_max,
         inv_span=np.where(i_max > i_min, 1.0 / np.where(i_max > i_min, i_max - i_min, 1.0), 0.0),
         i_span=i_max - i_min,
+        i_gain=(i_max - i_min) * _KN,
+        span_tol=1e-9 * (1.0 + np.abs(f_min)),
         coil_idx=idx,
     )
     return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
