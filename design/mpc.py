@@ -265,7 +265,8 @@ class QPMPC(HostController):
         state["solve_time_s"] += time.perf_counter() - start
         state["solves"] += 1
         state["iterations"] += iters
-        if sol is None or not np.isfinite(sol).all():
+        # a NaN or inf anywhere makes the sum non-finite (one call, not two)
+        if sol is None or not math.isfinite(sol.sum()):
             state["fallbacks"] += 1
             u = skyhook_fallback(
                 self.plant, self.params, x, obs.road, float(md.i_min[0]), float(md.i_max[0])

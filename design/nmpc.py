@@ -29,10 +29,12 @@ back to the on/off sky-hook of :func:`workbench.host.skyhook_fallback` and is co
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import dataclasses
 import functools
 import math
+import shutil
 import tempfile
 from collections.abc import Mapping
 from types import MappingProxyType
@@ -611,7 +613,9 @@ class NonlinearMPC(HostController):
 @functools.cache
 def _jit_directory() -> str:
     """One temporary directory per process for CasADi's jit sources and objects."""
-    return tempfile.mkdtemp(prefix="nmpc_jit_") + "/"
+    path = tempfile.mkdtemp(prefix="nmpc_jit_")
+    atexit.register(shutil.rmtree, path, True)  # the process's own; nothing else in it
+    return path + "/"
 
 
 def _rk4_interval(f: ca.Function, x: ca.SX, u: ca.SX, r_a: ca.SX, r_b: ca.SX, h: float, m: int):
