@@ -1,10 +1,11 @@
 """The ``workbench`` command: run experiment configs and compare results folders.
 
 ``workbench run CONFIG``, ``workbench reproduce``, ``workbench identify CONFIG ...``,
-``workbench compare A B``, ``workbench kinds [KIND]``. Errors a user can cause (a
-config, data file or argument) print one line and exit with code 2; a run that fails
-at run time (a diverged simulation) exits with code 1; Ctrl-C exits with 130 and keeps
-the experiments that had finished. ``--debug`` shows the traceback instead.
+``workbench compare A B``, ``workbench kinds [KIND]``, ``workbench export CONFIG --out
+DIR``. Errors a user can cause (a config, data file or argument) print one line and
+exit with code 2; a run that fails at run time (a diverged simulation) exits with code
+1; Ctrl-C exits with 130 and keeps the experiments that had finished. ``--debug``
+shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 # needs them, so that `workbench --help` returns at once.
 from experiments.compare import CompareError, add_compare_command
 from experiments.config import ConfigError, Field, RunError, Tagged, load_toml, validate
+from experiments.export import add_export_command
 from experiments.identify_cli import add_identify_command
 from experiments.registry import load_kinds, runners
 from experiments.results import (
@@ -242,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_compare_command(sub)
     add_identify_command(sub)
+    add_export_command(sub)
     return ap
 
 

@@ -1,0 +1,50 @@
+"""Export of controllers to embedded C99 (code generation, gcc/ctypes harness).
+
+:mod:`design.export.codegen` turns a controller (and, on the full vehicle, its
+estimator) into a :class:`~design.export.codegen.CProgram`: the gains as constant data
+and the step as C text, emitted as ``NAME.h`` / ``NAME.c``.
+:mod:`design.export.harness` compiles a program with gcc, loads it with ``ctypes``,
+steps it on recorded inputs, and runs it as a :class:`workbench.host.HostController`
+inside the simulator's host loop. docs/export.md describes the generated API.
+"""
+
+from __future__ import annotations
+
+import workbench  # noqa: F401  (64-bit JAX before the first array)
+from design.export.codegen import (
+    EXPORTABLE,
+    CProgram,
+    ExportError,
+    FullVehicleLaw,
+    QuarterCarLaw,
+    full_vehicle_program,
+    quarter_car_program,
+)
+from design.export.harness import (
+    CController,
+    CModule,
+    EstimatingController,
+    MeasurementObserver,
+    SensorSample,
+    compile_program,
+    find_gcc,
+    record_observations,
+)
+
+__all__ = [
+    "EXPORTABLE",
+    "CController",
+    "CModule",
+    "CProgram",
+    "EstimatingController",
+    "ExportError",
+    "FullVehicleLaw",
+    "MeasurementObserver",
+    "QuarterCarLaw",
+    "SensorSample",
+    "compile_program",
+    "find_gcc",
+    "full_vehicle_program",
+    "quarter_car_program",
+    "record_observations",
+]
