@@ -11,7 +11,7 @@ filter (``--estimator kalman``, which needs ``speed_kmh``).
 
 ``NAME.json`` holds the configuration the code came from (``config``: kind, plant,
 simulation, sensors, speed, estimator and the controller table), the gains, limits and
-rate of the generated code, and the provenance: git commit, config hash (SHA-256 of
+rate of the generated code, and the provenance: the workbench's git commit, config hash (SHA-256 of
 the canonical JSON of ``config``), source file, date, and the metrics at tuning when
 the source carries them. An export from a ``NAME.json`` whose ``config`` no longer
 matches its hash, or whose gains differ from those the config gives, is refused
@@ -57,7 +57,7 @@ def config_hash(config: dict) -> str:
 
 def _git_commit(where: Path) -> str:
     """The commit of the repository holding ``where`` (``-dirty`` with uncommitted
-    changes), or ``"unknown"`` outside one."""
+    changes to tracked files), or ``"unknown"`` outside one."""
     folder = where if where.is_dir() else where.parent
     try:
         head = subprocess.run(
@@ -418,7 +418,8 @@ def export(
     note = _check_previous(request, gains, force) if request["previous"] is not None else None
     config = _hashed(request["config"])
     provenance = {
-        "git_commit": _git_commit(Path(request["source"]).resolve()),
+        # the workbench's own commit: the code that generated the C
+        "git_commit": _git_commit(Path(__file__).resolve().parent),
         "config_hash": config_hash(config),
         "source": request["source"],
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -463,9 +464,10 @@ def _jsonable(value):
 
 
 def _default_prefix(request: ExportRequest) -> str:
-    name = str(
-        request["config"]["controller"].get("name") or request["config"]["controller"]["type"]
-    )
+    if request["previous"] is not None and isinstance(request["previous"].get("name"), str):
+        return request["previous"]["name"]
+    table = request["config"]["controller"]
+    name = str(table.get("name") or table["type"])
     clean = "".join(ch if ch.isalnum() else "_" for ch in name).strip("_") or "controller"
     return clean if clean[0].isalpha() else f"c_{clean}"
 
