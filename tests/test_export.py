@@ -10,6 +10,7 @@ left track of the torture track with square pits at 10 km/h.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 from pathlib import Path
 
@@ -326,7 +327,7 @@ def test_nan_in_json_is_named(exported, tmp_path):
     doc["config"]["controller"]["v_s_scale_m_per_s"] = float("nan")
     bad = tmp_path / "nan.json"
     bad.write_text(json.dumps(doc))
-    with pytest.raises(ConfigError, match="config.controller.v_s_scale_m_per_s' = nan"):
+    with pytest.raises(ConfigError, match=re.escape("config.controller.v_s_scale_m_per_s' = nan")):
         export(bad, tmp_path / "out")
     assert not (tmp_path / "out").exists()
 

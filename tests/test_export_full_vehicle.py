@@ -65,7 +65,12 @@ def setup():
     law = MixedController.for_vehicle(
         veh, theta_threshold=np.radians(0.1), phi_threshold=np.radians(0.1)
     )
-    observer = MeasurementObserver(SensorSpec(), PaperEstimator())
+    # one noise table for all runs (prepared observers keep theirs): a shorter run of
+    # the host loop sees the first rows, the same noise as the first seconds here
+    n_samples = round(DURATION_S * 400)
+    observer = MeasurementObserver(SensorSpec(), PaperEstimator()).with_noise(
+        jax.random.PRNGKey(11), n_samples
+    )
     ctrl = EstimatingController(PaperEstimator(), law)
     wb = float(veh.wheelbase)
     roads = {
@@ -226,30 +231,26 @@ def test_kalman_object_size(setup):
 def test_closed_loop_on_c_reproduces_jax_metrics(setup):
     """Issue 13 Done-when 2: the float32 C in the host loop reproduces the JAX closed
     loop's metrics within 0.5 %: the torture track's first 5 s (the first pit pair and
-    the entry into the second), the same sensor noise; the JAX twin runs jitted in the same host loop, which
-    gives the scan's trajectory (tests/test_host_loop.py)."""
+    the entry into the second) against the same seconds of the JAX run of the record
+    (a causal loop: its first 5 s are those of a 5 s run), the same sensor noise."""
     run = setup["runs"]["torture_pits"]
     prog = full_vehicle_program(setup["law"], PaperEstimator(), setup["veh"], "fv_loop")
-    loops = {
-        "c": CController(compile_program(prog), "full_vehicle"),
-        "jax": EstimatingController(PaperEstimator(), setup["law"]),
-    }
-    metrics = {}
-    for name, ctrl in loops.items():
-        host = simulate_host(
-            setup["plant"],
-            setup["veh"],
-            ctrl,
-            run["road"],
-            CLOSED_LOOP_S,
-            observer=setup["observer"],
-            key=run["key"],
-        )
-        sig = {k: np.asarray(v) for k, v in host.trajectory.signals.items()}
-        metrics[name] = trajectory_metrics(sig)
-    assert metrics["jax"]["rms_body_acc"] > 0.1  # the pits excite the body
-    for name, value in metrics["jax"].items():
+    host = simulate_host(
+        setup["plant"],
+        setup["veh"],
+        CController(compile_program(prog), "full_vehicle"),
+        run["road"],
+        CLOSED_LOOP_S,
+        observer=setup["observer"],
+        key=run["key"],
+    )
+    n = round(CLOSED_LOOP_S * 400)
+    ref_sig = {k: np.asarray(v)[:n] for k, v in run["traj"].signals.items()}
+    got_sig = {k: np.asarray(v) for k, v in host.trajectory.signals.items()}
+    ref, got = trajectory_metrics(ref_sig), trajectory_metrics(got_sig)
+    assert host.stats["steps"] == n
+    assert ref["rms_body_acc"] > 0.1  # the pits excite the body
+    for name, value in ref.items():
         if abs(value) > 1e-9:
-            got = metrics["c"][name]
-            assert abs(got - value) <= 5e-3 * abs(value), (name, got, value)
-    print({k: (metrics["c"][k], v) for k, v in metrics["jax"].items()})
+            assert abs(got[name] - value) <= 5e-3 * abs(value), (name, got[name], value)
+    print({k: (got[k], v) for k, v in ref.items()})
