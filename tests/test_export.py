@@ -21,7 +21,9 @@ import pytest
 import workbench  # noqa: F401
 from design.export import ExportError, compile_program, find_gcc, quarter_car_program
 from design.export import harness as export_harness
-from design.export.harness import c_inputs
+from design.export.harness import CController, c_inputs
+from design.lqr import clipped_lqr
+from design.semiactive import force_interval
 from estimation.baseline import QuarterCarBaseline
 from experiments.cli import main, parse_config
 from experiments.config import ConfigError, validate
@@ -38,10 +40,11 @@ from workbench.controllers import (
     Passive,
     SkyHook,
 )
+from workbench.host import simulate_host
 from workbench.quarter_car import CALIBRATED, QuarterCar
 from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise
 from workbench.sensors import QuarterCarSensors
-from workbench.simulate import simulate
+from workbench.simulate import FullStateObserver, simulate
 from workbench.tracks import four_wheel_road, make_track
 
 pytestmark = pytest.mark.skipif(
@@ -84,6 +87,11 @@ def records():
         u = jax.vmap(lambda o: SkyHook().step((), o, None)[1])(obs)
         np.testing.assert_array_equal(np.asarray(u), np.asarray(traj.commands))
         out[name] = jax.tree_util.tree_map(np.asarray, obs)
+        # the plant state and the road along the same run, for state feedback
+        state = export_harness.record_observations(
+            plant, CALIBRATED, FullStateObserver(), traj, road
+        )
+        out[f"{name}_state"] = jax.tree_util.tree_map(np.asarray, state)
     return out
 
 
@@ -150,6 +158,69 @@ def test_replay_matches_jax(records, modules, law, precision, road):
     assert np.max(err[same]) <= TOL_CURRENT_A[precision]
     if law in ("skyhook", "fuzzy", "hybrid"):
         assert np.ptp(u_ref) > 1.0  # the record exercises the law's range
+
+
+@pytest.fixture(scope="module")
+def lqr():
+    """The clipped LQR of the calibrated quarter car (the config type's default weights)."""
+    weights = {"body_acc": 1.0, "suspension_travel": 100.0, "tyre_load": 1e-6}
+    return clipped_lqr(QuarterCar(), CALIBRATED, weights=weights, force_weight=1e-8)
+
+
+@pytest.mark.parametrize("road", ["iso_b", "torture_pits"])
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_clipped_lqr_replay_matches_jax(records, lqr, precision, road):
+    """Issue 13 item c (quarter car): the clipped LQR on the plant state and the road."""
+    obs = records[f"{road}_state"]
+    u_ref = np.asarray(jax.vmap(lambda o: lqr.step((), o, None)[1])(obs), dtype=float)
+    module = compile_program(quarter_car_program(lqr, "qc_lqr", precision))
+    out = module.run(c_inputs("quarter_car", obs))
+    # the reference's decision: where the unclipped current falls against the limits
+    plant, params = QuarterCar(), CALIBRATED
+    x, road_m = np.asarray(obs.x), np.asarray(obs.road).reshape(-1)
+    x_rest, sens = np.asarray(lqr.x_rest), np.asarray(lqr.sens).reshape(-1)
+    xs = x_rest[None, :] + road_m[:, None] * sens[None, :]
+    f_eq = np.asarray(jax.vmap(lambda v: plant.damper_force(v, params))(xs))
+    gain = np.asarray(lqr.gain).reshape(-1)
+    force = f_eq - (x[:, :4] - xs[:, :4]) @ gain
+    fi = jax.vmap(lambda v: force_interval(plant, params, v))(obs.x)
+    f0, f1 = np.asarray(fi.at_i_min), np.asarray(fi.at_i_max)
+    lo, hi = float(params.damper.i_min), float(params.damper.i_max)
+    slope = (f1 - f0) / (hi - lo)
+    # where the force does not depend on the current (at rest) the law gives I_min
+    flat = np.abs(slope) <= 1e-12 * (1.0 + np.abs(f0))
+    raw = lo + (force - f0) / np.where(flat, 1.0, slope)
+    clip = np.where(flat, 3, np.where(raw < lo, 1, np.where(raw > hi, 2, 0)))
+    np.testing.assert_allclose(np.where(flat, lo, np.clip(raw, lo, hi)), u_ref, atol=1e-9)
+    same = out["clip"] == clip
+    assert same.mean() >= 0.999
+    # a differing decision lies within float32 rounding of a limit: the force's terms
+    # rounded, divided by the slope
+    terms = np.abs(f_eq) + np.abs(x[:, :4]) @ np.abs(gain) + np.abs(xs[:, :4]) @ np.abs(gain)
+    bound = 16 * EPS32 * (terms + np.abs(f0) + np.abs(f1)) / np.abs(np.where(flat, 1.0, slope))
+    dist = np.minimum(np.abs(raw - lo), np.abs(raw - hi))
+    assert np.all(dist[~same] <= bound[~same])
+    if precision == "float64":
+        assert same.all()
+    assert np.max(np.abs(out["current_a"] - u_ref)[same]) <= TOL_CURRENT_A[precision]
+    assert np.bincount(clip, minlength=3)[:3].min() > 100  # inside and at both limits
+
+
+def test_clipped_lqr_closed_loop_on_c(records, lqr):
+    """The float32 C of the clipped LQR in the host loop against the JAX law there."""
+    plant = QuarterCar()
+    road = SampledRoad(np.asarray(records["iso_b_state"].road).reshape(-1), 1 / 400, extend=True)
+    module = compile_program(quarter_car_program(lqr, "qc_lqr_loop", "float32"))
+    runs = {
+        name: simulate_host(
+            plant, CALIBRATED, ctrl, road, 5.0, observer=FullStateObserver()
+        ).trajectory
+        for name, ctrl in (("c", CController(module, "quarter_car")), ("jax", lqr))
+    }
+    for key in ("body_acc", "suspension_travel", "tyre_load"):
+        ref = float(np.sqrt(np.mean(np.asarray(runs["jax"].signals[key]) ** 2)))
+        got = float(np.sqrt(np.mean(np.asarray(runs["c"].signals[key]) ** 2)))
+        assert abs(got - ref) <= 5e-3 * ref, (key, got, ref)
 
 
 def test_generated_code_is_self_contained(modules, tmp_path):
@@ -295,7 +366,7 @@ SINGLE = 'type = "{type}"\nname = "law"\n{keys}\n'
             [],
             "'controllers[0].i_min_a' = 2.0 exceeds 'controllers[0].i_max_a' = 1.0",
         ),
-        ({"type": "clipped_lqr", "keys": ""}, [], "'controllers[0].type' = 'clipped_lqr'"),
+        ({"type": "qp_mpc", "keys": ""}, [], "'controllers[0].type' = 'qp_mpc'"),
         ({"type": "nmpc", "keys": ""}, [], "does not export to C"),
         ({"type": "skyhook", "keys": ""}, ["--prefix", "9lives"], "prefix = '9lives'"),
         ({"type": "skyhook", "keys": ""}, ["--estimator", "kalman"], "--estimator"),

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from design.lqr import ClippedLQR
 from workbench.attitude import CornerSkyHook, MixedController
 from workbench.controllers import (
     ADD,
@@ -58,7 +59,16 @@ __all__ = [
 PRECISIONS = {"float32": "float", "float64": "double"}
 # Config types that export, by plant (experiments.controllers registry names).
 EXPORTABLE = {
-    "quarter_car": ("passive", "skyhook", "groundhook", "hybrid", "add", "sh_add", "fuzzy"),
+    "quarter_car": (
+        "passive",
+        "skyhook",
+        "groundhook",
+        "hybrid",
+        "add",
+        "sh_add",
+        "fuzzy",
+        "clipped_lqr",
+    ),
     "full_vehicle": ("passive", "skyhook", "mixed"),
 }
 ESTIMATORS = ("paper", "kalman")
@@ -405,6 +415,8 @@ def quarter_car_program(
     acceleration the JAX law reads; output: the current command [A])."""
     _check_prefix(prefix)
     _check_precision(precision)
+    if isinstance(ctrl, ClippedLQR):
+        return _lqr_program(ctrl, prefix, precision, rate_hz)
     law = quarter_car_law(ctrl)
     g = law.gains
     consts = [Constant(k.upper(), v, _QC_DOCS[k]) for k, v in g.items()]
@@ -441,6 +453,117 @@ def quarter_car_program(
         step_body=body,
         helpers=_FUZZY_HELPERS if law.law == "fuzzy" else "",
         gains={"law": law.law, **g},
+    )
+
+
+_LQR_INPUTS = (
+    CField("z_s_m", doc="sprung-mass displacement (plant state z_s)"),
+    CField("z_u_m", doc="unsprung-mass displacement (plant state z_u)"),
+    CField("v_s_m_per_s", doc="sprung-mass velocity"),
+    CField("v_u_m_per_s", doc="unsprung-mass velocity"),
+    CField("z_bw", doc="Bouc-Wen hysteretic state (plant state z_bw)"),
+    CField("road_m", doc="road height under the tyre"),
+)
+
+_LQR_STEP = """/* static equilibrium on the road, then the LQR force on the deviation from it */
+const {R} x[5] = {in->z_s_m, in->z_u_m, in->v_s_m_per_s, in->v_u_m_per_s, in->z_bw};
+{R} xs[6], f_eq, force, f0, f1, slope, raw;
+int i;
+for (i = 0; i < 6; ++i) {
+    xs[i] = {C}_X_REST[i] + {C}_SENS_PER_M[i] * in->road_m;
+}
+f_eq = damper_force(xs[0] - xs[1], xs[2] - xs[3], xs[4], xs[5]);
+force = f_eq;
+for (i = 0; i < 4; ++i) {
+    force -= {C}_GAIN[i] * (x[i] - xs[i]);
+}
+/* the current whose force comes closest: the affine law in I, clipped */
+f0 = damper_force(x[0] - x[1], x[2] - x[3], x[4], {C}_I_MIN_A);
+f1 = damper_force(x[0] - x[1], x[2] - x[3], x[4], {C}_I_MAX_A);
+slope = ({C}_I_MAX_A > {C}_I_MIN_A) ? (f1 - f0) / ({C}_I_MAX_A - {C}_I_MIN_A) : ZERO;
+out->force_n = force;
+if (ABS(slope) <= {C}_FLAT * (ONE + ABS(f0))) {
+    out->clip = 3u;
+    out->current_a = {C}_I_MIN_A;
+} else {
+    raw = {C}_I_MIN_A + (force - f0) / slope;
+    out->clip = raw < {C}_I_MIN_A ? 1u : (raw > {C}_I_MAX_A ? 2u : 0u);
+    out->current_a = raw < {C}_I_MIN_A ? {C}_I_MIN_A : (raw > {C}_I_MAX_A ? {C}_I_MAX_A : raw);
+}
+"""
+
+_LQR_HELPERS = """
+/* Damper force [N], eq. (1)-(3), at deflection x, rate v, hysteretic state z, current i. */
+static {R} damper_force({R} x, {R} v, {R} z, {R} i)
+{
+    const {R} c = {C}_C1_NS_PER_M_A * i + {C}_C0_NS_PER_M;
+    const {R} k = {C}_K1_N_PER_M_A * i + {C}_K0_N_PER_M;
+    return c * v + k * x + ({C}_ALPHA_N + {C}_ALPHA1_N_PER_A * i) * z;
+}
+"""
+
+
+def _lqr_program(ctrl: ClippedLQR, prefix: str, precision: str, rate_hz: float) -> CProgram:
+    """The clipped LQR of the quarter car (:class:`design.lqr.ClippedLQR`)."""
+    from workbench.quarter_car import QuarterCar
+
+    if not isinstance(ctrl.plant, QuarterCar):
+        raise ExportError(
+            f"ClippedLQR.plant = {type(ctrl.plant).__name__} does not export; allowed: "
+            "QuarterCar (the full vehicle's clipped LQR is not exported)"
+        )
+    d = ctrl.params.damper
+    gain = np.asarray(ctrl.gain, dtype=float).reshape(-1)
+    x_rest = np.asarray(ctrl.x_rest, dtype=float)
+    sens = np.asarray(ctrl.sens, dtype=float).reshape(-1)
+    lo = _number("ClippedLQR", "damper.i_min", d.i_min, *CURRENT_RANGE_A)
+    hi = _number("ClippedLQR", "damper.i_max", d.i_max, *CURRENT_RANGE_A)
+    if lo > hi:
+        raise ExportError(f"ClippedLQR.damper.i_min = {lo} A exceeds i_max = {hi} A")
+    for name, arr in (("gain", gain), ("x_rest", x_rest), ("sens", sens)):
+        if not np.all(np.isfinite(arr)):
+            raise ExportError(f"ClippedLQR.{name} = {arr.tolist()} is not finite")
+    scal = {
+        "C0_NS_PER_M": d.c0,
+        "C1_NS_PER_M_A": d.c1,
+        "K0_N_PER_M": d.k0,
+        "K1_N_PER_M_A": d.k1,
+        "ALPHA_N": d.alpha,
+        "ALPHA1_N_PER_A": d.alpha1,
+    }
+    consts = [
+        Constant("GAIN", gain, "LQR gain on [z_s, z_u, v_s, v_u] - static [N/m, N s/m]"),
+        Constant("X_REST", x_rest, "static equilibrium on a level road at 0 (plant state)"),
+        Constant("SENS_PER_M", sens, "its change per metre of road height"),
+        Constant("I_MIN_A", lo, "damper current limits [A]"),
+        Constant("I_MAX_A", hi),
+        Constant("FLAT", 1e-12, "relative slope below which the force ignores the current"),
+        *(Constant(k, _number("ClippedLQR", k.lower(), v, -1e12, 1e12)) for k, v in scal.items()),
+    ]
+    gains = {
+        "law": "clipped_lqr",
+        "i_min_a": lo,
+        "i_max_a": hi,
+        "gain": gain.tolist(),
+        **{k.lower(): float(np.asarray(v)) for k, v in scal.items()},
+    }
+    return CProgram(
+        prefix=prefix,
+        precision=precision,
+        law="quarter-car clipped LQR",
+        rate_hz=float(rate_hz),
+        inputs=_LQR_INPUTS,
+        outputs=(
+            CField("current_a", doc="current command"),
+            CField("force_n", doc="LQR force before the damper's limits"),
+            CField("clip", ctype="uint8_t", doc="0 inside, 1 at I_min, 2 at I_max, 3 flat"),
+        ),
+        state=_QC_STATE,
+        constants=tuple(consts),
+        init_body=_indent("s->n_steps = 0u;\n"),
+        step_body=_indent(_LQR_STEP + "s->n_steps++;\n"),
+        helpers=_LQR_HELPERS,
+        gains=gains,
     )
 
 

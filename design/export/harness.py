@@ -283,6 +283,16 @@ def c_inputs(plant_kind: str, obs, measurement: str = "lowpass") -> dict[str, np
     """The exported C's input fields from observations (one sample or stacked); on the
     full vehicle the ``measurement`` channels (``"lowpass"`` or ``"raw"``) of a
     :class:`SensorSample`."""
+    if plant_kind == "quarter_car" and hasattr(obs, "x"):  # StateObs: state feedback
+        x = np.asarray(obs.x)
+        return {
+            "z_s_m": x[..., 0],
+            "z_u_m": x[..., 1],
+            "v_s_m_per_s": x[..., 2],
+            "v_u_m_per_s": x[..., 3],
+            "z_bw": x[..., 4],
+            "road_m": np.asarray(obs.road).reshape(x.shape[:-1]),
+        }
     if plant_kind == "quarter_car":
         return {
             "v_s_m_per_s": np.asarray(obs.v_s),
@@ -318,6 +328,10 @@ class CController(HostController):
             )
         self.module = module
         self.plant_kind = plant_kind
+        # the clipped LQR feeds back the plant state (workbench.simulate.FullStateObserver)
+        self.observation = (
+            "state" if module.program.gains.get("law") == "clipped_lqr" else "signals"
+        )
         # the Kalman filter reads the raw samples, the paper's estimator the low-passed
         kalman = module.program.gains.get("estimator") == "kalman"
         self.measurement = measurement or ("raw" if kalman else "lowpass")
