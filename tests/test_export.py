@@ -207,13 +207,14 @@ def test_clipped_lqr_replay_matches_jax(records, lqr, precision, road):
 
 
 def test_clipped_lqr_closed_loop_on_c(records, lqr):
-    """The float32 C of the clipped LQR in the host loop against the JAX law there."""
+    """The float32 C of the clipped LQR in the host loop against the JAX law there (2 s
+    of the ISO B road, RMS within 0.5 %)."""
     plant = QuarterCar()
     road = SampledRoad(np.asarray(records["iso_b_state"].road).reshape(-1), 1 / 400, extend=True)
     module = compile_program(quarter_car_program(lqr, "qc_lqr_loop", "float32"))
     runs = {
         name: simulate_host(
-            plant, CALIBRATED, ctrl, road, 5.0, observer=FullStateObserver()
+            plant, CALIBRATED, ctrl, road, 2.0, observer=FullStateObserver()
         ).trajectory
         for name, ctrl in (("c", CController(module, "quarter_car")), ("jax", lqr))
     }

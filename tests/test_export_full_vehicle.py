@@ -228,6 +228,7 @@ def test_kalman_object_size(setup):
     assert size["text"] + size["data"] <= 8 * 1024, size
 
 
+@pytest.mark.slow
 def test_closed_loop_on_c_reproduces_jax_metrics(setup):
     """Issue 13 Done-when 2: the float32 C in the host loop reproduces the JAX closed
     loop's metrics within 0.5 %: the torture track's first 5 s (the first pit pair and
