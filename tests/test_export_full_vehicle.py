@@ -11,6 +11,7 @@ pits at 10 km/h, from one batched closed loop of the paper's controller.
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import jax
@@ -27,7 +28,7 @@ from design.export import (
     full_vehicle_program,
     record_observations,
 )
-from design.export.harness import CController, c_inputs
+from design.export.harness import GCC_FLAGS, CController, c_inputs
 from estimation.baseline import PaperEstimator
 from estimation.full_vehicle_kf import full_vehicle_kalman
 from experiments.cli import parse_config
@@ -255,3 +256,35 @@ def test_closed_loop_on_c_reproduces_jax_metrics(setup):
         if abs(value) > 1e-9:
             assert abs(got[name] - value) <= 5e-3 * abs(value), (name, got[name], value)
     print({k: (got[k], v) for k, v in ref.items()})
+
+
+def test_cli_exports_the_paper_controller_with_the_kalman_filter(tmp_path):
+    """`workbench export` of the torture-track config's combined controller: the files,
+    the Kalman filter's matrices as const data, the object within 8 kB, and the same
+    code again from the JSON."""
+    from experiments.cli import main
+    from experiments.export import load_export
+
+    cfg = ROOT / "experiments" / "road_torture_pits.toml"
+    out = tmp_path / "c"
+    args = ["--controller", "combined", "--estimator", "kalman", "--prefix", "mixed_kf"]
+    assert main(["export", str(cfg), "--out", str(out), *args]) == 0
+    doc = load_export(out / "mixed_kf.json")
+    assert doc["gains"]["law"] == "mixed" and doc["gains"]["estimator"] == "kalman"
+    assert (doc["gains"]["rho"], doc["gains"]["mu"]) == (0.7, 0.1)
+    assert np.shape(doc["constants"]["GAIN"]) == (29, 11)
+    header = (out / "mixed_kf.h").read_text()
+    assert "static const mixed_kf_real MIXED_KF_GAIN[29][11]" in header
+    res = subprocess.run(
+        [find_gcc(), *GCC_FLAGS, "-c", "mixed_kf.c"], cwd=out, capture_output=True, check=False
+    )
+    assert res.returncode == 0, res.stderr
+    sizes = (
+        subprocess.run(["size", "mixed_kf.o"], cwd=out, capture_output=True, text=True, check=True)
+        .stdout.splitlines()[1]
+        .split()
+    )
+    assert int(sizes[0]) + int(sizes[1]) <= 8 * 1024
+    again = tmp_path / "again"
+    assert main(["export", str(out / "mixed_kf.json"), "--out", str(again)]) == 0
+    assert (again / "mixed_kf.c").read_text() == (out / "mixed_kf.c").read_text()
