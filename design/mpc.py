@@ -45,20 +45,23 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
+from design.boxqp import box_qp
 from design.lqr import force_model, output_weights
 from design.semiactive import coil_state_indices
+from workbench.controllers import Controller
 from workbench.host import HostController, skyhook_fallback
 from workbench.validate import ParameterError
 
-__all__ = ["QPMPC", "QP_SOLVERS", "QPData", "qp_mpc"]
+__all__ = ["QPMPC", "QP_SOLVERS", "QPData", "QPMPCJax", "qp_mpc", "qp_mpc_jax"]
 
 QP_SOLVERS = ("osqp", "daqp", "proxqp")
 _KN = 1e3  # forces in kN inside the QP
@@ -532,3 +535,115 @@ def qp_mpc(
         coil_idx=idx,
     )
     return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
+
+
+class QPMPCJax(Controller):
+    """The QP-MPC of :func:`qp_mpc` with its QP solved in JAX (:func:`design.boxqp.
+    box_qp`): traceable, so it runs inside the jitted and vmapped loop
+    (:func:`workbench.simulate.simulate`, :func:`workbench.batch.run_batch`).
+
+    The same QP as :class:`QPMPC` (built from its model) and the same law around it:
+    the plan and the active sets of the last step, shifted by one step, are the warm
+    start; a step whose active sets have not settled after ``iterations`` set updates
+    gives the on/off sky-hook current (eq. 4) and is counted in the state. Reads the
+    plant state and the road (:class:`workbench.simulate.FullStateObserver`).
+    """
+
+    observation: ClassVar[str] = "state"
+
+    H: jax.Array
+    g_z: jax.Array
+    g_c: jax.Array
+    x_eq: jax.Array
+    r_eq: jax.Array
+    r_eq_n: jax.Array
+    hold_idx: jax.Array
+    f_span: jax.Array
+    j_span: jax.Array
+    i_min: jax.Array
+    i_max: jax.Array
+    i_gain: jax.Array
+    span_tol: jax.Array
+    inv_span: jax.Array
+    coil_idx: jax.Array
+    plant: Any = eqx.field(static=True)
+    params: Any
+    m: int = eqx.field(static=True)
+    horizon: int = eqx.field(static=True)
+    preview: bool = eqx.field(static=True)
+    lag: bool = eqx.field(static=True)
+    iterations: int = eqx.field(static=True)
+
+    @property
+    def preview_steps(self) -> int:  # type: ignore[override]
+        return self.horizon if self.preview else 0
+
+    def init(self, plant, params):
+        n_u = self.horizon * self.m
+        none = jnp.zeros(n_u, bool)
+        return {"u": jnp.zeros(n_u), "at_lo": none, "at_hi": none, "fallbacks": jnp.int32(0)}
+
+    def step(self, state, obs, ctx):
+        m, n_u = self.m, self.horizon * self.m
+        x = jnp.asarray(obs.x)
+        dx = x - self.x_eq
+        span_now = self.f_span + self.j_span @ dx
+        r0 = jnp.reshape(obs.road, (-1,)) - self.r_eq
+        if self.preview:
+            rr = jnp.concatenate([r0, jnp.reshape(ctx.preview, (-1,)) - self.r_eq_n])
+        else:
+            rr = r0[self.hold_idx]
+        u_prev = state["u"]
+        shift = lambda v: jnp.concatenate([v[m:], v[-m:]])  # noqa: E731
+        parts = [dx, rr, shift(u_prev)]
+        if self.lag:
+            parts.insert(1, span_now * ((x[self.coil_idx] - self.i_min) * self.inv_span))
+        out = self.g_c + self.g_z @ jnp.concatenate(parts)
+        q, span = out[:n_u], out[n_u:]
+        res = box_qp(
+            self.H,
+            q,
+            jnp.minimum(span, 0.0),
+            jnp.maximum(span, 0.0),
+            shift(state["at_lo"]),
+            shift(state["at_hi"]),
+            iterations=self.iterations,
+        )
+        safe = jnp.where(jnp.abs(span_now) > self.span_tol, span_now, jnp.inf)
+        i = jnp.clip(self.i_min + res.x[:m] * self.i_gain / safe, self.i_min, self.i_max)
+        o = self.plant.observe(x, jnp.zeros_like(x), self.plant.road_array(obs.road), self.params)
+        v_s = jnp.reshape(o.v_s, (-1,))
+        i_sh = jnp.where(v_s * (v_s - jnp.reshape(o.v_u, (-1,))) >= 0.0, self.i_max, self.i_min)
+        ok = res.converged
+        state = {
+            "u": jnp.where(ok, res.x, u_prev),
+            "at_lo": res.at_lo,
+            "at_hi": res.at_hi,
+            "fallbacks": state["fallbacks"] + jnp.where(ok, 0, 1).astype(jnp.int32),
+        }
+        u = jnp.where(ok, i, i_sh)
+        return state, (u.reshape(()) if m == 1 else u)
+
+    def stats(self, state) -> dict[str, float]:
+        """``fallbacks``: steps that used the sky-hook law."""
+        return {"fallbacks": float(state["fallbacks"])}
+
+
+def qp_mpc_jax(plant, params, *, iterations: int = 8, **options) -> QPMPCJax:
+    """A :class:`QPMPCJax`: the QP of :func:`qp_mpc` (same ``options``, without
+    ``solver`` and ``settings``) solved by ``iterations`` active-set updates in JAX."""
+    for key in ("solver", "settings"):
+        if key in options:
+            raise ParameterError(f"{key} does not apply to the JAX QP-MPC (it has one solver)")
+    iterations = _check_int("iterations", iterations, 1)
+    host = qp_mpc(plant, params, solver="daqp", **options)
+    md = host.model
+    a = jnp.asarray
+    return QPMPCJax(
+        H=a(md.H), g_z=a(md.g_z), g_c=a(md.g_c), x_eq=a(md.x_eq), r_eq=a(md.r_eq),
+        r_eq_n=a(md.r_eq_n), hold_idx=a(md.hold_idx), f_span=a(md.f_span),
+        j_span=a(md.j_span), i_min=a(md.i_min), i_max=a(md.i_max), i_gain=a(md.i_gain),
+        span_tol=a(md.span_tol), inv_span=a(md.inv_span), coil_idx=a(md.coil_idx),
+        plant=plant, params=params, m=md.m, horizon=host.horizon, preview=host.preview,
+        lag=md.lag, iterations=iterations,
+    )  # fmt: skip
