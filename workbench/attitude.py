@@ -44,10 +44,16 @@ __all__ = [
     "AttitudeCompensation",
     "CornerSkyHook",
     "MixedController",
+    "SmoothMixedController",
     "attitude_active",
     "attitude_demand",
     "corner_compressed",
     "mixed_current",
+    "smooth_attitude_active",
+    "smooth_attitude_demand",
+    "smooth_corner_compressed",
+    "smooth_mixed_current",
+    "smooth_step",
 ]
 
 EQ7_READINGS = ("principle", "printed")
@@ -222,4 +228,170 @@ class MixedController(Controller):
         att = attitude_demand(obs.theta, obs.phi, v_rel, a, b, eq7=self.eq7)
         active = attitude_active(obs.theta, obs.phi, self.theta_threshold, self.phi_threshold)
         u = mixed_current(vertical, att, active, self.i_min, self.i_max, self.rho, self.mu)
+        return state, u
+
+
+# -- smooth surrogates (gradient-based tuning) ------------------------------------------
+# Each relaxes one switching decision of the exact laws above by a logistic step of
+# a width in the decision's own unit; every one tends to the exact decision as its width
+# goes to 0, away from the switching surface (tests/test_tuning_surrogates.py). The
+# exact laws are untouched: the reproduction's numbers come from them alone.
+
+
+def smooth_step(x, width) -> jax.Array:
+    """``sigmoid(x / width)``, the relaxation of ``x >= 0`` (or ``x > 0``) of width
+    ``width`` (same unit as ``x``); in [0, 1], 1/2 on the switching surface."""
+    return jax.nn.sigmoid(x / width)
+
+
+def smooth_corner_compressed(theta, phi, pitch_levers, roll_levers, width_m) -> jax.Array:
+    """Relaxation of :func:`corner_compressed`: the degree [0, 1] to which the body
+    angles compress each corner (eq. 5, eq. 7 first and eq. 8 second branch).
+
+    ``width_m`` [m] relaxes the signs of the corner displacements ``p = a theta`` and
+    ``r = b phi`` and the arc-length test ``|p| >= |r|``. The three exact cases are
+    disjoint, so their relaxed indicators add up.
+    """
+    p = pitch_levers * theta
+    r = roll_levers * phi
+    neg_p = smooth_step(-p, width_m)
+    neg_r = smooth_step(-r, width_m)
+    pitch_ge = smooth_step(jnp.abs(p) - jnp.abs(r), width_m)
+    both = neg_p * neg_r
+    pitch_wins = neg_p * (1.0 - neg_r) * pitch_ge
+    roll_wins = (1.0 - neg_p) * neg_r * (1.0 - pitch_ge)
+    return both + pitch_wins + roll_wins
+
+
+def smooth_attitude_demand(
+    theta,
+    phi,
+    v_rel,
+    pitch_levers,
+    roll_levers,
+    width_m,
+    width_m_per_s,
+    *,
+    eq7: str = "principle",
+) -> jax.Array:
+    """Relaxation of :func:`attitude_demand` (eq. 5-8): the degree [0, 1] to which the
+    attitude rule asks for ``I_max`` at every corner; ``width_m_per_s`` [m/s] relaxes
+    the sign of the relative velocity ``v_rel``, ``width_m`` [m] the geometry tests."""
+    if eq7 not in EQ7_READINGS:
+        raise ParameterError(f"eq7 = {eq7!r}; allowed: {', '.join(EQ7_READINGS)}")
+    comp = smooth_corner_compressed(theta, phi, pitch_levers, roll_levers, width_m)
+    compressing = smooth_step(-v_rel, width_m_per_s)
+    on = comp * compressing + (1.0 - comp) * (1.0 - compressing)
+    if eq7 == "printed":
+        p, r = pitch_levers * theta, roll_levers * phi
+        branch = (
+            smooth_step(-p, width_m)
+            * (1.0 - smooth_step(-r, width_m))
+            * (1.0 - smooth_step(jnp.abs(p) - jnp.abs(r), width_m))
+        )
+        on = branch * compressing + (1.0 - branch) * on
+    return on
+
+
+def smooth_attitude_active(theta, phi, theta_threshold, phi_threshold, width_rad) -> jax.Array:
+    """Relaxation of :func:`attitude_active` (section 3.3's trigger): the degree [0, 1]
+    to which ``|theta| > theta_threshold`` or ``|phi| > phi_threshold`` [rad]."""
+    below_theta = 1.0 - smooth_step(jnp.abs(theta) - theta_threshold, width_rad)
+    below_phi = 1.0 - smooth_step(jnp.abs(phi) - phi_threshold, width_rad)
+    return 1.0 - below_theta * below_phi
+
+
+def smooth_mixed_current(vertical, attitude, active, i_min, i_max, rho, mu) -> jax.Array:
+    """The mixed rule of section 3.4 on relaxed decisions in [0, 1].
+
+    The exact rule's four cases (both on, both off, vertical only -> ``rho I_max``,
+    attitude only -> ``mu I_max``) weighted by the products of the degrees; with 0/1
+    decisions it is :func:`mixed_current` exactly.
+    """
+    both = i_min + (i_max - i_min) * vertical
+    split = vertical * (1.0 - attitude) * rho * i_max + (1.0 - vertical) * attitude * mu * i_max
+    mixed = vertical * attitude * i_max + (1.0 - vertical) * (1.0 - attitude) * i_min + split
+    return active * mixed + (1.0 - active) * both
+
+
+class SmoothMixedController(Controller):
+    """Differentiable surrogate of :class:`MixedController` (eq. 4, eq. 5-8 and the mixed
+    rule of section 3.4), for gradient-based tuning of ``rho``, ``mu`` and the dead bands.
+
+    Every switching decision is a logistic step (:func:`smooth_step`) whose width is
+    ``scale`` times its own unit width: ``width_sky_m2_per_s2`` for eq. (4)'s
+    ``v_s (v_s - v_u)``, ``width_m_per_s`` for the sign of ``v_s - v_u`` in eq. (5)-(8),
+    ``width_m`` for the corner displacements and the arc-length test, ``width_rad`` for
+    the trigger thresholds. ``scale`` is what an annealing schedule lowers; as it goes
+    to 0 the controller tends to :class:`MixedController` with the same fields
+    (:meth:`exact`). Reported numbers always come from the exact law.
+    """
+
+    geometry: _Geometry
+    rho: Any = SECTION34_MIXED_RULE["rho"]
+    mu: Any = SECTION34_MIXED_RULE["mu"]
+    theta_threshold: Any = 0.0
+    phi_threshold: Any = 0.0
+    i_min: Any = 0.0
+    i_max: Any = CURRENT_LIMITS_A[1]
+    scale: Any = 1.0
+    width_sky_m2_per_s2: Any = 1e-4
+    width_m_per_s: Any = 1e-2
+    width_m: Any = 1e-4
+    width_rad: Any = 1e-4
+    eq7: str = eqx.field(static=True, default="principle")
+
+    def __check_init__(self) -> None:
+        o = "SmoothMixedController"
+        check_range(o, "rho", self.rho, 0.0, 1.0)
+        check_range(o, "mu", self.mu, 0.0, 1.0)
+        check_nonnegative(o, "theta_threshold", self.theta_threshold)
+        check_nonnegative(o, "phi_threshold", self.phi_threshold)
+        _check_currents(o, self.i_min, self.i_max)
+        for name in ("scale", "width_sky_m2_per_s2", "width_m_per_s", "width_m", "width_rad"):
+            check_positive(o, name, getattr(self, name))
+        if self.eq7 not in EQ7_READINGS:
+            raise ParameterError(f"{o}.eq7 = {self.eq7!r}; allowed: {', '.join(EQ7_READINGS)}")
+
+    @classmethod
+    def from_exact(cls, ctrl: MixedController, **widths) -> SmoothMixedController:
+        """The surrogate of an exact :class:`MixedController` (same geometry, gains and
+        dead bands); ``widths`` sets ``scale`` and the unit widths."""
+        return cls(
+            ctrl.geometry,
+            rho=ctrl.rho,
+            mu=ctrl.mu,
+            theta_threshold=ctrl.theta_threshold,
+            phi_threshold=ctrl.phi_threshold,
+            i_min=ctrl.i_min,
+            i_max=ctrl.i_max,
+            eq7=ctrl.eq7,
+            **widths,
+        )
+
+    def exact(self) -> MixedController:
+        """The exact law with this controller's gains and dead bands (width 0)."""
+        return MixedController(
+            self.geometry,
+            rho=self.rho,
+            mu=self.mu,
+            theta_threshold=self.theta_threshold,
+            phi_threshold=self.phi_threshold,
+            i_min=self.i_min,
+            i_max=self.i_max,
+            eq7=self.eq7,
+        )
+
+    def step(self, state, obs, ctx):
+        a, b = self.geometry.levers()
+        v_rel = obs.v_s - obs.v_u
+        s = self.scale
+        vertical = smooth_step(obs.v_s * v_rel, s * self.width_sky_m2_per_s2)
+        att = smooth_attitude_demand(
+            obs.theta, obs.phi, v_rel, a, b, s * self.width_m, s * self.width_m_per_s, eq7=self.eq7
+        )
+        active = smooth_attitude_active(
+            obs.theta, obs.phi, self.theta_threshold, self.phi_threshold, s * self.width_rad
+        )
+        u = smooth_mixed_current(vertical, att, active, self.i_min, self.i_max, self.rho, self.mu)
         return state, u

@@ -1,0 +1,530 @@
+"""Gradient-based tuning of the rule controllers through the differentiable closed loop.
+
+The pieces, each usable alone:
+
+- :class:`TuningSpace`: the tunable parameters of one controller type (config key
+  names and units, e.g. ``rho``, ``mu``, ``theta_threshold_deg``), their bounds and the
+  transform to an unconstrained optimiser vector (a sigmoid for two bounds, from
+  :class:`identification.params.ParameterSpace`), and how a value vector sets the
+  controller's fields (:meth:`TuningSpace.apply`);
+- :class:`Objective`: a weighted sum of trajectory metrics (RMS and peak body
+  acceleration, RMS pitch and roll, suspension travel, tyre load), with the peak
+  relaxed to an L^p norm for gradients (:func:`soft_peak`);
+- :class:`ClosedLoopProblem`: the objective of a controller over a set of roads, by
+  ``vmap`` over the roads and reverse mode through the simulator's ``lax.scan``;
+  per-road gradients give the standard error of the mean gradient (switching laws give
+  noisy gradients, Suh et al., ICML 2022); every call counts its closed-loop runs;
+- :func:`adam_tune` (optax Adam on the smooth surrogate with an annealed width,
+  :func:`anneal_schedule`) and :func:`lbfgsb_tune` (SciPy's L-BFGS-B at a fixed
+  width), both stopping with the last good parameters when the loss turns non-finite.
+
+The smooth surrogates themselves live beside the exact laws
+(:class:`workbench.attitude.SmoothMixedController`). Every reported number comes from
+:meth:`ClosedLoopProblem.exact_values`, the exact law, on roads not used for tuning.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from identification.params import BoundsError, ParameterSpace
+from workbench.attitude import MixedController, SmoothMixedController
+from workbench.batch import stack_trees
+from workbench.simulate import closed_loop
+from workbench.validate import ParameterError
+
+__all__ = [
+    "METRICS",
+    "TUNABLE",
+    "ClosedLoopProblem",
+    "Objective",
+    "TunableParam",
+    "TuningResult",
+    "TuningSpace",
+    "adam_tune",
+    "anneal_schedule",
+    "lbfgsb_tune",
+    "soft_peak",
+    "trajectory_objective",
+]
+
+
+@dataclass(frozen=True)
+class TunableParam:
+    """One tunable parameter: its config key (unit in the name), the controller field
+    it sets, the factor from config unit to the field's SI unit, and the range any
+    bound must lie in."""
+
+    key: str
+    field: str
+    factor: float
+    lo: float
+    hi: float
+    doc: str
+
+
+_DEG = math.pi / 180.0
+# Per registered controller type, the parameters a tuning run may free. The keys are
+# the [[controllers]] table's own (experiments.controllers), so a gains.json merges
+# into a table as it is.
+TUNABLE: dict[str, dict[str, TunableParam]] = {
+    "mixed": {
+        "rho": TunableParam("rho", "rho", 1.0, 0.0, 1.0, "share of I_max, vertical only"),
+        "mu": TunableParam("mu", "mu", 1.0, 0.0, 1.0, "share of I_max, attitude only"),
+        "theta_threshold_deg": TunableParam(
+            "theta_threshold_deg", "theta_threshold", _DEG, 0.0, 5.0, "pitch dead band"
+        ),
+        "phi_threshold_deg": TunableParam(
+            "phi_threshold_deg", "phi_threshold", _DEG, 0.0, 5.0, "roll dead band"
+        ),
+    },
+}
+
+
+@dataclass(frozen=True)
+class TuningSpace:
+    """The free parameters of one controller type, their bounds and start values.
+
+    Build with :meth:`create`. ``from_u`` maps the unconstrained optimiser vector to
+    the parameters' values in config units (each strictly inside its bounds at every
+    iterate), ``apply`` sets them on a controller.
+    """
+
+    controller: str
+    params: tuple[TunableParam, ...]
+    space: ParameterSpace
+
+    @classmethod
+    def create(
+        cls,
+        controller: str,
+        start: Mapping[str, float],
+        bounds: Mapping[str, Sequence[float]] | None = None,
+    ) -> TuningSpace:
+        """``start``: the value of every free parameter (config units); ``bounds``:
+        ``[lower, upper]`` per parameter (default: the parameter's whole range).
+
+        Raises
+        ------
+        BoundsError
+            Unknown controller type or parameter name (listing the allowed ones), lower
+            > upper, bounds outside the parameter's range, or a start value not strictly
+            inside its bounds.
+        """
+        if controller not in TUNABLE:
+            raise BoundsError(
+                f"controller type {controller!r} has no tunable parameters; allowed: "
+                f"{', '.join(sorted(TUNABLE))}"
+            )
+        known = TUNABLE[controller]
+        if not start:
+            raise BoundsError(f"no parameter to tune; allowed: {', '.join(known)}")
+        bounds = dict(bounds or {})
+        for name in (*start, *bounds):
+            if name not in known:
+                raise BoundsError(
+                    f"unknown parameter {name!r} of controller type {controller!r}; "
+                    f"allowed: {', '.join(known)}"
+                )
+        full: dict[str, tuple[float, float]] = {}
+        for name in start:
+            p = known[name]
+            lo, hi = (float(v) for v in bounds.get(name, (p.lo, p.hi)))
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise BoundsError(f"bounds for {name!r} must be finite, got [{lo}, {hi}]")
+            if lo > hi:
+                raise BoundsError(
+                    f"bounds for {name!r}: lower {lo:g} > upper {hi:g}; need lower <= upper"
+                )
+            if lo < p.lo or hi > p.hi:
+                raise BoundsError(
+                    f"bounds for {name!r} = [{lo:g}, {hi:g}] leave the parameter's range "
+                    f"[{p.lo:g}, {p.hi:g}]"
+                )
+            full[name] = (lo, hi)
+        space = ParameterSpace.create(dict(start), list(start), full)
+        return cls(controller, tuple(known[n] for n in start), space)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.space.free
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.space.lo
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.space.hi
+
+    def from_u(self, u: jax.Array) -> jax.Array:
+        """Values (config units) from the unconstrained vector (sigmoid transform)."""
+        return self.space.from_u(u)
+
+    def to_u(self, values: Sequence[float]) -> np.ndarray:
+        """Unconstrained vector from values strictly inside the bounds."""
+        return self.space.to_u(np.asarray(values, dtype=float))
+
+    def apply(self, controller: Any, values: jax.Array) -> Any:
+        """``controller`` with the free parameters set to ``values`` (config units;
+        traceable, the fields become JAX scalars)."""
+        values = jnp.asarray(values)
+        fields = [p.field for p in self.params]
+        new = [values[i] * p.factor for i, p in enumerate(self.params)]
+        return eqx.tree_at(lambda c: tuple(getattr(c, f) for f in fields), controller, tuple(new))
+
+    def as_dict(self, values: Sequence[float]) -> dict[str, float]:
+        """``{name: value}`` in config units."""
+        return {n: float(v) for n, v in zip(self.names, np.asarray(values), strict=True)}
+
+
+# -- objective --------------------------------------------------------------------------
+# metric -> (signal, reduction, factor to the reported unit)
+METRICS: dict[str, tuple[str, str, float]] = {
+    "rms_body_acc": ("body_acc", "rms", 1.0),
+    "peak_body_acc": ("body_acc", "peak", 1.0),
+    "rms_pitch_deg": ("pitch", "rms", 180.0 / math.pi),
+    "rms_roll_deg": ("roll", "rms", 180.0 / math.pi),
+    "rms_suspension_travel": ("suspension_travel", "rms", 1.0),
+    "rms_tyre_load": ("tyre_load", "rms", 1.0),
+}
+
+
+def soft_peak(x: jax.Array, order: float) -> jax.Array:
+    """``(mean |x|^p)^(1/p)``: a smooth stand-in for ``max |x|`` (it tends to it as
+    ``p = order`` -> infinity; it is the RMS at ``p = 2``). Scaled by ``max |x|``
+    inside, so a high order does not overflow; the gradient spreads over the samples
+    near the peak instead of one sample."""
+    a = jnp.abs(jnp.ravel(x))
+    m = jax.lax.stop_gradient(jnp.max(a))
+    m = jnp.where(m > 0, m, 1.0)
+    return m * jnp.mean((a / m) ** order) ** (1.0 / order)
+
+
+@dataclass(frozen=True)
+class Objective:
+    """``J = sum_i w_i m_i``: a weighted sum of :data:`METRICS` (each in its reported
+    unit; a weight in 1/unit), mean over the roads. ``peak_order`` is the L^p order of
+    :func:`soft_peak` that stands in for a peak in the smooth (tuning) objective.
+
+    Raises
+    ------
+    ParameterError
+        An unknown metric, a negative or non-finite weight, no positive weight, or a
+        peak order below 2.
+    """
+
+    weights: Mapping[str, float]
+    peak_order: float = 16.0
+
+    def __post_init__(self) -> None:
+        if not self.weights:
+            raise ParameterError(f"objective has no weights; allowed metrics: {', '.join(METRICS)}")
+        for k, w in self.weights.items():
+            if k not in METRICS:
+                raise ParameterError(
+                    f"objective metric {k!r} is unknown; allowed: {', '.join(METRICS)}"
+                )
+            if not (isinstance(w, int | float) and math.isfinite(w) and w >= 0):
+                raise ParameterError(
+                    f"objective weight of {k!r} = {w!r}; allowed: a finite number >= 0"
+                )
+        if not any(w > 0 for w in self.weights.values()):
+            raise ParameterError("objective: every weight is 0; at least one must be > 0")
+        if not (math.isfinite(self.peak_order) and self.peak_order >= 2):
+            raise ParameterError(f"objective peak_order = {self.peak_order!r}; allowed: >= 2")
+
+    @property
+    def signals(self) -> tuple[str, ...]:
+        return tuple(sorted({METRICS[k][0] for k in self.weights}))
+
+
+def trajectory_objective(signals: Mapping[str, jax.Array], objective: Objective, exact: bool):
+    """``J`` of one run's signals; ``exact``: true peaks (reporting), else
+    :func:`soft_peak` (tuning). Traceable."""
+    total = 0.0
+    for k, w in objective.weights.items():
+        if w == 0:
+            continue
+        sig, red, factor = METRICS[k]
+        x = signals[sig] * factor
+        if red == "rms":
+            m = jnp.sqrt(jnp.mean(x**2))
+        elif exact:
+            m = jnp.max(jnp.abs(x))
+        else:
+            m = soft_peak(x, objective.peak_order)
+        total = total + w * m
+    return total
+
+
+# -- the closed-loop problem -------------------------------------------------------------
+@dataclass
+class ClosedLoopProblem:
+    """The objective of one controller over a set of roads, exact and smooth.
+
+    Parameters
+    ----------
+    plant, params : the plant and its parameters (shared by every run).
+    controller : the exact controller whose free parameters ``space`` sets.
+    space : :class:`TuningSpace`.
+    objective : :class:`Objective`.
+    duration_s, control_rate_hz, integration_rate_hz : the simulator's settings.
+    smooth : ``controller -> surrogate with a width scale`` (``surrogate(c, scale)``);
+        default :meth:`SmoothMixedController.from_exact` for a :class:`MixedController`.
+    observer, key : the simulator's observer and noise key (shared by every road).
+
+    Every call adds its closed-loop runs to ``n_simulations`` (a gradient run, forward
+    and reverse pass, counts as one; ``n_gradient_runs`` counts those apart).
+    """
+
+    plant: Any
+    params: Any
+    controller: Any
+    space: TuningSpace
+    objective: Objective
+    duration_s: float
+    control_rate_hz: float
+    integration_rate_hz: float
+    smooth: Callable[[Any, Any], Any] | None = None
+    observer: Any = None
+    key: Any = None
+    widths: Mapping[str, float] = field(default_factory=dict)
+    n_simulations: int = 0
+    n_gradient_runs: int = 0
+
+    def __post_init__(self) -> None:
+        if self.smooth is None:
+            if not isinstance(self.controller, MixedController):
+                raise ParameterError(
+                    f"no smooth surrogate known for {type(self.controller).__name__}; give "
+                    "smooth = (controller, scale) -> surrogate"
+                )
+            widths = dict(self.widths)
+            self.smooth = lambda c, s: SmoothMixedController.from_exact(c, scale=s, **widths)
+        self.key = jax.random.PRNGKey(0) if self.key is None else self.key
+
+        def run(ctrl, road):
+            traj = closed_loop(
+                self.plant,
+                self.params,
+                ctrl,
+                road,
+                duration_s=self.duration_s,
+                control_rate_hz=self.control_rate_hz,
+                integration_rate_hz=self.integration_rate_hz,
+                observer=self.observer,
+                key=self.key,
+            )
+            return traj.signals
+
+        def smooth_one(u, scale, road):
+            ctrl = self.smooth(self.space.apply(self.controller, self.space.from_u(u)), scale)
+            return trajectory_objective(run(ctrl, road), self.objective, exact=False)
+
+        def exact_one(values, road):
+            ctrl = self.space.apply(self.controller, values)
+            return trajectory_objective(run(ctrl, road), self.objective, exact=True)
+
+        def smooth_value(u, scale, roads):
+            return jax.vmap(smooth_one, in_axes=(None, None, 0))(u, scale, roads)
+
+        # One road per vmap lane: value and gradient of each (reverse mode through scan).
+        self._grad = eqx.filter_jit(
+            jax.vmap(jax.value_and_grad(smooth_one), in_axes=(None, None, 0))
+        )
+        self._smooth = eqx.filter_jit(smooth_value)
+        self._exact = eqx.filter_jit(jax.vmap(exact_one, in_axes=(None, 0)))
+        self._exact_grid = eqx.filter_jit(
+            jax.vmap(jax.vmap(exact_one, in_axes=(None, 0)), (0, None))
+        )
+
+    @staticmethod
+    def stack(roads: Sequence[Any]) -> Any:
+        """The roads as one batched pytree (leading axis: the road)."""
+        if len(roads) == 0:
+            raise ParameterError("the road set is empty; give at least one road")
+        return stack_trees(list(roads))
+
+    def value_and_grad(
+        self, u: Sequence[float], scale: float, roads: Any
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """Smooth objective (mean over ``roads``), its gradient w.r.t. ``u`` and the
+        standard error of that mean gradient over the roads (0 for one road)."""
+        vals, grads = self._grad(jnp.asarray(u, float), jnp.asarray(scale, float), roads)
+        vals, grads = np.asarray(vals), np.asarray(grads)
+        n = vals.shape[0]
+        self.n_simulations += n
+        self.n_gradient_runs += n
+        se = grads.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.zeros(grads.shape[1])
+        return float(vals.mean()), grads.mean(axis=0), se
+
+    def smooth_values(self, u: Sequence[float], scale: float, roads: Any) -> np.ndarray:
+        """Smooth objective per road (forward only)."""
+        out = np.asarray(self._smooth(jnp.asarray(u, float), jnp.asarray(scale, float), roads))
+        self.n_simulations += out.shape[0]
+        return out
+
+    def exact_values(self, values: Sequence[float], roads: Any) -> np.ndarray:
+        """The exact law's objective per road at ``values`` (config units)."""
+        out = np.asarray(self._exact(jnp.asarray(values, float), roads))
+        self.n_simulations += out.shape[0]
+        return out
+
+    def exact_grid(self, points: np.ndarray, roads: Any) -> np.ndarray:
+        """The exact law's objective at each of ``points`` (rows, config units) on each
+        road: shape ``(n_points, n_roads)``."""
+        out = np.asarray(self._exact_grid(jnp.asarray(points, float), roads))
+        self.n_simulations += out.size
+        return out
+
+
+# -- optimisers -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TuningResult:
+    """What a tuning run found: the values (config units), the smooth objective's
+    history, the width scales used, the standard error of each gradient, the number of
+    closed-loop runs, and whether it stopped on a non-finite loss (``diverged``: the
+    values are then the last good ones)."""
+
+    values: np.ndarray
+    names: tuple[str, ...]
+    history: tuple[float, ...]
+    scales: tuple[float, ...]
+    gradient_se: tuple[tuple[float, ...], ...]
+    n_simulations: int
+    diverged: bool
+    message: str
+
+    def as_dict(self) -> dict[str, float]:
+        return {n: float(v) for n, v in zip(self.names, self.values, strict=True)}
+
+
+def anneal_schedule(start: float, end: float, n: int) -> np.ndarray:
+    """Geometric width scales from ``start`` to ``end`` over ``n`` steps (both > 0)."""
+    if not (start > 0 and end > 0 and n >= 1):
+        raise ParameterError(
+            f"anneal_schedule needs start, end > 0 and n >= 1; got {start}, {end}, {n}"
+        )
+    return np.geomspace(start, end, n) if n > 1 else np.array([end])
+
+
+def adam_tune(
+    problem: ClosedLoopProblem,
+    start: Sequence[float],
+    roads: Any,
+    *,
+    steps: int,
+    learning_rate: float = 0.3,
+    scale_start: float = 1.0,
+    scale_end: float = 0.1,
+    callback: Callable[[int, np.ndarray, float], None] | None = None,
+) -> TuningResult:
+    """optax Adam on the unconstrained vector, the width scale annealed geometrically
+    from ``scale_start`` to ``scale_end``; returns the last iterate whose loss was
+    measured (at the final, narrowest width). A non-finite loss or gradient stops the
+    run with the last good values."""
+    u = jnp.asarray(problem.space.to_u(start))
+    opt = optax.adam(learning_rate)
+    state = opt.init(u)
+    scales = anneal_schedule(scale_start, scale_end, steps)
+    history, ses = [], []
+    best_u, diverged, message = u, False, f"{steps} Adam steps"
+    n0 = problem.n_simulations
+    for k, s in enumerate(scales):
+        loss, g, se = problem.value_and_grad(u, float(s), roads)
+        if not (math.isfinite(loss) and np.all(np.isfinite(g))):
+            diverged = True
+            message = f"non-finite loss at step {k}; stopped with the last good parameters"
+            break
+        history.append(loss)
+        ses.append(tuple(float(v) for v in se))
+        best_u = u
+        if callback is not None:
+            callback(k, np.asarray(problem.space.from_u(u)), loss)
+        upd, state = opt.update(jnp.asarray(g), state, u)
+        u = optax.apply_updates(u, upd)
+    values = np.asarray(problem.space.from_u(best_u))
+    return TuningResult(
+        values,
+        problem.space.names,
+        tuple(history),
+        tuple(float(s) for s in scales[: len(history)]),
+        tuple(ses),
+        problem.n_simulations - n0,
+        diverged,
+        message,
+    )
+
+
+def lbfgsb_tune(
+    problem: ClosedLoopProblem,
+    start: Sequence[float],
+    roads: Any,
+    *,
+    scale: float,
+    max_iter: int = 20,
+) -> TuningResult:
+    """SciPy's L-BFGS-B on the parameters themselves (their bounds as box constraints),
+    the smooth objective at a fixed width ``scale`` and its reverse-mode gradient.
+
+    The box is the open interval of the sigmoid transform, pulled in by 1e-9 of its
+    width. A non-finite loss stops the run with the last good values.
+    """
+    from scipy.optimize import minimize
+
+    space = problem.space
+    lo, hi = space.lower, space.upper
+    eps = 1e-9 * (hi - lo)
+    history, ses, good = [], [], [np.asarray(start, float)]
+    n0 = problem.n_simulations
+
+    class _Stop(Exception):
+        pass
+
+    def f(x):
+        x = np.clip(x, lo + eps, hi - eps)
+        u = space.to_u(x)
+        loss, g_u, se = problem.value_and_grad(u, scale, roads)
+        if not (math.isfinite(loss) and np.all(np.isfinite(g_u))):
+            raise _Stop
+        # chain rule through the sigmoid: d theta / d u = (theta - lo)(hi - theta)/(hi - lo)
+        dtheta_du = (x - lo) * (hi - x) / (hi - lo)
+        history.append(loss)
+        ses.append(tuple(float(v) for v in se / dtheta_du))
+        good.append(x)
+        return loss, g_u / dtheta_du
+
+    diverged, message = False, ""
+    try:
+        res = minimize(
+            f,
+            np.asarray(start, float),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=list(zip(lo + eps, hi - eps, strict=True)),
+            options={"maxiter": max_iter},
+        )
+        x, message = res.x, f"L-BFGS-B: {res.message}"
+    except _Stop:
+        diverged, x = True, good[-1]
+        message = "non-finite loss; stopped with the last good parameters"
+    return TuningResult(
+        np.asarray(x, float),
+        space.names,
+        tuple(history),
+        (float(scale),) * len(history),
+        tuple(ses),
+        problem.n_simulations - n0,
+        diverged,
+        str(message),
+    )

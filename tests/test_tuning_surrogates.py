@@ -1,0 +1,185 @@
+"""Smooth surrogates of eq. (4), eq. (5)-(8) and the mixed rule of section 3.4.
+
+Each surrogate must tend to its exact law as the width goes to 0 (away from the
+switching surfaces, where the exact law is discontinuous), give the exact law's current
+for decided (0/1) inputs, and have ``jax.grad`` equal to central finite differences at
+a fixed width (1e-5 relative), at the law and through the closed loop.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from design.tuning import ClosedLoopProblem, Objective, TuningSpace
+from tests.conftest import assert_allclose
+from workbench.attitude import (
+    MixedController,
+    SmoothMixedController,
+    attitude_active,
+    attitude_demand,
+    mixed_current,
+    smooth_attitude_active,
+    smooth_attitude_demand,
+    smooth_mixed_current,
+)
+from workbench.controllers import SkyHook, SmoothSkyHook
+from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle, FullVehicleObs
+from workbench.tracks import white_noise_road
+
+N = 4000
+MARGIN = 0.2  # every decision's argument at least this many unit widths from its surface
+
+
+def _obs(seed: int = 7) -> FullVehicleObs:
+    """Random signals at the four corners (SI), N samples per corner."""
+    rng = np.random.default_rng(seed)
+    z = jnp.zeros((N, 4))
+    return FullVehicleObs(
+        v_s=jnp.asarray(rng.normal(0, 0.05, (N, 4))),
+        v_u=jnp.asarray(rng.normal(0, 0.2, (N, 4))),
+        a_s=z,
+        theta=jnp.asarray(rng.normal(0, 3e-3, (N, 1))),
+        phi=jnp.asarray(rng.normal(0, 3e-3, (N, 1))),
+        a_g=jnp.zeros((N, 1)),
+    )
+
+
+def _decided(obs, ctrl: SmoothMixedController) -> np.ndarray:
+    """Mask of the samples whose every exact decision lies >= MARGIN unit widths away
+    from its switching surface (the exact law is continuous there)."""
+    a, b = ctrl.geometry.levers()
+    v_rel = obs.v_s - obs.v_u
+    p, r = a * obs.theta, b * obs.phi
+    far = [
+        jnp.abs(obs.v_s * v_rel) / ctrl.width_sky_m2_per_s2,
+        jnp.abs(v_rel) / ctrl.width_m_per_s,
+        jnp.abs(p) / ctrl.width_m,
+        jnp.abs(r) / ctrl.width_m,
+        jnp.abs(jnp.abs(p) - jnp.abs(r)) / ctrl.width_m,
+        jnp.abs(jnp.abs(obs.theta) - ctrl.theta_threshold) / ctrl.width_rad * jnp.ones(4),
+        jnp.abs(jnp.abs(obs.phi) - ctrl.phi_threshold) / ctrl.width_rad * jnp.ones(4),
+    ]
+    return np.asarray(jnp.all(jnp.stack(far) >= MARGIN, axis=0))
+
+
+@pytest.mark.parametrize("eq7", ["principle", "printed"])
+def test_smooth_mixed_rule_tends_to_the_exact_law(eq7):
+    """The surrogate's current at width scale s against the exact law's: the largest
+    gap over decided samples shrinks with s and is below 1e-9 A at s = 1e-4 (for every
+    decision ``sigmoid(-MARGIN / s)`` bounds the gap of one factor)."""
+    exact = MixedController.for_vehicle(
+        SUV_DEFAULT, rho=0.7, mu=0.1, theta_threshold=1e-3, phi_threshold=2e-3, eq7=eq7
+    )
+    obs = _obs()
+    u_exact = np.asarray(jax.vmap(lambda o: exact.step((), o, None)[1])(obs))
+    mask = _decided(obs, SmoothMixedController.from_exact(exact))
+    assert mask.mean() > 0.3  # the check covers most of the samples
+    gaps = []
+    for s in (1.0, 1e-1, 1e-2, 1e-4):
+        smooth = SmoothMixedController.from_exact(exact, scale=s)
+        u = np.asarray(jax.vmap(lambda o, c=smooth: c.step((), o, None)[1])(obs))
+        gaps.append(float(np.max(np.abs(u - u_exact)[mask])))
+    print(f"eq7 {eq7}: max gap per scale {gaps}")
+    assert all(g1 < g0 for g0, g1 in itertools.pairwise(gaps))
+    assert gaps[-1] < 1e-9
+    # And the surrogate reports its exact law.
+    assert smooth.exact().rho == exact.rho and smooth.exact().eq7 == eq7
+
+
+def test_smooth_parts_equal_the_exact_parts_on_decided_inputs():
+    """For 0/1 decisions the relaxed mixed rule is the exact table of section 3.4, and
+    each relaxed decision at a tiny width is the exact boolean."""
+    rng = np.random.default_rng(3)
+    vert = rng.integers(0, 2, 64).astype(bool)
+    att = rng.integers(0, 2, 64).astype(bool)
+    act = rng.integers(0, 2, 64).astype(bool)
+    exact = mixed_current(vert, att, act, 0.2, 2.5, 0.7, 0.1)
+    smooth = smooth_mixed_current(vert * 1.0, att * 1.0, act * 1.0, 0.2, 2.5, 0.7, 0.1)
+    assert_allclose(smooth, exact, rtol=0, atol=1e-15)
+
+    obs = _obs(11)
+    levers = MixedController.for_vehicle(SUV_DEFAULT).geometry.levers()
+    v_rel = obs.v_s - obs.v_u
+    d_exact = attitude_demand(obs.theta, obs.phi, v_rel, *levers)
+    d_smooth = smooth_attitude_demand(obs.theta, obs.phi, v_rel, *levers, 1e-12, 1e-12)
+    assert np.mean(np.asarray(d_exact) == (np.asarray(d_smooth) > 0.5)) == 1.0
+    a_exact = attitude_active(obs.theta, obs.phi, 2e-3, 2e-3)
+    a_smooth = smooth_attitude_active(obs.theta, obs.phi, 2e-3, 2e-3, 1e-12)
+    assert np.mean(np.asarray(a_exact) == (np.asarray(a_smooth) > 0.5)) == 1.0
+
+
+def test_smooth_skyhook_tends_to_eq4():
+    """Eq. (4): the sigmoid surrogate's gap to on/off sky-hook, for ``|v_s v_rel|`` at
+    least 1e-4 m^2/s^2 from the surface, is below sigmoid(-1e-4 / width) and below 1e-12
+    A at width 1e-6 m^2/s^2."""
+    obs = _obs(5)
+    exact = np.asarray(SkyHook(0.1, 2.5).step((), obs, None)[1])
+    prod = np.asarray(obs.v_s * (obs.v_s - obs.v_u))
+    mask = np.abs(prod) >= 1e-4
+    for w in (1e-3, 1e-4, 1e-5, 1e-6):
+        u = np.asarray(SmoothSkyHook(w, 0.1, 2.5).step((), obs, None)[1])
+        gap = np.max(np.abs(u - exact)[mask])
+        assert gap <= 2.4 * jax.nn.sigmoid(-1e-4 / w) + 1e-15
+    assert gap < 1e-12
+
+
+def test_grad_of_the_smooth_law_matches_central_differences():
+    """d current / d (rho, mu, theta_threshold, phi_threshold) of the surrogate, summed
+    over the samples, by jax.grad and by central differences (h = 1e-6): 1e-5 relative."""
+    obs = _obs(13)
+    base = SmoothMixedController.from_exact(MixedController.for_vehicle(SUV_DEFAULT), scale=3.0)
+
+    def total(x):
+        c = eqx.tree_at(lambda m: (m.rho, m.mu, m.theta_threshold, m.phi_threshold), base, tuple(x))
+        return jnp.sum(jax.vmap(lambda o: c.step((), o, None)[1])(obs))
+
+    x0 = jnp.array([0.6, 0.3, 2e-3, 1.5e-3])
+    g = np.asarray(jax.grad(total)(x0))
+    fd = []
+    for i in range(4):
+        h = 1e-6 * max(abs(float(x0[i])), 1e-3)
+        e = jnp.zeros(4).at[i].set(h)
+        fd.append((float(total(x0 + e)) - float(total(x0 - e))) / (2 * h))
+    print("grad", g, "fd", fd)
+    assert_allclose(g, fd, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """Appendix D's mixed rule on 1-10 Hz white noise, 0.5 s, two roads."""
+    veh = SUV_DEFAULT.with_damper(SECTION22_LINEAR)
+    plant = FullVehicle.for_params(veh, signal_set="body_acc")
+    exact = MixedController.for_vehicle(veh, theta_threshold=1.7e-3, phi_threshold=1.7e-3)
+    space = TuningSpace.create("mixed", {"rho": 0.6, "mu": 0.3})
+    obj = Objective({"peak_body_acc": 1.0, "rms_body_acc": 1.0}, peak_order=8.0)
+    prob = ClosedLoopProblem(plant, veh, exact, space, obj, 0.5, 400.0, 2000.0)
+    roads = prob.stack([white_noise_road(s, 0.5, 1e-3, rms_m=5e-3) for s in (1, 2)])
+    return prob, roads
+
+
+def test_closed_loop_gradient_matches_central_differences(problem):
+    """Reverse mode through the closed loop's ``lax.scan`` (per road, then the mean)
+    against central differences of the smooth objective in the optimiser's coordinates
+    (h = 1e-5) at width scale 1: 1e-5 relative. Counts: two gradient runs, eight
+    forward runs."""
+    prob, roads = problem
+    u = prob.space.to_u([0.6, 0.3])
+    n0 = prob.n_simulations
+    loss, g, se = prob.value_and_grad(u, 1.0, roads)
+    fd = []
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = 1e-5
+        up = prob.smooth_values(u + e, 1.0, roads).mean()
+        dn = prob.smooth_values(u - e, 1.0, roads).mean()
+        fd.append((up - dn) / 2e-5)
+    print(f"loss {loss:.6f}, grad {g}, fd {fd}, se {se}")
+    assert_allclose(g, fd, rtol=1e-5)
+    assert prob.n_simulations - n0 == 2 + 8
+    assert np.all(np.isfinite(se)) and np.all(se >= 0)
