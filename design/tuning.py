@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -44,6 +44,7 @@ from workbench.validate import ParameterError
 
 __all__ = [
     "METRICS",
+    "SMOOTH_WIDTHS",
     "TUNABLE",
     "ClosedLoopProblem",
     "Objective",
@@ -268,6 +269,97 @@ def trajectory_objective(signals: Mapping[str, jax.Array], objective: Objective,
 
 
 # -- the closed-loop problem -------------------------------------------------------------
+class _Setup(NamedTuple):
+    """The static (hashable) part of a problem: two problems with equal setups and
+    arrays of equal shapes share one compiled function."""
+
+    fields: tuple[tuple[str, float], ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    weights: tuple[tuple[str, float], ...]
+    peak_order: float
+    duration_s: float
+    control_rate_hz: float
+    integration_rate_hz: float
+    widths: tuple[tuple[str, float], ...]
+    smooth: Callable[[Any, Any], Any] | None
+
+
+# The unit widths of SmoothMixedController (scale 1), its defaults.
+SMOOTH_WIDTHS = {
+    "width_sky_m2_per_s2": 1e-4,
+    "width_m_per_s": 1e-2,
+    "width_m": 1e-4,
+    "width_rad": 1e-4,
+}
+
+
+def _set(setup: _Setup, ctrl, values):
+    new = tuple(values[i] * f for i, (_, f) in enumerate(setup.fields))
+    return eqx.tree_at(lambda c: tuple(getattr(c, n) for n, _ in setup.fields), ctrl, new)
+
+
+def _from_u(setup: _Setup, u):
+    lo, hi = jnp.asarray(setup.lower), jnp.asarray(setup.upper)
+    return lo + (hi - lo) * jax.nn.sigmoid(u)
+
+
+def _objective_of(setup: _Setup, args, ctrl, road, exact: bool):
+    plant, params, _, observer, key = args
+    traj = closed_loop(
+        plant,
+        params,
+        ctrl,
+        road,
+        duration_s=setup.duration_s,
+        control_rate_hz=setup.control_rate_hz,
+        integration_rate_hz=setup.integration_rate_hz,
+        observer=observer,
+        key=key,
+    )
+    obj = Objective(dict(setup.weights), setup.peak_order)
+    return trajectory_objective(traj.signals, obj, exact=exact)
+
+
+def _smooth_one(setup: _Setup, args, u, scale, road):
+    return _smooth_at(setup, args, _from_u(setup, u), scale, road)
+
+
+def _smooth_at(setup: _Setup, args, values, scale, road):
+    ctrl = _set(setup, args[2], values)
+    if setup.smooth is None:
+        ctrl = SmoothMixedController.from_exact(ctrl, scale=scale, **dict(setup.widths))
+    else:
+        ctrl = setup.smooth(ctrl, scale)
+    return _objective_of(setup, args, ctrl, road, exact=False)
+
+
+def _exact_one(setup: _Setup, args, values, road):
+    return _objective_of(setup, args, _set(setup, args[2], values), road, exact=True)
+
+
+@eqx.filter_jit
+def _value_and_grad(setup, args, u, scale, roads):
+    vg = jax.value_and_grad(lambda u_, r: _smooth_one(setup, args, u_, scale, r))
+    return jax.vmap(vg, in_axes=(None, 0))(u, roads)
+
+
+@eqx.filter_jit
+def _value_and_grad_at(setup, args, values, scale, roads):
+    vg = jax.value_and_grad(lambda v, r: _smooth_at(setup, args, v, scale, r))
+    return jax.vmap(vg, in_axes=(None, 0))(values, roads)
+
+
+@eqx.filter_jit
+def _smooth_values(setup, args, u, scale, roads):
+    return jax.vmap(lambda r: _smooth_one(setup, args, u, scale, r))(roads)
+
+
+@eqx.filter_jit
+def _exact_values(setup, args, values, roads):
+    return jax.vmap(lambda r: _exact_one(setup, args, values, r))(roads)
+
+
 @dataclass
 class ClosedLoopProblem:
     """The objective of one controller over a set of roads, exact and smooth.
@@ -278,13 +370,15 @@ class ClosedLoopProblem:
     controller : the exact controller whose free parameters ``space`` sets.
     space : :class:`TuningSpace`.
     objective : :class:`Objective`.
-    duration_s, control_rate_hz, integration_rate_hz : the simulator's settings.
-    smooth : ``controller -> surrogate with a width scale`` (``surrogate(c, scale)``);
-        default :meth:`SmoothMixedController.from_exact` for a :class:`MixedController`.
+    duration_s, control_rate_hz, integration_rate_hz : the simulator's settings [s, Hz].
+    smooth : ``(controller, scale) -> surrogate``, hashable (it is part of the compiled
+        function's static setup); default None: :class:`SmoothMixedController`.
     observer, key : the simulator's observer and noise key (shared by every road).
+    widths : unit widths of the default surrogate (keys of :data:`SMOOTH_WIDTHS`).
 
     Every call adds its closed-loop runs to ``n_simulations`` (a gradient run, forward
-    and reverse pass, counts as one; ``n_gradient_runs`` counts those apart).
+    and reverse pass, counts as one; ``n_gradient_runs`` counts those apart). Problems
+    with equal settings and arrays of equal shapes share one compiled function.
     """
 
     plant: Any
@@ -303,50 +397,35 @@ class ClosedLoopProblem:
     n_gradient_runs: int = 0
 
     def __post_init__(self) -> None:
-        if self.smooth is None:
-            if not isinstance(self.controller, MixedController):
-                raise ParameterError(
-                    f"no smooth surrogate known for {type(self.controller).__name__}; give "
-                    "smooth = (controller, scale) -> surrogate"
-                )
-            widths = dict(self.widths)
-            self.smooth = lambda c, s: SmoothMixedController.from_exact(c, scale=s, **widths)
+        if self.smooth is None and not isinstance(self.controller, MixedController):
+            raise ParameterError(
+                f"no smooth surrogate known for {type(self.controller).__name__}; give "
+                "smooth = (controller, scale) -> surrogate"
+            )
+        unknown = sorted(set(self.widths) - set(SMOOTH_WIDTHS))
+        if unknown:
+            raise ParameterError(
+                f"unknown surrogate widths {unknown}; allowed: {', '.join(SMOOTH_WIDTHS)}"
+            )
         self.key = jax.random.PRNGKey(0) if self.key is None else self.key
 
-        def run(ctrl, road):
-            traj = closed_loop(
-                self.plant,
-                self.params,
-                ctrl,
-                road,
-                duration_s=self.duration_s,
-                control_rate_hz=self.control_rate_hz,
-                integration_rate_hz=self.integration_rate_hz,
-                observer=self.observer,
-                key=self.key,
-            )
-            return traj.signals
-
-        def smooth_one(u, scale, road):
-            ctrl = self.smooth(self.space.apply(self.controller, self.space.from_u(u)), scale)
-            return trajectory_objective(run(ctrl, road), self.objective, exact=False)
-
-        def exact_one(values, road):
-            ctrl = self.space.apply(self.controller, values)
-            return trajectory_objective(run(ctrl, road), self.objective, exact=True)
-
-        def smooth_value(u, scale, roads):
-            return jax.vmap(smooth_one, in_axes=(None, None, 0))(u, scale, roads)
-
-        # One road per vmap lane: value and gradient of each (reverse mode through scan).
-        self._grad = eqx.filter_jit(
-            jax.vmap(jax.value_and_grad(smooth_one), in_axes=(None, None, 0))
+    def _setup(self) -> _Setup:
+        sp = self.space
+        return _Setup(
+            tuple((p.field, p.factor) for p in sp.params),
+            tuple(float(v) for v in sp.lower),
+            tuple(float(v) for v in sp.upper),
+            tuple(sorted(self.objective.weights.items())),
+            float(self.objective.peak_order),
+            float(self.duration_s),
+            float(self.control_rate_hz),
+            float(self.integration_rate_hz),
+            tuple((k, float(self.widths.get(k, v))) for k, v in SMOOTH_WIDTHS.items()),
+            self.smooth,
         )
-        self._smooth = eqx.filter_jit(smooth_value)
-        self._exact = eqx.filter_jit(jax.vmap(exact_one, in_axes=(None, 0)))
-        self._exact_grid = eqx.filter_jit(
-            jax.vmap(jax.vmap(exact_one, in_axes=(None, 0)), (0, None))
-        )
+
+    def _args(self):
+        return (self.plant, self.params, self.controller, self.observer, self.key)
 
     @staticmethod
     def stack(roads: Sequence[Any]) -> Any:
@@ -355,12 +434,7 @@ class ClosedLoopProblem:
             raise ParameterError("the road set is empty; give at least one road")
         return stack_trees(list(roads))
 
-    def value_and_grad(
-        self, u: Sequence[float], scale: float, roads: Any
-    ) -> tuple[float, np.ndarray, np.ndarray]:
-        """Smooth objective (mean over ``roads``), its gradient w.r.t. ``u`` and the
-        standard error of that mean gradient over the roads (0 for one road)."""
-        vals, grads = self._grad(jnp.asarray(u, float), jnp.asarray(scale, float), roads)
+    def _count(self, vals, grads) -> tuple[float, np.ndarray, np.ndarray]:
         vals, grads = np.asarray(vals), np.asarray(grads)
         n = vals.shape[0]
         self.n_simulations += n
@@ -368,24 +442,43 @@ class ClosedLoopProblem:
         se = grads.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.zeros(grads.shape[1])
         return float(vals.mean()), grads.mean(axis=0), se
 
+    def value_and_grad(
+        self, u: Sequence[float], scale: float, roads: Any
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """Smooth objective (mean over ``roads``), its gradient w.r.t. the unconstrained
+        ``u`` (reverse mode, per road) and the standard error of that mean gradient over
+        the roads (0 for one road)."""
+        u, s = jnp.asarray(u, float), jnp.asarray(scale, float)
+        return self._count(*_value_and_grad(self._setup(), self._args(), u, s, roads))
+
+    def value_and_grad_at(
+        self, values: Sequence[float], scale: float, roads: Any
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """As :meth:`value_and_grad`, in the parameters' own coordinates (config units;
+        bounds included, no transform): for box-constrained optimisers."""
+        v, s = jnp.asarray(values, float), jnp.asarray(scale, float)
+        return self._count(*_value_and_grad_at(self._setup(), self._args(), v, s, roads))
+
     def smooth_values(self, u: Sequence[float], scale: float, roads: Any) -> np.ndarray:
-        """Smooth objective per road (forward only)."""
-        out = np.asarray(self._smooth(jnp.asarray(u, float), jnp.asarray(scale, float), roads))
+        """Smooth objective per road at the unconstrained ``u`` (forward only)."""
+        u, s = jnp.asarray(u, float), jnp.asarray(scale, float)
+        out = np.asarray(_smooth_values(self._setup(), self._args(), u, s, roads))
         self.n_simulations += out.shape[0]
         return out
 
     def exact_values(self, values: Sequence[float], roads: Any) -> np.ndarray:
         """The exact law's objective per road at ``values`` (config units)."""
-        out = np.asarray(self._exact(jnp.asarray(values, float), roads))
+        v = jnp.asarray(values, float)
+        out = np.asarray(_exact_values(self._setup(), self._args(), v, roads))
         self.n_simulations += out.shape[0]
         return out
 
     def exact_grid(self, points: np.ndarray, roads: Any) -> np.ndarray:
         """The exact law's objective at each of ``points`` (rows, config units) on each
         road: shape ``(n_points, n_roads)``."""
-        out = np.asarray(self._exact_grid(jnp.asarray(points, float), roads))
-        self.n_simulations += out.size
-        return out
+        # One point at a time through the same compiled function as exact_values (one
+        # compile; the roads of each point are still one vmap).
+        return np.stack([self.exact_values(p, roads) for p in np.asarray(points, float)])
 
 
 # -- optimisers -------------------------------------------------------------------------
@@ -473,36 +566,40 @@ def lbfgsb_tune(
     *,
     scale: float,
     max_iter: int = 20,
+    max_evaluations: int | None = None,
 ) -> TuningResult:
-    """SciPy's L-BFGS-B on the parameters themselves (their bounds as box constraints),
-    the smooth objective at a fixed width ``scale`` and its reverse-mode gradient.
+    """SciPy's L-BFGS-B on the parameters themselves, their bounds as box constraints
+    (reachable: no transform), the smooth objective at a fixed width ``scale`` and its
+    reverse-mode gradient (:meth:`ClosedLoopProblem.value_and_grad_at`).
 
-    The box is the open interval of the sigmoid transform, pulled in by 1e-9 of its
-    width. A non-finite loss stops the run with the last good values.
+    ``max_evaluations`` caps the gradient evaluations (each one closed loop per road);
+    the run then returns the evaluated point of lowest loss. A non-finite loss stops
+    the run with the last good values.
     """
     from scipy.optimize import minimize
 
     space = problem.space
     lo, hi = space.lower, space.upper
-    eps = 1e-9 * (hi - lo)
     history, ses, good = [], [], [np.asarray(start, float)]
     n0 = problem.n_simulations
 
     class _Stop(Exception):
         pass
 
+    class _Budget(Exception):
+        pass
+
     def f(x):
-        x = np.clip(x, lo + eps, hi - eps)
-        u = space.to_u(x)
-        loss, g_u, se = problem.value_and_grad(u, scale, roads)
-        if not (math.isfinite(loss) and np.all(np.isfinite(g_u))):
+        if max_evaluations is not None and len(history) >= max_evaluations:
+            raise _Budget
+        x = np.clip(x, lo, hi)
+        loss, g, se = problem.value_and_grad_at(x, scale, roads)
+        if not (math.isfinite(loss) and np.all(np.isfinite(g))):
             raise _Stop
-        # chain rule through the sigmoid: d theta / d u = (theta - lo)(hi - theta)/(hi - lo)
-        dtheta_du = (x - lo) * (hi - x) / (hi - lo)
         history.append(loss)
-        ses.append(tuple(float(v) for v in se / dtheta_du))
+        ses.append(tuple(float(v) for v in se))
         good.append(x)
-        return loss, g_u / dtheta_du
+        return loss, g
 
     diverged, message = False, ""
     try:
@@ -511,13 +608,16 @@ def lbfgsb_tune(
             np.asarray(start, float),
             jac=True,
             method="L-BFGS-B",
-            bounds=list(zip(lo + eps, hi - eps, strict=True)),
+            bounds=list(zip(lo, hi, strict=True)),
             options={"maxiter": max_iter},
         )
         x, message = res.x, f"L-BFGS-B: {res.message}"
     except _Stop:
         diverged, x = True, good[-1]
         message = "non-finite loss; stopped with the last good parameters"
+    except _Budget:
+        x = good[1 + int(np.argmin(history))]
+        message = f"L-BFGS-B: {max_evaluations} evaluations used; the lowest-loss point"
     return TuningResult(
         np.asarray(x, float),
         space.names,

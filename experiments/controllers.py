@@ -16,9 +16,11 @@ one call, from any module (a user's own file, a test)::
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from design.lqr import clipped_lqr
@@ -45,6 +47,7 @@ __all__ = [
     "PLANTS",
     "BuildContext",
     "ControllerType",
+    "apply_gains",
     "build_controller",
     "controller_schema",
     "controller_types",
@@ -92,6 +95,12 @@ _TYPES: dict[str, ControllerType] = {}
 COMMON = {
     "name": Field((str,), required=True, doc="label in metrics.json and the report"),
     "type": Field((str,), required=True, doc="registered controller type"),
+    "from_gains": Field(
+        (str,),
+        default=None,
+        doc="gains.json of a tuning run (relative to the config's folder): its values "
+        "replace the table's",
+    ),
 }
 
 
@@ -153,6 +162,8 @@ def build_controller(c: dict, ctx: BuildContext):
         message names the file and the table).
     """
     t = _TYPES[c["type"]]
+    if c.get("from_gains") is not None:
+        c = apply_gains(c, ctx)
     if ctx.plant not in t.plants:
         allowed = sorted(k for k, v in _TYPES.items() if ctx.plant in v.plants)
         raise ConfigError(
@@ -170,6 +181,43 @@ def build_controller(c: dict, ctx: BuildContext):
             "named signals); it runs in kind 'quarter_car'"
         )
     return ctrl
+
+
+def apply_gains(c: dict, ctx: BuildContext) -> dict:
+    """The table ``c`` with the values of its ``from_gains`` file (a ``gains.json`` of
+    the ``tuning`` kind; a relative path is taken from the config's folder).
+
+    Raises
+    ------
+    ConfigError
+        The file is missing or not JSON, was tuned for another controller type, or names
+        a key the type does not have (the message names the config, the key and the file).
+    """
+    where = f"{ctx.source}: key '{ctx.where}.from_gains'"
+    path = Path(c["from_gains"]).expanduser()
+    if not path.is_absolute() and ctx.source:
+        path = Path(ctx.source).resolve().parent / path
+    try:
+        gains = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{where} = {c['from_gains']!r}: cannot read {path}: {exc}") from exc
+    if not isinstance(gains, dict) or not isinstance(gains.get("values"), dict):
+        raise ConfigError(f"{where}: {path} has no 'values' table (not a gains.json)")
+    if gains.get("controller") != c["type"]:
+        raise ConfigError(
+            f"{where}: {path} was tuned for controller type {gains.get('controller')!r}, "
+            f"the table's type is {c['type']!r}"
+        )
+    schema = _TYPES[c["type"]].schema
+    for key, value in gains["values"].items():
+        if key not in schema:
+            raise ConfigError(
+                f"{where}: {path} sets {key!r}, which type {c['type']!r} does not have; "
+                f"allowed: {', '.join(sorted(schema))}"
+            )
+        if not (isinstance(value, int | float) and math.isfinite(value)):
+            raise ConfigError(f"{where}: {path} sets {key!r} = {value!r}; allowed: a number")
+    return {**c, **{k: float(v) for k, v in gains["values"].items()}}
 
 
 # -- the shipped types -------------------------------------------------------------------

@@ -42,6 +42,7 @@ def load_kinds() -> None:
         identify,
         quarter_car,
         table3,
+        tuning,
     )
 
 

@@ -3,7 +3,8 @@
 Each surrogate must tend to its exact law as the width goes to 0 (away from the
 switching surfaces, where the exact law is discontinuous), give the exact law's current
 for decided (0/1) inputs, and have ``jax.grad`` equal to central finite differences at
-a fixed width (1e-5 relative), at the law and through the closed loop.
+a fixed width (1e-5 relative) at the law (through the closed loop:
+tests/test_tuning.py, on the tuning kind's own problem).
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from design.tuning import ClosedLoopProblem, Objective, TuningSpace
 from tests.conftest import assert_allclose
 from workbench.attitude import (
     MixedController,
@@ -29,8 +29,7 @@ from workbench.attitude import (
     smooth_mixed_current,
 )
 from workbench.controllers import SkyHook, SmoothSkyHook
-from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle, FullVehicleObs
-from workbench.tracks import white_noise_road
+from workbench.full_vehicle import SUV_DEFAULT, FullVehicleObs
 
 N = 4000
 MARGIN = 0.2  # every decision's argument at least this many unit widths from its surface
@@ -83,7 +82,9 @@ def test_smooth_mixed_rule_tends_to_the_exact_law(eq7):
     gaps = []
     for s in (1.0, 1e-1, 1e-2, 1e-4):
         smooth = SmoothMixedController.from_exact(exact, scale=s)
-        u = np.asarray(jax.vmap(lambda o, c=smooth: c.step((), o, None)[1])(obs))
+        u = np.asarray(
+            eqx.filter_jit(jax.vmap(lambda o, c: c.step((), o, None)[1], (0, None)))(obs, smooth)
+        )
         gaps.append(float(np.max(np.abs(u - u_exact)[mask])))
     print(f"eq7 {eq7}: max gap per scale {gaps}")
     assert all(g1 < g0 for g0, g1 in itertools.pairwise(gaps))
@@ -135,6 +136,7 @@ def test_grad_of_the_smooth_law_matches_central_differences():
     obs = _obs(13)
     base = SmoothMixedController.from_exact(MixedController.for_vehicle(SUV_DEFAULT), scale=3.0)
 
+    @jax.jit
     def total(x):
         c = eqx.tree_at(lambda m: (m.rho, m.mu, m.theta_threshold, m.phi_threshold), base, tuple(x))
         return jnp.sum(jax.vmap(lambda o: c.step((), o, None)[1])(obs))
@@ -148,38 +150,3 @@ def test_grad_of_the_smooth_law_matches_central_differences():
         fd.append((float(total(x0 + e)) - float(total(x0 - e))) / (2 * h))
     print("grad", g, "fd", fd)
     assert_allclose(g, fd, rtol=1e-5)
-
-
-@pytest.fixture(scope="module")
-def problem():
-    """Appendix D's mixed rule on 1-10 Hz white noise, 0.5 s, two roads."""
-    veh = SUV_DEFAULT.with_damper(SECTION22_LINEAR)
-    plant = FullVehicle.for_params(veh, signal_set="body_acc")
-    exact = MixedController.for_vehicle(veh, theta_threshold=1.7e-3, phi_threshold=1.7e-3)
-    space = TuningSpace.create("mixed", {"rho": 0.6, "mu": 0.3})
-    obj = Objective({"peak_body_acc": 1.0, "rms_body_acc": 1.0}, peak_order=8.0)
-    prob = ClosedLoopProblem(plant, veh, exact, space, obj, 0.5, 400.0, 2000.0)
-    roads = prob.stack([white_noise_road(s, 0.5, 1e-3, rms_m=5e-3) for s in (1, 2)])
-    return prob, roads
-
-
-def test_closed_loop_gradient_matches_central_differences(problem):
-    """Reverse mode through the closed loop's ``lax.scan`` (per road, then the mean)
-    against central differences of the smooth objective in the optimiser's coordinates
-    (h = 1e-5) at width scale 1: 1e-5 relative. Counts: two gradient runs, eight
-    forward runs."""
-    prob, roads = problem
-    u = prob.space.to_u([0.6, 0.3])
-    n0 = prob.n_simulations
-    loss, g, se = prob.value_and_grad(u, 1.0, roads)
-    fd = []
-    for i in range(2):
-        e = np.zeros(2)
-        e[i] = 1e-5
-        up = prob.smooth_values(u + e, 1.0, roads).mean()
-        dn = prob.smooth_values(u - e, 1.0, roads).mean()
-        fd.append((up - dn) / 2e-5)
-    print(f"loss {loss:.6f}, grad {g}, fd {fd}, se {se}")
-    assert_allclose(g, fd, rtol=1e-5)
-    assert prob.n_simulations - n0 == 2 + 8
-    assert np.all(np.isfinite(se)) and np.all(se >= 0)

@@ -1,0 +1,404 @@
+"""Experiment kind ``tuning``: gradient-based tuning of the mixed rule (section 3.4)
+through the differentiable closed loop, set beside the Appendix D grid.
+
+The case is Appendix D's (1-10 Hz white noise at the four wheels, true states, index =
+peak body acceleration, or any weighted sum of :data:`design.tuning.METRICS`). The
+optimiser (Adam with an annealed width, or L-BFGS-B at a fixed width) tunes the smooth
+surrogate (:class:`workbench.attitude.SmoothMixedController`) on the tuning seeds;
+every reported number is the exact law's on the evaluation seeds, which must differ
+from the tuning seeds. The grid (``grid_n_rho`` x ``grid_n_mu`` points of rho and mu)
+runs on both seed sets: its argmin on the tuning seeds is the grid search's own answer,
+its minimum on the evaluation seeds the best any grid point does there. Both counts of
+closed-loop simulations are reported. The run writes ``gains.json`` (values, bounds,
+objective on tuning and evaluation seeds, roads, config hash, git commit), which any
+``[[controllers]]`` table loads with ``from_gains = "path"``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from design.tuning import METRICS, ClosedLoopProblem, Objective, TuningSpace, adam_tune, lbfgsb_tune
+from experiments.config import ConfigError, Field, duration_field
+from experiments.controllers import BuildContext, build_controller
+from experiments.full_vehicle import (
+    APPENDIX_D_CONTROLLER,
+    REMOVED_CONTROLLER,
+    appendix_d_table,
+)
+from experiments.plants import SIMULATION_SCHEMA, build_full_vehicle, check_step, plant_schema
+from experiments.registry import register_kind
+from experiments.results import ExperimentResult, write_json
+from identification.params import BoundsError
+from workbench.full_vehicle import FullVehicle
+from workbench.paper import SECTION34_MIXED_RULE
+from workbench.tracks import white_noise_road
+from workbench.validate import ParameterError
+
+__all__ = ["GAINS_VERSION", "TUNING_SCHEMA", "TuningSetup", "build_tuning", "run_tuning"]
+
+GAINS_VERSION = 1
+_W = {"lo": 0.0, "lo_open": True}
+OBJECTIVE_SCHEMA = {
+    **{m: Field((float,), default=0.0, doc=f"weight of {m}") for m in METRICS},
+    "peak_order": Field((float,), default=16.0, doc="L^p order standing in for a peak (>= 2)"),
+}
+OPTIMISER_SCHEMA = {
+    "method": Field((str,), default="adam", choices=("adam", "lbfgsb"), doc="optimiser"),
+    "steps": Field((int,), default=12, lo=1, hi=1000, doc="gradient evaluations (Adam)"),
+    "max_iter": Field((int,), default=10, lo=1, hi=1000, doc="iterations (L-BFGS-B)"),
+    "max_evaluations": Field(
+        (int,), default=12, lo=1, hi=1000, doc="gradient evaluations at most (L-BFGS-B)"
+    ),
+    "learning_rate": Field((float,), default=0.5, **_W, doc="Adam step in the sigmoid space"),
+    "scale_start": Field((float,), default=1.0, **_W, doc="width scale at the first step"),
+    "scale_end": Field((float,), default=0.1, **_W, doc="width scale at the last step"),
+}
+WIDTH_SCHEMA = {
+    "width_sky_m2_per_s2": Field((float,), default=1e-4, **_W, doc="eq. (4) decision width"),
+    "width_m_per_s": Field((float,), default=1e-2, **_W, doc="sign of v_s - v_u, eq. (5)-(8)"),
+    "width_m": Field((float,), default=1e-4, **_W, doc="corner displacements, arc-length test"),
+    "width_rad": Field((float,), default=1e-4, **_W, doc="trigger thresholds"),
+}
+TUNING_SCHEMA = {
+    "case": Field((str,), default="appendix_d", choices=("appendix_d",), doc="tuning case"),
+    "duration_s": duration_field(20.0),
+    "tuning_seeds": Field((int,), default=5, lo=1, hi=32, doc="roads the optimiser sees"),
+    "tuning_seed": Field((int,), default=100, lo=0, doc="first tuning road seed"),
+    "eval_seeds": Field((int,), default=6, lo=1, hi=32, doc="unseen roads for the report"),
+    "eval_seed": Field((int,), default=0, lo=0, doc="first evaluation road seed"),
+    "grid_n_rho": Field((int,), default=11, lo=2, hi=101, doc="grid beside the optimum"),
+    "grid_n_mu": Field((int,), default=11, lo=2, hi=101),
+    "f_lo_hz": Field((float,), default=1.0, lo=0.0),
+    "f_hi_hz": Field((float,), default=10.0, lo=0.0, lo_open=True),
+    "rms_mm": Field((float,), default=5.0, lo=0.0, lo_open=True, doc="road RMS per wheel"),
+    "independent_wheels": Field((bool,), default=True),
+    "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
+    "start": Field((dict,), default=None, doc="free parameter -> start value (config units)"),
+    "bounds": Field((dict,), default=None, doc="free parameter -> [lower, upper]"),
+    "objective": OBJECTIVE_SCHEMA,
+    "optimiser": OPTIMISER_SCHEMA,
+    "widths": WIDTH_SCHEMA,
+    "plant": plant_schema("full_vehicle"),
+    "controller": REMOVED_CONTROLLER,
+    "controllers": [APPENDIX_D_CONTROLLER],
+    "simulation": SIMULATION_SCHEMA,
+}
+DEFAULT_START = {"rho": SECTION34_MIXED_RULE["rho"], "mu": SECTION34_MIXED_RULE["mu"]}
+
+
+def _space(cfg: dict, source: str, controller_type: str) -> TuningSpace:
+    start = cfg["start"] if cfg["start"] is not None else DEFAULT_START
+    bounds = cfg["bounds"] or {}
+    for table, d in (("start", start), ("bounds", bounds)):
+        for k, v in d.items():
+            ok = (
+                isinstance(v, int | float)
+                if table == "start"
+                else isinstance(v, list) and all(isinstance(x, int | float) for x in v)
+            )
+            if not ok:
+                want = "a number" if table == "start" else "[lower, upper]"
+                raise ConfigError(f"{source}: key '{table}.{k}' = {v!r}; allowed: {want}")
+    try:
+        return TuningSpace.create(controller_type, start, bounds)
+    except BoundsError as exc:
+        raise ConfigError(f"{source}: keys 'start'/'bounds': {exc}") from exc
+
+
+def _objective(cfg: dict, source: str) -> Objective:
+    o = cfg["objective"]
+    weights = {m: o[m] for m in METRICS if o[m] != 0.0 or math.isnan(o[m])}
+    try:
+        return Objective(weights, o["peak_order"])
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: [objective]: {exc}") from exc
+
+
+def _roads(cfg: dict, source: str, first: int, n: int) -> list:
+    try:
+        return [
+            white_noise_road(
+                first + s,
+                cfg["duration_s"],
+                cfg["road_dt_s"],
+                f_lo_hz=cfg["f_lo_hz"],
+                f_hi_hz=cfg["f_hi_hz"],
+                rms_m=cfg["rms_mm"] * 1e-3,
+                independent=cfg["independent_wheels"],
+            )
+            for s in range(n)
+        ]
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: {exc}") from exc
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+def _config_hash(source: str) -> str:
+    try:
+        return hashlib.sha256(Path(source).read_bytes()).hexdigest()
+    except OSError:
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class TuningSetup:
+    """What a validated tuning config builds: the closed-loop problem, the start values
+    (config units), the tuning and evaluation roads (stacked) and their seeds."""
+
+    problem: ClosedLoopProblem
+    start: np.ndarray
+    tuning_roads: Any
+    eval_roads: Any
+    tuning_seeds: tuple[int, ...]
+    eval_seeds: tuple[int, ...]
+    controller_type: str
+
+
+def build_tuning(cfg: dict, source: str) -> TuningSetup:
+    """The problem of a validated ``tuning`` config (errors name the file and key)."""
+    veh, _ = build_full_vehicle(cfg, source)
+    sim, table = cfg["simulation"], appendix_d_table(cfg, source)
+    space = _space(cfg, source, table["type"])
+    objective = _objective(cfg, source)
+    tune_ids = tuple(range(cfg["tuning_seed"], cfg["tuning_seed"] + cfg["tuning_seeds"]))
+    eval_ids = tuple(range(cfg["eval_seed"], cfg["eval_seed"] + cfg["eval_seeds"]))
+    if set(tune_ids) & set(eval_ids):
+        raise ConfigError(
+            f"{source}: keys 'tuning_seed'/'eval_seed': the evaluation seeds "
+            f"{list(eval_ids)} overlap the tuning seeds {list(tune_ids)}; reported "
+            "numbers must come from roads not used for tuning"
+        )
+    tune_roads = _roads(cfg, source, cfg["tuning_seed"], cfg["tuning_seeds"])
+    eval_roads = _roads(cfg, source, cfg["eval_seed"], cfg["eval_seeds"])
+    # Only body acceleration wanted: the lighter signal set (Appendix D's).
+    signal_set = "body_acc" if objective.signals == ("body_acc",) else "full"
+    plant = FullVehicle.for_params(veh, signal_set=signal_set)
+    check_step(plant, veh, sim, source, sim["control_rate_hz"])
+    start = space.space.vector(cfg["start"] if cfg["start"] is not None else DEFAULT_START)
+    # rho and mu not freed keep the paper's values (section 3.4).
+    c0 = {**table, **{k: v for k, v in DEFAULT_START.items() if table.get(k) is None}}
+    c0.update(zip(space.names, map(float, start), strict=True))
+    ctx = BuildContext("full_vehicle", veh, source, "controllers[0]")
+    controller = build_controller(c0, ctx)
+    prob = ClosedLoopProblem(
+        plant,
+        veh,
+        controller,
+        space,
+        objective,
+        cfg["duration_s"],
+        sim["control_rate_hz"],
+        sim["integration_rate_hz"],
+        widths=cfg["widths"],
+    )
+    return TuningSetup(
+        prob,
+        start,
+        prob.stack(tune_roads),
+        prob.stack(eval_roads),
+        tune_ids,
+        eval_ids,
+        table["type"],
+    )
+
+
+@register_kind("tuning", TUNING_SCHEMA)
+def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """Tune rho/mu (and any other free parameter) of the mixed rule by gradients."""
+    t_all = time.perf_counter()
+    setup = build_tuning(cfg, source)
+    prob, start, T, E = setup.problem, setup.start, setup.tuning_roads, setup.eval_roads
+    space, objective = prob.space, prob.objective
+    tune_ids, eval_ids = setup.tuning_seeds, setup.eval_seeds
+    table = {"type": setup.controller_type}
+    opt = cfg["optimiser"]
+    t0 = time.perf_counter()
+    if opt["method"] == "adam":
+        res = adam_tune(
+            prob,
+            start,
+            T,
+            steps=opt["steps"],
+            learning_rate=opt["learning_rate"],
+            scale_start=opt["scale_start"],
+            scale_end=opt["scale_end"],
+        )
+    else:
+        res = lbfgsb_tune(
+            prob,
+            start,
+            T,
+            scale=opt["scale_end"],
+            max_iter=opt["max_iter"],
+            max_evaluations=opt["max_evaluations"],
+        )
+    t_tune = time.perf_counter() - t0
+    n_tune = res.n_simulations
+    tuned = res.values
+    exact_tune = prob.exact_values(tuned, T)
+    exact_eval = prob.exact_values(tuned, E)
+    start_eval = prob.exact_values(start, E)
+
+    # The grid beside it (rho x mu, the other free parameters at their start values).
+    rhos = np.linspace(0.0, 1.0, cfg["grid_n_rho"])
+    mus = np.linspace(0.0, 1.0, cfg["grid_n_mu"])
+    has_grid = {"rho", "mu"} <= set(space.names)
+    grid: dict[str, Any] = {}
+    if has_grid:
+        ir, im = space.names.index("rho"), space.names.index("mu")
+        pts = np.repeat(start[None, :], len(rhos) * len(mus), axis=0)
+        pts[:, ir] = np.repeat(rhos, len(mus))
+        pts[:, im] = np.tile(mus, len(rhos))
+        t0 = time.perf_counter()
+        n_before = prob.n_simulations
+        g_tune = prob.exact_grid(pts, T).mean(axis=1)
+        n_grid = prob.n_simulations - n_before
+        t_grid = time.perf_counter() - t0
+        g_eval_all = prob.exact_grid(pts, E)
+        g_eval = g_eval_all.mean(axis=1)
+        k_t, k_e = int(np.argmin(g_tune)), int(np.argmin(g_eval))
+        shape = (len(rhos), len(mus))
+        write_json(
+            out_dir / "grid.json",
+            {
+                "rho": rhos,
+                "mu": mus,
+                "objective_tuning_seeds": g_tune.reshape(shape),
+                "objective_eval_seeds": g_eval.reshape(shape),
+            },
+        )
+        grid = {
+            "n_simulations_tuning_seeds": n_grid,
+            "n_simulations_eval_seeds": int(g_eval_all.size),
+            "wall_s": t_grid,
+            "argmin_tuning": pts[k_t],
+            "argmin_tuning_eval": float(g_eval[k_t]),
+            "argmin_eval": pts[k_e],
+            "min_eval": float(g_eval[k_e]),
+            "argmin_eval_per_seed": g_eval_all[k_e],
+        }
+    gains = {
+        "version": GAINS_VERSION,
+        "controller": table["type"],
+        "values": space.as_dict(tuned),
+        "bounds": {
+            n: [float(lo), float(hi)]
+            for n, lo, hi in zip(space.names, space.lower, space.upper, strict=True)
+        },
+        "start": space.as_dict(start),
+        "objective": {"weights": dict(objective.weights), "peak_order": objective.peak_order},
+        "objective_tuning_seeds_exact": float(exact_tune.mean()),
+        "objective_tuning_seeds_smooth_last": float(res.history[-1]) if res.history else None,
+        "objective_eval_seeds_exact": float(exact_eval.mean()),
+        "objective_eval_seeds_per_seed": exact_eval,
+        "roads": {
+            "type": "white_noise",
+            "tuning_seeds": list(tune_ids),
+            "eval_seeds": list(eval_ids),
+            **{k: cfg[k] for k in ("duration_s", "f_lo_hz", "f_hi_hz", "rms_mm", "road_dt_s")},
+            "independent_wheels": cfg["independent_wheels"],
+        },
+        "optimiser": {
+            **opt,
+            "n_simulations": n_tune,
+            "diverged": res.diverged,
+            "message": res.message,
+        },
+        "config": source,
+        "config_sha256": _config_hash(source),
+        "git_commit": _git_commit(),
+    }
+    write_json(out_dir / "gains.json", gains)
+    write_json(
+        out_dir / "history.json",
+        {
+            "objective_smooth": res.history,
+            "scale": res.scales,
+            "gradient_standard_error": res.gradient_se,
+        },
+    )
+    metrics = {
+        "tuned": {"objective": float(exact_eval.mean())},
+        "start": {"objective": float(start_eval.mean())},
+    }
+    if has_grid:
+        metrics["grid_argmin_tuning_seeds"] = {"objective": grid["argmin_tuning_eval"]}
+        metrics["grid_best_eval_seeds"] = {"objective": grid["min_eval"]}
+    report = _report(
+        cfg, space, res, tuned, start, exact_eval, start_eval, exact_tune, n_tune, grid, objective
+    )
+    timing = {"tuning_s": t_tune, "total_s": time.perf_counter() - t_all}
+    if has_grid:
+        timing["grid_tuning_seeds_s"] = grid["wall_s"]
+    return ExperimentResult(cfg["name"], report, metrics, timing)
+
+
+def _fmt(names, values) -> str:
+    return ", ".join(f"{n} {v:.3f}" for n, v in zip(names, values, strict=True))
+
+
+def _report(
+    cfg, space, res, tuned, start, exact_eval, start_eval, exact_tune, n_tune, grid, objective
+):
+    n_e = cfg["eval_seeds"]
+    se = exact_eval.std(ddof=1) / math.sqrt(n_e) if n_e > 1 else float("nan")
+    obj = " + ".join(f"{w:g} {m}" for m, w in objective.weights.items())
+    peak_note = (
+        f"; the smooth tuning objective replaces a peak by an L^{objective.peak_order:g} norm"
+        if any(METRICS[m][1] == "peak" for m in objective.weights)
+        else ""
+    )
+    lines = [
+        f"## {cfg['title'] or 'Tuning: mixed rule by gradients'}",
+        "",
+        f"Objective J = {obj} (exact law{peak_note}). {cfg['optimiser']['method']} on the smooth "
+        f"surrogate, {cfg['tuning_seeds']} tuning seed(s) from {cfg['tuning_seed']}; "
+        f"J on {n_e} unseen seed(s) from {cfg['eval_seed']}, {cfg['duration_s']:g} s each. "
+        f"{res.message}{' (**stopped: non-finite loss**)' if res.diverged else ''}.",
+        "",
+        "| | parameters | J, unseen seeds (exact) | closed-loop runs |",
+        "|---|---|---|---|",
+        f"| start | {_fmt(space.names, start)} | {start_eval.mean():.4f} | - |",
+        f"| gradient optimum | {_fmt(space.names, tuned)} | {exact_eval.mean():.4f} ± {se:.4f} | "
+        f"{n_tune} (gradient runs, forward + reverse) |",
+    ]
+    if grid:
+        lines += [
+            f"| grid argmin on the tuning seeds | {_fmt(space.names, grid['argmin_tuning'])} | "
+            f"{grid['argmin_tuning_eval']:.4f} | {grid['n_simulations_tuning_seeds']} |",
+            f"| best grid point on the unseen seeds (in-sample) | "
+            f"{_fmt(space.names, grid['argmin_eval'])} | {grid['min_eval']:.4f} | "
+            f"{grid['n_simulations_eval_seeds']} |",
+        ]
+        ratio = n_tune / grid["n_simulations_eval_seeds"]
+        lines += [
+            "",
+            f"Gradient runs / grid runs ({cfg['grid_n_rho']} x {cfg['grid_n_mu']} x "
+            f"{n_e} seeds): {ratio:.3f}. Exact J of the optimum on its tuning seeds: "
+            f"{exact_tune.mean():.4f}. The last row picks its point on the very seeds it "
+            "is scored on, so it is biased low by the selection among the grid's points.",
+        ]
+    lines += ["", "Files: `gains.json` (load with `from_gains`), `history.json`.", ""]
+    return "\n".join(lines)

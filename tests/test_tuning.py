@@ -1,0 +1,289 @@
+"""Experiment kind ``tuning``: a short run end to end, its gains.json round trip through
+``from_gains``, and the errors for bad input (bounds, start, names, weights, seeds) and
+for a diverging run."""
+
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from design.tuning import ClosedLoopProblem, Objective, TuningSpace, adam_tune, lbfgsb_tune
+from experiments.cli import parse_config, run_config
+from experiments.config import ConfigError
+from experiments.controllers import BuildContext, apply_gains, build_controller
+from experiments.full_vehicle import run_batch
+from experiments.plants import build_full_vehicle
+from experiments.registry import load_kinds
+from experiments.tuning import build_tuning
+from identification.params import BoundsError
+from tests.conftest import assert_allclose
+from workbench.attitude import MixedController
+from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
+from workbench.tracks import white_noise_road
+from workbench.validate import ParameterError
+
+# The same case as tests/test_tuning_surrogates.py's closed-loop problem (0.5 s, two
+# roads, peak + RMS body acceleration, L^8): equal setups share one compiled loop.
+CONFIG = """
+kind = "tuning"
+duration_s = 0.5
+tuning_seeds = 2
+tuning_seed = 1
+eval_seeds = 2
+eval_seed = 11
+grid_n_rho = 3
+grid_n_mu = 3
+start = {{ rho = 0.6, mu = 0.3 }}
+{extra}
+[objective]
+peak_body_acc = 1.0
+rms_body_acc = 1.0
+peak_order = 8.0
+{objective}
+[optimiser]
+steps = 3
+learning_rate = 0.5
+{optimiser}
+[plant]
+type = "full_vehicle"
+damper = "section22_linear"
+
+[[controllers]]
+name = "combined"
+type = "mixed"
+theta_threshold_deg = 0.1
+phi_threshold_deg = 0.1
+"""
+
+
+def write(tmp_path, name="tune", extra="", objective="", optimiser=""):
+    p = tmp_path / f"{name}.toml"
+    text = CONFIG.format(extra=extra, objective=objective, optimiser=optimiser)
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    load_kinds()
+    tmp = tmp_path_factory.mktemp("tuning")
+    path = write(tmp)
+    res = run_config(path, tmp / "out")
+    gains = json.loads((tmp / "out" / "tune" / "gains.json").read_text())
+    return path, res, gains, tmp
+
+
+def test_tuning_run_writes_gains_and_counts_simulations(tuned):
+    """Three Adam steps on two roads: six gradient runs; the grid 3 x 3 x 2 seeds; the
+    gains file names type, values inside their bounds, objective on both seed sets,
+    the roads, the config's hash and a commit."""
+    _, res, gains, _ = tuned
+    assert gains["controller"] == "mixed"
+    assert set(gains["values"]) == {"rho", "mu"}
+    for k, v in gains["values"].items():
+        lo, hi = gains["bounds"][k]
+        assert lo < v < hi
+    assert gains["optimiser"]["n_simulations"] == 6
+    assert gains["optimiser"]["diverged"] is False
+    assert gains["roads"]["tuning_seeds"] == [1, 2] and gains["roads"]["eval_seeds"] == [11, 12]
+    assert len(gains["config_sha256"]) == 64 and gains["git_commit"]
+    assert math.isfinite(gains["objective_eval_seeds_exact"])
+    assert res.metrics["tuned"]["objective"] == gains["objective_eval_seeds_exact"]
+    assert "| grid argmin on the tuning seeds |" in res.report_md
+    assert "0.333" in res.report_md  # 6 gradient runs / (3 x 3 x 2) grid runs
+    assert set(res.metrics) == {
+        "tuned",
+        "start",
+        "grid_argmin_tuning_seeds",
+        "grid_best_eval_seeds",
+    }
+
+
+def test_closed_loop_gradient_matches_central_differences(tuned):
+    """Reverse mode through the closed loop's ``lax.scan`` (per road, then the mean) on
+    the kind's own problem, against central differences of the smooth objective in the
+    optimiser's coordinates (h = 1e-5) at width scale 1: 1e-5 relative. Counts: two
+    gradient runs and eight forward runs."""
+    path, _, _, _ = tuned
+    setup = build_tuning(*parse_config(path))
+    prob, roads = setup.problem, setup.tuning_roads
+    u = prob.space.to_u([0.6, 0.3])
+    loss, g, se = prob.value_and_grad(u, 1.0, roads)
+    fd = []
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = 1e-5
+        up = prob.smooth_values(u + e, 1.0, roads).mean()
+        dn = prob.smooth_values(u - e, 1.0, roads).mean()
+        fd.append((up - dn) / 2e-5)
+    print(f"loss {loss:.6f}, grad {g}, fd {fd}, standard error {se}")
+    assert_allclose(g, fd, rtol=1e-5)
+    assert prob.n_simulations == 2 + 8 and prob.n_gradient_runs == 2
+    assert np.all(np.isfinite(se)) and np.all(se > 0)
+
+
+def test_gains_round_trip_reproduces_the_reported_objective(tuned):
+    """A [[controllers]] table with from_gains, built by the registry and simulated by the
+    batched runner on the evaluation roads, gives the reported exact objective (peak +
+    RMS body acceleration, mean over the two unseen seeds) to rounding (1e-12)."""
+    path, res, gains, _ = tuned
+    veh, _ = build_full_vehicle(*parse_config(path))
+    table = {
+        "name": "tuned",
+        "type": "mixed",
+        "from_gains": "out/tune/gains.json",
+        "rho": 0.7,
+        "mu": 0.1,
+        "theta_threshold_deg": 0.1,
+        "phi_threshold_deg": 0.1,
+        "eq7": "principle",
+        "i_min_a": 0.0,
+        "i_max_a": 3.0,
+    }
+    ctrl = build_controller(table, BuildContext("full_vehicle", veh, str(path), "controllers[0]"))
+    assert isinstance(ctrl, MixedController)
+    assert ctrl.rho == gains["values"]["rho"] and ctrl.mu == gains["values"]["mu"]
+    roads = [white_noise_road(s, 0.5, 1e-3, rms_m=5e-3) for s in (11, 12)]
+    plant = FullVehicle.for_params(veh, signal_set="body_acc")
+    keys = [jax.random.PRNGKey(0)] * 2
+    sig = run_batch(plant, [veh] * 2, [ctrl] * 2, roads, keys, None, 0.5, 400.0, 2000.0)
+    acc = sig["body_acc"]
+    j = np.mean(np.max(np.abs(acc), axis=1) + np.sqrt(np.mean(acc**2, axis=1)))
+    assert_allclose(j, res.metrics["tuned"]["objective"], rtol=1e-12)
+
+
+def test_from_gains_errors_name_the_file_and_key(tuned, tmp_path):
+    path, _, gains, _ = tuned
+    veh = SUV_DEFAULT.with_damper(SECTION22_LINEAR)
+    ctx = BuildContext("full_vehicle", veh, str(path), "controllers[0]")
+    base = {"name": "x", "type": "mixed"}
+    with pytest.raises(ConfigError, match=r"controllers\[0\]\.from_gains' = 'nope.json': cannot"):
+        apply_gains({**base, "from_gains": "nope.json"}, ctx)
+    other = tmp_path / "g.json"
+    other.write_text(json.dumps({**gains, "controller": "skyhook"}))
+    with pytest.raises(ConfigError, match="tuned for controller type 'skyhook'"):
+        apply_gains({**base, "from_gains": str(other)}, ctx)
+    other.write_text(json.dumps({**gains, "values": {"gain": 1.0}}))
+    with pytest.raises(ConfigError, match="sets 'gain', which type 'mixed' does not have"):
+        apply_gains({**base, "from_gains": str(other)}, ctx)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (
+            {"extra": "bounds = { rho = [0.8, 0.2] }"},
+            r"'start'/'bounds': bounds for 'rho': lower 0.8 > upper 0.2",
+        ),
+        (
+            {"extra": "bounds = { rho = [0.0, 0.5] }"},
+            r"start value of 'rho' = 0.6 is not strictly inside its bounds \[0, 0.5\]",
+        ),
+        (
+            {"extra": "bounds = { gain = [0.0, 0.5] }"},
+            r"unknown parameter 'gain' of controller type 'mixed'; allowed: rho, mu",
+        ),
+        (
+            {"extra": "bounds = { rho = [0.0, 2.0] }"},
+            r"bounds for 'rho' = \[0, 2\] leave the parameter's range \[0, 1\]",
+        ),
+        (
+            {"objective": "rms_pitch_deg = -1.0"},
+            r"\[objective\]: objective weight of 'rms_pitch_deg' = -1.0; allowed: a finite",
+        ),
+        (
+            {"objective": "rms_pitch_deg = nan"},
+            r"key 'objective.rms_pitch_deg' = nan is out of range; allowed: number",
+        ),
+        (
+            {"extra": "eval_seed = 2"},
+            r"evaluation seeds \[2, 3\] overlap the tuning seeds \[1, 2\]",
+        ),
+        ({"extra": "tuning_seeds = 0"}, r"tuning_seeds' = 0"),
+    ],
+)
+def test_bad_tuning_input_names_the_file_and_key(tmp_path, kwargs, message):
+    load_kinds()
+    extra = kwargs.pop("extra", "")
+    if "eval_seed" in extra or "tuning_seeds" in extra:
+        text = CONFIG.replace("eval_seed = 11\n", "") if "eval_seed" in extra else CONFIG
+        text = text.replace("tuning_seeds = 2\n", "") if "tuning_seeds" in extra else text
+        p = tmp_path / "tune.toml"
+        p.write_text(text.format(extra=extra, objective="", optimiser=""))
+    else:
+        p = write(tmp_path, extra=extra, **kwargs)
+    with pytest.raises(ConfigError, match=message) as exc:
+        run_config(p, tmp_path / "out")
+    assert str(p) in str(exc.value)
+
+
+def test_tuning_space_and_objective_refuse_bad_values():
+    with pytest.raises(BoundsError, match="no tunable parameters; allowed: mixed"):
+        TuningSpace.create("fuzzy", {"gain": 1.0})
+    with pytest.raises(BoundsError, match="no parameter to tune"):
+        TuningSpace.create("mixed", {})
+    with pytest.raises(ParameterError, match="objective has no weights"):
+        Objective({})
+    with pytest.raises(ParameterError, match="every weight is 0"):
+        Objective({"rms_body_acc": 0.0})
+    with pytest.raises(ParameterError, match="the road set is empty"):
+        ClosedLoopProblem.stack([])
+
+
+class _Bowl:
+    """A stand-in for :class:`ClosedLoopProblem` with the optimisers' interface: the
+    loss ``(rho - 0.2)^2 + (mu - 0.8)^2`` per road, NaN once rho leaves 0.6 +/- 0.03
+    (what a diverging closed loop hands back). It tests the optimisers' stop logic
+    without compiling a closed loop."""
+
+    def __init__(self, space):
+        self.space, self.n_simulations = space, 0
+
+    def value_and_grad_at(self, values, scale, roads):
+        self.n_simulations += 2
+        x = np.asarray(values, float)
+        bad = abs(x[0] - 0.6) > 0.03
+        loss = np.nan if bad else float((x[0] - 0.2) ** 2 + (x[1] - 0.8) ** 2)
+        return loss, np.array([2 * (x[0] - 0.2), 2 * (x[1] - 0.8)]), np.zeros(2)
+
+    def value_and_grad(self, u, scale, roads):
+        x = np.asarray(self.space.from_u(jnp.asarray(u)))
+        loss, g, se = self.value_and_grad_at(x, scale, roads)
+        lo, hi = self.space.lower, self.space.upper
+        return loss, g * (x - lo) * (hi - x) / (hi - lo), se
+
+
+def test_a_diverging_run_stops_with_the_last_good_parameters():
+    """Adam and L-BFGS-B stop at the first non-finite loss and return the last good
+    values, saying so (Adam's first step at learning rate 0.2 moves rho by ~0.05)."""
+    space = TuningSpace.create("mixed", {"rho": 0.6, "mu": 0.3})
+    res = adam_tune(_Bowl(space), [0.6, 0.3], None, steps=4, learning_rate=0.2)
+    assert res.diverged and res.message.startswith("non-finite loss at step 1")
+    assert_allclose(res.values, [0.6, 0.3], rtol=1e-12)
+    assert len(res.history) == 1 and res.n_simulations == 4
+    res2 = lbfgsb_tune(_Bowl(space), [0.6, 0.3], None, scale=1.0)
+    assert res2.diverged and res2.message.startswith("non-finite loss")
+    assert abs(res2.values[0] - 0.6) <= 0.03 and len(res2.history) >= 1
+
+
+def test_lbfgsb_reaches_a_bound_and_adam_descends():
+    """On the bowl without the NaN region (bounds rho in [0, 0.5]): L-BFGS-B ends on the
+    minimum (0.2, 0.8) to 1e-6; Adam lowers the loss."""
+
+    class Clean(_Bowl):
+        def value_and_grad_at(self, values, scale, roads):
+            x = np.asarray(values, float)
+            self.n_simulations += 2
+            return float((x[0] - 0.2) ** 2 + (x[1] - 0.8) ** 2), 2 * (x - [0.2, 0.8]), np.zeros(2)
+
+    space = TuningSpace.create("mixed", {"rho": 0.45, "mu": 0.3}, {"rho": [0.0, 0.5]})
+    res = lbfgsb_tune(Clean(space), [0.45, 0.3], None, scale=1.0, max_iter=50)
+    assert_allclose(res.values, [0.2, 0.8], atol=1e-6)
+    res = adam_tune(Clean(space), [0.45, 0.3], None, steps=20, learning_rate=0.2)
+    assert res.history[-1] < 0.2 * res.history[0]
