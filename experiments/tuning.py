@@ -380,25 +380,31 @@ def _report(
         "",
         "| | parameters | J, unseen seeds (exact) | closed-loop runs |",
         "|---|---|---|---|",
-        f"| start | {_fmt(space.names, start)} | {start_eval.mean():.4f} | - |",
-        f"| gradient optimum | {_fmt(space.names, tuned)} | {exact_eval.mean():.4f} ± {se:.4f} | "
+        f"| start | {_fmt(space.names, start)} | {start_eval.mean():.5f} | - |",
+        f"| gradient optimum | {_fmt(space.names, tuned)} | {exact_eval.mean():.5f} ± {se:.5f} | "
         f"{n_tune} (gradient runs, forward + reverse) |",
     ]
     if grid:
         lines += [
             f"| grid argmin on the tuning seeds | {_fmt(space.names, grid['argmin_tuning'])} | "
-            f"{grid['argmin_tuning_eval']:.4f} | {grid['n_simulations_tuning_seeds']} |",
+            f"{grid['argmin_tuning_eval']:.5f} | {grid['n_simulations_tuning_seeds']} |",
             f"| best grid point on the unseen seeds (in-sample) | "
-            f"{_fmt(space.names, grid['argmin_eval'])} | {grid['min_eval']:.4f} | "
+            f"{_fmt(space.names, grid['argmin_eval'])} | {grid['min_eval']:.5f} | "
             f"{grid['n_simulations_eval_seeds']} |",
         ]
         ratio = n_tune / grid["n_simulations_eval_seeds"]
+        diff = exact_eval - grid["argmin_eval_per_seed"]
+        d_se = diff.std(ddof=1) / math.sqrt(n_e) if n_e > 1 else float("nan")
+        verdict = "at least as good as" if exact_eval.mean() <= grid["min_eval"] else "worse than"
         lines += [
             "",
             f"Gradient runs / grid runs ({cfg['grid_n_rho']} x {cfg['grid_n_mu']} x "
             f"{n_e} seeds): {ratio:.3f}. Exact J of the optimum on its tuning seeds: "
-            f"{exact_tune.mean():.4f}. The last row picks its point on the very seeds it "
+            f"{exact_tune.mean():.5f}. The last row picks its point on the very seeds it "
             "is scored on, so it is biased low by the selection among the grid's points.",
+            f"The gradient optimum is {verdict} the best grid point on the unseen seeds: "
+            f"paired difference {diff.mean():+.5f} ± {d_se:.5f} (mean ± standard error "
+            "over the seeds, same roads).",
         ]
     lines += ["", "Files: `gains.json` (load with `from_gains`), `history.json`.", ""]
     return "\n".join(lines)
