@@ -8,7 +8,8 @@ Cases, each the median of ``--repeats`` steady calls after compilation:
 * full vehicle: the smooth mixed rule (:class:`workbench.attitude.SmoothMixedController`)
   on Appendix D's 1-10 Hz white noise, 20 s, through
   :class:`design.tuning.ClosedLoopProblem` on one road: the smooth objective's value
-  and gradient w.r.t. (rho, mu) against its value alone;
+  and gradient w.r.t. (rho, mu), by reverse and by forward mode, against its value
+  alone;
 * the Appendix D tuning of ``experiments/tuning_appendix_d.toml`` (Adam steps x tuning
   seeds) against the 11 x 11 grid on the same tuning seeds, wall time of each.
 
@@ -20,6 +21,7 @@ Run: ``python benchmarks/bench_tuning.py [--repeats 5] [--skip-appendix-d]``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import statistics
@@ -82,9 +84,12 @@ def full_vehicle(repeats: int):
     u = prob.space.to_u(setup.start)
     prob.smooth_values(u, 1.0, one)
     prob.value_and_grad(u, 1.0, one)
+    fwd = dataclasses.replace(prob, gradient="forward")
+    fwd.value_and_grad(u, 1.0, one)
     t_f = _median(lambda: prob.smooth_values(u, 1.0, one), repeats)
     t_g = _median(lambda: prob.value_and_grad(u, 1.0, one), repeats)
-    return t_f, t_g, setup
+    t_gf = _median(lambda: fwd.value_and_grad(u, 1.0, one), repeats)
+    return t_f, t_g, t_gf, setup
 
 
 def appendix_d(setup) -> tuple[float, float, int, int]:
@@ -126,10 +131,11 @@ def main() -> None:
         f"quarter car, 20 s: forward {1e3 * f:.1f} ms, value and gradient {1e3 * g:.1f} ms, "
         f"ratio {g / f:.2f} (target <= {TARGET_RATIO:g})"
     )
-    f, g, setup = full_vehicle(args.repeats)
+    f, g, gf, setup = full_vehicle(args.repeats)
     print(
         f"full vehicle, 20 s, one road: forward {1e3 * f:.1f} ms, value and gradient "
-        f"{1e3 * g:.1f} ms, ratio {g / f:.2f} (target <= {TARGET_RATIO:g})"
+        f"(rho, mu) by reverse mode {1e3 * g:.1f} ms, ratio {g / f:.2f}; by forward mode "
+        f"{1e3 * gf:.1f} ms, ratio {gf / f:.2f} (target <= {TARGET_RATIO:g})"
     )
     if not args.skip_appendix_d:
         t_tune, t_grid, n_tune, n_grid = appendix_d(setup)

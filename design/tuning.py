@@ -43,6 +43,7 @@ from workbench.simulate import closed_loop
 from workbench.validate import ParameterError
 
 __all__ = [
+    "GRADIENT_MODES",
     "METRICS",
     "SMOOTH_WIDTHS",
     "TUNABLE",
@@ -283,8 +284,10 @@ class _Setup(NamedTuple):
     integration_rate_hz: float
     widths: tuple[tuple[str, float], ...]
     smooth: Callable[[Any, Any], Any] | None
+    gradient: str
 
 
+GRADIENT_MODES = ("reverse", "forward")
 # The unit widths of SmoothMixedController (scale 1), its defaults.
 SMOOTH_WIDTHS = {
     "width_sky_m2_per_s2": 1e-4,
@@ -338,16 +341,37 @@ def _exact_one(setup: _Setup, args, values, road):
     return _objective_of(setup, args, _set(setup, args[2], values), road, exact=True)
 
 
+def _value_and_derivative(f, mode: str):
+    """``x -> (f(x), df/dx)`` by reverse mode (one backward pass) or forward mode (one
+    tangent per parameter, pushed through the scan with the primal: cheaper for a
+    few parameters, as no trajectory is stored for a backward pass)."""
+    if mode == "reverse":
+        return jax.value_and_grad(f)
+
+    def vg(x):
+        basis = jnp.eye(x.shape[0], dtype=x.dtype)
+        val, tangents = jax.vmap(lambda t: jax.jvp(f, (x,), (t,)), out_axes=(None, 0))(basis)
+        return val, tangents
+
+    return vg
+
+
 @eqx.filter_jit
 def _value_and_grad(setup, args, u, scale, roads):
-    vg = jax.value_and_grad(lambda u_, r: _smooth_one(setup, args, u_, scale, r))
-    return jax.vmap(vg, in_axes=(None, 0))(u, roads)
+    def one(u_, r):
+        f = lambda x: _smooth_one(setup, args, x, scale, r)  # noqa: E731
+        return _value_and_derivative(f, setup.gradient)(u_)
+
+    return jax.vmap(one, in_axes=(None, 0))(u, roads)
 
 
 @eqx.filter_jit
 def _value_and_grad_at(setup, args, values, scale, roads):
-    vg = jax.value_and_grad(lambda v, r: _smooth_at(setup, args, v, scale, r))
-    return jax.vmap(vg, in_axes=(None, 0))(values, roads)
+    def one(v, r):
+        f = lambda x: _smooth_at(setup, args, x, scale, r)  # noqa: E731
+        return _value_and_derivative(f, setup.gradient)(v)
+
+    return jax.vmap(one, in_axes=(None, 0))(values, roads)
 
 
 @eqx.filter_jit
@@ -375,6 +399,9 @@ class ClosedLoopProblem:
         function's static setup); default None: :class:`SmoothMixedController`.
     observer, key : the simulator's observer and noise key (shared by every road).
     widths : unit widths of the default surrogate (keys of :data:`SMOOTH_WIDTHS`).
+    gradient : ``"reverse"`` (reverse mode through the scan, one backward pass) or
+        ``"forward"`` (one tangent per free parameter; cheaper for a few parameters,
+        ``benchmarks/bench_tuning.py``). Both give the same gradient to rounding.
 
     Every call adds its closed-loop runs to ``n_simulations`` (a gradient run, forward
     and reverse pass, counts as one; ``n_gradient_runs`` counts those apart). Problems
@@ -393,6 +420,7 @@ class ClosedLoopProblem:
     observer: Any = None
     key: Any = None
     widths: Mapping[str, float] = field(default_factory=dict)
+    gradient: str = "reverse"
     n_simulations: int = 0
     n_gradient_runs: int = 0
 
@@ -406,6 +434,10 @@ class ClosedLoopProblem:
         if unknown:
             raise ParameterError(
                 f"unknown surrogate widths {unknown}; allowed: {', '.join(SMOOTH_WIDTHS)}"
+            )
+        if self.gradient not in GRADIENT_MODES:
+            raise ParameterError(
+                f"gradient = {self.gradient!r}; allowed: {', '.join(GRADIENT_MODES)}"
             )
         self.key = jax.random.PRNGKey(0) if self.key is None else self.key
 
@@ -422,6 +454,7 @@ class ClosedLoopProblem:
             float(self.integration_rate_hz),
             tuple((k, float(self.widths.get(k, v))) for k, v in SMOOTH_WIDTHS.items()),
             self.smooth,
+            self.gradient,
         )
 
     def _args(self):

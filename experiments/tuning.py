@@ -26,7 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from design.tuning import METRICS, ClosedLoopProblem, Objective, TuningSpace, adam_tune, lbfgsb_tune
+from design.tuning import (
+    GRADIENT_MODES,
+    METRICS,
+    ClosedLoopProblem,
+    Objective,
+    TuningSpace,
+    adam_tune,
+    lbfgsb_tune,
+)
 from experiments.config import ConfigError, Field, duration_field
 from experiments.controllers import BuildContext, build_controller
 from experiments.full_vehicle import (
@@ -57,6 +65,12 @@ OPTIMISER_SCHEMA = {
     "max_iter": Field((int,), default=10, lo=1, hi=1000, doc="iterations (L-BFGS-B)"),
     "max_evaluations": Field(
         (int,), default=12, lo=1, hi=1000, doc="gradient evaluations at most (L-BFGS-B)"
+    ),
+    "gradient": Field(
+        (str,),
+        default="reverse",
+        choices=GRADIENT_MODES,
+        doc="reverse or forward mode through the closed loop",
     ),
     "learning_rate": Field((float,), default=0.5, **_W, doc="Adam step in the sigmoid space"),
     "scale_start": Field((float,), default=1.0, **_W, doc="width scale at the first step"),
@@ -212,6 +226,7 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
         sim["control_rate_hz"],
         sim["integration_rate_hz"],
         widths=cfg["widths"],
+        gradient=cfg["optimiser"]["gradient"],
     )
     return TuningSetup(
         prob,
@@ -382,7 +397,7 @@ def _report(
         "|---|---|---|---|",
         f"| start | {_fmt(space.names, start)} | {start_eval.mean():.5f} | - |",
         f"| gradient optimum | {_fmt(space.names, tuned)} | {exact_eval.mean():.5f} ± {se:.5f} | "
-        f"{n_tune} (gradient runs, forward + reverse) |",
+        f"{n_tune} (gradient runs, {cfg['optimiser']['gradient']} mode) |",
     ]
     if grid:
         lines += [
@@ -402,6 +417,7 @@ def _report(
             f"{n_e} seeds): {ratio:.3f}. Exact J of the optimum on its tuning seeds: "
             f"{exact_tune.mean():.5f}. The last row picks its point on the very seeds it "
             "is scored on, so it is biased low by the selection among the grid's points.",
+            "",
             f"The gradient optimum is {verdict} the best grid point on the unseen seeds: "
             f"paired difference {diff.mean():+.5f} ± {d_se:.5f} (mean ± standard error "
             "over the seeds, same roads).",

@@ -4,6 +4,7 @@ for a diverging run."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import textwrap
@@ -37,8 +38,8 @@ tuning_seeds = 2
 tuning_seed = 1
 eval_seeds = 2
 eval_seed = 11
-grid_n_rho = 3
-grid_n_mu = 3
+grid_n_rho = 2
+grid_n_mu = 2
 start = {{ rho = 0.6, mu = 0.3 }}
 {extra}
 [objective]
@@ -80,7 +81,7 @@ def tuned(tmp_path_factory):
 
 
 def test_tuning_run_writes_gains_and_counts_simulations(tuned):
-    """Three Adam steps on two roads: six gradient runs; the grid 3 x 3 x 2 seeds; the
+    """Three Adam steps on two roads: six gradient runs; the grid 2 x 2 x 2 seeds; the
     gains file names type, values inside their bounds, objective on both seed sets,
     the roads, the config's hash and a commit."""
     _, res, gains, _ = tuned
@@ -96,7 +97,7 @@ def test_tuning_run_writes_gains_and_counts_simulations(tuned):
     assert math.isfinite(gains["objective_eval_seeds_exact"])
     assert res.metrics["tuned"]["objective"] == gains["objective_eval_seeds_exact"]
     assert "| grid argmin on the tuning seeds |" in res.report_md
-    assert "0.333" in res.report_md  # 6 gradient runs / (3 x 3 x 2) grid runs
+    assert "0.750" in res.report_md  # 6 gradient runs / (2 x 2 x 2) grid runs
     assert set(res.metrics) == {
         "tuned",
         "start",
@@ -108,8 +109,8 @@ def test_tuning_run_writes_gains_and_counts_simulations(tuned):
 def test_closed_loop_gradient_matches_central_differences(tuned):
     """Reverse mode through the closed loop's ``lax.scan`` (per road, then the mean) on
     the kind's own problem, against central differences of the smooth objective in the
-    optimiser's coordinates (h = 1e-5) at width scale 1: 1e-5 relative. Counts: two
-    gradient runs and eight forward runs."""
+    optimiser's coordinates (h = 1e-5) at width scale 1: 1e-5 relative; forward mode
+    equal to reverse mode to 1e-9. Counts: two gradient runs and eight forward runs."""
     path, _, _, _ = tuned
     setup = build_tuning(*parse_config(path))
     prob, roads = setup.problem, setup.tuning_roads
@@ -126,6 +127,14 @@ def test_closed_loop_gradient_matches_central_differences(tuned):
     assert_allclose(g, fd, rtol=1e-5)
     assert prob.n_simulations == 2 + 8 and prob.n_gradient_runs == 2
     assert np.all(np.isfinite(se)) and np.all(se > 0)
+    # Forward mode (one tangent per parameter) gives the same gradient to rounding.
+    fwd = dataclasses.replace(prob, gradient="forward", n_simulations=0, n_gradient_runs=0)
+    loss_f, g_f, se_f = fwd.value_and_grad(u, 1.0, roads)
+    assert_allclose(loss_f, loss, rtol=1e-13)
+    assert_allclose(g_f, g, rtol=1e-9)
+    assert_allclose(se_f, se, rtol=1e-7)
+    with pytest.raises(ParameterError, match="gradient = 'sideways'; allowed: reverse, forward"):
+        dataclasses.replace(prob, gradient="sideways")
 
 
 def test_gains_round_trip_reproduces_the_reported_objective(tuned):

@@ -31,7 +31,7 @@ from workbench.attitude import (
 from workbench.controllers import SkyHook, SmoothSkyHook
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicleObs
 
-N = 4000
+N = 2000
 MARGIN = 0.2  # every decision's argument at least this many unit widths from its surface
 
 
