@@ -764,6 +764,12 @@ def appendix_d_table(cfg: dict, source: str) -> dict:
         if tables
         else validate(APPENDIX_D_DEFAULT, APPENDIX_D_CONTROLLER, source, "controllers[0].")
     )
+    if c.get("from_gains") is not None:
+        # A gains file would replace the rho and mu the grid sets.
+        raise ConfigError(
+            f"{source}: key 'controllers[0].from_gains' = {c['from_gains']!r} is not read "
+            "here: the grid sets rho and mu; give the other keys in the table"
+        )
     for key in GRID_KEYS:
         if c[key] is not None:
             raise ConfigError(

@@ -215,12 +215,20 @@ def test_from_gains_errors_name_the_file_and_key(tuned, tmp_path):
             r"evaluation seeds \[2, 3\] overlap the tuning seeds \[1, 2\]",
         ),
         ({"extra": "tuning_seeds = 0"}, r"tuning_seeds' = 0"),
+        (
+            {"table": 'from_gains = "g.json"'},
+            r"controllers\[0\]\.from_gains' = 'g.json' is not read here: the grid sets rho",
+        ),
     ],
 )
 def test_bad_tuning_input_names_the_file_and_key(tmp_path, kwargs, message):
     load_kinds()
     extra = kwargs.pop("extra", "")
-    if "eval_seed" in extra or "tuning_seeds" in extra:
+    if "table" in kwargs:  # a key added to the [[controllers]] table
+        p = tmp_path / "tune.toml"
+        text = CONFIG.replace('type = "mixed"\n', f'type = "mixed"\n{kwargs.pop("table")}\n')
+        p.write_text(text.format(extra="", objective="", optimiser=""))
+    elif "eval_seed" in extra or "tuning_seeds" in extra:
         text = CONFIG.replace("eval_seed = 11\n", "") if "eval_seed" in extra else CONFIG
         text = text.replace("tuning_seeds = 2\n", "") if "tuning_seeds" in extra else text
         p = tmp_path / "tune.toml"
