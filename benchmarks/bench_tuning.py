@@ -4,7 +4,8 @@ Cases, each the median of ``--repeats`` steady calls after compilation:
 
 * quarter car: the smooth sky-hook (eq. 4, width 1e-4 m^2/s^2), ISO 8608 class B at
   20 km/h, 20 s, 400 Hz control, 2 kHz RK4; RMS body acceleration and its gradient
-  w.r.t. ``I_max`` (one closed loop forward and backward) against one forward run;
+  w.r.t. ``I_max`` (one closed loop forward and backward, or forward with one tangent)
+  against one forward run;
 * full vehicle: the smooth mixed rule (:class:`workbench.attitude.SmoothMixedController`)
   on Appendix D's 1-10 Hz white noise, 20 s, through
   :class:`design.tuning.ClosedLoopProblem` on one road: the smooth objective's value
@@ -56,7 +57,7 @@ def _median(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def quarter_car(repeats: int) -> tuple[float, float]:
+def quarter_car(repeats: int) -> tuple[float, float, float]:
     params = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
     plant = QuarterCar()
     road = iso8608_white_noise(
@@ -70,10 +71,11 @@ def quarter_car(repeats: int) -> tuple[float, float]:
 
     fwd = jax.jit(rms)
     grad = jax.jit(jax.value_and_grad(rms))
+    tangent = jax.jit(lambda x: jax.jvp(rms, (x,), (jnp.ones_like(x),)))
     x = jnp.asarray(2.0)
-    jax.block_until_ready(fwd(x))
-    jax.block_until_ready(grad(x))
-    return _median(lambda: fwd(x), repeats), _median(lambda: grad(x), repeats)
+    for f in (fwd, grad, tangent):
+        jax.block_until_ready(f(x))
+    return tuple(_median(lambda f=f: f(x), repeats) for f in (fwd, grad, tangent))
 
 
 def full_vehicle(repeats: int):
@@ -126,10 +128,11 @@ def main() -> None:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
         f"{os.getloadavg()[0]:.1f}, jax {jax.__version__}, float64"
     )
-    f, g = quarter_car(args.repeats)
+    f, g, gf = quarter_car(args.repeats)
     print(
-        f"quarter car, 20 s: forward {1e3 * f:.1f} ms, value and gradient {1e3 * g:.1f} ms, "
-        f"ratio {g / f:.2f} (target <= {TARGET_RATIO:g})"
+        f"quarter car, 20 s: forward {1e3 * f:.1f} ms, value and gradient by reverse mode "
+        f"{1e3 * g:.1f} ms, ratio {g / f:.2f}; by forward mode {1e3 * gf:.1f} ms, ratio "
+        f"{gf / f:.2f} (target <= {TARGET_RATIO:g})"
     )
     f, g, gf, setup = full_vehicle(args.repeats)
     print(

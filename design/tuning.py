@@ -11,7 +11,8 @@ The pieces, each usable alone:
   acceleration, RMS pitch and roll, suspension travel, tyre load), with the peak
   relaxed to an L^p norm for gradients (:func:`soft_peak`);
 - :class:`ClosedLoopProblem`: the objective of a controller over a set of roads, by
-  ``vmap`` over the roads and reverse mode through the simulator's ``lax.scan``;
+  ``vmap`` over the roads and reverse (or forward) mode through the simulator's
+  ``lax.scan``;
   per-road gradients give the standard error of the mean gradient (switching laws give
   noisy gradients, Suh et al., ICML 2022); every call counts its closed-loop runs;
 - :func:`adam_tune` (optax Adam on the smooth surrogate with an annealed width,

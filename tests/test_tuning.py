@@ -240,6 +240,20 @@ def test_bad_tuning_input_names_the_file_and_key(tmp_path, kwargs, message):
     assert str(p) in str(exc.value)
 
 
+def test_tuning_space_sets_fields_in_si_units():
+    """Config units in, SI fields out: a threshold in degrees lands in radians; the
+    sigmoid transform round-trips."""
+    space = TuningSpace.create(
+        "mixed", {"mu": 0.25, "theta_threshold_deg": 0.5}, {"theta_threshold_deg": [0.0, 2.0]}
+    )
+    ctrl = space.apply(MixedController.for_vehicle(SUV_DEFAULT), np.array([0.25, 0.5]))
+    assert_allclose(ctrl.mu, 0.25, rtol=0)
+    assert_allclose(ctrl.theta_threshold, math.radians(0.5), rtol=1e-15)
+    assert_allclose(space.from_u(space.to_u([0.25, 0.5])), [0.25, 0.5], rtol=1e-12)
+    assert space.names == ("mu", "theta_threshold_deg")
+    assert_allclose(space.upper, [1.0, 2.0], rtol=0)
+
+
 def test_tuning_space_and_objective_refuse_bad_values():
     with pytest.raises(BoundsError, match="no tunable parameters; allowed: mixed"):
         TuningSpace.create("fuzzy", {"gain": 1.0})
