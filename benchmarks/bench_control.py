@@ -10,7 +10,11 @@ calibrated G_d, 20 km/h; calibrated quarter car; the SUV on the same kind of roa
   host loop calls them: median and p99 of the wall time of each ``step`` over a run;
 * the QP solvers alone on the same condensed QPs (recorded along the run): the time of
   the solve call, warm-started, only the vectors updated, and the largest difference
-  of each solution from OSQP's [kN].
+  of each solution from OSQP's [kN];
+* the JAX twin of the QP-MPC (``design.mpc.qp_mpc_jax``) inside a 256-run vmapped
+  sweep (``run_batch``): wall time per run and control step against the passive batch
+  of the same process, beside OSQP's time per step; and its largest command difference
+  from the DAQP QP-MPC [A] on one run.
 
 Targets (issue "design/", this machine): QP-MPC quarter car N = 20 median <= 80 us,
 full vehicle N = 20 median <= 500 us, NMPC quarter car N = 20 median <= 5 ms; the
@@ -32,7 +36,8 @@ import numpy as np
 
 import workbench
 from design.lqr import clipped_lqr
-from design.mpc import QP_SOLVERS, qp_mpc
+from design.mpc import QP_SOLVERS, qp_mpc, qp_mpc_jax
+from workbench.batch import run_batch
 from workbench.controllers import SHADD, Passive, SkyHook
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicle
 from workbench.host import simulate_host
@@ -123,11 +128,41 @@ def solver_table(plant, params, weights, road, duration, horizon=20):
     return out
 
 
+def twin_sweep(plant, params, duration, runs, repeats, road):
+    """The twin per run and step in a vmapped batch, OSQP per step, and the twin's
+    command against the DAQP QP-MPC on ``road``."""
+    steps = runs * round(duration * 400)
+    roads = [
+        iso8608_white_noise(
+            jax.random.PRNGKey(1000 + i), CALIBRATED_GD, kmh_to_ms(20.0), duration + 0.2, 5e-4
+        )
+        for i in range(runs)
+    ]
+    twin = qp_mpc_jax(plant, params, weights=QC_W)
+
+    def batch(c, obs):
+        return lambda: run_batch(
+            plant, params, c, roads, duration_s=duration, observers=obs, keep_states=False
+        ).commands
+
+    base = _median_time(batch(Passive(), None), repeats) / steps * 1e6
+    t_twin = _median_time(batch(twin, FullStateObserver()), max(repeats // 2, 1)) / steps * 1e6
+    osqp = host(plant, params, qp_mpc(plant, params, weights=QC_W), road, duration)[0]
+    ref = host(plant, params, qp_mpc(plant, params, weights=QC_W, solver="daqp"), road, duration)
+    mine = host(plant, params, twin, road, duration)[2]
+    diff = np.max(np.abs(np.asarray(ref[2].trajectory.commands) - mine.trajectory.commands))
+    print(f"passive batch: {base:.2f} us per run and step (plant + loop)")
+    print(f"JAX twin: {t_twin:.1f} us per run and step (with the plant); OSQP host step "
+          f"{osqp:.1f} us: OSQP / twin = {osqp / t_twin:.1f}x; fallbacks "
+          f"{mine.stats['fallbacks']:g}; max |I_twin - I_daqp| {diff:.1e} A")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds per run")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-nmpc", action="store_true")
+    ap.add_argument("--runs", type=int, default=256, help="runs in the twin's vmapped sweep")
     args = ap.parse_args()
     dur = args.duration
     print(f"machine: {platform.machine()}, {platform.python_version()}, jax {jax.__version__}")
@@ -175,6 +210,9 @@ def main() -> None:
         print(f"  fastest agreeing with OSQP to 1e-5: {best} ({agree[best][0]:.1f} us; "
               f"target {TARGETS_US[key]:g} us; OSQP / {best} = "
               f"{table['osqp'][0] / agree[best][0]:.2f}x)")  # fmt: skip
+
+    print(f"\n== JAX twin of the QP-MPC in a {args.runs}-run vmapped sweep (quarter car) ==")
+    twin_sweep(qc, CALIBRATED, dur, args.runs, args.repeats, road)
 
     if not args.no_nmpc:
         from design.nmpc import nonlinear_mpc

@@ -629,7 +629,7 @@ class QPMPCJax(Controller):
         return {"fallbacks": float(state["fallbacks"])}
 
 
-def qp_mpc_jax(plant, params, *, iterations: int = 8, **options) -> QPMPCJax:
+def qp_mpc_jax(plant, params, *, iterations: int = 20, **options) -> QPMPCJax:
     """A :class:`QPMPCJax`: the QP of :func:`qp_mpc` (same ``options``, without
     ``solver`` and ``settings``) solved by ``iterations`` active-set updates in JAX."""
     for key in ("solver", "settings"):
