@@ -141,9 +141,11 @@ def twin_sweep(plant, params, duration, runs, repeats, road):
     twin = qp_mpc_jax(plant, params, weights=QC_W)
 
     def batch(c, obs):
-        return lambda: run_batch(
-            plant, params, c, roads, duration_s=duration, observers=obs, keep_states=False
-        ).commands
+        return lambda: (
+            run_batch(
+                plant, params, c, roads, duration_s=duration, observers=obs, keep_states=False
+            ).commands
+        )
 
     base = _median_time(batch(Passive(), None), repeats) / steps * 1e6
     t_twin = _median_time(batch(twin, FullStateObserver()), max(repeats // 2, 1)) / steps * 1e6
