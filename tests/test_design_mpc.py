@@ -185,3 +185,86 @@ def test_bad_input_is_refused(kwargs, fragment):
     args = {"weights": W, "force_weight": 1e-8, **kwargs}
     with pytest.raises(ParameterError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
         qp_mpc(QuarterCar(), CALIBRATED, **args)
+
+
+# -- the JAX twin (design.boxqp, QPMPCJax) ---------------------------------------------
+
+
+def test_box_qp_matches_daqp_on_random_problems():
+    """The primal-dual active-set solver against DAQP (an independent dual active-set
+    solver) on random positive definite QPs with unit Hessian diagonal, zero-width boxes
+    included, from empty active sets."""
+    import daqp
+
+    from design.boxqp import box_qp
+
+    rng = np.random.default_rng(7)
+    solve = jax.jit(lambda H, q, lo, hi: box_qp(H, q, lo, hi, iterations=40))
+    n_active = 0
+    for n in (20, 80):
+        for _ in range(10):
+            a = rng.normal(size=(n, n))
+            H = a @ a.T / n + 0.01 * np.eye(n)
+            d = np.sqrt(np.diag(H))
+            H = H / d[:, None] / d[None, :]
+            q, lo, hi = rng.normal(size=n), -rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+            lo[:2] = hi[:2] = 0.0
+            res = solve(H, q, lo, hi)
+            ref, _, flag, _ = daqp.solve(H, q, np.zeros((0, n)), hi, lo, np.zeros(n, np.int32))
+            assert flag == 1 and bool(res.converged)
+            assert_allclose(res.x, ref, atol=1e-10)
+            n_active += int(np.sum(res.at_lo | res.at_hi))
+    assert n_active > 100
+
+
+def test_jax_twin_solves_the_recorded_problems_as_osqp(recorded):
+    """Issue "design/" item 3: the twin matches OSQP to 1e-5 on recorded problems."""
+    from design.boxqp import box_qp
+
+    xs, rs, _ = recorded
+    ctrl = qp_mpc(QuarterCar(), CALIBRATED, weights=W, force_weight=1e-8, preview=True)
+    state = ctrl.init(QuarterCar(), CALIBRATED)
+    solve = jax.jit(lambda d: box_qp(d.H, d.q, d.lo, d.hi))
+    for x, r in zip(xs, rs, strict=True):
+        data = ctrl.qp_data(state, *_obs_ctx(x, r, 20))
+        ref, _ = ctrl.solve(state, data)
+        res = solve(data)
+        assert bool(res.converged)
+        assert_allclose(res.x, ref, atol=1e-5)  # kN
+
+
+def test_jax_twin_runs_in_the_jitted_loop_as_the_host_qp_mpc():
+    """The twin in the scan gives the DAQP QP-MPC's currents (host loop) to 1e-8 A, with
+    and without preview, and the host loop runs the twin (jitted) to the same commands."""
+    from design.mpc import qp_mpc_jax
+
+    plant, road = QuarterCar(), _road(5, 0.3)
+    for preview in (False, True):
+        opts = {"weights": W, "force_weight": 1e-8, "preview": preview}
+        ref = simulate_host(
+            plant, CALIBRATED, qp_mpc(plant, CALIBRATED, solver="daqp", **opts), road, 0.3,
+            observer=FullStateObserver(),
+        )  # fmt: skip
+        twin = qp_mpc_jax(plant, CALIBRATED, **opts)
+        scan = simulate(plant, CALIBRATED, twin, road, 0.3, observer=FullStateObserver())
+        assert_allclose(scan.commands, ref.trajectory.commands, atol=1e-8)
+        assert float(np.ptp(np.asarray(scan.commands))) > 1.0  # the law switches
+    host = simulate_host(plant, CALIBRATED, twin, road, 0.3, observer=FullStateObserver())
+    assert host.stats["fallbacks"] == 0
+    assert_allclose(host.trajectory.commands, scan.commands, atol=1e-12)
+
+
+def test_jax_twin_falls_back_to_skyhook_when_its_sets_do_not_settle():
+    """One set update cannot settle a cold start: those steps give eq. (4)'s currents,
+    never a NaN, and are counted."""
+    from design.mpc import qp_mpc_jax
+
+    plant = QuarterCar()
+    twin = qp_mpc_jax(plant, CALIBRATED, weights=W, force_weight=1e-8, iterations=1)
+    run = simulate_host(plant, CALIBRATED, twin, _road(3, 0.2), 0.2, observer=FullStateObserver())
+    assert run.stats["fallbacks"] >= 1
+    assert np.all(np.isfinite(np.asarray(run.trajectory.commands)))
+    with pytest.raises(ParameterError, match="iterations = 0 must be an integer >= 1"):
+        qp_mpc_jax(plant, CALIBRATED, weights=W, iterations=0)
+    with pytest.raises(ParameterError, match="solver does not apply"):
+        qp_mpc_jax(plant, CALIBRATED, weights=W, solver="osqp")
