@@ -3,9 +3,9 @@
 Measured in one process on this machine, on the same closed loop (ISO 8608 class B,
 calibrated G_d, 20 km/h; calibrated quarter car; the SUV on the same kind of road):
 
-* rule controllers and the clipped LQR inside the jitted loop: the in-loop cost per
-  step, ``(t_controller - t_passive) / steps`` of a compiled 20 s run (median of
-  repeats; the passive run is the baseline of the same process);
+* rule controllers, the clipped LQR and the JAX twin of the QP-MPC inside the jitted
+  loop: the in-loop cost per step, ``(t_controller - t_passive) / steps`` of a compiled
+  run (median of repeats; the passive run is the baseline of the same process);
 * solver-based controllers (QP-MPC on OSQP, DAQP and ProxQP; NMPC on CasADi) as the
   host loop calls them: median and p99 of the wall time of each ``step`` over a run;
 * the QP solvers alone on the same condensed QPs (recorded along the run): the time of
@@ -177,12 +177,22 @@ def main() -> None:
     per, inc = in_loop(
         qc, CALIBRATED,
         {"sky-hook": (SkyHook(), None), "SH-ADD": (SHADD(), None),
-         "clipped LQR": (lqr, FullStateObserver())},
+         "clipped LQR": (lqr, FullStateObserver()),
+         "QP-MPC twin": (qp_mpc_jax(qc, CALIBRATED, weights=QC_W), FullStateObserver())},
         road, dur, args.repeats,
     )  # fmt: skip
     print(f"passive loop: {per:.3f} us per control step (plant + loop)")
     for k, v in inc.items():
         print(f"{k:>14}: +{v:.3f} us per step in the loop")
+
+    per, inc = in_loop(
+        fv, SUV_DEFAULT,
+        {"QP-MPC twin": (qp_mpc_jax(fv, SUV_DEFAULT, weights=FV_W), FullStateObserver())},
+        froad, min(dur, 2.0), max(args.repeats // 2, 1),
+    )  # fmt: skip
+    print(f"full vehicle passive loop: {per:.3f} us per control step")
+    print(f"full vehicle QP-MPC twin: +{inc['QP-MPC twin']:.1f} us per step in the loop "
+          f"(target {TARGETS_US['fv_mpc']:g})")  # fmt: skip
 
     print("\n== QP-MPC (host loop), N = 20 ==")
     for solver in QP_SOLVERS:
