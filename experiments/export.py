@@ -113,7 +113,8 @@ def _validate_config(config: dict, source: str) -> dict:
     }
     out = dict(config)
     item = schema["controllers"][0]
-    out["controller"] = validate(config.get("controller", {}), item, source, "config.controller.")
+    table = validate(config.get("controller", {}), item, source, "config.controller.")
+    out["controller"] = {k: v for k, v in table.items() if v is not None}  # as written
     out["plant"] = validate(config.get("plant", {}), schema["plant"], source, "config.plant.")
     out["simulation"] = validate(
         config.get("simulation", {}), schema["simulation"], source, "config.simulation."
@@ -195,7 +196,9 @@ def resolve_source(
         "simulation": cfg["simulation"],
         "sensors": cfg.get("sensors") if plant_type == "full_vehicle" else None,
         "speed_kmh": cfg.get("speed_kmh"),
-        "controller": table,
+        # a config table holds no nulls (TOML has none): keys whose default is None
+        # (such as from_gains) stay out, so the table validates again when loaded back
+        "controller": {k: v for k, v in table.items() if v is not None},
         "controller_index": i,
         "estimator": _estimator_option(estimator, plant_type, source),
     }
