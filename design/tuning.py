@@ -50,9 +50,11 @@ __all__ = [
     "TUNABLE",
     "ClosedLoopProblem",
     "Objective",
+    "ParetoResult",
     "TunableParam",
     "TuningResult",
     "TuningSpace",
+    "adam_pareto",
     "adam_tune",
     "anneal_schedule",
     "lbfgsb_tune",
@@ -385,6 +387,59 @@ def _exact_values(setup, args, values, roads):
     return jax.vmap(lambda r: _exact_one(setup, args, values, r))(roads)
 
 
+def _metric_vector(signals, names: tuple[str, ...], exact: bool, order: float):
+    out = []
+    for k in names:
+        sig, red, factor = METRICS[k]
+        x = signals[sig] * factor
+        if red == "rms":
+            out.append(jnp.sqrt(jnp.mean(x**2)))
+        elif exact:
+            out.append(jnp.max(jnp.abs(x)))
+        else:
+            out.append(soft_peak(x, order))
+    return jnp.stack(out)
+
+
+def _run_metrics(setup: _Setup, args, values, scale, road, key, names, exact: bool):
+    plant, params, ctrl, observer, _ = args
+    ctrl = _set(setup, ctrl, values)
+    if not exact:
+        if setup.smooth is None:
+            ctrl = SmoothMixedController.from_exact(ctrl, scale=scale, **dict(setup.widths))
+        else:
+            ctrl = setup.smooth(ctrl, scale)
+    traj = closed_loop(
+        plant,
+        params,
+        ctrl,
+        road,
+        duration_s=setup.duration_s,
+        control_rate_hz=setup.control_rate_hz,
+        integration_rate_hz=setup.integration_rate_hz,
+        observer=observer,
+        key=key,
+    )
+    return _metric_vector(traj.signals, names, exact, setup.peak_order)
+
+
+@eqx.filter_jit
+def _metrics_and_jacobian(setup, args, points, scale, roads, keys, names):
+    def one(v, r, k):
+        f = lambda x: _run_metrics(setup, args, x, scale, r, k, names, False)  # noqa: E731
+        basis = jnp.eye(v.shape[0], dtype=v.dtype)
+        val, tan = jax.vmap(lambda t: jax.jvp(f, (v,), (t,)), out_axes=(None, 0))(basis)
+        return val, tan.T
+
+    return jax.vmap(lambda v: jax.vmap(one, in_axes=(None, 0, 0))(v, roads, keys))(points)
+
+
+@eqx.filter_jit
+def _metrics_exact(setup, args, points, roads, keys, names):
+    one = lambda v, r, k: _run_metrics(setup, args, v, None, r, k, names, True)  # noqa: E731
+    return jax.vmap(lambda v: jax.vmap(one, in_axes=(None, 0, 0))(v, roads, keys))(points)
+
+
 @dataclass
 class ClosedLoopProblem:
     """The objective of one controller over a set of roads, exact and smooth.
@@ -513,6 +568,43 @@ class ClosedLoopProblem:
         # One point at a time through the same compiled function as exact_values (one
         # compile; the roads of each point are still one vmap).
         return np.stack([self.exact_values(p, roads) for p in np.asarray(points, float)])
+
+    def metrics_and_jacobian(
+        self,
+        points: np.ndarray,
+        scale: float,
+        roads: Any,
+        keys: Any,
+        names: Sequence[str],
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Smooth-surrogate metrics ``names`` (keys of :data:`METRICS`, reported units)
+        at each of ``points`` (rows, config units) on each road with its own noise key,
+        and their derivatives w.r.t. the parameters (forward mode, one tangent per
+        parameter): shapes ``(K, R, M)`` and ``(K, R, M, P)``; ``K * R`` runs counted.
+
+        ``roads`` and ``keys`` are batched (leading axis: the road, as :meth:`stack`
+        and ``jnp.stack`` of ``jax.random.PRNGKey``); a peak is its L^p stand-in."""
+        pts = jnp.atleast_2d(jnp.asarray(points, float))
+        s = jnp.asarray(scale, float)
+        val, jac = _metrics_and_jacobian(
+            self._setup(), self._args(), pts, s, roads, keys, tuple(names)
+        )
+        val, jac = np.asarray(val), np.asarray(jac)
+        self.n_simulations += val.shape[0] * val.shape[1]
+        self.n_gradient_runs += val.shape[0] * val.shape[1]
+        return val, jac
+
+    def exact_metrics(
+        self, points: np.ndarray, roads: Any, keys: Any, names: Sequence[str]
+    ) -> np.ndarray:
+        """The exact law's metrics ``names`` at each of ``points`` on each road with its
+        own noise key: shape ``(K, R, M)`` (reported units; true peaks)."""
+        pts = jnp.atleast_2d(jnp.asarray(points, float))
+        out = np.asarray(
+            _metrics_exact(self._setup(), self._args(), pts, roads, keys, tuple(names))
+        )
+        self.n_simulations += out.shape[0] * out.shape[1]
+        return out
 
 
 # -- optimisers -------------------------------------------------------------------------
@@ -661,4 +753,85 @@ def lbfgsb_tune(
         problem.n_simulations - n0,
         diverged,
         str(message),
+    )
+
+
+@dataclass(frozen=True)
+class ParetoResult:
+    """What :func:`adam_pareto` found for each of ``K`` weightings: the chosen values
+    (config units, shape ``(K, P)``: per weighting the iterate of lowest exact
+    objective on the tuning roads), that exact objective, the smooth and exact
+    objectives per step (``(steps, K)``), the width scales, the closed-loop runs and
+    which weightings stopped on a non-finite loss."""
+
+    values: np.ndarray
+    exact_objective: np.ndarray
+    smooth_history: np.ndarray
+    exact_history: np.ndarray
+    scales: tuple[float, ...]
+    n_simulations: int
+    diverged: np.ndarray
+
+
+def adam_pareto(
+    problem: ClosedLoopProblem,
+    start: Sequence[float],
+    roads: Any,
+    keys: Any,
+    names: Sequence[str],
+    coef: np.ndarray,
+    *,
+    steps: int,
+    learning_rate: float = 0.3,
+    scale_start: float = 1.0,
+    scale_end: float = 0.3,
+) -> ParetoResult:
+    """Adam on ``K`` weightings at once, batched by ``vmap``: weighting ``k`` minimises
+    ``J_k = sum_{r, m} coef[k, r, m] * metric_m(road r)`` (``coef`` of shape
+    ``(K, R, M)``, ``M = len(names)``), each from ``start`` in the sigmoid space, the
+    width scale annealed geometrically. Each step evaluates the smooth metrics and
+    their forward-mode derivatives and the exact law's metrics at the same points;
+    the returned values are, per weighting, the iterate of lowest exact ``J_k`` (all
+    on ``roads``, the tuning roads). A weighting whose loss turns non-finite stops
+    there (its last good iterate stays eligible)."""
+    space = problem.space
+    coef = np.asarray(coef, float)
+    n_k = coef.shape[0]
+    lo, hi = space.lower, space.upper
+    u = np.repeat(space.to_u(start)[None, :], n_k, axis=0)
+    opt = optax.adam(learning_rate)
+    state = opt.init(jnp.asarray(u))
+    scales = anneal_schedule(scale_start, scale_end, steps)
+    smooth_h, exact_h, pts_h = [], [], []
+    alive = np.ones(n_k, bool)
+    n0 = problem.n_simulations
+    for s in scales:
+        sig = 1.0 / (1.0 + np.exp(-u))
+        x = lo + (hi - lo) * sig
+        val, jac = problem.metrics_and_jacobian(x, float(s), roads, keys, names)
+        ex = problem.exact_metrics(x, roads, keys, names)
+        loss = np.einsum("krm,krm->k", coef, val)
+        g_x = np.einsum("krm,krmp->kp", coef, jac)
+        ok = np.isfinite(loss) & np.all(np.isfinite(g_x), axis=1)
+        alive &= ok
+        j_ex = np.einsum("krm,krm->k", coef, ex)
+        smooth_h.append(np.where(alive, loss, np.nan))
+        exact_h.append(np.where(alive & np.isfinite(j_ex), j_ex, np.inf))
+        pts_h.append(x)
+        if not alive.any():
+            break
+        g_u = np.where(alive[:, None], g_x * (hi - lo) * sig * (1.0 - sig), 0.0)
+        upd, state = opt.update(jnp.asarray(g_u), state, jnp.asarray(u))
+        u = np.where(alive[:, None], np.asarray(optax.apply_updates(jnp.asarray(u), upd)), u)
+    exact_h_arr = np.asarray(exact_h)
+    best = np.argmin(exact_h_arr, axis=0)
+    pts = np.asarray(pts_h)
+    return ParetoResult(
+        pts[best, np.arange(n_k)],
+        exact_h_arr[best, np.arange(n_k)],
+        np.asarray(smooth_h),
+        exact_h_arr,
+        tuple(float(v) for v in scales[: len(smooth_h)]),
+        problem.n_simulations - n0,
+        ~alive,
     )
