@@ -51,7 +51,16 @@ from workbench.paper import SECTION34_MIXED_RULE
 from workbench.tracks import white_noise_road
 from workbench.validate import ParameterError
 
-__all__ = ["GAINS_VERSION", "TUNING_SCHEMA", "TuningSetup", "build_tuning", "run_tuning"]
+__all__ = [
+    "GAINS_VERSION",
+    "TUNING_SCHEMA",
+    "TuningSetup",
+    "build_tuning",
+    "config_hash",
+    "git_commit",
+    "run_tuning",
+    "tuning_space",
+]
 
 GAINS_VERSION = 1
 _W = {"lo": 0.0, "lo_open": True}
@@ -83,7 +92,22 @@ WIDTH_SCHEMA = {
     "width_rad": Field((float,), default=1e-4, **_W, doc="trigger thresholds"),
 }
 TUNING_SCHEMA = {
-    "case": Field((str,), default="appendix_d", choices=("appendix_d",), doc="tuning case"),
+    "case": Field(
+        (str,), default="appendix_d", choices=("appendix_d", "tracks"), doc="tuning case"
+    ),
+    "tracks": Field(
+        (list,),
+        default=None,
+        item_types=(str,),
+        doc="case 'tracks': road-test configs (full_vehicle_road_test), from this folder",
+    ),
+    "pareto_weights": Field(
+        (list,),
+        default=None,
+        item_types=(list,),
+        doc="case 'tracks': one weight per track per weighting (default: equal, then each "
+        "track 4x)",
+    ),
     "duration_s": duration_field(20.0),
     "tuning_seeds": Field((int,), default=5, lo=1, hi=32, doc="roads the optimiser sees"),
     "tuning_seed": Field((int,), default=100, lo=0, doc="first tuning road seed"),
@@ -109,7 +133,9 @@ TUNING_SCHEMA = {
 DEFAULT_START = {"rho": SECTION34_MIXED_RULE["rho"], "mu": SECTION34_MIXED_RULE["mu"]}
 
 
-def _space(cfg: dict, source: str, controller_type: str) -> TuningSpace:
+def tuning_space(cfg: dict, source: str, controller_type: str) -> TuningSpace:
+    """The :class:`TuningSpace` of the config's ``start`` and ``bounds`` (errors name
+    the file and key)."""
     start = cfg["start"] if cfg["start"] is not None else DEFAULT_START
     bounds = cfg["bounds"] or {}
     for table, d in (("start", start), ("bounds", bounds)):
@@ -155,7 +181,8 @@ def _roads(cfg: dict, source: str, first: int, n: int) -> list:
         raise ConfigError(f"{source}: {exc}") from exc
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
+    """The project's git commit (``"unknown"`` outside a checkout)."""
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],
@@ -169,7 +196,8 @@ def _git_commit() -> str:
     return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
-def _config_hash(source: str) -> str:
+def config_hash(source: str) -> str:
+    """SHA-256 of the config file's bytes (``"unknown"`` if unreadable)."""
     try:
         return hashlib.sha256(Path(source).read_bytes()).hexdigest()
     except OSError:
@@ -194,7 +222,7 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
     """The problem of a validated ``tuning`` config (errors name the file and key)."""
     veh, _ = build_full_vehicle(cfg, source)
     sim, table = cfg["simulation"], appendix_d_table(cfg, source)
-    space = _space(cfg, source, table["type"])
+    space = tuning_space(cfg, source, table["type"])
     objective = _objective(cfg, source)
     tune_ids = tuple(range(cfg["tuning_seed"], cfg["tuning_seed"] + cfg["tuning_seeds"]))
     eval_ids = tuple(range(cfg["eval_seed"], cfg["eval_seed"] + cfg["eval_seeds"]))
@@ -242,6 +270,10 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
 @register_kind("tuning", TUNING_SCHEMA)
 def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Tune rho/mu (and any other free parameter) of the mixed rule by gradients."""
+    if cfg["case"] == "tracks":
+        from experiments.tuning_tracks import run_tracks
+
+        return run_tracks(cfg, source, out_dir)
     t_all = time.perf_counter()
     setup = build_tuning(cfg, source)
     prob, start, T, E = setup.problem, setup.start, setup.tuning_roads, setup.eval_roads
@@ -342,8 +374,8 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "message": res.message,
         },
         "config": source,
-        "config_sha256": _config_hash(source),
-        "git_commit": _git_commit(),
+        "config_sha256": config_hash(source),
+        "git_commit": git_commit(),
     }
     write_json(out_dir / "gains.json", gains)
     write_json(
