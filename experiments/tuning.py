@@ -12,6 +12,9 @@ its minimum on the evaluation seeds the best any grid point does there. Both cou
 closed-loop simulations are reported. The run writes ``gains.json`` (values, bounds,
 objective on tuning and evaluation seeds, roads, config hash, git commit), which any
 ``[[controllers]]`` table loads with ``from_gains = "path"``.
+
+``case = "tracks"`` (:mod:`experiments.tuning_tracks`) tunes the combined controller
+jointly over road-test tracks (Tables 7-10) against sky-hook instead.
 """
 
 from __future__ import annotations
