@@ -278,9 +278,10 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
             return program, ctrl, None, params
         veh, passive = build_full_vehicle(config, source)
         params = passive if table.get("damper") == "passive" else veh
-        ctx = BuildContext("full_vehicle", params, source, where, rate)
+        lqr = table["type"] == "clipped_lqr"  # state feedback: no estimator
+        ctx = BuildContext("full_vehicle", params, source, where, rate, state_feedback=lqr)
         ctrl = build_controller(table, ctx)
-        est = _estimator(config, params, source)
+        est = None if lqr else _estimator(config, params, source)
         program = full_vehicle_program(ctrl, est, params, prefix, precision, rate)
         return program, ctrl, est, params
     except (ExportError, ParameterError) as exc:

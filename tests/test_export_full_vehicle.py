@@ -29,6 +29,8 @@ from design.export import (
     record_observations,
 )
 from design.export.harness import GCC_FLAGS, CController, c_inputs
+from design.lqr import clipped_lqr
+from design.semiactive import force_interval
 from estimation.baseline import PaperEstimator
 from estimation.full_vehicle_kf import full_vehicle_kalman
 from experiments.cli import parse_config
@@ -41,6 +43,7 @@ from workbench.controllers import skyhook_on
 from workbench.full_vehicle import FullVehicle
 from workbench.host import simulate_host
 from workbench.sensors import SensorSpec
+from workbench.simulate import FullStateObserver
 from workbench.tracks import four_wheel_road, make_track
 
 pytestmark = pytest.mark.skipif(
@@ -288,3 +291,87 @@ def test_cli_exports_the_paper_controller_with_the_kalman_filter(tmp_path):
     again = tmp_path / "again"
     assert main(["export", str(out / "mixed_kf.json"), "--out", str(again)]) == 0
     assert (again / "mixed_kf.c").read_text() == (out / "mixed_kf.c").read_text()
+
+
+# -- (c) on the full vehicle: the clipped LQR on the plant state and the road -------------
+LQR_WEIGHTS = {"body_acc": 1.0, "suspension_travel": 100.0, "tyre_load": 1e-6}
+
+
+@pytest.fixture(scope="module")
+def lqr_setup(setup):
+    """The full vehicle's clipped LQR (the config type's default weights), the plant
+    state and road along the recorded runs, and both builds compiled once."""
+    veh = setup["veh"]
+    lqr = clipped_lqr(FullVehicle.for_params(veh), veh, weights=LQR_WEIGHTS, force_weight=1e-8)
+    states = {
+        name: record_observations(
+            setup["plant"], veh, FullStateObserver(), run["traj"], run["road"], run["key"]
+        )
+        for name, run in setup["runs"].items()
+    }
+    modules = {
+        p: compile_program(full_vehicle_program(lqr, None, veh, f"fv_lqr_{p[-2:]}", p))
+        for p in ("float64", "float32")
+    }
+    return {"lqr": lqr, "states": states, "modules": modules}
+
+
+@pytest.mark.parametrize("road", ["iso_b", "torture_pits"])
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_clipped_lqr_replay_matches_jax(setup, lqr_setup, road, precision):
+    """Issue 13 item c (full vehicle): decisions (inside, at a limit, flat) identical on
+    99.9 % of the steps, each differing one within float32 rounding of a limit, and the
+    currents within 1e-4 A (float64) / 1e-3 A (float32)."""
+    lqr, obs = lqr_setup["lqr"], lqr_setup["states"][road]
+    veh, plant = setup["veh"], lqr.plant
+    u_ref = np.asarray(jax.vmap(lambda o: lqr.step((), o, None)[1])(obs), dtype=float)
+    out = lqr_setup["modules"][precision].run(c_inputs("full_vehicle", obs))
+    # the reference's decision: where the unclipped current falls against the limits
+    x, road_m = np.asarray(obs.x), np.asarray(obs.road)
+    xs = np.asarray(lqr.x_rest)[None, :] + road_m @ np.asarray(lqr.sens).T
+    f_eq = np.asarray(jax.vmap(lambda v: plant.damper_force(v, veh))(xs))
+    gain = np.asarray(lqr.gain)
+    force = f_eq - (x[:, :14] - xs[:, :14]) @ gain.T
+    fi = jax.vmap(lambda v: force_interval(plant, veh, v))(obs.x)
+    f0, f1 = np.asarray(fi.at_i_min), np.asarray(fi.at_i_max)
+    lo, hi = float(np.ravel(veh.damper.i_min)[0]), float(np.ravel(veh.damper.i_max)[0])
+    slope = (f1 - f0) / (hi - lo)
+    flat = np.abs(slope) <= 1e-12 * (1.0 + np.abs(f0))
+    raw = lo + (force - f0) / np.where(flat, 1.0, slope)
+    clip = np.where(flat, 3, np.where(raw < lo, 1, np.where(raw > hi, 2, 0)))
+    np.testing.assert_allclose(np.where(flat, lo, np.clip(raw, lo, hi)), u_ref, atol=1e-9)
+    same = out["clip"] == clip
+    assert same.all(axis=1).mean() >= 0.999
+    # a differing decision lies within float32 rounding of a limit: the force's terms
+    # rounded, divided by the slope
+    ag = np.abs(gain)
+    terms = np.abs(f_eq) + np.abs(x[:, :14]) @ ag.T + np.abs(xs[:, :14]) @ ag.T
+    bound = 32 * EPS32 * (terms + np.abs(f0) + np.abs(f1)) / np.abs(np.where(flat, 1.0, slope))
+    dist = np.minimum(np.abs(raw - lo), np.abs(raw - hi))
+    assert np.all(dist[~same] <= bound[~same])
+    if precision == "float64":
+        assert same.all()
+    assert np.max(np.abs(out["current_a"] - u_ref)[same]) <= TOL_CURRENT_A[precision]
+    assert np.bincount(clip.ravel(), minlength=3)[:3].min() > 100  # inside, both limits
+
+
+def test_clipped_lqr_closed_loop_on_c(setup, lqr_setup):
+    """Issue 13 Done-when 2 for (c) on the full vehicle: the float32 C in the host loop
+    against the JAX law there, 2 s of the torture track, metrics within 0.5 %."""
+    run = setup["runs"]["torture_pits"]
+    module = lqr_setup["modules"]["float32"]
+    runs = {
+        name: simulate_host(
+            setup["plant"], setup["veh"], ctrl, run["road"], 2.0, observer=FullStateObserver()
+        ).trajectory
+        for name, ctrl in (
+            ("c", CController(module, "full_vehicle")),
+            ("jax", lqr_setup["lqr"]),
+        )
+    }
+    ref = trajectory_metrics({k: np.asarray(v) for k, v in runs["jax"].signals.items()})
+    got = trajectory_metrics({k: np.asarray(v) for k, v in runs["c"].signals.items()})
+    assert ref["rms_body_acc"] > 0.1
+    for name, value in ref.items():
+        if abs(value) > 1e-9:
+            assert abs(got[name] - value) <= 5e-3 * abs(value), (name, got[name], value)

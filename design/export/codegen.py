@@ -69,7 +69,7 @@ EXPORTABLE = {
         "fuzzy",
         "clipped_lqr",
     ),
-    "full_vehicle": ("passive", "skyhook", "mixed"),
+    "full_vehicle": ("passive", "skyhook", "mixed", "clipped_lqr"),
 }
 ESTIMATORS = ("paper", "kalman")
 PREFIX_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,30}")
@@ -510,7 +510,7 @@ def _lqr_program(ctrl: ClippedLQR, prefix: str, precision: str, rate_hz: float) 
     if not isinstance(ctrl.plant, QuarterCar):
         raise ExportError(
             f"ClippedLQR.plant = {type(ctrl.plant).__name__} does not export; allowed: "
-            "QuarterCar (the full vehicle's clipped LQR is not exported)"
+            "QuarterCar (the full vehicle's goes through full_vehicle_program)"
         )
     d = ctrl.params.damper
     gain = np.asarray(ctrl.gain, dtype=float).reshape(-1)
@@ -563,6 +563,141 @@ def _lqr_program(ctrl: ClippedLQR, prefix: str, precision: str, rate_hz: float) 
         init_body=_indent("s->n_steps = 0u;\n"),
         step_body=_indent(_LQR_STEP + "s->n_steps++;\n"),
         helpers=_LQR_HELPERS,
+        gains=gains,
+    )
+
+
+_FV_LQR_INPUTS = (
+    CField(
+        "x_plant",
+        22,
+        doc="plant state (FullVehicle.state_names; SI units: m, rad, m/s, rad/s, "
+        "Bouc-Wen z, A); only x[0..17] is read",
+    ),
+    CField("road_m", 4, doc="road height under each tyre (FL, FR, RL, RR)"),
+)
+
+_FV_LQR_STEP = """/* static equilibrium on the road, then the LQR force on the deviation from it */
+const {R} *x = in->x_plant;
+{R} xs[22], dx[14], f_eq, force, f0, f1, slope, raw, acc;
+int i, j;
+for (i = 0; i < 22; ++i) {
+    acc = {C}_X_REST[i];
+    for (j = 0; j < 4; ++j) {
+        acc += {C}_SENS_PER_M[i][j] * in->road_m[j];
+    }
+    xs[i] = acc;
+}
+for (i = 0; i < 14; ++i) {
+    dx[i] = x[i] - xs[i];
+}
+for (j = 0; j < 4; ++j) {
+    f_eq = corner_force(xs, j, xs[18 + j]);
+    force = f_eq;
+    for (i = 0; i < 14; ++i) {
+        force -= {C}_GAIN[j][i] * dx[i];
+    }
+    /* the current whose force comes closest: the affine law in I, clipped */
+    f0 = corner_force(x, j, {C}_I_MIN_A);
+    f1 = corner_force(x, j, {C}_I_MAX_A);
+    slope = ({C}_I_MAX_A > {C}_I_MIN_A) ? (f1 - f0) / ({C}_I_MAX_A - {C}_I_MIN_A) : ZERO;
+    out->force_n[j] = force;
+    if (ABS(slope) <= {C}_FLAT * (ONE + ABS(f0))) {
+        out->clip[j] = 3u;
+        out->current_a[j] = {C}_I_MIN_A;
+    } else {
+        raw = {C}_I_MIN_A + (force - f0) / slope;
+        out->clip[j] = raw < {C}_I_MIN_A ? 1u : (raw > {C}_I_MAX_A ? 2u : 0u);
+        out->current_a[j] = raw < {C}_I_MIN_A ? {C}_I_MIN_A
+            : (raw > {C}_I_MAX_A ? {C}_I_MAX_A : raw);
+    }
+}
+"""
+
+_FV_LQR_HELPERS = """
+/* Force [N] of damper j, eq. (1)-(3), at the plant state x with coil current i [A]. */
+static {R} corner_force(const {R} *x, int j, {R} i)
+{
+    const {R} z_s = x[0] + {C}_PITCH_LEVERS_M[j] * x[1] + {C}_ROLL_LEVERS_M[j] * x[2];
+    const {R} v_s = x[7] + {C}_PITCH_LEVERS_M[j] * x[8] + {C}_ROLL_LEVERS_M[j] * x[9];
+    const {R} c = {C}_C1_NS_PER_M_A * i + {C}_C0_NS_PER_M;
+    const {R} k = {C}_K1_N_PER_M_A * i + {C}_K0_N_PER_M;
+    return c * (v_s - x[10 + j]) + k * (z_s - x[3 + j])
+        + ({C}_ALPHA_N + {C}_ALPHA1_N_PER_A * i) * x[14 + j];
+}
+"""
+
+
+def _fv_lqr_program(ctrl: ClippedLQR, prefix: str, precision: str, rate_hz: float) -> CProgram:
+    """The clipped LQR of the full vehicle (:class:`design.lqr.ClippedLQR` on
+    :class:`workbench.full_vehicle.FullVehicle`): inputs the plant state and the road
+    under the four tyres, outputs the four currents [A]."""
+    from workbench.full_vehicle import FullVehicle
+
+    if not isinstance(ctrl.plant, FullVehicle):
+        raise ExportError(
+            f"ClippedLQR.plant = {type(ctrl.plant).__name__} does not export on the full "
+            "vehicle; allowed: FullVehicle"
+        )
+    params = ctrl.params
+    d = params.damper
+    gain = np.asarray(ctrl.gain, dtype=float)
+    x_rest = np.asarray(ctrl.x_rest, dtype=float)
+    sens = np.asarray(ctrl.sens, dtype=float)
+    shapes = {"gain": (4, 14), "x_rest": (22,), "sens": (22, 4)}
+    for name, arr in (("gain", gain), ("x_rest", x_rest), ("sens", sens)):
+        if arr.shape != shapes[name]:
+            raise ExportError(f"ClippedLQR.{name} has shape {arr.shape}; allowed: {shapes[name]}")
+        if not np.all(np.isfinite(arr)):
+            raise ExportError(f"ClippedLQR.{name} = {arr.tolist()} is not finite")
+    lo = _number("ClippedLQR", "damper.i_min", d.i_min, *CURRENT_RANGE_A)
+    hi = _number("ClippedLQR", "damper.i_max", d.i_max, *CURRENT_RANGE_A)
+    if lo > hi:
+        raise ExportError(f"ClippedLQR.damper.i_min = {lo} A exceeds i_max = {hi} A")
+    scal = {
+        "C0_NS_PER_M": d.c0,
+        "C1_NS_PER_M_A": d.c1,
+        "K0_N_PER_M": d.k0,
+        "K1_N_PER_M_A": d.k1,
+        "ALPHA_N": d.alpha,
+        "ALPHA1_N_PER_A": d.alpha1,
+    }
+    a = np.asarray(params.pitch_levers, dtype=float)
+    b = np.asarray(params.roll_levers, dtype=float)
+    consts = [
+        Constant("GAIN", gain, "LQR gain on x[0..13] - static [N/m, N/rad, N s/m, N s/rad]"),
+        Constant("X_REST", x_rest, "static equilibrium on a level road at 0 (plant state)"),
+        Constant("SENS_PER_M", sens, "its change per metre of road height at each tyre"),
+        Constant("PITCH_LEVERS_M", a, "a_i: body displacement per pitch angle at each corner"),
+        Constant("ROLL_LEVERS_M", b, "b_i: body displacement per roll angle at each corner"),
+        Constant("I_MIN_A", lo, "damper current limits [A]"),
+        Constant("I_MAX_A", hi),
+        Constant("FLAT", 1e-12, "relative slope below which the force ignores the current"),
+        *(Constant(k, _number("ClippedLQR", k.lower(), v, -1e12, 1e12)) for k, v in scal.items()),
+    ]
+    gains = {
+        "law": "clipped_lqr",
+        "i_min_a": lo,
+        "i_max_a": hi,
+        "gain": gain.tolist(),
+        **{k.lower(): _number("ClippedLQR", k.lower(), v, -1e12, 1e12) for k, v in scal.items()},
+    }
+    return CProgram(
+        prefix=prefix,
+        precision=precision,
+        law="full-vehicle clipped LQR",
+        rate_hz=float(rate_hz),
+        inputs=_FV_LQR_INPUTS,
+        outputs=(
+            CField("current_a", 4, doc="current commands (FL, FR, RL, RR)"),
+            CField("force_n", 4, doc="LQR forces before the dampers' limits"),
+            CField("clip", 4, ctype="uint8_t", doc="0 inside, 1 at I_min, 2 at I_max, 3 flat"),
+        ),
+        state=_QC_STATE,
+        constants=tuple(consts),
+        init_body=_indent("s->n_steps = 0u;\n"),
+        step_body=_indent(_FV_LQR_STEP + "s->n_steps++;\n"),
+        helpers=_FV_LQR_HELPERS,
         gains=gains,
     )
 
@@ -978,11 +1113,13 @@ def full_vehicle_program(
 
     Parameters
     ----------
-    ctrl : CornerSkyHook, MixedController or Passive
+    ctrl : CornerSkyHook, MixedController, Passive or design.lqr.ClippedLQR
         The rule (gains in SI units).
-    estimator : estimation.baseline.PaperEstimator or estimation.full_vehicle_kf.FullVehicleKalman
-        The paper's integrate-and-filter estimator, or the Kalman filter built with
-        ``gain_schedule_s = 0`` (the DARE gain only).
+    estimator : PaperEstimator, FullVehicleKalman or None
+        The paper's integrate-and-filter estimator (estimation.baseline), or the Kalman
+        filter (estimation.full_vehicle_kf) built with
+        ``gain_schedule_s = 0`` (the DARE gain only); ``None`` with the clipped LQR,
+        which reads the plant state and the road.
     params : workbench.full_vehicle.FullVehicleParams
         The vehicle (corner levers of the estimator).
     prefix, precision, rate_hz : the C names' prefix, ``"float32"`` or ``"float64"``,
@@ -994,6 +1131,13 @@ def full_vehicle_program(
 
     _check_prefix(prefix)
     _check_precision(precision)
+    if isinstance(ctrl, ClippedLQR):
+        if estimator is not None:
+            raise ExportError(
+                f"estimator = {type(estimator).__name__} with ClippedLQR; allowed: None (the "
+                "clipped LQR feeds back the plant state and the road, no estimator)"
+            )
+        return _fv_lqr_program(ctrl, prefix, precision, rate_hz)
     law = full_vehicle_law(ctrl)
     helpers = ""
     if isinstance(estimator, PaperEstimator):

@@ -293,6 +293,8 @@ def c_inputs(plant_kind: str, obs, measurement: str = "lowpass") -> dict[str, np
             "z_bw": x[..., 4],
             "road_m": np.asarray(obs.road).reshape(x.shape[:-1]),
         }
+    if hasattr(obs, "x"):  # the full vehicle's StateObs: state feedback
+        return {"x_plant": np.asarray(obs.x), "road_m": np.asarray(obs.road)}
     if plant_kind == "quarter_car":
         return {
             "v_s_m_per_s": np.asarray(obs.v_s),
