@@ -47,6 +47,7 @@ __all__ = [
     "MeasurementObserver",
     "SensorSample",
     "compile_program",
+    "driver_source",
     "find_gcc",
     "record_observations",
 ]
@@ -69,7 +70,8 @@ def _struct(program: CProgram, name: str, fields) -> type[ctypes.Structure]:
     return type(f"{program.prefix}_{name}", (ctypes.Structure,), {"_fields_": members})
 
 
-def _driver(program: CProgram) -> str:
+def driver_source(program: CProgram) -> str:
+    """C text of ``NAME_run``: the step over an array of inputs (for ctypes)."""
     p = program.prefix
     return f"""#include <stdint.h>
 #include "{p}.h"
@@ -198,7 +200,7 @@ def compile_program(
     p = program.prefix
     (folder / f"{p}.h").write_text(program.header(provenance or {"source": "harness"}))
     (folder / f"{p}.c").write_text(program.source())
-    (folder / f"{p}_driver.c").write_text(_driver(program))
+    (folder / f"{p}_driver.c").write_text(driver_source(program))
     flags = [*GCC_FLAGS, "-fPIC"]
     _gcc(gcc, [*flags, "-c", f"{p}.c", "-o", f"{p}.o"], folder)
     _gcc(gcc, [*flags, "-c", f"{p}_driver.c", "-o", f"{p}_driver.o"], folder)
@@ -292,6 +294,8 @@ def c_inputs(plant_kind: str, obs, measurement: str = "lowpass") -> dict[str, np
             "v_u_m_per_s": x[..., 3],
             "z_bw": x[..., 4],
             "road_m": np.asarray(obs.road).reshape(x.shape[:-1]),
+            # the QP-MPC export reads the whole state (design.export.mpc)
+            "x_plant": x,
         }
     if hasattr(obs, "x"):  # the full vehicle's StateObs: state feedback
         return {"x_plant": np.asarray(obs.x), "road_m": np.asarray(obs.road)}
@@ -332,7 +336,7 @@ class CController(HostController):
         self.plant_kind = plant_kind
         # the clipped LQR feeds back the plant state (workbench.simulate.FullStateObserver)
         self.observation = (
-            "state" if module.program.gains.get("law") == "clipped_lqr" else "signals"
+            "state" if module.program.gains.get("law") in ("clipped_lqr", "qp_mpc") else "signals"
         )
         # the Kalman filter reads the raw samples, the paper's estimator the low-passed
         kalman = module.program.gains.get("estimator") == "kalman"
@@ -346,7 +350,7 @@ class CController(HostController):
         out = self.module.step(state["c"], c_inputs(self.plant_kind, obs, self.measurement))
         state["steps"] += 1
         u = out["current_a"]
-        return state, (float(u) if self.plant_kind == "quarter_car" else np.asarray(u))
+        return state, (float(np.ravel(u)[0]) if self.plant_kind == "quarter_car" else np.asarray(u))
 
     def stats(self, state) -> dict[str, float]:
         return {"steps": float(state["steps"])}
