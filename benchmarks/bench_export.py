@@ -153,6 +153,40 @@ def main() -> None:
             f"{'(b) quarter-car sky-hook':44s} {precision:8s} {per_step * 1e6:8.3f} "
             f"{size['text'] + size['data']:12d}"
         )
+    # (d) the QP-MPC through OSQP's generated solver, on the quarter car's plant state
+    # and road along a 20 s sky-hook run of the torture track's left track
+    from design.export.mpc import compile_mpc
+    from design.mpc import qp_mpc
+    from workbench.quarter_car import CALIBRATED, QuarterCar
+    from workbench.roads import SampledRoad
+    from workbench.simulate import FullStateObserver
+
+    qc = QuarterCar()
+    pits = SampledRoad(np.asarray(road.values)[:, 0], 0.0005)
+    qc_traj = simulate(qc, CALIBRATED, SkyHook(), pits, DURATION_S)
+    qc_state = record_observations(qc, CALIBRATED, FullStateObserver(), qc_traj, pits)
+    mpc = qp_mpc(
+        qc, CALIBRATED, weights={"body_acc": 1.0}, force_weight=1e-7, horizon=20, solver="osqp"
+    )
+    module = compile_mpc(mpc, "bench_mpc")
+    inputs = {
+        k: v for k, v in c_inputs("quarter_car", qc_state).items() if k in ("x_plant", "road_m")
+    }
+    per_step = _c_per_step(module, inputs, max(3, args.repeats // 10))
+    iters = module.run(inputs)["iterations"]
+    print(
+        f"{'(d) quarter-car QP-MPC N=20, OSQP generated':44s} {'float64':8s} "
+        f"{per_step * 1e6:8.3f} {'':>12s} (median OSQP iterations {np.median(iters):.0f})"
+    )
+    state = mpc.init(qc, CALIBRATED)
+    obs = jax.tree_util.tree_map(np.asarray, qc_state)
+    times = []
+    for k in range(obs.x.shape[0]):
+        t0 = time.perf_counter()
+        state, _ = mpc.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
+        times.append(time.perf_counter() - t0)
+    py_step = statistics.median(times)
+    print(f"{'  Python QPMPC step (osqp), median':44s} {'float64':8s} {py_step * 1e6:8.3f}")
     print("target: (a) at most 2 us per step; (a) with the Kalman filter at most 8192 B")
 
 

@@ -5,7 +5,8 @@ estimator) into a :class:`~design.export.codegen.CProgram`: the gains as constan
 and the step as C text, emitted as ``NAME.h`` / ``NAME.c``.
 :mod:`design.export.harness` compiles a program with gcc, loads it with ``ctypes``,
 steps it on recorded inputs, and runs it as a :class:`workbench.host.HostController`
-inside the simulator's host loop. docs/export.md describes the generated API.
+inside the simulator's host loop. :mod:`design.export.mpc` exports the QP-MPC through
+OSQP's own code generation. docs/export.md describes the generated API.
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ from design.export.harness import (
     find_gcc,
     record_observations,
 )
+from design.export.mpc import OSQP_FLAGS, compile_mpc, mpc_program
 
 __all__ = [
     "EXPORTABLE",
+    "OSQP_FLAGS",
     "CController",
     "CModule",
     "CProgram",
@@ -42,9 +45,11 @@ __all__ = [
     "MeasurementObserver",
     "QuarterCarLaw",
     "SensorSample",
+    "compile_mpc",
     "compile_program",
     "find_gcc",
     "full_vehicle_program",
+    "mpc_program",
     "quarter_car_program",
     "record_observations",
 ]
