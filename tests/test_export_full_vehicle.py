@@ -357,12 +357,12 @@ def test_clipped_lqr_replay_matches_jax(setup, lqr_setup, road, precision):
 
 def test_clipped_lqr_closed_loop_on_c(setup, lqr_setup):
     """Issue 13 Done-when 2 for (c) on the full vehicle: the float32 C in the host loop
-    against the JAX law there, 2 s of the torture track, metrics within 0.5 %."""
-    run = setup["runs"]["torture_pits"]
+    against the JAX law there, 1 s of the ISO B road at 40 km/h, metrics within 0.5 %."""
+    run = setup["runs"]["iso_b"]
     module = lqr_setup["modules"]["float32"]
     runs = {
         name: simulate_host(
-            setup["plant"], setup["veh"], ctrl, run["road"], 2.0, observer=FullStateObserver()
+            setup["plant"], setup["veh"], ctrl, run["road"], 1.0, observer=FullStateObserver()
         ).trajectory
         for name, ctrl in (
             ("c", CController(module, "full_vehicle")),

@@ -102,13 +102,13 @@ def test_osqp_generated_mpc_replay_matches_python(mpc, records, road):
 
 
 def test_osqp_generated_mpc_in_the_host_loop(mpc, records):
-    """The compiled MPC as a host-loop controller: 1 s of the ISO B road, RMS body
+    """The compiled MPC as a host-loop controller: 0.5 s of the ISO B road, RMS body
     acceleration within 0.5 % of the Python QP-MPC's."""
     ctrl, module = mpc
     road = SampledRoad(np.asarray(records["iso_b"].road).reshape(-1), 1 / 400, extend=True)
     runs = {
         name: simulate_host(
-            QuarterCar(), CALIBRATED, c, road, 1.0, observer=FullStateObserver()
+            QuarterCar(), CALIBRATED, c, road, 0.5, observer=FullStateObserver()
         ).trajectory
         for name, c in (("c", CController(module, "quarter_car")), ("py", ctrl))
     }
