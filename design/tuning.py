@@ -360,21 +360,15 @@ def _value_and_derivative(f, mode: str):
 
 
 @eqx.filter_jit
-def _value_and_grad(setup, args, u, scale, roads):
-    def one(u_, r):
-        f = lambda x: _smooth_one(setup, args, x, scale, r)  # noqa: E731
-        return _value_and_derivative(f, setup.gradient)(u_)
+def _value_and_grad(loss_one, setup, args, x, scale, roads):
+    """Per road: ``loss_one`` (``_smooth_one`` on unconstrained ``x``, or ``_smooth_at``
+    on the values themselves) and its derivative in ``x``."""
 
-    return jax.vmap(one, in_axes=(None, 0))(u, roads)
+    def one(x_, r):
+        f = lambda y: loss_one(setup, args, y, scale, r)  # noqa: E731
+        return _value_and_derivative(f, setup.gradient)(x_)
 
-
-@eqx.filter_jit
-def _value_and_grad_at(setup, args, values, scale, roads):
-    def one(v, r):
-        f = lambda x: _smooth_at(setup, args, x, scale, r)  # noqa: E731
-        return _value_and_derivative(f, setup.gradient)(v)
-
-    return jax.vmap(one, in_axes=(None, 0))(values, roads)
+    return jax.vmap(one, in_axes=(None, 0))(x, roads)
 
 
 @eqx.filter_jit
@@ -538,7 +532,7 @@ class ClosedLoopProblem:
         ``u`` (reverse mode, per road) and the standard error of that mean gradient over
         the roads (0 for one road)."""
         u, s = jnp.asarray(u, float), jnp.asarray(scale, float)
-        return self._count(*_value_and_grad(self._setup(), self._args(), u, s, roads))
+        return self._count(*_value_and_grad(_smooth_one, self._setup(), self._args(), u, s, roads))
 
     def value_and_grad_at(
         self, values: Sequence[float], scale: float, roads: Any
@@ -546,7 +540,7 @@ class ClosedLoopProblem:
         """As :meth:`value_and_grad`, in the parameters' own coordinates (config units;
         bounds included, no transform): for box-constrained optimisers."""
         v, s = jnp.asarray(values, float), jnp.asarray(scale, float)
-        return self._count(*_value_and_grad_at(self._setup(), self._args(), v, s, roads))
+        return self._count(*_value_and_grad(_smooth_at, self._setup(), self._args(), v, s, roads))
 
     def smooth_values(self, u: Sequence[float], scale: float, roads: Any) -> np.ndarray:
         """Smooth objective per road at the unconstrained ``u`` (forward only)."""

@@ -296,19 +296,10 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
 def _estimator(config: dict, params, source: str):
     from estimation.baseline import PaperEstimator
     from estimation.full_vehicle_kf import full_vehicle_kalman
-    from workbench.sensors import SensorSpec
+    from experiments.full_vehicle import sensor_spec
 
     s = config["sensors"]
-    spec = SensorSpec(
-        rate_hz=s["rate_hz"],
-        lowpass_hz=s["lowpass_hz"],
-        acc_noise_std=s["acc_noise_ms2"],
-        acc_bias=s["acc_bias_ms2"],
-        imu_acc_noise_std=s["imu_acc_noise_ms2"],
-        imu_acc_bias=s["imu_acc_bias_ms2"],
-        angle_noise_std=math.radians(s["angle_noise_deg"]),
-        angle_bias=math.radians(s["angle_bias_deg"]),
-    )
+    spec = sensor_spec(s)
     if float(s["rate_hz"]) != float(config["simulation"]["control_rate_hz"]):
         raise ConfigError(
             f"{source}: key 'sensors.rate_hz' = {s['rate_hz']!r} differs from "

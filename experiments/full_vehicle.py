@@ -71,6 +71,7 @@ __all__ = [
     "band_rms",
     "run_appendix_d",
     "run_road_test",
+    "sensor_spec",
     "simulate_road_test",
     "trajectory_metrics",
 ]
@@ -162,6 +163,21 @@ def build_track(tcfg: dict, source: str):
         raise ConfigError(f"{source}: [track]: {exc}") from exc
 
 
+def sensor_spec(s: dict) -> SensorSpec:
+    """The :class:`workbench.sensors.SensorSpec` of a validated ``[sensors]`` table (SI
+    inside; degrees at the config edge)."""
+    return SensorSpec(
+        rate_hz=s["rate_hz"],
+        lowpass_hz=s["lowpass_hz"],
+        acc_noise_std=s["acc_noise_ms2"],
+        acc_bias=s["acc_bias_ms2"],
+        imu_acc_noise_std=s["imu_acc_noise_ms2"],
+        imu_acc_bias=s["imu_acc_bias_ms2"],
+        angle_noise_std=math.radians(s["angle_noise_deg"]),
+        angle_bias=math.radians(s["angle_bias_deg"]),
+    )
+
+
 def build_observer(cfg: dict, source: str) -> tuple[Any, float]:
     s, sim = cfg["sensors"], cfg["simulation"]
     try:
@@ -169,16 +185,7 @@ def build_observer(cfg: dict, source: str) -> tuple[Any, float]:
             check_rates(sim["control_rate_hz"], sim["control_rate_hz"])
             return None, sim["control_rate_hz"]
         check_rates(s["rate_hz"], sim["control_rate_hz"])
-        spec = SensorSpec(
-            rate_hz=s["rate_hz"],
-            lowpass_hz=s["lowpass_hz"],
-            acc_noise_std=s["acc_noise_ms2"],
-            acc_bias=s["acc_bias_ms2"],
-            imu_acc_noise_std=s["imu_acc_noise_ms2"],
-            imu_acc_bias=s["imu_acc_bias_ms2"],
-            angle_noise_std=math.radians(s["angle_noise_deg"]),
-            angle_bias=math.radians(s["angle_bias_deg"]),
-        )
+        spec = sensor_spec(s)
         est = PaperEstimator(rate_hz=s["rate_hz"], highpass_hz=s["integrator_highpass_hz"])
     except ParameterError as exc:
         raise ConfigError(

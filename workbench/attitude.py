@@ -70,6 +70,18 @@ def _check_currents(owner: str, i_min, i_max) -> None:
         raise ParameterError(f"{owner}.i_min = {lo} exceeds i_max = {hi}")
 
 
+def _check_mixed(owner: str, c) -> None:
+    """The invariants of the mixed rule's fields, shared by the exact law and its
+    surrogate."""
+    check_range(owner, "rho", c.rho, 0.0, 1.0)
+    check_range(owner, "mu", c.mu, 0.0, 1.0)
+    check_nonnegative(owner, "theta_threshold", c.theta_threshold)
+    check_nonnegative(owner, "phi_threshold", c.phi_threshold)
+    _check_currents(owner, c.i_min, c.i_max)
+    if c.eq7 not in EQ7_READINGS:
+        raise ParameterError(f"{owner}.eq7 = {c.eq7!r}; allowed: {', '.join(EQ7_READINGS)}")
+
+
 def corner_compressed(theta, phi, pitch_levers, roll_levers) -> jax.Array:
     """Which corners the body angles compress (4,) bool, by the arc-length rule."""
     p = pitch_levers * theta
@@ -206,14 +218,7 @@ class MixedController(Controller):
     eq7: str = eqx.field(static=True, default="principle")
 
     def __check_init__(self) -> None:
-        o = "MixedController"
-        check_range(o, "rho", self.rho, 0.0, 1.0)
-        check_range(o, "mu", self.mu, 0.0, 1.0)
-        check_nonnegative(o, "theta_threshold", self.theta_threshold)
-        check_nonnegative(o, "phi_threshold", self.phi_threshold)
-        _check_currents(o, self.i_min, self.i_max)
-        if self.eq7 not in EQ7_READINGS:
-            raise ParameterError(f"{o}.eq7 = {self.eq7!r}; allowed: {', '.join(EQ7_READINGS)}")
+        _check_mixed("MixedController", self)
 
     @classmethod
     def for_vehicle(cls, params: FullVehicleParams, **kw) -> MixedController:
@@ -343,15 +348,9 @@ class SmoothMixedController(Controller):
 
     def __check_init__(self) -> None:
         o = "SmoothMixedController"
-        check_range(o, "rho", self.rho, 0.0, 1.0)
-        check_range(o, "mu", self.mu, 0.0, 1.0)
-        check_nonnegative(o, "theta_threshold", self.theta_threshold)
-        check_nonnegative(o, "phi_threshold", self.phi_threshold)
-        _check_currents(o, self.i_min, self.i_max)
+        _check_mixed(o, self)
         for name in ("scale", "width_sky_m2_per_s2", "width_m_per_s", "width_m", "width_rad"):
             check_positive(o, name, getattr(self, name))
-        if self.eq7 not in EQ7_READINGS:
-            raise ParameterError(f"{o}.eq7 = {self.eq7!r}; allowed: {', '.join(EQ7_READINGS)}")
 
     @classmethod
     def from_exact(cls, ctrl: MixedController, **widths) -> SmoothMixedController:
