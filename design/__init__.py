@@ -6,7 +6,8 @@
   by :class:`workbench.simulate.FullStateObserver`);
 - :mod:`design.objective`: the cost ``J`` shared by the MPCs, the bound and the
   benchmark;
-- :mod:`design.mpc`: QP-MPC (OSQP, DAQP, ProxQP), both plants, in the host loop;
+- :mod:`design.mpc`: QP-MPC (OSQP, DAQP, ProxQP), both plants, in the host loop, and
+  its JAX twin (:mod:`design.boxqp`'s solver) inside the jitted loop;
 - :mod:`design.nmpc`: nonlinear MPC on CasADi (quarter car), in the host loop;
 - :mod:`design.bound`: the offline optimal bound (whole road known), by CasADi/IPOPT
   and by L-BFGS-B with JAX gradients.
@@ -25,6 +26,7 @@ from design.bound import (
     symbolic_period,
     symbolic_rhs,
 )
+from design.boxqp import BoxQPResult, box_qp
 from design.lqr import (
     ClippedLQR,
     LQRDesign,
@@ -33,7 +35,7 @@ from design.lqr import (
     lqr_design,
     output_weights,
 )
-from design.mpc import QP_SOLVERS, QPMPC, QPData, qp_mpc
+from design.mpc import QP_SOLVERS, QPMPC, QPData, QPMPCJax, qp_mpc, qp_mpc_jax
 from design.nmpc import NMPCState, NonlinearMPC, casadi_outputs, casadi_rhs, nonlinear_mpc
 from design.objective import COMFORT, check_weights, objective
 from design.semiactive import (
@@ -49,6 +51,7 @@ __all__ = [
     "QPMPC",
     "QP_SOLVERS",
     "BoundResult",
+    "BoxQPResult",
     "ClippedLQR",
     "CommandSequence",
     "ForceInterval",
@@ -56,8 +59,10 @@ __all__ = [
     "NMPCState",
     "NonlinearMPC",
     "QPData",
+    "QPMPCJax",
     "bound_casadi",
     "bound_jax",
+    "box_qp",
     "casadi_outputs",
     "casadi_rhs",
     "check_weights",
@@ -71,6 +76,7 @@ __all__ = [
     "objective",
     "output_weights",
     "qp_mpc",
+    "qp_mpc_jax",
     "sequence_cost",
     "stage_roads",
     "symbolic_period",

@@ -191,10 +191,17 @@ def _step_times(runs, run_s: float, base_s: float, n_steps: int) -> dict[str, fl
     return {"median_us": float(np.median(t) * 1e6), "p99_us": float(np.percentile(t, 99) * 1e6)}
 
 
-def _fallbacks(runs) -> float:
-    if runs is None:
+def _fallbacks(ctrl, traj, runs) -> float:
+    """Steps that used the safe law, over every run: the host runs' counters, or for a
+    traceable controller with ``stats`` its final state in each batched run."""
+    if runs is not None:
+        return float(sum(r.stats.get("fallbacks", 0.0) for r in runs))
+    stats, state = getattr(ctrl, "stats", None), traj.controller_state
+    if stats is None or state is None:
         return 0.0
-    return float(sum(r.stats.get("fallbacks", 0.0) for r in runs))
+    n = int(np.shape(traj.commands)[0])
+    run = lambda i: jax.tree_util.tree_map(lambda v: np.asarray(v)[i], state)  # noqa: E731
+    return float(sum(stats(run(i)).get("fallbacks", 0.0) for i in range(n)))
 
 
 def _qc_runs(cfg, source, controllers, seeds):
@@ -367,7 +374,7 @@ def run_control_benchmark(cfg: dict, source: str, out_dir: Path) -> ExperimentRe
             j = np.array([r["cost_j"] for r in rows])
             m["fraction_of_bound"] = float(np.mean((j_ref - j) / (j_ref - j_bound)))
             m["beats_bound_on_seeds"] = int(np.sum(j < j_bound * (1 - 1e-9)))
-        m["fallbacks"] = _fallbacks(results[name][1])
+        m["fallbacks"] = _fallbacks(controllers[name][0], *results[name][:2])
         metrics[name] = m
         _, runs, run_s = results[name]
         # baseline of an in-loop time: the reference's run when it too runs in the loop

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from design.lqr import clipped_lqr
-from design.mpc import QP_SOLVERS, qp_mpc
+from design.mpc import QP_SOLVERS, qp_mpc, qp_mpc_jax
 from design.nmpc import SOLVERS as NMPC_SOLVERS
 from design.nmpc import nonlinear_mpc
 from experiments.config import ConfigError, Field, Tagged
@@ -88,6 +88,11 @@ class ControllerType:
     schema: dict
     plants: tuple[str, ...]
     doc: str = ""
+    # what the controller built from the table's defaults is: "jit" (traceable, in the
+    # compiled loop) or "host" (workbench.host), and what it reads ("signals" or the
+    # plant "state"); the contract test checks both against the built controller
+    loop: str = "jit"
+    observation: str = "signals"
 
 
 _TYPES: dict[str, ControllerType] = {}
@@ -110,18 +115,30 @@ def register_controller(
     *,
     plants: tuple[str, ...] = PLANTS,
     doc: str = "",
+    loop: str = "jit",
+    observation: str = "signals",
 ):
     """Decorator: register ``build(c, ctx) -> controller`` as controller type ``name``.
 
     ``schema`` holds the type's own config keys (besides ``name`` and ``type``);
-    ``plants`` the plants it runs on. Registering a name again replaces the entry.
+    ``plants`` the plants it runs on; ``loop`` (``"jit"`` or ``"host"``) and
+    ``observation`` (``"signals"`` or ``"state"``) what the controller built from the
+    defaults is and reads. Registering a name again replaces the entry.
     """
     bad = [p for p in plants if p not in PLANTS]
     if bad:
         raise ValueError(f"register_controller({name!r}): unknown plants {bad}; allowed: {PLANTS}")
+    if loop not in ("jit", "host"):
+        raise ValueError(f"register_controller({name!r}): loop = {loop!r}; allowed: jit, host")
+    if observation not in ("signals", "state"):
+        raise ValueError(
+            f"register_controller({name!r}): observation = {observation!r}; allowed: signals, state"
+        )
 
     def deco(build):
-        _TYPES[name] = ControllerType(name, build, dict(schema or {}), tuple(plants), doc)
+        _TYPES[name] = ControllerType(
+            name, build, dict(schema or {}), tuple(plants), doc, loop, observation
+        )
         return build
 
     return deco
@@ -377,6 +394,7 @@ _LQR_DEFAULTS = {
     },
     doc="clipped-optimal LQR on the force model (design.lqr), fed the plant state; "
     "currents within the damper's limits",
+    observation="state",
 )
 def _clipped_lqr(c, ctx):
     weights = {v: c[k] for k, v in _LQR_WEIGHTS.items() if c[k] > 0.0}
@@ -408,23 +426,45 @@ _WEIGHT_FIELDS = {
         ),
         "horizon": Field((int,), default=20, lo=1, doc="prediction steps N"),
         "preview": Field((bool,), default=False, doc="the road ahead as a known disturbance"),
-        "solver": Field((str,), default="osqp", choices=QP_SOLVERS, doc="QP solver"),
+        "solver": Field(
+            (str,),
+            default="osqp",
+            choices=(*QP_SOLVERS, "jax"),
+            doc="QP solver: OSQP, DAQP or ProxQP in the host loop, or 'jax' (design.boxqp, "
+            "inside the jitted loop)",
+        ),
+        "jax_set_updates": Field(
+            (int,),
+            default=None,
+            lo=1,
+            doc="solver = 'jax' only: active-set updates per step before the sky-hook "
+            "fallback (default 20)",
+        ),
         "coil_lag": Field((bool,), default=True, doc="model the coil lag on the force"),
     },
-    doc="QP-MPC on the force model (design.mpc), fed the plant state; host loop",
+    doc="QP-MPC on the force model (design.mpc), fed the plant state; host loop, or the "
+    "jitted loop with solver = 'jax'",
+    loop="host",  # with the default solver, OSQP
+    observation="state",
 )
 def _qp_mpc(c, ctx):
-    return qp_mpc(
-        ctx.plant_model,
-        ctx.params,
-        weights=_weights(c),
-        force_weight=c["force_weight_per_n2"],
-        horizon=c["horizon"],
-        control_rate_hz=ctx.control_rate_hz,
-        preview=c["preview"],
-        solver=c["solver"],
-        coil_lag=c["coil_lag"],
-    )
+    opts = {
+        "weights": _weights(c),
+        "force_weight": c["force_weight_per_n2"],
+        "horizon": c["horizon"],
+        "control_rate_hz": ctx.control_rate_hz,
+        "preview": c["preview"],
+        "coil_lag": c["coil_lag"],
+    }
+    if c["solver"] == "jax":
+        n = 20 if c["jax_set_updates"] is None else c["jax_set_updates"]
+        return qp_mpc_jax(ctx.plant_model, ctx.params, iterations=n, **opts)
+    if c["jax_set_updates"] is not None:
+        raise ConfigError(
+            f"{ctx.source}: key '{ctx.where}.jax_set_updates' = {c['jax_set_updates']!r} "
+            f"applies only to solver = 'jax' (this table has solver = {c['solver']!r})"
+        )
+    return qp_mpc(ctx.plant_model, ctx.params, solver=c["solver"], **opts)
 
 
 _NMPC_WEIGHTS = {
@@ -453,6 +493,8 @@ _NMPC_WEIGHTS = {
     },
     plants=("quarter_car",),
     doc="nonlinear MPC on CasADi with the Bouc-Wen damper and coil lag (design.nmpc); host loop",
+    loop="host",
+    observation="state",
 )
 def _nmpc(c, ctx):
     return nonlinear_mpc(

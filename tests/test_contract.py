@@ -113,14 +113,26 @@ def _traceable(plant: str, type_name: str) -> bool:
 
 def _types(plant: str, observer: str | None = None, *, host: bool = False) -> list[str]:
     """Registered types of ``plant`` (that read what ``observer`` gives, when named):
-    the traceable ones, or with ``host`` those that run in the host loop."""
+    the traceable ones, or with ``host`` those that run in the host loop.
+
+    From the registry's declarations, so that collecting the tests builds no controller
+    (the model-based ones take seconds each); :func:`_check_declared` holds each test's
+    controller to its declaration."""
+    loop = "host" if host else "jit"
     names = sorted(
-        k for k, t in registered().items() if plant in t.plants and _traceable(plant, k) != host
-    )
+        k for k, t in registered().items() if plant in t.plants and t.loop == loop
+    )  # fmt: skip
     if observer is None:
         return names
     want = "state" if observer == "state" else "signals"
-    return [n for n in names if _observation(plant, n) == want]
+    return [n for n in names if registered()[n].observation == want]
+
+
+def _check_declared(plant: str, type_name: str) -> None:
+    """The controller built from the type's defaults is what its registration says."""
+    t = registered()[type_name]
+    assert _traceable(plant, type_name) == (t.loop == "jit"), (type_name, t.loop)
+    assert _observation(plant, type_name) == t.observation, (type_name, t.observation)
 
 
 def _controller(plant: str, type_name: str, **keys):
@@ -188,6 +200,7 @@ CASES = [
 
 @pytest.mark.parametrize(("plant", "controller", "observer"), CASES)
 def test_contract(plant, controller, observer):
+    _check_declared(plant, controller)
     names, (first, second), compiles = _batch(plant, observer)
     assert compiles == ["jit(_run)"], compiles  # one compile for both batches
     i = names.index(controller)
@@ -233,6 +246,7 @@ def test_host_contract(plant, controller):
     """Solver-based types (workbench.host): the host loop on two seeds with the full-state
     observer gives finite signals and currents within the limits, no fallbacks, and
     different runs for different roads; the runs are repeatable."""
+    _check_declared(plant, controller)
     p, params, road, _ = PLANTS[plant]
     runs = [
         simulate_host(

@@ -34,6 +34,10 @@ SHORT = [
     ),  # in loop, as sky-hook
     ("front_tyre_load_weights_per_n2 = [1e-6, 1e-5]", "front_tyre_load_weights_per_n2 = [1e-5]"),
     ("max_iter = 300", "max_iter = 40"),
+    (  # one set update per step: the JAX QP-MPC falls back on some steps, counted
+        'solver = "jax"\n\n[[controllers]]\nname = "QP-MPC preview (JAX)"',
+        'solver = "jax"\njax_set_updates = 1\n\n[[controllers]]\nname = "QP-MPC preview (JAX)"',
+    ),
 ]
 
 
@@ -62,14 +66,23 @@ def test_every_controller_and_the_bound_are_reported(short_run):
         "clipped LQR",
         "QP-MPC",
         "QP-MPC preview",
+        "QP-MPC (JAX)",
+        "QP-MPC preview (JAX)",
         "NMPC",
         "NMPC preview",
     ]
     for n in names:
         assert np.isfinite(metrics[n]["cost_j"]), n
         assert f"{n}.step_median_us" in timing
-    for n in ("QP-MPC", "QP-MPC preview"):
+    for n in ("QP-MPC", "QP-MPC preview", "QP-MPC preview (JAX)"):
         assert metrics[n]["fallbacks"] == 0, n
+    # the JAX twin with 20 set updates solves the DAQP QP-MPC's problems (design/boxqp.py)
+    for k in ("cost_j", "rms_body_acc", "rms_tyre_load"):
+        assert_allclose(metrics["QP-MPC preview (JAX)"][k], metrics["QP-MPC preview"][k], rtol=1e-9)
+    # one set update per step cannot settle every QP: the batched run counts the fallbacks
+    # from each run's final controller state
+    assert 1 <= metrics["QP-MPC (JAX)"]["fallbacks"] < 400
+    assert timing["QP-MPC (JAX).in_loop"] == 1.0
     for n in ("NMPC", "NMPC preview"):  # 400 solves; a rare failed one falls back
         assert metrics[n]["fallbacks"] <= 4, n
     assert metrics["bound"]["success_jax"] == 1
@@ -139,6 +152,14 @@ def test_fraction_of_the_bound_is_its_definition_and_no_controller_beats_the_bou
         (
             [('damper = "calibrated"\n', 'damper = "calibrated"\ni_min_a = 2.0\ni_max_a = 1.0\n')],
             ["i_min = 2.0 exceeds i_max = 1.0"],
+        ),
+        (
+            [('solver = "daqp"\npreview', 'solver = "daqp"\njax_set_updates = 5\npreview')],
+            ["controllers[7].jax_set_updates", "5", "solver = 'jax'"],
+        ),
+        (
+            [('solver = "jax"\n\n', 'solver = "jax"\njax_set_updates = 0\n\n')],
+            ["jax_set_updates", "0"],
         ),
     ],
 )

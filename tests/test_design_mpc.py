@@ -264,6 +264,9 @@ def test_jax_twin_falls_back_to_skyhook_when_its_sets_do_not_settle():
     run = simulate_host(plant, CALIBRATED, twin, _road(3, 0.2), 0.2, observer=FullStateObserver())
     assert run.stats["fallbacks"] >= 1
     assert np.all(np.isfinite(np.asarray(run.trajectory.commands)))
+    # the jitted loop returns the twin's final state: the same count as the host loop's
+    scan = simulate(plant, CALIBRATED, twin, _road(3, 0.2), 0.2, observer=FullStateObserver())
+    assert twin.stats(scan.controller_state) == run.stats
     with pytest.raises(ParameterError, match="iterations = 0 must be an integer >= 1"):
         qp_mpc_jax(plant, CALIBRATED, weights=W, iterations=0)
     with pytest.raises(ParameterError, match="solver does not apply"):

@@ -18,6 +18,7 @@ both inputs (one matrix exponential of ``[[A, B, G], [0, 0, 0]] dt``).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -33,6 +34,7 @@ __all__ = ["DiscreteLinearModel", "LinearModel", "small_matvec", "van_loan", "zo
 INPUT_KINDS = ("current", "force", "known")
 
 
+@functools.partial(jax.jit, static_argnums=2)  # one compile, not one per eager operation
 def zoh(a: jax.Array, b: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
     """Exact zero-order-hold discretisation: ``(e^{A dt}, int_0^dt e^{A s} ds B)``."""
     n, m = a.shape[0], b.shape[1]

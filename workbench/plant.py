@@ -119,32 +119,18 @@ class Plant(eqx.Module):
         The positions solve ``d^2 q/dt^2 = 0`` at zero velocity, which is linear in
         ``q`` there: one Newton step from the rest state is exact.
         """
-        x = self.rest_state(params)
         if road0 is None:
-            return x
-        n = self.n_positions
-        u0 = self.initial_command(params)
-        r0 = self.road_array(road0)
-
-        def acc(q, r):
-            xq = x.at[:n].set(q)
-            return self.rhs(xq, u0, r, params)[n : 2 * n]
-
-        q0 = x[:n]
-        jac = jax.jacfwd(acc)(q0, r0)
-        # The shift from the level-road rest state that the road alone causes.
-        shift = -jnp.linalg.solve(jac, acc(q0, r0) - acc(q0, jnp.zeros_like(r0)))
-        return x.at[:n].add(shift)
+            return self.rest_state(params)
+        # One compiled call: run op by op, the Jacobian of the full vehicle's rhs costs
+        # hundreds of small compilations (seconds) on every call from Python.
+        return _static_equilibrium(self, params, self.road_array(road0))
 
     def static_response(self, params) -> tuple[jax.Array, jax.Array]:
         """``(x_rest, S)`` with ``initial_state(params, r) = x_rest + S r`` for road heights
         ``r`` (the equilibrium is affine in the road while the tyres touch it); ``S`` has
         shape ``(n_states, n_roads)``. For quantities needed at every instant (the state
         limits, state feedback) without a Newton step each time."""
-        r0 = self.road_array(0.0)
-        x_rest = self.initial_state(params, r0)
-        sens = jax.jacfwd(lambda r: self.initial_state(params, r))(r0)
-        return x_rest, sens.reshape(self.n_states, -1)
+        return _static_response(self, params, self.road_array(0.0))
 
     def _flat_outputs(self, x, acc, f, road, params) -> jax.Array:
         out = self.linear_outputs(x, acc, f, road, params)
@@ -250,3 +236,31 @@ class Plant(eqx.Module):
             output_names=names,
             input=input,
         )
+
+
+def _equilibrium(plant, params, r0):
+    x = plant.rest_state(params)
+    n = plant.n_positions
+    u0 = plant.initial_command(params)
+
+    def acc(q, r):
+        xq = x.at[:n].set(q)
+        return plant.rhs(xq, u0, r, params)[n : 2 * n]
+
+    q0 = x[:n]
+    jac = jax.jacfwd(acc)(q0, r0)
+    # The shift from the level-road rest state that the road alone causes.
+    shift = -jnp.linalg.solve(jac, acc(q0, r0) - acc(q0, jnp.zeros_like(r0)))
+    return x.at[:n].add(shift)
+
+
+@eqx.filter_jit
+def _static_equilibrium(plant, params, r0):
+    return _equilibrium(plant, params, r0)
+
+
+@eqx.filter_jit
+def _static_response(plant, params, r0):
+    x_rest = _equilibrium(plant, params, r0)
+    sens = jax.jacfwd(lambda r: _equilibrium(plant, params, r))(r0)
+    return x_rest, sens.reshape(plant.n_states, -1)

@@ -118,6 +118,9 @@ class Trajectory(NamedTuple):
     states: jax.Array  # (n_steps, n_states), state at the start of each period
     commands: jax.Array  # current command held over each period [A]
     signals: dict[str, jax.Array]
+    # the controller's state after the last period (its counters, such as a solver's
+    # fallbacks, read with the controller's ``stats``); None where a loop keeps none
+    controller_state: Any = None
 
 
 class ControlContext(NamedTuple):
@@ -598,6 +601,7 @@ def _preview(road, t, n: int, dt: float, on: bool):
 
 
 def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key, preview):
+    given = controller
     controller, observer, key = _prepare(plant, controller, observer, key, timing)
     n_steps, dt_control, n_substeps = timing.n_steps, timing.dt, timing.n_substeps
     # On the road: static equilibrium at the road's first height (a car at rest on a
@@ -625,7 +629,7 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
 
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
     carry0 = (x0, u0, controller.init(plant, params), observer.init(plant, params))
-    _, (xs, us) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
+    (_, _, c_final, _), (xs, us) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
     t = jnp.arange(n_steps) * dt_control
     # Signals need no loop: x, the command held before each instant and the road
     # there determine them (the same rhs call the observer saw).
@@ -633,7 +637,9 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
     u_prev = jnp.concatenate([u0[None], us[:-1]])
     xdots = jax.vmap(plant.rhs, in_axes=(0, 0, 0, None))(xs, u_prev, r_t, params)
     sigs = jax.vmap(plant.signals, in_axes=(0, 0, 0, None))(xs, xdots, r_t, params)
-    return Trajectory(t, xs, us, sigs)
+    if controller is not given:  # the HeldController's state wraps the controller's own
+        c_final = c_final[0]
+    return Trajectory(t, xs, us, sigs, c_final)
 
 
 def state_limits(plant) -> np.ndarray:
