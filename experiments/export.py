@@ -240,6 +240,11 @@ def _check_table(table: dict, where: str, plant_type: str, source: str) -> None:
             raise ConfigError(
                 f"{source}: key '{where}.{key}' = {value!r} is not finite; allowed: a finite number"
             )
+    if table["type"] == "qp_mpc" and table.get("preview"):
+        raise ConfigError(
+            f"{source}: key '{where}.preview' = True does not export to C (the exported "
+            "QP-MPC holds the road under the tyres over the horizon); allowed: false"
+        )
     lo, hi = table.get("i_min_a"), table.get("i_max_a")
     if lo is not None and hi is not None and lo > hi:
         raise ConfigError(
@@ -260,6 +265,7 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
         ``i_min_a > i_max_a``, a bad prefix or precision, each naming the key.
     """
     from design.export.codegen import ExportError, full_vehicle_program, quarter_car_program
+    from design.export.qp_mpc import qp_mpc_program
     from experiments.controllers import BuildContext, build_controller
     from experiments.plants import build_full_vehicle, build_quarter_car
     from workbench.validate import ParameterError
@@ -277,15 +283,22 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
             params = build_quarter_car(config, source)
             ctx = BuildContext("quarter_car", params, source, where, rate, state_feedback=True)
             ctrl = build_controller(table, ctx)
-            program = quarter_car_program(ctrl, prefix, precision, rate)
+            if table["type"] == "qp_mpc":
+                program = qp_mpc_program(ctrl, prefix, precision, rate)
+            else:
+                program = quarter_car_program(ctrl, prefix, precision, rate)
             return program, ctrl, None, params
         veh, passive = build_full_vehicle(config, source)
         params = passive if table.get("damper") == "passive" else veh
-        lqr = table["type"] == "clipped_lqr"  # state feedback: no estimator
+        # the clipped LQR and the QP-MPC feed back the plant state: no estimator
+        lqr = table["type"] in ("clipped_lqr", "qp_mpc")
         ctx = BuildContext("full_vehicle", params, source, where, rate, state_feedback=lqr)
         ctrl = build_controller(table, ctx)
         est = None if lqr else _estimator(config, params, source)
-        program = full_vehicle_program(ctrl, est, params, prefix, precision, rate)
+        if table["type"] == "qp_mpc":
+            program = qp_mpc_program(ctrl, prefix, precision, rate)
+        else:
+            program = full_vehicle_program(ctrl, est, params, prefix, precision, rate)
         return program, ctrl, est, params
     except (ExportError, ParameterError) as exc:
         if isinstance(exc, ConfigError):

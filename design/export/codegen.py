@@ -44,6 +44,7 @@ from workbench.controllers import (
 )
 
 __all__ = [
+    "CURRENT_RANGE_A",
     "EXPORTABLE",
     "PRECISIONS",
     "CField",
@@ -52,6 +53,8 @@ __all__ = [
     "ExportError",
     "FullVehicleLaw",
     "QuarterCarLaw",
+    "check_precision",
+    "check_prefix",
     "full_vehicle_program",
     "quarter_car_program",
 ]
@@ -68,8 +71,9 @@ EXPORTABLE = {
         "sh_add",
         "fuzzy",
         "clipped_lqr",
+        "qp_mpc",
     ),
-    "full_vehicle": ("passive", "skyhook", "mixed", "clipped_lqr"),
+    "full_vehicle": ("passive", "skyhook", "mixed", "clipped_lqr", "qp_mpc"),
 }
 ESTIMATORS = ("paper", "kalman")
 PREFIX_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,30}")
@@ -237,7 +241,8 @@ def _comment(text: str) -> str:
     return text.replace("*/", "* /").replace("/*", "/ *")
 
 
-def _check_prefix(prefix: str) -> None:
+def check_prefix(prefix: str) -> None:
+    """Raise :class:`ExportError` unless ``prefix`` is a C identifier of 1-31 characters."""
     if not isinstance(prefix, str) or not PREFIX_PATTERN.fullmatch(prefix):
         raise ExportError(
             f"prefix = {prefix!r} is not allowed; allowed: a C identifier of 1-31 letters, "
@@ -245,7 +250,8 @@ def _check_prefix(prefix: str) -> None:
         )
 
 
-def _check_precision(precision: str) -> None:
+def check_precision(precision: str) -> None:
+    """Raise :class:`ExportError` unless ``precision`` is one of :data:`PRECISIONS`."""
     if precision not in PRECISIONS:
         raise ExportError(
             f"precision = {precision!r} is not allowed; allowed: {', '.join(PRECISIONS)}"
@@ -413,8 +419,8 @@ def quarter_car_program(
 ) -> CProgram:
     """The C program of a quarter-car law (inputs: the velocities and the body
     acceleration the JAX law reads; output: the current command [A])."""
-    _check_prefix(prefix)
-    _check_precision(precision)
+    check_prefix(prefix)
+    check_precision(precision)
     if isinstance(ctrl, ClippedLQR):
         return _lqr_program(ctrl, prefix, precision, rate_hz)
     law = quarter_car_law(ctrl)
@@ -1129,8 +1135,8 @@ def full_vehicle_program(
     from estimation.baseline import PaperEstimator
     from estimation.full_vehicle_kf import FullVehicleKalman
 
-    _check_prefix(prefix)
-    _check_precision(precision)
+    check_prefix(prefix)
+    check_precision(precision)
     if isinstance(ctrl, ClippedLQR):
         if estimator is not None:
             raise ExportError(

@@ -353,7 +353,12 @@ class CController(HostController):
         return state, (float(np.ravel(u)[0]) if self.plant_kind == "quarter_car" else np.asarray(u))
 
     def stats(self, state) -> dict[str, float]:
-        return {"steps": float(state["steps"])}
+        """``steps``; with the QP-MPC also ``fallbacks`` (steps on sky-hook, from the C
+        state)."""
+        out = {"steps": float(state["steps"])}
+        if hasattr(state["c"], "fallbacks"):
+            out["fallbacks"] = float(state["c"].fallbacks)
+        return out
 
 
 def record_observations(plant, params, observer, traj, road, key=None):
