@@ -367,7 +367,11 @@ SINGLE = 'type = "{type}"\nname = "law"\n{keys}\n'
             [],
             "'controllers[0].i_min_a' = 2.0 exceeds 'controllers[0].i_max_a' = 1.0",
         ),
-        ({"type": "qp_mpc", "keys": ""}, [], "'controllers[0].type' = 'qp_mpc'"),
+        (
+            {"type": "qp_mpc", "keys": "preview = true"},
+            [],
+            "'controllers[0].preview' = True does not export",
+        ),
         ({"type": "nmpc", "keys": ""}, [], "does not export to C"),
         ({"type": "skyhook", "keys": ""}, ["--prefix", "9lives"], "prefix = '9lives'"),
         ({"type": "skyhook", "keys": ""}, ["--estimator", "kalman"], "--estimator"),

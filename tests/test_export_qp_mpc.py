@@ -1,0 +1,281 @@
+"""The QP-MPC exported as self-contained C (issue 13, item d; design.export.qp_mpc).
+
+Reference: :class:`design.mpc.QPMPC` with the DAQP solver (a dual active-set method:
+the exact solution of the QP to rounding), stepped in Python on the same recorded
+inputs, the quarter car's plant state and road along 20 s of sky-hook on an ISO 8608
+class B road at 20 km/h and on the torture track's square pits at 10 km/h (the records
+of tests/test_export_mpc.py). The C solves the same strictly convex QP by primal-dual
+active sets (design.boxqp's method), so both give its unique solution: the float64
+build to rounding. The current is ``I_GAIN * u_0 / span``; where the span (the force
+the current can still change, in N) is tiny, the rounding of ``u_0`` [kN] is amplified
+by ``I_GAIN / span``: such steps are explained by that bound.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import workbench  # noqa: F401
+from design.export import compile_program, find_gcc
+from design.export import harness as export_harness
+from design.export.harness import CController, c_inputs
+from design.export.qp_mpc import MAX_ITERATIONS, qp_mpc_program
+from design.mpc import qp_mpc
+from experiments.cli import main, parse_config
+from experiments.config import validate
+from experiments.controllers import controller_schema
+from experiments.export import config_hash, controller_table, load_export
+from experiments.quarter_car import run_study
+from experiments.registry import load_kinds
+from workbench.controllers import SkyHook
+from workbench.host import simulate_host, skyhook_fallback
+from workbench.quarter_car import CALIBRATED, QuarterCar
+from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise
+from workbench.simulate import FullStateObserver, simulate
+from workbench.tracks import four_wheel_road, make_track
+
+pytestmark = pytest.mark.skipif(
+    find_gcc() is None, reason="gcc not found on PATH: the export tests compile the C with gcc"
+)
+
+DURATION_S = 20.0
+TOL_CURRENT_A = {"float64": 1e-4, "float32": 1e-3}
+# the first move [kN] against the exact solution: rounding of the QP's data (66 terms
+# per entry of q) and of the solve (unit-diagonal Hessian, eigenvalues 0.81-3.0), on
+# moves up to a few kN; measured at most 3.9e-14 kN (float64) and 3.9e-6 kN (float32)
+# on these records
+TOL_FORCE_KN = {"float64": 1e-12, "float32": 1e-5}
+
+
+@pytest.fixture(scope="module")
+def mpc():
+    """The quarter car's QP-MPC (the control benchmark's weights, horizon 20, DAQP)."""
+    return qp_mpc(
+        QuarterCar(),
+        CALIBRATED,
+        weights={"body_acc": 1.0},
+        force_weight=1e-7,
+        horizon=20,
+        solver="daqp",
+    )
+
+
+@pytest.fixture(scope="module")
+def modules(mpc):
+    return {p: compile_program(qp_mpc_program(mpc, f"qc_qp_{p[-2:]}", p)) for p in TOL_FORCE_KN}
+
+
+@pytest.fixture(scope="module")
+def records(mpc):
+    """Plant state and road along 20 s of sky-hook per road, and the Python QP-MPC's
+    currents and first moves replayed on them."""
+    plant, dt = QuarterCar(), 1.0 / 2000.0
+    iso = iso8608_white_noise(jax.random.PRNGKey(3), iso8608_gd("B"), 20 / 3.6, DURATION_S, dt)
+    pits = four_wheel_road(make_track("torture_pits"), 2.8, 10.0, DURATION_S, dt)
+    n = min(iso.values.shape[0], pits.values.shape[0])
+    roads = {
+        "iso_b": SampledRoad(iso.values[:n], dt),
+        "torture_pits": SampledRoad(pits.values[:n, 0], dt),
+    }
+    out = {}
+    for name, road in roads.items():
+        traj = simulate(plant, CALIBRATED, SkyHook(), road, DURATION_S)
+        obs = export_harness.record_observations(plant, CALIBRATED, FullStateObserver(), traj, road)
+        obs = jax.tree_util.tree_map(np.asarray, obs)
+        k_n = obs.x.shape[0]
+        state = mpc.init(plant, CALIBRATED)
+        u_py, f_py = np.zeros(k_n), np.zeros(k_n)
+        for k in range(k_n):  # the step reads the state and the road only
+            state, u = mpc.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
+            u_py[k], f_py[k] = float(u), state["u"][0]
+        assert state["fallbacks"] == 0
+        out[name] = {"obs": obs, "current_a": u_py, "force_kn": f_py}
+    return out
+
+
+@pytest.mark.parametrize("road", ["iso_b", "torture_pits"])
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_replay_matches_python(mpc, modules, records, precision, road):
+    """Done-when 1 for (d): every step solved, the first move within rounding of the
+    Python QP-MPC's, the current within 1e-4 A (float64) on every step and within
+    1e-3 A (float32) on at least 99.9 % of them, each other step explained by a small
+    span."""
+    rec = records[road]
+    n = rec["obs"].x.shape[0]
+    assert n == round(DURATION_S * 400)
+    out = modules[precision].run(c_inputs("quarter_car", rec["obs"]))
+    assert out["solved"].all()
+    assert out["iterations"].max() < MAX_ITERATIONS
+    du = np.abs(out["force_kn"][:, 0] - rec["force_kn"])
+    assert np.max(du) <= TOL_FORCE_KN[precision], np.max(du)
+    err = np.abs(out["current_a"][:, 0] - rec["current_a"])
+    span = np.abs(out["span_n"][:, 0])
+    sens = float(mpc.model.i_gain[0]) / np.maximum(span, float(mpc.model.span_tol[0]))
+    assert np.all(err <= TOL_FORCE_KN[precision] * sens + 1e-12)
+    tol = TOL_CURRENT_A[precision]
+    if precision == "float64":
+        assert np.max(err) <= tol, np.max(err)
+    assert np.mean(err <= tol) >= 0.999, np.sum(err > tol)
+    print(road, precision, "max |du| kN", np.max(du), "max err A", np.max(err))
+    assert np.ptp(rec["current_a"]) > 1.0  # the record exercises the current's range
+
+
+def test_closed_loop_on_float32_c(mpc, modules, records):
+    """Done-when 2 for (d): the float32 C in the host loop against the Python QP-MPC
+    there, 2 s of the ISO B road: RMS and peak of body acceleration, suspension travel,
+    tyre load and current within 0.5 %, no fallback."""
+    road = SampledRoad(np.asarray(records["iso_b"]["obs"].road).reshape(-1), 1 / 400, extend=True)
+    c_ctrl = CController(modules["float32"], "quarter_car")
+    runs = {
+        name: simulate_host(QuarterCar(), CALIBRATED, c, road, 2.0, observer=FullStateObserver())
+        for name, c in (("c", c_ctrl), ("py", mpc))
+    }
+    assert runs["c"].stats["fallbacks"] == 0.0 and runs["py"].stats["fallbacks"] == 0.0
+    sig = {n: r.trajectory.signals for n, r in runs.items()}
+    assert np.sqrt(np.mean(np.asarray(sig["py"]["body_acc"]) ** 2)) > 0.1
+    for key in ("body_acc", "suspension_travel", "tyre_load", "current"):
+        for metric in (lambda v: np.sqrt(np.mean(v**2)), lambda v: np.max(np.abs(v))):
+            ref = float(metric(np.asarray(sig["py"][key])))
+            got = float(metric(np.asarray(sig["c"][key])))
+            assert abs(got - ref) <= 5e-3 * ref, (key, got, ref)
+
+
+def test_fallback_is_skyhook_and_counted(mpc, records):
+    """With one set update per step, the steps whose sets still change fall back: the
+    current is eq. (4) on the plant state (the Python QP-MPC's fallback law), the plan
+    is kept and the state counts them."""
+    module = compile_program(qp_mpc_program(mpc, "qc_qp_fb", "float64", max_iterations=1))
+    obs = records["torture_pits"]["obs"]
+    state = module.init()
+    out = module.run(c_inputs("quarter_car", obs), state)
+    failed = out["solved"] == 0
+    assert 10 < failed.sum() < len(failed)
+    assert state.fallbacks == failed.sum() and state.n_steps == len(failed)
+    plant = QuarterCar()
+    lim = (float(mpc.model.i_min[0]), float(mpc.model.i_max[0]))
+    idx = np.flatnonzero(failed)
+    sky = [
+        np.ravel(skyhook_fallback(plant, CALIBRATED, obs.x[k], obs.road[k], *lim))[0] for k in idx
+    ]
+    np.testing.assert_array_equal(out["current_a"][idx, 0], np.asarray(sky))
+    # a failed step keeps the previous step's plan (its first move reported again)
+    k = idx[idx > 0]
+    np.testing.assert_array_equal(out["force_kn"][k, 0], out["force_kn"][k - 1, 0])
+
+
+def test_code_is_self_contained(modules, tmp_path):
+    """C99 with <math.h> and <stdint.h> only, no dynamic memory, nothing in data or bss
+    (the matrices are const, the warm start in the caller's state), the header usable
+    from an interrupt."""
+    for precision, m in modules.items():
+        p = m.program.prefix
+        src, hdr = ((m.folder / f"{p}{ext}").read_text() for ext in (".c", ".h"))
+        includes = {line for line in (src + hdr).splitlines() if line.startswith("#include")}
+        assert includes <= {"#include <math.h>", "#include <stdint.h>", f'#include "{p}.h"'}
+        assert "malloc" not in src + hdr and "osqp" not in (src + hdr).lower()
+        size = m.size()
+        assert size["data"] == 0 and size["bss"] == 0, (precision, size)
+        real = "float" if precision == "float32" else "double"
+        assert f"typedef {real} {p}_real;" in hdr
+    m = modules["float32"]
+    (tmp_path / "isr.c").write_text(
+        '#include "qc_qp_32.h"\n#include "qc_qp_32.h"\n'
+        "static qc_qp_32_state state;\n"
+        "void isr_400hz(const qc_qp_32_input *in, qc_qp_32_output *out);\n"
+        "void isr_400hz(const qc_qp_32_input *in, qc_qp_32_output *out)\n{\n"
+        "    qc_qp_32_step(&state, in, out);\n}\n"
+    )
+    res = subprocess.run(
+        [find_gcc(), *export_harness.GCC_FLAGS, f"-I{m.folder}", "-c", "isr.c"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr
+
+
+# -- the command, the JSON and the round trip -------------------------------------------
+QC_CONFIG = """
+kind = "quarter_car"
+[road]
+class = "B"
+speed_kmh = 20.0
+duration_s = 0.5
+seeds = [4]
+[plant]
+type = "quarter_car"
+preset = "calibrated"
+damper = "calibrated"
+[simulation]
+control_rate_hz = 400.0
+integration_rate_hz = 2000.0
+[[controllers]]
+name = "passive"
+type = "passive"
+[[controllers]]
+name = "mpc"
+type = "qp_mpc"
+weight_suspension_travel_per_m2 = 0.0
+weight_tyre_load_per_n2 = 0.0
+force_weight_per_n2 = 1e-7
+horizon = 10
+solver = "daqp"
+"""
+
+
+def test_command_exports_qp_mpc_and_round_trips(tmp_path):
+    """``workbench export`` on a qp_mpc table: the three files with the provenance;
+    NAME.json loads back as a controller config with the same metrics, exactly
+    (Done-when 4); exporting the JSON again gives the same code."""
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(QC_CONFIG)
+    out = tmp_path / "out"
+    assert main(["export", str(cfg_path), "--out", str(out), "--controller", "mpc"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["mpc.c", "mpc.h", "mpc.json"]
+    doc = load_export(out / "mpc.json")
+    assert doc["precision"] == "float32" and doc["rate_hz"] == 400.0
+    assert doc["gains"]["law"] == "qp_mpc" and doc["gains"]["horizon"] == 10
+    assert doc["limits"] == {"i_min_a": 0.0, "i_max_a": 3.0}
+    prov = doc["provenance"]
+    assert set(prov) >= {"git_commit", "config_hash", "source", "date", "metrics_at_tuning"}
+    assert prov["config_hash"] == config_hash(doc["config"])
+    header = (out / "mpc.h").read_text()
+    assert prov["config_hash"] in header and prov["git_commit"] in header
+    assert "static const mpc_real MPC_HESSIAN[10][10]" in header
+    np.testing.assert_array_equal(
+        np.asarray(doc["constants"]["HESSIAN"]).shape, (10, 10)
+    )  # the header's data, as generated
+    load_kinds()
+    cfg, src = parse_config(cfg_path)
+    table = validate(controller_table(doc), controller_schema(), "mpc.json", "controllers.")
+    original = [c for c in cfg["controllers"] if c["name"] == "mpc"]
+    m_orig, _ = run_study({**cfg, "controllers": original}, src)
+    m_json, _ = run_study({**cfg, "controllers": [table]}, src)
+    assert m_json == m_orig
+    again = tmp_path / "again"
+    assert main(["export", str(out / "mpc.json"), "--out", str(again)]) == 0
+    assert (again / "mpc.c").read_text() == (out / "mpc.c").read_text()
+    assert load_export(again / "mpc.json")["gains"] == doc["gains"]
+    # an edited table is refused unless forced
+    edited = json.loads((out / "mpc.json").read_text())
+    edited["config"]["controller"]["horizon"] = 12
+    bad = tmp_path / "edited.json"
+    bad.write_text(json.dumps(edited))
+    assert main(["export", str(bad), "--out", str(tmp_path / "edited_out")]) == 2
+    assert not (tmp_path / "edited_out").exists()
+
+
+def test_preview_is_refused_by_key(tmp_path, capsys):
+    src = tmp_path / "law.toml"
+    src.write_text('type = "qp_mpc"\nname = "law"\npreview = true\n')
+    assert main(["export", str(src), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "'controllers[0].preview' = True" in err, err
+    assert sorted(p.name for p in Path(tmp_path).iterdir()) == ["law.toml"]
