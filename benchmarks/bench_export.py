@@ -10,8 +10,11 @@ simulated closed loop) inside the compiled driver ``NAME_run``; the median over
 text + data). Baseline in the same process: the JAX twin of the same controller,
 jitted, one call per step (what the host loop pays), and its scan over the record
 (per step). Target: at most 2 us per step of (a); the object of (a) with the Kalman
-filter at most 8 kB (the paper's generated file: 13 kB). The OSQP-generated MPC is not
-exported (item d), so it has no row.
+filter at most 8 kB (the paper's generated file: 13 kB). Item (d), the quarter car's
+QP-MPC at horizon 20 on the plant state and road of a 20 s sky-hook run: the
+self-contained C of ``design.export.qp_mpc`` (box QP by primal-dual active sets) in
+float32 and float64, OSQP's generated solver behind our wrapper (float64), and the
+Python ``QPMPC.step`` with OSQP and with DAQP (one call per step, median).
 
 Run from the repository root: ``python benchmarks/bench_export.py``.
 """
@@ -19,6 +22,7 @@ Run from the repository root: ``python benchmarks/bench_export.py``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from pathlib import Path
@@ -156,6 +160,7 @@ def main() -> None:
     # (d) the QP-MPC through OSQP's generated solver, on the quarter car's plant state
     # and road along a 20 s sky-hook run of the torture track's left track
     from design.export.mpc import compile_mpc
+    from design.export.qp_mpc import qp_mpc_program
     from design.mpc import qp_mpc
     from workbench.quarter_car import CALIBRATED, QuarterCar
     from workbench.roads import SampledRoad
@@ -168,25 +173,37 @@ def main() -> None:
     mpc = qp_mpc(
         qc, CALIBRATED, weights={"body_acc": 1.0}, force_weight=1e-7, horizon=20, solver="osqp"
     )
-    module = compile_mpc(mpc, "bench_mpc")
     inputs = {
         k: v for k, v in c_inputs("quarter_car", qc_state).items() if k in ("x_plant", "road_m")
     }
+    for precision in ("float32", "float64"):
+        module = compile_program(qp_mpc_program(mpc, "bench_qp", precision))
+        per_step = _c_per_step(module, inputs, max(3, args.repeats // 5))
+        out = module.run(inputs)
+        size = module.size()
+        print(
+            f"{'(d) quarter-car QP-MPC N=20, C (PDAS)':44s} {precision:8s} "
+            f"{per_step * 1e6:8.3f} {size['text'] + size['data']:12d} (mean PDAS iterations "
+            f"{np.mean(out['iterations']):.2f}, fallbacks {np.sum(out['solved'] == 0)})"
+        )
+    module = compile_mpc(mpc, "bench_mpc")
     per_step = _c_per_step(module, inputs, max(3, args.repeats // 10))
     iters = module.run(inputs)["iterations"]
     print(
         f"{'(d) quarter-car QP-MPC N=20, OSQP generated':44s} {'float64':8s} "
         f"{per_step * 1e6:8.3f} {'':>12s} (median OSQP iterations {np.median(iters):.0f})"
     )
-    state = mpc.init(qc, CALIBRATED)
     obs = jax.tree_util.tree_map(np.asarray, qc_state)
-    times = []
-    for k in range(obs.x.shape[0]):
-        t0 = time.perf_counter()
-        state, _ = mpc.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
-        times.append(time.perf_counter() - t0)
-    py_step = statistics.median(times)
-    print(f"{'  Python QPMPC step (osqp), median':44s} {'float64':8s} {py_step * 1e6:8.3f}")
+    for solver, ctrl in (("osqp", mpc), ("daqp", dataclasses.replace(mpc, solver="daqp"))):
+        state = ctrl.init(qc, CALIBRATED)
+        times = []
+        for k in range(obs.x.shape[0]):
+            t0 = time.perf_counter()
+            state, _ = ctrl.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
+            times.append(time.perf_counter() - t0)
+        py_step = statistics.median(times)
+        label = f"  Python QPMPC step ({solver}), median"
+        print(f"{label:44s} {'float64':8s} {py_step * 1e6:8.3f}")
     print("target: (a) at most 2 us per step; (a) with the Kalman filter at most 8192 B")
 
 

@@ -31,9 +31,12 @@ from experiments.cli import main, parse_config
 from experiments.config import validate
 from experiments.controllers import controller_schema
 from experiments.export import config_hash, controller_table, load_export
+from experiments.plants import build_full_vehicle
 from experiments.quarter_car import run_study
 from experiments.registry import load_kinds
+from workbench.attitude import CornerSkyHook
 from workbench.controllers import SkyHook
+from workbench.full_vehicle import FullVehicle
 from workbench.host import simulate_host, skyhook_fallback
 from workbench.quarter_car import CALIBRATED, QuarterCar
 from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise
@@ -279,3 +282,33 @@ def test_preview_is_refused_by_key(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "'controllers[0].preview' = True" in err, err
     assert sorted(p.name for p in Path(tmp_path).iterdir()) == ["law.toml"]
+
+
+@pytest.mark.slow
+def test_full_vehicle_replay_matches_python():
+    """The full vehicle's QP-MPC (4 dampers, horizon 5, body, pitch and roll
+    acceleration weighted) on 2 s of the plant state and road of corner sky-hook on the
+    torture track at 10 km/h: every step solved, currents within 1e-4 A (float64) and
+    1e-3 A (float32) of the Python QP-MPC (DAQP) on every step."""
+    load_kinds()
+    cfg, src = parse_config(
+        Path(__file__).resolve().parents[1] / "experiments/road_torture_pits.toml"
+    )
+    veh, _ = build_full_vehicle(cfg, src)
+    plant = FullVehicle.for_params(veh)
+    road = four_wheel_road(make_track("torture_pits"), float(veh.wheelbase), 10.0, 2.0, 5e-4)
+    traj = simulate(plant, veh, CornerSkyHook(), road, 2.0)
+    obs = export_harness.record_observations(plant, veh, FullStateObserver(), traj, road)
+    obs = jax.tree_util.tree_map(np.asarray, obs)
+    weights = {"body_acc": 1.0, "pitch_acc": 1.0, "roll_acc": 1.0}
+    ctrl = qp_mpc(plant, veh, weights=weights, force_weight=1e-7, horizon=5, solver="daqp")
+    state, u_py = ctrl.init(plant, veh), np.zeros((obs.x.shape[0], 4))
+    for k in range(obs.x.shape[0]):
+        state, u_py[k] = ctrl.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
+    assert state["fallbacks"] == 0 and np.ptp(u_py) > 1.0
+    for precision, tol in TOL_CURRENT_A.items():
+        module = compile_program(qp_mpc_program(ctrl, f"fv_qp_{precision[-2:]}", precision))
+        out = module.run(c_inputs("full_vehicle", obs))
+        assert out["solved"].all()
+        err = np.max(np.abs(out["current_a"] - u_py))
+        assert err <= tol, (precision, err)

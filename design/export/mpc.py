@@ -16,9 +16,22 @@ solver failure the C gives ``I_min`` and ``solved = 0`` (the Python step falls b
 sky-hook). OSQP's workspace is its generated global ``PREFIXsolver``: mutable state
 outside the caller's struct, one controller per program.
 
-OSQP's generated sources do not compile with ``-Wall -Wextra -Werror`` (unused static
-functions, missing field initialisers, an ``if`` without braces); they are compiled
-with :data:`OSQP_FLAGS`; ours with :data:`design.export.harness.GCC_FLAGS`.
+OSQP's generated sources do not compile with ``-std=c99 -Wall -Wextra -Werror
+-pedantic -O2`` (OSQP 1.1.3, gcc 12.2): 15 diagnostics in 5 files, none in our wrapper,
+which is compiled with :data:`design.export.harness.GCC_FLAGS`:
+
+- ``-Wmissing-field-initializers``: ``PREFIX_workspace.c`` (3: the generated
+  ``OSQPCscMatrix`` initialisers leave out the field ``owned``);
+- ``-Wunused-function``: ``csc_utils.c`` (3: ``prea_int_vec_copy``, ``prea_vec_copy``,
+  ``int_vec_set_scalar``), ``kkt.c`` (2: ``_kkt_shifts_param1``, ``_kkt_shifts_param2``);
+- ``-Wunused-parameter`` (4) and ``-Wempty-body`` (2): ``error.c`` (``_osqp_error``
+  and ``_osqp_error_line`` with printing compiled out);
+- ``-Wparentheses``: ``auxil.c`` (1: ``from_setup && adaptive_rho < 0 || ...`` in the
+  settings check).
+
+They are compiled with :data:`OSQP_FLAGS`. :mod:`design.export.qp_mpc` is the
+self-contained export (no OSQP, caller-owned state, the strict flags, float32 too),
+the one ``workbench export`` writes.
 """
 
 from __future__ import annotations
