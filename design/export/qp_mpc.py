@@ -96,7 +96,7 @@ def _ints(name: str, values) -> str:
 
 
 _HELPERS = """
-/* Cholesky factor L (lower, row-major nf x nf in work) of the free block of H, then
+/* Cholesky factor L (lower triangle packed by rows in work) of the free block of H, then
    the free variables: H_FF x_F = -q_F - H_FA x_A. Returns 0 on a pivot that is not
    positive or not finite (the step then falls back). */
 static int solve_on_sets(const {R} q[NU], const {R} lo[NU], const {R} hi[NU],
@@ -118,15 +118,15 @@ static int solve_on_sets(const {R} q[NU], const {R} lo[NU], const {R} hi[NU],
         for (b = 0; b <= a; ++b) {
             acc = {C}_HESSIAN[fi[a]][fi[b]];
             for (k = 0; k < b; ++k) {
-                acc -= work[a * NU + k] * work[b * NU + k];
+                acc -= work[TRI(a) + k] * work[TRI(b) + k];
             }
             if (a == b) {
                 if (!(acc > ZERO) || !isfinite(acc)) {
                     return 0;
                 }
-                work[a * NU + a] = SQRT(acc);
+                work[TRI(a) + a] = SQRT(acc);
             } else {
-                work[a * NU + b] = acc / work[b * NU + b];
+                work[TRI(a) + b] = acc / work[TRI(b) + b];
             }
         }
     }
@@ -139,16 +139,16 @@ static int solve_on_sets(const {R} q[NU], const {R} lo[NU], const {R} hi[NU],
             }
         }
         for (k = 0; k < a; ++k) {
-            acc -= work[a * NU + k] * y[k];
+            acc -= work[TRI(a) + k] * y[k];
         }
-        y[a] = acc / work[a * NU + a];
+        y[a] = acc / work[TRI(a) + a];
     }
     for (a = nf - 1; a >= 0; --a) {
         acc = y[a];
         for (k = a + 1; k < nf; ++k) {
-            acc -= work[k * NU + a] * x[fi[k]];
+            acc -= work[TRI(k) + a] * x[fi[k]];
         }
-        x[fi[a]] = acc / work[a * NU + a];
+        x[fi[a]] = acc / work[TRI(a) + a];
     }
     return 1;
 }
@@ -282,7 +282,7 @@ for (j = 0; j < NU; ++j) {
     s->at_lo[j] = 0u;
     s->at_hi[j] = 0u;
 }
-for (j = 0; j < NU * NU; ++j) {
+for (j = 0; j < NU * (NU + 1) / 2; ++j) {
     s->work[j] = ZERO;
 }
 s->fallbacks = 0u;
@@ -369,7 +369,8 @@ def qp_mpc_program(
     helpers = (
         f"\nenum {{ NS = {ns}, NM = {m}, NU = {nu}, NR = {nr}, NZ = {nz}, NF = {n_fc}, "
         f"NH = {md.hold_idx.size}, MAX_ITERATIONS = {max_iterations} }};\n"
-        f"#define SQRT(x) {sqrt}(x)\n\n"
+        f"#define SQRT(x) {sqrt}(x)\n"
+        "#define TRI(a) ((a) * ((a) + 1) / 2) /* row a of a packed lower triangle */\n\n"
         + _ints("COIL_IDX", md.coil_idx)
         + _ints("HOLD_IDX", md.hold_idx)
         + _HELPERS
@@ -417,7 +418,11 @@ def qp_mpc_program(
             CField("at_hi", nu, ctype="uint8_t", doc="its active set at the upper bound"),
             CField("fallbacks", ctype="uint32_t", doc="steps that used sky-hook (wraps)"),
             CField("n_steps", ctype="uint32_t", doc="steps since init (wraps)"),
-            CField("work", nu * nu, doc="scratch of the factorisation (no meaning between steps)"),
+            CField(
+                "work",
+                nu * (nu + 1) // 2,
+                doc="scratch: the packed Cholesky factor (no meaning between steps)",
+            ),
         ),
         constants=consts,
         init_body=_indent(_INIT),
