@@ -49,7 +49,7 @@ pytestmark = pytest.mark.skipif(
 
 DURATION_S = 20.0
 TOL_CURRENT_A = {"float64": 1e-4, "float32": 1e-3}
-# the first move [kN] against the exact solution: rounding of the QP's data (66 terms
+# the first move [kN] against the exact solution: rounding of the QP's data (28 terms
 # per entry of q) and of the solve (unit-diagonal Hessian, eigenvalues 0.81-3.0), on
 # moves up to a few kN; measured at most 3.9e-14 kN (float64) and 3.9e-6 kN (float32)
 # on these records

@@ -199,7 +199,7 @@ static int box_qp(const {R} q[NU], const {R} lo[NU], const {R} hi[NU], uint8_t a
 """
 
 _STEP = """const {R} *x = in->x_plant;
-{R} z[NZ], out_v[2 * NU], lo[NU], hi[NU], span_now[NM], sol[NU], r0[NR], acc, d, i;
+{R} z[NZ], out_v[2 * NU], lo[NU], hi[NU], span_now[NM], sol[NU], acc, d, i;
 uint8_t a_lo[NU], a_hi[NU];
 uint32_t iterations;
 int j, k, ok;
@@ -213,16 +213,14 @@ for (j = 0; j < NM; ++j) {
     }
     span_now[j] = acc;
 }
-{FC}for (j = 0; j < NR; ++j) {
-    r0[j] = in->road_m[j] - {C}_R_EQ_M[j];
-}
-for (j = 0; j < NH; ++j) {
-    z[NS + NF + j] = r0[{C}_HOLD_IDX[j]];
+{FC}/* the road under the tyres, held over the horizon (G_Z sums its columns) */
+for (j = 0; j < NR; ++j) {
+    z[NS + NF + j] = in->road_m[j] - {C}_R_EQ_M[j];
 }
 /* the previous plan and active sets shifted by one step, the last move repeated */
 for (j = 0; j < NU; ++j) {
     k = j < NU - NM ? NM + j : j;
-    z[NS + NF + NH + j] = s->plan_kn[k];
+    z[NS + NF + NR + j] = s->plan_kn[k];
     a_lo[j] = s->at_lo[k];
     a_hi[j] = s->at_hi[k];
 }
@@ -349,12 +347,20 @@ def qp_mpc_program(
     if nz != ns + n_fc + md.hold_idx.size + nu:
         raise ExportError(f"QPMPC.model.g_z has {nz} columns; the layout needs a different z")
     sky_off, sky_rows = skyhook_rows(ctrl.plant, ctrl.params, md.x_eq)
+    # without preview the road of every step is the road now: its N + 1 column blocks
+    # of g_z act on the same values and are summed once here
+    g_z = np.zeros((md.g_z.shape[0], ns + n_fc + nr + nu))
+    g_z[:, : ns + n_fc] = md.g_z[:, : ns + n_fc]
+    roads = md.g_z[:, ns + n_fc : ns + n_fc + md.hold_idx.size]
+    for j, r in enumerate(np.asarray(md.hold_idx, dtype=int)):
+        g_z[:, ns + n_fc + r] += roads[:, j]
+    g_z[:, ns + n_fc + nr :] = md.g_z[:, ns + n_fc + md.hold_idx.size :]
     consts = (
         Constant("X_EQ", md.x_eq, "operating state (plant state units)"),
         Constant("R_EQ_M", np.ravel(md.r_eq), "road at the operating point [m]"),
         Constant("HESSIAN", md.H, "the QP's Hessian, kN, scaled to a unit diagonal"),
         Constant("G_C", md.g_c, "[q; span] = G_C + G_Z z: q scaled as H, span in kN"),
-        Constant("G_Z", md.g_z, "see G_C"),
+        Constant("G_Z", g_z, "see G_C; z = [x - X_EQ, f_c now, road - R_EQ_M, plan shifted]"),
         Constant("F_SPAN_N", md.f_span, "span F(I_max) - F(I_min) at x_eq [N]"),
         Constant("J_SPAN", md.j_span, "its change per unit of state"),
         Constant("I_MIN_A", md.i_min, "current limits [A]"),
@@ -367,12 +373,11 @@ def qp_mpc_program(
     )
     sqrt = "sqrtf" if precision == "float32" else "sqrt"
     helpers = (
-        f"\nenum {{ NS = {ns}, NM = {m}, NU = {nu}, NR = {nr}, NZ = {nz}, NF = {n_fc}, "
-        f"NH = {md.hold_idx.size}, MAX_ITERATIONS = {max_iterations} }};\n"
+        f"\nenum {{ NS = {ns}, NM = {m}, NU = {nu}, NR = {nr}, NZ = {g_z.shape[1]}, "
+        f"NF = {n_fc}, MAX_ITERATIONS = {max_iterations} }};\n"
         f"#define SQRT(x) {sqrt}(x)\n"
         "#define TRI(a) ((a) * ((a) + 1) / 2) /* row a of a packed lower triangle */\n\n"
         + _ints("COIL_IDX", md.coil_idx)
-        + _ints("HOLD_IDX", md.hold_idx)
         + _HELPERS
     )
     fc = (
