@@ -7,7 +7,9 @@ table (``type = ...`` at the top, with optional ``[plant]``, ``[simulation]`` an
 ``[sensors]`` tables) or the ``NAME.json`` of an earlier export, and writes
 ``NAME.h``, ``NAME.c`` and ``NAME.json`` into ``DIR``. Full-vehicle controllers take
 the paper's estimator (``--estimator paper``, the default) or the steady-state Kalman
-filter (``--estimator kalman``, which needs ``speed_kmh``).
+filter (``--estimator kalman``, which needs ``speed_kmh``). A ``qp_mpc`` table (either
+plant, no preview) becomes self-contained C with its box-QP solver
+(:mod:`design.export.qp_mpc`), on the plant state and the road.
 
 ``NAME.json`` holds the configuration the code came from (``config``: kind, plant,
 simulation, sensors, speed, estimator and the controller table), the gains, limits and

@@ -5,8 +5,10 @@ estimator) into a :class:`~design.export.codegen.CProgram`: the gains as constan
 and the step as C text, emitted as ``NAME.h`` / ``NAME.c``.
 :mod:`design.export.harness` compiles a program with gcc, loads it with ``ctypes``,
 steps it on recorded inputs, and runs it as a :class:`workbench.host.HostController`
-inside the simulator's host loop. :mod:`design.export.mpc` exports the QP-MPC through
-OSQP's own code generation. docs/export.md describes the generated API.
+inside the simulator's host loop. :mod:`design.export.qp_mpc` exports the QP-MPC as
+self-contained C (its box QP solved by primal-dual active sets in the generated code;
+what ``workbench export`` writes), :mod:`design.export.mpc` through OSQP's own code
+generation. docs/export.md describes the generated API.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from design.export.harness import (
     record_observations,
 )
 from design.export.mpc import OSQP_FLAGS, compile_mpc, mpc_program
+from design.export.qp_mpc import qp_mpc_program
 
 __all__ = [
     "EXPORTABLE",
@@ -50,6 +53,7 @@ __all__ = [
     "find_gcc",
     "full_vehicle_program",
     "mpc_program",
+    "qp_mpc_program",
     "quarter_car_program",
     "record_observations",
 ]
