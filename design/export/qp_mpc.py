@@ -56,28 +56,31 @@ MAX_ITERATIONS = 30  # PDAS set updates per step before the sky-hook fallback
 def skyhook_rows(plant, params, x_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(offset, rows)`` with ``[v_s; v_u] = offset + rows @ x`` of every damper: the
     sky-hook fallback's velocities, affine in the plant state (checked at a second
-    state).
+    state and a second road height).
 
     Raises
     ------
     ExportError
         When the plant's observed velocities are not affine in the state.
     """
-    road = plant.road_array(0.0)
 
-    def vel(x):
-        o = plant.observe(x, jnp.zeros_like(x), road, params)
+    def vel(x, height=0.0):
+        o = plant.observe(x, jnp.zeros_like(x), plant.road_array(height), params)
         return jnp.concatenate([jnp.reshape(o.v_s, (-1,)), jnp.reshape(o.v_u, (-1,))])
 
     x0 = jnp.asarray(x_ref, dtype=float)
     rows = np.asarray(jax.jacfwd(vel)(x0))
     offset = np.asarray(vel(x0)) - rows @ np.asarray(x0)
     probe = np.asarray(x0) + np.linspace(0.1, 0.7, x0.size)
-    if not np.allclose(np.asarray(vel(jnp.asarray(probe))), offset + rows @ probe, atol=1e-12):
-        raise ExportError(
-            f"plant {type(plant).__name__}: the observed velocities v_s, v_u are not affine "
-            "in the state; the sky-hook fallback of the exported QP-MPC needs them affine"
-        )
+    # the C reads them from the state alone: affine in it and free of the road
+    for height in (0.0, 0.05):
+        got = np.asarray(vel(jnp.asarray(probe), height))
+        if not np.allclose(got, offset + rows @ probe, rtol=1e-12, atol=1e-12):
+            raise ExportError(
+                f"plant {type(plant).__name__}: the observed velocities v_s, v_u are not "
+                "affine in the state alone; the sky-hook fallback of the exported QP-MPC "
+                "needs them so"
+            )
     return offset, rows
 
 
