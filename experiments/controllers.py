@@ -456,12 +456,13 @@ def _qp_mpc(c, ctx):
         "preview": c["preview"],
         "coil_lag": c["coil_lag"],
     }
+    updates = c.get("jax_set_updates")  # no default: None (absent) is allowed
     if c["solver"] == "jax":
-        n = 20 if c["jax_set_updates"] is None else c["jax_set_updates"]
+        n = 20 if updates is None else updates
         return qp_mpc_jax(ctx.plant_model, ctx.params, iterations=n, **opts)
-    if c["jax_set_updates"] is not None:
+    if updates is not None:
         raise ConfigError(
-            f"{ctx.source}: key '{ctx.where}.jax_set_updates' = {c['jax_set_updates']!r} "
+            f"{ctx.source}: key '{ctx.where}.jax_set_updates' = {updates!r} "
             f"applies only to solver = 'jax' (this table has solver = {c['solver']!r})"
         )
     return qp_mpc(ctx.plant_model, ctx.params, solver=c["solver"], **opts)

@@ -267,7 +267,6 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
         ``i_min_a > i_max_a``, a bad prefix or precision, each naming the key.
     """
     from design.export.codegen import ExportError, full_vehicle_program, quarter_car_program
-    from design.export.qp_mpc import qp_mpc_program
     from experiments.controllers import BuildContext, build_controller
     from experiments.plants import build_full_vehicle, build_quarter_car
     from workbench.validate import ParameterError
@@ -286,7 +285,7 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
             ctx = BuildContext("quarter_car", params, source, where, rate, state_feedback=True)
             ctrl = build_controller(table, ctx)
             if table["type"] == "qp_mpc":
-                program = qp_mpc_program(ctrl, prefix, precision, rate)
+                program = _mpc_program(table, ctx, prefix, precision, rate)
             else:
                 program = quarter_car_program(ctrl, prefix, precision, rate)
             return program, ctrl, None, params
@@ -298,7 +297,7 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
         ctrl = build_controller(table, ctx)
         est = None if lqr else _estimator(config, params, source)
         if table["type"] == "qp_mpc":
-            program = qp_mpc_program(ctrl, prefix, precision, rate)
+            program = _mpc_program(table, ctx, prefix, precision, rate)
         else:
             program = full_vehicle_program(ctrl, est, params, prefix, precision, rate)
         return program, ctrl, est, params
@@ -571,3 +570,17 @@ def _export_command(args: argparse.Namespace) -> int:
         f"{args.out / (doc['name'] + '.h')}, .c and .json"
     )
     return 0
+
+
+def _mpc_program(table: dict, ctx, prefix: str, precision: str, rate: float):
+    """The C of a ``qp_mpc`` table: the QP is the same whichever solver the table names
+    (the C solves it by its own active-set method); a ``solver = "jax"`` table keeps its
+    set-update limit, since the C runs the same method as design.boxqp."""
+    from design.export.qp_mpc import MAX_ITERATIONS, qp_mpc_program
+    from experiments.controllers import build_controller
+
+    limit = MAX_ITERATIONS
+    if table.get("solver") == "jax":
+        limit = table.get("jax_set_updates") or 20  # the twin's default (design.mpc)
+        table = {**table, "solver": "daqp", "jax_set_updates": None}
+    return qp_mpc_program(build_controller(table, ctx), prefix, precision, rate, limit)

@@ -312,3 +312,18 @@ def test_full_vehicle_replay_matches_python():
         assert out["solved"].all()
         err = np.max(np.abs(out["current_a"] - u_py))
         assert err <= tol, (precision, err)
+
+
+def test_a_jax_solver_table_exports_the_same_qp_with_its_set_update_limit(tmp_path):
+    """``solver = "jax"`` (the twin, design.boxqp) runs the method the C runs: the export
+    is the DAQP table's code with the twin's limit of set updates in place of the C's
+    default."""
+    out = {}
+    for solver, extra in (("daqp", ""), ("jax", "jax_set_updates = 7\n")):
+        path = tmp_path / f"{solver}.toml"
+        path.write_text(QC_CONFIG.replace('solver = "daqp"\n', f'solver = "{solver}"\n{extra}'))
+        folder = tmp_path / f"out_{solver}"
+        assert main(["export", str(path), "--out", str(folder), "--controller", "mpc"]) == 0
+        out[solver] = (folder / "mpc.c").read_text()
+    assert "MAX_ITERATIONS = 30 }" in out["daqp"] and "MAX_ITERATIONS = 7 }" in out["jax"]
+    assert out["jax"].replace("MAX_ITERATIONS = 7 }", "MAX_ITERATIONS = 30 }") == out["daqp"]
