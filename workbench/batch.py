@@ -10,6 +10,9 @@ simulations through here.
 
 from __future__ import annotations
 
+import math
+import os
+import re
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -18,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from workbench._xla_flags import SMALL_LOOP_OPTION
 from workbench.paper import SECTION51_SENSORS
 from workbench.simulate import (
     INTEGRATION_RATE_HZ,
@@ -35,8 +39,10 @@ from workbench.simulate import (
 from workbench.validate import ParameterError
 
 __all__ = [
+    "MIN_AUTO_CHUNK",
     "Batched",
     "SelectController",
+    "auto_chunk_size",
     "run_batch",
     "stack_controllers",
     "stack_trees",
@@ -158,6 +164,7 @@ def _vmapped(plant, values, axes, setup):
             key=key,
             x0=x0,
             preview=preview,
+            split_state=True,
         )
         ref = road_reference(plant, params, road, traj.t)
         bad = first_bad_step(traj, state_limits(plant), ref)
@@ -170,9 +177,109 @@ def _vmapped(plant, values, axes, setup):
     return eqx.filter_vmap(one, in_axes=axes)(*values)
 
 
+def _split_batched(values, axes):
+    """``(treedef, axes leaves, batched array parts, the rest)`` of ``values``: per item of
+    the axes prefix, the arrays of a batched subtree (``None`` for a shared one) and what
+    is left (the static parts of a batched subtree, or a shared subtree whole)."""
+    flat_axes, treedef = jax.tree_util.tree_flatten(axes, is_leaf=lambda a: a is None)
+    mapped, rest = [], []
+    for ax, sub in zip(flat_axes, treedef.flatten_up_to(values), strict=True):
+        if ax is None:
+            mapped.append(None)
+            rest.append(sub)
+        else:
+            dyn, static = eqx.partition(sub, eqx.is_array)
+            mapped.append(dyn)
+            rest.append(static)
+    return treedef, flat_axes, mapped, rest
+
+
+def _chunked(plant, values, axes, setup, n: int, chunk: int):
+    """:func:`_vmapped` over chunks of ``chunk`` runs, one after the other (``lax.map``).
+
+    A chunk's loop touches few enough bytes for XLA:CPU to compile it as one kernel
+    (``workbench._xla_flags``), with the runs as the vectorised axis, instead of ~10
+    runtime dispatches per control period; the last chunk is padded with copies of run 0
+    and the padding is cut off again. The arithmetic of each run is that of the plain
+    ``vmap``; only the rounding of fused multiply-adds may differ (about 1e-14).
+    """
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+
+    def to_chunks(v):
+        if pad:
+            v = jnp.concatenate([v, jnp.broadcast_to(v[:1], (pad, *v.shape[1:]))])
+        return v.reshape(n_chunks, chunk, *v.shape[1:])
+
+    treedef, flat_axes, mapped, rest = _split_batched(values, axes)
+    mapped = jax.tree_util.tree_map(to_chunks, mapped)
+
+    def one_chunk(mapped_c):
+        subs = [
+            r if ax is None else eqx.combine(m, r)
+            for ax, m, r in zip(flat_axes, mapped_c, rest, strict=True)
+        ]
+        return _vmapped(plant, treedef.unflatten(subs), axes, setup)
+
+    out = jax.lax.map(one_chunk, mapped)
+    return jax.tree_util.tree_map(lambda a: a.reshape(n_chunks * chunk, *a.shape[2:])[:n], out)
+
+
 @eqx.filter_jit
-def _run(plant, values, axes, setup):
-    return _vmapped(plant, values, axes, setup)
+def _run(plant, values, axes, setup, n: int, chunk: int | None):
+    if chunk is None or chunk >= n:
+        return _vmapped(plant, values, axes, setup)
+    return _chunked(plant, values, axes, setup, n, chunk)
+
+
+# Chunks smaller than this keep the plain vmap: their one-kernel loops would run too
+# few runs side by side to fill the vector units and amortise the loop overhead.
+MIN_AUTO_CHUNK = 32
+
+
+def _small_loop_bytes() -> int:
+    """The XLA:CPU one-kernel loop threshold in force [bytes] (0 when none was set)."""
+    m = re.search(rf"{SMALL_LOOP_OPTION}=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    return int(m.group(1)) if m else 0
+
+
+def _nbytes(tree) -> int:
+    return sum(
+        int(np.prod(jnp.shape(v))) * jnp.dtype(v.dtype).itemsize
+        for v in jax.tree_util.tree_leaves(tree)
+        if eqx.is_array(v) or isinstance(v, jax.ShapeDtypeStruct)
+    )
+
+
+def auto_chunk_size(plant, values, axes, n_runs: int, timing) -> int | None:
+    """Runs per chunk for :func:`run_batch` (``None``: one ``vmap`` over all runs).
+
+    The largest power of two whose loop fits three quarters of XLA:CPU's one-kernel
+    threshold (:mod:`workbench._xla_flags`): the shared inputs once, and per run its
+    batched inputs (roads, parameters, keys), the observer's tables of the run
+    (``prepare``) and the stored states and commands. ``None`` off the CPU, without
+    the threshold, or when that gives fewer than :data:`MIN_AUTO_CHUNK` runs or all of
+    them.
+    """
+    limit = _small_loop_bytes()
+    if limit <= 0 or jax.default_backend() != "cpu":
+        return None
+    _, _, mapped, rest = _split_batched(values, axes)
+    per_run = _nbytes(mapped) / max(n_runs, 1)
+    observer = _first(values[3], axes[3])
+    prepare = getattr(observer, "prepare", None)
+    if prepare is not None:
+        key = jax.random.PRNGKey(0)
+        try:
+            tables = jax.eval_shape(lambda k: prepare(k, timing.n_steps), key)
+        except Exception:  # an observer that cannot be traced alone: no estimate
+            return None
+        per_run += _nbytes(tables) - _nbytes(observer)
+    room = 0.75 * limit - _nbytes(rest)
+    if per_run <= 0 or room < MIN_AUTO_CHUNK * per_run:
+        return None
+    chunk = 1 << math.floor(math.log2(room / per_run))
+    return None if chunk >= n_runs else chunk
 
 
 def _prepare(params, controllers, roads, observers, keys, x0, n):
@@ -258,6 +365,7 @@ def run_batch(
     keep_states: bool = True,
     check: bool = True,
     labels: Sequence[str] | None = None,
+    chunk_size: int | None = None,
 ) -> Trajectory:
     """Closed loops over a batch; the trajectory has a leading run axis.
 
@@ -278,6 +386,11 @@ def run_batch(
         for use inside ``jax.grad``, ``jax.jacfwd`` or a user's ``jit``.
     labels : one name per run for that error (such as ``"controller 'skyhook', seed
         3"``); default ``"run i"``.
+    chunk_size : runs per compiled chunk; the chunks run one after the other, each as
+        one ``vmap``. ``None`` (default) picks it with :func:`auto_chunk_size` (64 for
+        20 s quarter-car runs on the CPU, about twice as fast as one ``vmap`` of 1024);
+        ``0`` runs all runs in one ``vmap``. Results agree with one ``vmap`` to the
+        rounding of fused multiply-adds (relative 1e-13 in the quarter-car metrics).
 
     Raises
     ------
@@ -294,7 +407,15 @@ def run_batch(
     warn_if_not_x64()
     check_memory(plant, _first(vals[0], axes[0]), timing.n_steps, n_runs)
     setup = _setup(duration_s, control_rate_hz, integration_rate_hz, preview, keep_states)
-    traj, bad, (x_bad, x_prev, ref_bad) = _run(plant, vals, axes, setup)
+    if chunk_size is None:
+        chunk = auto_chunk_size(plant, vals, axes, n_runs, timing)
+    elif isinstance(chunk_size, int) and not isinstance(chunk_size, bool) and chunk_size >= 0:
+        chunk = chunk_size or None
+    else:
+        raise ParameterError(
+            f"run_batch: chunk_size = {chunk_size!r} must be None, 0 or a whole number >= 1"
+        )
+    traj, bad, (x_bad, x_prev, ref_bad) = _run(plant, vals, axes, setup, n_runs, chunk)
     if not check:
         return traj
     bad = np.asarray(bad)

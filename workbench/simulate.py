@@ -244,17 +244,43 @@ def stage_times(t: jax.Array, dt_control: float, n_substeps: int) -> jax.Array:
     return jnp.stack([t_j, t_j + 0.5 * h, t_j + h], axis=-1)
 
 
-def advance(plant, params, x: jax.Array, u: jax.Array, rs: jax.Array, h: float) -> jax.Array:
+def _split(x: jax.Array) -> tuple:
+    return tuple(x.reshape(-1)[i] for i in range(x.size))
+
+
+def _join(parts: tuple, shape: tuple[int, ...]) -> jax.Array:
+    return jnp.stack(parts).reshape(shape)
+
+
+def advance(
+    plant,
+    params,
+    x: jax.Array,
+    u: jax.Array,
+    rs: jax.Array,
+    h: float,
+    *,
+    split_state: bool = False,
+) -> jax.Array:
     """The state after ``len(rs)`` RK4 steps of length ``h`` [s] with the command ``u`` held
     and the road at the stage times of :func:`stage_times` (``rs``, shape
-    ``(n_substeps, 3, ...)``); the one integrator of the scan and the host loop."""
+    ``(n_substeps, 3, ...)``); the one integrator of the scan and the host loop.
+
+    ``split_state`` carries the state through the substep loop as separate scalars (the
+    same arithmetic): under ``vmap`` each entry is then one contiguous array over the
+    runs, which XLA vectorises, instead of a column of a ``(runs, n_states)`` array.
+    """
+    shape = jnp.shape(x)
 
     def substep(xj, r3):
-        return _rk4(plant.rhs, xj, u, r3[0], r3[1], r3[2], params, h), None
+        xj = _join(xj, shape) if split_state else xj
+        xn = _rk4(plant.rhs, xj, u, r3[0], r3[1], r3[2], params, h)
+        return (_split(xn) if split_state else xn), None
 
+    x = _split(x) if split_state else x
     # A loop, not an unrolled body: compile time stays flat in n_substeps.
     xn, _ = jax.lax.scan(substep, x, rs, unroll=min(rs.shape[0], SUBSTEP_UNROLL))
-    return xn
+    return _join(xn, shape) if split_state else xn
 
 
 class LoopTiming(NamedTuple):
@@ -501,15 +527,18 @@ def closed_loop(
     key: jax.Array | None = None,
     x0: jax.Array | None = None,
     preview: bool = True,
+    split_state: bool = False,
 ) -> Trajectory:
     """Pure closed loop (traceable, ``vmap``-able; no divergence check).
 
     See :func:`simulate` for the arguments. The rates and the duration are static
-    (Python numbers); everything else may be traced.
+    (Python numbers); everything else may be traced. ``split_state`` carries the plant
+    state through the loops as separate scalars (see :func:`advance`; the same
+    numbers, faster under ``vmap``; :func:`workbench.batch.run_batch` sets it).
     """
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     check_road_length(road, duration_s)
-    return _scan(plant, params, controller, road, timing, x0, observer, key, preview)
+    return _scan(plant, params, controller, road, timing, x0, observer, key, preview, split_state)
 
 
 _X64_WARNED = False
@@ -597,7 +626,9 @@ def _preview(road, t, n: int, dt: float, on: bool):
     return vals if on else jnp.zeros_like(vals)
 
 
-def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key, preview):
+def _scan(
+    plant, params, controller, road, timing: LoopTiming, x0, observer, key, preview, split=False
+):
     controller, observer, key = _prepare(plant, controller, observer, key, timing)
     n_steps, dt_control, n_substeps = timing.n_steps, timing.dt, timing.n_substeps
     # On the road: static equilibrium at the road's first height (a car at rest on a
@@ -609,8 +640,11 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
     road_at = jax.vmap(road)
     n_preview = int(getattr(controller, "preview_steps", 0))
 
+    shape = jnp.shape(x0)
+
     def period(carry, k):
         x, u_prev, c_state, o_state = carry
+        x = _join(x, shape) if split else x
         t = k * dt_control
         rs = jax.vmap(road_at)(stage_times(t, dt_control, n_substeps))  # (n_substeps, 3, ...)
         r = rs[0, 0]  # road at t (first stage of the first substep)
@@ -620,11 +654,12 @@ def _scan(plant, params, controller, road, timing: LoopTiming, x0, observer, key
         c_state, u = controller.step(c_state, obs, ctx)
         _check_command_shape(u, _input_shape(plant), type(controller).__name__)
         u = jnp.asarray(u, dtype=x.dtype)
-        xn = advance(plant, params, x, u, rs, h)
-        return (xn, u, c_state, o_state), (x, u)
+        xn = advance(plant, params, x, u, rs, h, split_state=split)
+        return ((_split(xn) if split else xn), u, c_state, o_state), (x, u)
 
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
-    carry0 = (x0, u0, controller.init(plant, params), observer.init(plant, params))
+    c0, o0 = controller.init(plant, params), observer.init(plant, params)
+    carry0 = ((_split(x0) if split else x0), u0, c0, o0)
     _, (xs, us) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
     t = jnp.arange(n_steps) * dt_control
     # Signals need no loop: x, the command held before each instant and the road

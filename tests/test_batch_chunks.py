@@ -1,0 +1,107 @@
+"""The batched runner's chunked path (``run_batch(chunk_size=...)``) and the split state.
+
+Reference values: the single-run simulator (:func:`workbench.simulate.simulate`) on the
+same roads, and ``run_batch`` as one ``vmap`` (``chunk_size=0``). The chunked loops
+compile to other kernels, so fused multiply-adds may round differently: the metrics must
+agree to a relative 1e-12 (the benchmark measures about 1e-14 over 1024 runs of 20 s,
+``benchmarks/bench_sweep_runner.py``), the sky-hook commands exactly.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from tests.conftest import assert_allclose
+from workbench import ParameterError
+from workbench.batch import MIN_AUTO_CHUNK, auto_chunk_size, run_batch
+from workbench.controllers import SkyHook
+from workbench.quarter_car import CALIBRATED, QuarterCar
+from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise, kmh_to_ms
+from workbench.simulate import SimulationDiverged, closed_loop, loop_timing, simulate
+
+PLANT = QuarterCar()
+DURATION = 0.5  # s
+SEEDS = (0, 1, 2, 3, 4, 5)  # 6 runs in chunks of 4: the second chunk is padded
+
+
+CLASS_B = iso8608_gd("B")
+
+
+def _road(seed, gd=CLASS_B, duration=DURATION):
+    return iso8608_white_noise(jax.random.PRNGKey(seed), gd, kmh_to_ms(20.0), duration, 5e-4)
+
+
+def _metrics(signals, i=None):
+    def pick(name):
+        v = np.asarray(signals[name])
+        return v if i is None else v[i]
+
+    return np.array(
+        [
+            np.sqrt(np.mean(pick("body_acc") ** 2)),
+            np.sqrt(np.mean(pick("tyre_load") ** 2)),
+            np.sqrt(np.mean(pick("suspension_travel") ** 2)),
+            np.max(np.abs(pick("suspension_travel"))),
+        ]
+    )
+
+
+def test_chunked_batch_equals_single_runs_and_one_vmap():
+    roads = [_road(s) for s in SEEDS]
+    chunked = run_batch(PLANT, CALIBRATED, SkyHook(), roads, duration_s=DURATION, chunk_size=4)
+    whole = run_batch(PLANT, CALIBRATED, SkyHook(), roads, duration_s=DURATION, chunk_size=0)
+    assert chunked.states.shape == (len(SEEDS), round(400 * DURATION), 6)
+    for i, road in enumerate(roads):
+        single = simulate(PLANT, CALIBRATED, SkyHook(), road, DURATION)
+        assert np.array_equal(np.asarray(chunked.commands[i]), np.asarray(single.commands))
+        assert_allclose(_metrics(chunked.signals, i), _metrics(single.signals), rtol=1e-12)
+        assert_allclose(_metrics(chunked.signals, i), _metrics(whole.signals, i), rtol=1e-12)
+        assert_allclose(chunked.states[i], whole.states[i], rtol=1e-12, atol=1e-15)
+
+
+def test_split_state_gives_the_same_loop():
+    road = _road(7)
+    traj = [
+        jax.jit(
+            lambda split: closed_loop(
+                PLANT, CALIBRATED, SkyHook(), road, duration_s=DURATION, split_state=split
+            ),
+            static_argnums=0,
+        )(split)
+        for split in (False, True)
+    ]
+    assert np.array_equal(np.asarray(traj[0].commands), np.asarray(traj[1].commands))
+    # The same arithmetic; only the fused multiply-adds may round differently.
+    assert_allclose(traj[1].states, traj[0].states, rtol=1e-12, atol=1e-15)
+
+
+def test_auto_chunk_size_fits_the_one_kernel_threshold():
+    # 20 s of a 2 kHz road is 320 kB per run; 3/4 of the 32 MiB threshold holds 78 runs.
+    timing = loop_timing(20.0, 400.0, 2000.0)
+    # A stacked road of 1024 runs without the memory (a broadcast view).
+    roads = SampledRoad(np.broadcast_to(np.zeros(40001), (1024, 40001)), 5e-4)
+    values = (CALIBRATED, SkyHook(), roads, None, jax.random.PRNGKey(0), None)
+    axes = (None, None, 0, None, None, None)
+    assert auto_chunk_size(PLANT, values, axes, 1024, timing) == 64
+    assert auto_chunk_size(PLANT, values, axes, 64, timing) is None  # one chunk: plain vmap
+    assert MIN_AUTO_CHUNK == 32
+
+
+def test_divergence_in_a_later_chunk_names_its_run():
+    # The loop of the first test (6 runs in chunks of 4): run 5 in the padded chunk.
+    ok, bad = _road(1), _road(1, gd=1e4)
+    labels = [f"seed {i}" for i in range(6)]
+    with pytest.raises(SimulationDiverged, match=r"^seed 5: .*limit 2\)"):
+        run_batch(
+            PLANT,
+            CALIBRATED,
+            SkyHook(),
+            [ok] * 5 + [bad],
+            duration_s=DURATION,
+            labels=labels,
+            chunk_size=4,
+        )
+    with pytest.raises(ParameterError, match=r"chunk_size = -1 must be None, 0 or a whole"):
+        run_batch(PLANT, CALIBRATED, SkyHook(), [ok, ok], duration_s=DURATION, chunk_size=-1)
