@@ -106,13 +106,14 @@ def metrics(signals) -> dict[str, np.ndarray]:
 
 
 @jax.jit
-def _before(values):
-    """run_batch's loop before chunking and the split state: one vmap, same outputs."""
+def _before(values, params):
+    """run_batch's loop before chunking and the split state: one vmap, the parameters
+    traced (as run_batch passes them), the same outputs and divergence check."""
 
     def one(v):
         road = SampledRoad(v, DT_ROAD)
-        traj = closed_loop(PLANT, PARAMS, CONTROLLER, road, duration_s=DURATION)
-        ref = road_reference(PLANT, PARAMS, road, traj.t)
+        traj = closed_loop(PLANT, params, CONTROLLER, road, duration_s=DURATION)
+        ref = road_reference(PLANT, params, road, traj.t)
         return traj, first_bad_step(traj, state_limits(PLANT), ref)
 
     return jax.vmap(one)(values)
@@ -260,6 +261,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=64, help="road seeds of the float32 check")
     ap.add_argument("--float-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    sys.stdout.reconfigure(line_buffering=True)
     if args.float_child:
         _float_child(args.float_child)
         return
@@ -279,7 +281,7 @@ def main() -> None:
     cases = {
         "run_batch (default chunks)": batch,
         "run_batch, chunk_size=0 (one vmap)": lambda: batch(0),
-        "before: one vmap, state as one array": lambda: _before(values),
+        "before: one vmap, state as one array": lambda: _before(values, PARAMS),
         "plain lax.scan reference (vmap)": lambda: _plain_scan(values),
     }
     first = {}
@@ -292,7 +294,7 @@ def main() -> None:
     jax.block_until_ready(single())
     single_s = _timed({"s": single}, 10 * args.repeats)["s"]
 
-    new, old = batch(), _before(values)[0]
+    new, old = batch(), _before(values, PARAMS)[0]
     m_new, m_old = metrics(new.signals), metrics(old.signals)
     change = max(float(np.max(np.abs(m_new[k] - m_old[k]) / np.abs(m_old[k]))) for k in METRICS)
 
