@@ -1,6 +1,7 @@
 """The ``workbench`` command: run experiment configs and compare results folders.
 
-``workbench run CONFIG``, ``workbench reproduce``, ``workbench identify CONFIG ...``,
+``workbench run CONFIG``, ``workbench reproduce``, ``workbench sweep CONFIG``,
+``workbench report DIR``, ``workbench identify CONFIG ...``,
 ``workbench compare A B``, ``workbench kinds [KIND]``, ``workbench export CONFIG --out
 DIR``. Errors a user can cause (a config, data file or argument) print one line and
 exit with code 2; a run that fails at run time (a diverged simulation) exits with code
@@ -37,7 +38,7 @@ from experiments.results import (
     write_json,
 )
 
-__all__ = ["NAME_PATTERN", "main", "run_config", "run_configs"]
+__all__ = ["NAME_PATTERN", "main", "parse_config", "parse_data", "run_config", "run_configs"]
 
 # An experiment name is a plain folder name in the results folder.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
@@ -53,10 +54,22 @@ COMMON = {
 
 def parse_config(path: Path) -> tuple[dict, str]:
     """Load and validate one config; returns ``(cfg, source)``."""
-    from experiments.plants import integration_substeps, upgrade_legacy_tables
-
     source = str(path)
     data = load_toml(path)
+    if "sweep" in data:
+        raise ConfigError(
+            f"{source}: key 'sweep': a config with a [sweep] table is a sweep; run it with "
+            "`workbench sweep`"
+        )
+    return parse_data(data, source, path.stem), source
+
+
+def parse_data(data: dict, source: str, stem: str) -> dict:
+    """Validate one config's parsed TOML ``data`` (from file ``source``, whose stem names
+    the experiment when ``name`` is not set); returns the config with defaults filled in.
+    """
+    from experiments.plants import integration_substeps, upgrade_legacy_tables
+
     kinds = runners()
     kind = data.get("kind")
     if not isinstance(kind, str) or kind not in kinds:
@@ -76,14 +89,14 @@ def parse_config(path: Path) -> tuple[dict, str]:
     if isinstance(cfg.get("simulation"), dict) and "integration_rate_hz" in cfg["simulation"]:
         integration_substeps(cfg["simulation"], source)
     if cfg["name"] is None:
-        cfg["name"] = path.stem
+        cfg["name"] = stem
     if not NAME_PATTERN.fullmatch(cfg["name"]):
         raise ConfigError(
             f"{source}: key 'name' = {cfg['name']!r} is not allowed: an experiment name is a "
             "folder name of letters, digits, '_', '-', '.' and '+', not starting with '.', "
             "'-' or '+' (for a config without 'name', its file stem)"
         )
-    return cfg, source
+    return cfg
 
 
 def run_configs(
@@ -245,7 +258,61 @@ def build_parser() -> argparse.ArgumentParser:
     add_compare_command(sub)
     add_identify_command(sub)
     add_export_command(sub)
+    p_sw = sub.add_parser(
+        "sweep",
+        help="run a sweep config (a config with a [sweep] table)",
+        description="Run every cell of a sweep config into DIR/<sweep>/ (cells/, cells.csv, "
+        "report.md, plots; docs/sweeps.md). Every cell is validated before any runs.",
+    )
+    p_sw.add_argument("config", type=Path, help="sweep config file (TOML with a [sweep] table)")
+    p_sw.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results"),
+        help="results folder (default: results/); the sweep writes only DIR/<sweep>/ and "
+        "refuses a folder written by another sweep config",
+    )
+    where = p_sw.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=int, default=None, help="run on a local Dask cluster of N processes"
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run on an existing Dask cluster (tcp://host:port)",
+    )
+    p_sw.add_argument(
+        "--resume", action="store_true", help="compute only the cells not yet stored"
+    )
+    p_sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_srep = sub.add_parser(
+        "report",
+        help="rebuild the report and plots of stored sweep results",
+        description="Rebuild cells.csv, report.md and the plots of every sweep in DIR (or "
+        "of the sweep folder DIR) from the stored cells, without recomputing.",
+    )
+    p_srep.add_argument("dir", type=Path, help="results folder of `workbench sweep` (its --out)")
     return ap
+
+
+def _sweep(args: argparse.Namespace) -> None:
+    from experiments.sweep import run_sweep
+
+    s = run_sweep(
+        args.config,
+        args.out,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        resume=args.resume,
+        quiet=args.quiet,
+    )
+    if not args.quiet:
+        print(
+            f"[workbench] sweep {s.folder.name}: {s.n_computed} cells computed, "
+            f"{s.n_stored} were stored, in {s.wall_s:.1f} s; report: {s.folder / 'report.md'}",
+            flush=True,
+        )
 
 
 def _reproduce(args: argparse.Namespace) -> None:
@@ -255,7 +322,10 @@ def _reproduce(args: argparse.Namespace) -> None:
     paths = sorted(folder.glob("*.toml"))
     if not paths:
         raise ConfigError(f"{folder}: no *.toml configs found")
-    keep = [p for p in paths if load_toml(p).get("reproduce", True)]
+    # A sweep (a config with a [sweep] table) runs through `workbench sweep`, never here.
+    keep = [
+        p for p in paths if (d := load_toml(p)).get("reproduce", True) and "sweep" not in d
+    ]
     run_configs(keep, args.out, report_title="Reproduction of the seed paper", retitle=True)
     print(f"[workbench] report written to {args.out / 'report.md'}")
 
@@ -277,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``workbench`` console command; returns the exit code."""
     args = build_parser().parse_args(argv)
     try:
-        if args.command in ("run", "reproduce", "identify", "kinds"):
+        if args.command in ("run", "reproduce", "identify", "kinds", "sweep", "report"):
             import jax
 
             # The workbench's references and calibrations are float64 throughout.
@@ -288,6 +358,13 @@ def main(argv: list[str] | None = None) -> int:
             _reproduce(args)
         elif args.command == "kinds":
             _kinds(args)
+        elif args.command == "sweep":
+            _sweep(args)
+        elif args.command == "report":
+            from experiments.sweep_report import report_folder
+
+            for path in report_folder(args.dir):
+                print(f"[workbench] report written to {path}")
         else:
             return int(args.func(args) or 0)
     except BrokenPipeError:

@@ -1,0 +1,954 @@
+"""Sweeps over experiment configs: ``workbench sweep CONFIG``.
+
+A ``[sweep]`` table in any experiment config names axes over dotted config keys
+(``grid``: cartesian product; ``zip``: lock-step; ``cases``: explicit override sets;
+``random``: ``n`` seeded draws) and a ``seeds`` axis shared by every cell (paired
+comparisons). Every cell's resolved config is validated through its kind's schema
+before any cell runs (docs/sweeps.md).
+
+Each cell is keyed by a hash of its resolved config and of the code version, and its
+result is written atomically to ``DIR/<sweep>/cells/<key>.json``; ``--resume`` computes
+only the cells without one. ``DIR/<sweep>/cells.csv`` holds one row per cell. Chunks of
+cells are the unit of work, in-process or on Dask workers; quarter-car cells run through
+one :func:`workbench.batch.run_batch` call per chunk (and controller structure), every
+other kind through its registered runner, one cell at a time.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import hashlib
+import io
+import itertools
+import json
+import math
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments.config import ConfigError, RunError, load_toml
+from experiments.results import atomic_write_text, write_json
+
+__all__ = [
+    "BATCHED_KINDS",
+    "Cell",
+    "Sweep",
+    "SweepSummary",
+    "code_version",
+    "load_sweep",
+    "plan_chunks",
+    "run_chunk",
+    "run_sweep",
+]
+
+SWEEP_KEYS = ("name", "seeds", "seed_key", "grid", "zip", "cases", "random", "runs_per_chunk")
+# Kinds whose cells (differing in numbers and seeds) share one vmapped batch per chunk.
+BATCHED_KINDS = ("quarter_car",)
+# Closed-loop runs per task: large enough that a task is a real vmapped batch, small
+# enough that its trajectories (about 0.6 MB per 20 s quarter-car run) stay modest.
+DEFAULT_RUNS_PER_CHUNK = 256
+CONNECT_TIMEOUT_S = 8.0
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One cell: its position, axis values, seed, resolved config and key."""
+
+    index: int
+    axes: dict[str, Any]
+    seed: int | None
+    cfg: dict
+    key: str
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep: every cell validated, in the order of ``cells.csv``.
+
+    ``axis_names`` lists the columns of the axes (grid keys, zip keys, ``case``, random
+    keys), ``layout`` which kind of axis each is (``grid``, ``zip``, ``case``,
+    ``random``); ``config_id`` hashes the whole config file's content, so that a results
+    folder can tell its own sweep from another.
+    """
+
+    name: str
+    source: str
+    kind: str
+    cells: tuple[Cell, ...]
+    axis_names: tuple[str, ...]
+    layout: dict[str, str]
+    seeds: tuple[int, ...] | None
+    config_id: str
+    runs_per_chunk: int
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+_CODE_VERSION: str | None = None
+
+
+def code_version() -> str:
+    """Hash of the workbench's source (every ``.py`` file of its five packages)."""
+    global _CODE_VERSION
+    if _CODE_VERSION is None:
+        root = Path(__file__).resolve().parent.parent
+        h = hashlib.sha256()
+        for pkg in ("workbench", "estimation", "identification", "design", "experiments"):
+            for f in sorted((root / pkg).rglob("*.py")):
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+        _CODE_VERSION = h.hexdigest()[:16]
+    return _CODE_VERSION
+
+
+def _walk(data: dict, key: str, source: str, create: bool) -> tuple[Any, str]:
+    """The container holding the last part of dotted ``key`` and that part's name.
+
+    Parts index nested tables; an array of tables (``[[controllers]]``) is indexed by its
+    elements' ``name``.
+    """
+    parts = key.split(".")
+    if any(not p for p in parts):
+        raise ConfigError(f"{source}: sweep axis {key!r} is not a dotted config key")
+    node: Any = data
+    for i, part in enumerate(parts[:-1]):
+        here = ".".join(parts[: i + 1])
+        if isinstance(node, dict):
+            if part not in node:
+                if not create:
+                    raise ConfigError(f"{source}: sweep axis {key!r}: no key {here!r}")
+                node[part] = {}
+            node = node[part]
+        elif isinstance(node, list):
+            named = [t for t in node if isinstance(t, dict) and t.get("name") == part]
+            if not named:
+                names = [t.get("name") for t in node if isinstance(t, dict)]
+                raise ConfigError(
+                    f"{source}: sweep axis {key!r}: no table named {part!r} in "
+                    f"{'.'.join(parts[:i])!r}; its names: {', '.join(map(repr, names))}"
+                )
+            node = named[0]
+        else:
+            raise ConfigError(
+                f"{source}: sweep axis {key!r}: {here!r} = {node!r} is not a table"
+            )
+    if not isinstance(node, dict):
+        raise ConfigError(f"{source}: sweep axis {key!r}: {'.'.join(parts[:-1])!r} is not a table")
+    return node, parts[-1]
+
+
+def _set(data: dict, key: str, value: Any, source: str) -> None:
+    node, last = _walk(data, key, source, create=True)
+    node[last] = value
+
+
+def _get(data: dict, key: str, source: str) -> Any:
+    node, last = _walk(data, key, source, create=False)
+    if last not in node:
+        raise ConfigError(f"{source}: sweep axis {key!r}: no key {key!r}")
+    return node[last]
+
+
+def _values(table: Any, where: str, source: str) -> list[tuple[str, list]]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: key '{where}' must be a table of axes")
+    out = []
+    for k, v in table.items():
+        if not isinstance(v, list):
+            raise ConfigError(
+                f"{source}: key '{where}.{k}' = {v!r} must be a list of values"
+            )
+        if not v:
+            raise ConfigError(f"{source}: key '{where}.{k}' is an empty axis; give it values")
+        out.append((k, v))
+    return out
+
+
+def _random_draws(table: Any, source: str) -> tuple[list[str], list[dict]]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: key 'sweep.random' must be a table")
+    n = table.get("n")
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ConfigError(f"{source}: key 'sweep.random.n' = {n!r} must be an integer >= 1")
+    seed = table.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"{source}: key 'sweep.random.seed' = {seed!r} must be an integer >= 0")
+    rng = np.random.default_rng(seed)
+    keys = [k for k in table if k not in ("n", "seed")]
+    if not keys:
+        raise ConfigError(f"{source}: key 'sweep.random' names no axis")
+    columns = {}
+    for k in keys:
+        spec = table[k]
+        where = f"{source}: key 'sweep.random.{k}'"
+        if not isinstance(spec, dict):
+            raise ConfigError(f"{where} = {spec!r} must be {{ low, high }} or {{ choices }}")
+        if "choices" in spec:
+            ch = spec["choices"]
+            if set(spec) != {"choices"} or not isinstance(ch, list) or not ch:
+                raise ConfigError(f"{where}: 'choices' must be a non-empty list, alone")
+            columns[k] = [ch[int(i)] for i in rng.integers(0, len(ch), size=n)]
+            continue
+        if not set(spec) <= {"low", "high", "log"} or not {"low", "high"} <= set(spec):
+            raise ConfigError(f"{where} = {spec!r}: allowed keys low, high, log (or choices)")
+        lo, hi, log = spec["low"], spec["high"], spec.get("log", False)
+        num = all(isinstance(x, int | float) and not isinstance(x, bool) for x in (lo, hi))
+        if not num or not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
+            raise ConfigError(f"{where}: low = {lo!r}, high = {hi!r} must be numbers, low < high")
+        if not isinstance(log, bool):
+            raise ConfigError(f"{where}: log = {log!r} must be true or false")
+        if log and lo <= 0:
+            raise ConfigError(f"{where}: log = true needs low > 0 (low = {lo!r})")
+        u = rng.uniform(0.0, 1.0, size=n)
+        if log:
+            vals = np.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))
+        else:
+            vals = lo + u * (hi - lo)
+        columns[k] = [float(v) for v in vals]
+    return keys, [{k: columns[k][i] for k in keys} for i in range(n)]
+
+
+def _cases(items: Any, source: str) -> list[tuple[str, dict]]:
+    if not isinstance(items, list) or not items:
+        raise ConfigError(f"{source}: key 'sweep.cases' must be a non-empty [[sweep.cases]] array")
+    out, seen = [], set()
+    for i, c in enumerate(items):
+        where = f"{source}: key 'sweep.cases[{i}]"
+        if not isinstance(c, dict) or not set(c) <= {"name", "set"}:
+            raise ConfigError(f"{where}' must be a table with 'name' and 'set'")
+        name = c.get("name")
+        if not isinstance(name, str) or not name or name in seen:
+            raise ConfigError(f"{where}.name' = {name!r} must be a string, unique among cases")
+        seen.add(name)
+        sets = c.get("set", {})
+        if not isinstance(sets, dict) or (not sets and name != "baseline"):
+            raise ConfigError(
+                f"{where}.set' = {sets!r} must be a non-empty table of overrides "
+                "(only the case named 'baseline' may have none)"
+            )
+        if name == "baseline" and sets:
+            raise ConfigError(f"{where}.set': the case named 'baseline' takes no overrides")
+        out.append((name, dict(sets)))
+    return out
+
+
+def _describe(overrides: dict[str, Any]) -> str:
+    return ", ".join(f"{k!r} = {v!r}" for k, v in overrides.items())
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Parse a sweep config and validate every cell's resolved config.
+
+    Raises
+    ------
+    ConfigError
+        For a bad ``[sweep]`` table (unknown key, empty axis, ``zip`` axes of different
+        lengths, bad random spec) or a cell whose config fails its kind's schema; the
+        message names the file, the key and the cell's overrides.
+    """
+    from experiments.cli import NAME_PATTERN, parse_data
+    from experiments.registry import load_kinds
+
+    load_kinds()
+    path = Path(path)
+    source = str(path)
+    data = load_toml(path)
+    config_id = hashlib.sha256(_canonical(data).encode()).hexdigest()[:16]
+    sw = data.pop("sweep", None)
+    if not isinstance(sw, dict):
+        raise ConfigError(f"{source}: no [sweep] table; `workbench sweep` needs one (docs/sweeps.md)")
+    for k in sw:
+        if k not in SWEEP_KEYS:
+            raise ConfigError(
+                f"{source}: unknown key 'sweep.{k}'; allowed keys here: {', '.join(SWEEP_KEYS)}"
+            )
+    name = sw.get("name", path.stem)
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise ConfigError(
+            f"{source}: key 'sweep.name' = {name!r} must be a plain folder name (letters, "
+            "digits, '_', '-', '.', '+')"
+        )
+    seed_key = sw.get("seed_key", "seed")
+    if not isinstance(seed_key, str):
+        raise ConfigError(f"{source}: key 'sweep.seed_key' = {seed_key!r} must be a dotted key")
+    seeds = sw.get("seeds")
+    if seeds is not None and (
+        not isinstance(seeds, list)
+        or not seeds
+        or any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in seeds)
+        or len(set(seeds)) != len(seeds)
+    ):
+        raise ConfigError(
+            f"{source}: key 'sweep.seeds' = {seeds!r} must be a non-empty list of distinct "
+            "integers >= 0"
+        )
+    rpc = sw.get("runs_per_chunk", DEFAULT_RUNS_PER_CHUNK)
+    if not isinstance(rpc, int) or isinstance(rpc, bool) or rpc < 1:
+        raise ConfigError(f"{source}: key 'sweep.runs_per_chunk' = {rpc!r} must be an integer >= 1")
+
+    layout: dict[str, str] = {}
+    grid = _values(sw["grid"], "sweep.grid", source) if "grid" in sw else []
+    zipped = _values(sw["zip"], "sweep.zip", source) if "zip" in sw else []
+    if zipped and len({len(v) for _, v in zipped}) > 1:
+        lengths = ", ".join(f"'sweep.zip.{k}' has {len(v)}" for k, v in zipped)
+        raise ConfigError(f"{source}: key 'sweep.zip': the axes must have equal lengths ({lengths})")
+    cases = _cases(sw["cases"], source) if "cases" in sw else []
+    rkeys, draws = _random_draws(sw["random"], source) if "random" in sw else ([], [])
+    for k, _ in grid:
+        layout[k] = "grid"
+    for k, _ in zipped:
+        if k in layout:
+            raise ConfigError(f"{source}: key 'sweep.zip.{k}' is also an axis of sweep.grid")
+        layout[k] = "zip"
+    if cases:
+        layout["case"] = "case"
+    for k in rkeys:
+        if k in layout:
+            raise ConfigError(f"{source}: key 'sweep.random.{k}' is also another axis")
+        layout[k] = "random"
+    if not layout and seeds is None:
+        raise ConfigError(f"{source}: key 'sweep' names no axis (grid, zip, cases, random, seeds)")
+
+    base = parse_data(copy.deepcopy(data), source, path.stem)
+    wrap_seed = False
+    if seeds is not None:
+        try:
+            wrap_seed = isinstance(_get(base, seed_key, source), list)
+        except ConfigError:
+            wrap_seed = False  # a key the schema fills in or rejects: validation names it
+
+    grid_combos = list(itertools.product(*[v for _, v in grid])) or [()]
+    zip_len = len(zipped[0][1]) if zipped else 0
+    zip_combos = [tuple(v[i] for _, v in zipped) for i in range(zip_len)] or [()]
+    case_list = cases or [(None, {})]
+    draw_list = draws or [{}]
+    seed_list = seeds or [None]
+    cells = []
+    for g, z, (case, sets), draw, seed in itertools.product(
+        grid_combos, zip_combos, case_list, draw_list, seed_list
+    ):
+        axes: dict[str, Any] = {}
+        overrides: dict[str, Any] = {}
+        for (k, _), v in zip(grid, g, strict=True):
+            axes[k] = overrides[k] = v
+        for (k, _), v in zip(zipped, z, strict=True):
+            axes[k] = overrides[k] = v
+        if case is not None:
+            axes["case"] = case
+            overrides.update(sets)
+        for k, v in draw.items():
+            axes[k] = overrides[k] = v
+        if seed is not None:
+            overrides[seed_key] = [seed] if wrap_seed else seed
+        resolved = copy.deepcopy(data)
+        index = len(cells)
+        try:
+            for k, v in overrides.items():
+                _set(resolved, k, v, source)
+            cfg = parse_data(resolved, source, path.stem)
+        except ConfigError as exc:
+            raise ConfigError(f"{exc} (sweep cell {index}: {_describe(overrides)})") from exc
+        cfg["name"] = name
+        key = hashlib.sha256((_canonical(cfg) + code_version()).encode()).hexdigest()[:20]
+        cells.append(Cell(index, axes, seed, cfg, key))
+    return Sweep(
+        name=name,
+        source=source,
+        kind=base["kind"],
+        cells=tuple(cells),
+        axis_names=tuple(layout),
+        layout=layout,
+        seeds=tuple(seeds) if seeds is not None else None,
+        config_id=config_id,
+        runs_per_chunk=rpc,
+    )
+
+
+# ---------------------------------------------------------------------------- execution
+
+
+def _runs_per_cell(cfg: dict) -> int:
+    return len(cfg["controllers"]) * len(cfg["road"]["seeds"]) if "road" in cfg else 1
+
+
+def _shape_signature(cfg: dict) -> str:
+    """What must agree for quarter-car cells to share one compiled batch: everything but
+    the numbers, except the numbers that fix array shapes (rates, durations, seeds)."""
+
+    def strip(v: Any, path: str) -> Any:
+        if isinstance(v, dict):
+            return {k: strip(x, f"{path}.{k}") for k, x in v.items()}
+        if isinstance(v, list):
+            return [strip(x, f"{path}[]") for x in v] if path != ".road.seeds" else len(v)
+        if isinstance(v, float) and not (
+            path.startswith(".simulation")
+            or path in (".road.duration_s", ".road.sample_rate_hz")
+        ):
+            return "#"
+        return v
+
+    return _canonical(strip(cfg, ""))
+
+
+def plan_chunks(sweep: Sweep, todo: list[Cell], min_chunks: int = 1) -> list[list[int]]:
+    """Split the cells to run into chunks (lists of cell indices), the unit of work.
+
+    Quarter-car cells are grouped by :func:`_shape_signature` and cut into chunks of
+    about ``sweep.runs_per_chunk`` closed-loop runs (fewer when that gives less than
+    ``min_chunks`` chunks, so that every worker gets work); other kinds get one cell
+    per chunk.
+    """
+    if sweep.kind not in BATCHED_KINDS:
+        return [[c.index] for c in todo]
+    groups: dict[str, list[Cell]] = {}
+    for c in todo:
+        groups.setdefault(_shape_signature(c.cfg), []).append(c)
+    per_cell = max(1, _runs_per_cell(todo[0].cfg)) if todo else 1
+    size = max(1, sweep.runs_per_chunk // per_cell)
+    if todo:
+        size = min(size, max(1, math.ceil(len(todo) / min_chunks)))
+    chunks = []
+    for cells in groups.values():
+        for i in range(0, len(cells), size):
+            chunks.append([c.index for c in cells[i : i + size]])
+    return chunks
+
+
+def _flat_metrics(metrics: dict) -> dict[str, float]:
+    out = {}
+    for top, v in metrics.items():
+        if isinstance(v, dict):
+            for k, x in v.items():
+                out[f"{top}/{k}"] = float(x)
+        else:
+            out[str(top)] = float(v)
+    return out
+
+
+def _generic_cell(kind: str, cfg: dict, source: str) -> dict[str, float]:
+    from experiments.registry import runners
+
+    runner, _ = runners()[kind]
+    stage = Path(tempfile.mkdtemp(prefix="workbench-sweep-cell-"))
+    try:
+        res = runner(cfg, source, stage)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return _flat_metrics(res.metrics)
+
+
+def _batch_metrics(signals: dict, fs: float) -> dict[str, np.ndarray]:
+    """The quarter-car contract metrics (:func:`experiments.quarter_car.quarter_car_metrics`)
+    of every run of a batch at once (signals ``(runs, samples)``)."""
+    from workbench.metrics import wk_response
+
+    acc = np.asarray(signals["body_acc"], dtype=float)
+    travel = np.asarray(signals["suspension_travel"], dtype=float)
+    load = np.asarray(signals["tyre_load"], dtype=float)
+    a = acc - acc.mean(axis=1, keepdims=True)
+    f = np.fft.rfftfreq(a.shape[1], 1.0 / fs)
+    weighted = np.fft.irfft(np.fft.rfft(a, axis=1) * wk_response(f), n=a.shape[1], axis=1)
+
+    def rms(x):
+        return np.sqrt(np.mean(x**2, axis=1))
+
+    return {
+        "rms_body_acc": rms(acc),
+        "peak_body_acc": np.max(np.abs(acc), axis=1),
+        "rms_suspension_travel": rms(travel),
+        "rms_tyre_load": rms(load),
+        "peak_tyre_load": np.max(np.abs(load), axis=1),
+        "wk_rms_body_acc": rms(weighted),
+    }
+
+
+_ROAD_KERNEL: Any = None
+
+
+def _road_kernel():
+    """Jitted, vmapped :func:`workbench.roads.iso8608_white_noise` (the same draws and
+    recursion, with the per-road constants as arguments so that one compiled call makes
+    every road of a chunk; eager calls of the original trace a new scan each time)."""
+    global _ROAD_KERNEL
+    if _ROAD_KERNEL is None:
+        import functools
+
+        import jax
+        import jax.numpy as jnp
+
+        @functools.partial(jax.jit, static_argnames=("n",))
+        def kernel(keys, z0_scale, phi, sqrt_q, *, n):
+            def one(key, s0, ph, sq):
+                k0, k1 = jax.random.split(key)
+                z0 = jax.random.normal(k0) * s0
+                xi = jax.random.normal(k1, (n - 1,)) * sq
+
+                def step(z, e):
+                    zn = ph * z + e
+                    return zn, zn
+
+                _, zs = jax.lax.scan(step, z0, xi)
+                return jnp.concatenate([z0[None], zs])
+
+            return jax.vmap(one)(keys, z0_scale, phi, sqrt_q)
+
+        _ROAD_KERNEL = kernel
+    return _ROAD_KERNEL
+
+
+def batched_roads(road_tables: list[dict], seeds: list[int]):
+    """Road ``i`` of :func:`experiments.quarter_car.make_roads` (``road_tables[i]`` with
+    seed ``seeds[i]``) for every ``i`` in one compiled call: ``(values (runs, samples),
+    dt)``. The tables share ``duration_s`` and ``sample_rate_hz`` and use the
+    ``white_noise`` method."""
+    import jax
+    import jax.numpy as jnp
+
+    from workbench.roads import N0, iso8608_gd
+
+    first = road_tables[0]
+    dt = 1.0 / first["sample_rate_hz"]
+    duration = first["duration_s"] + 2 * dt
+    n = math.ceil(duration / dt - 1e-9) + 1
+    s0, phi, sq = [], [], []
+    for r in road_tables:
+        gd = r["gd_m3"] if r["gd_m3"] is not None else iso8608_gd(r["class"])
+        speed = r["speed_kmh"] / 3.6
+        # the constants exactly as iso8608_white_noise computes them (Python floats)
+        a = 2.0 * math.pi * r["n1_per_m"] * speed
+        b2 = (2.0 * math.pi * N0) ** 2 * gd * speed * (1.0 if r["paper_eq12_scaling"] else 0.5)
+        ph = math.exp(-a * dt)
+        s0.append(math.sqrt(b2 / (2.0 * a)))
+        phi.append(ph)
+        sq.append(math.sqrt(b2 * (1.0 - ph**2) / (2.0 * a)))
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    f = jnp.asarray
+    return _road_kernel()(keys, f(s0), f(phi), f(sq), n=n), dt
+
+
+def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]] | None:
+    """Every cell of a chunk in one batched call per controller structure; ``None`` when a
+    controller cannot be traced (the generic path runs those).
+
+    The same runs as the kind's runner (:func:`experiments.quarter_car.run_study`): each
+    controller of a cell on each of its road seeds, true states or signals as there;
+    parameter sets and controllers that several cells share are built (and the
+    integration step checked) once, and passed unbatched when a whole group shares one.
+    """
+    import jax
+
+    from experiments.controllers import BuildContext, build_controller
+    from experiments.plants import build_quarter_car, check_step, integration_substeps
+    from experiments.quarter_car import METRIC_NAMES, make_roads
+    from workbench.batch import run_batch
+    from workbench.host import is_traceable
+    from workbench.quarter_car import QuarterCar
+    from workbench.roads import SampledRoad
+    from workbench.simulate import FullStateObserver
+
+    sim = cfgs[0]["simulation"]
+    rate = sim["control_rate_hz"]
+    substeps = integration_substeps(sim, source)
+    duration = cfgs[0]["road"]["duration_s"]
+    plant = QuarterCar()
+    params_cache: dict[str, Any] = {}
+    ctrl_cache: dict[str, Any] = {}
+    runs = []  # (cell, controller name, params, controller, road table, seed, label)
+    for ci, cfg in enumerate(cfgs):
+        if not cfg["controllers"]:
+            raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]]")
+        if not cfg["road"]["seeds"]:
+            raise ConfigError(f"{source}: key 'road.seeds' must list at least one seed")
+        pkey = _canonical(cfg["plant"])
+        if pkey not in params_cache:
+            params = build_quarter_car(cfg, source)
+            check_step(plant, params, sim, source)
+            params_cache[pkey] = params
+        params = params_cache[pkey]
+        for i, c in enumerate(cfg["controllers"]):
+            ckey = pkey + _canonical(c)
+            if ckey not in ctrl_cache:
+                ctx = BuildContext(
+                    "quarter_car",
+                    params,
+                    source,
+                    f"controllers[{i}]",
+                    control_rate_hz=rate,
+                    state_feedback=True,
+                )
+                ctrl_cache[ckey] = build_controller(c, ctx)
+            ctrl = ctrl_cache[ckey]
+            if not is_traceable(ctrl):
+                return None
+            for seed in cfg["road"]["seeds"]:
+                label = f"cell {ci}, controller {c['name']!r}, road seed {seed}"
+                runs.append((ci, c["name"], params, ctrl, cfg["road"], seed, label))
+    white = all(r[4]["method"] == "white_noise" for r in runs)
+    if white:
+        values, dt = batched_roads([r[4] for r in runs], [r[5] for r in runs])
+    else:
+        rows = [make_roads(r[4], [r[5]]) for r in runs]
+        values, dt = jax.numpy.concatenate([r.values for r in rows]), rows[0].dt
+    groups: dict[Any, list[int]] = {}
+    for j, (_, _, params, ctrl, *_rest) in enumerate(runs):
+        state = getattr(ctrl, "observation", "signals") == "state"
+        sig = (jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(ctrl), state)
+        groups.setdefault(sig, []).append(j)
+    per: list[dict[str, dict[str, list[float]]]] = [{} for _ in cfgs]
+    for (_, _, state), members in groups.items():
+        ps = [runs[j][2] for j in members]
+        cs = [runs[j][3] for j in members]
+        traj = run_batch(
+            plant,
+            ps[0] if all(p is ps[0] for p in ps) else ps,
+            cs[0] if all(c is cs[0] for c in cs) else cs,
+            [SampledRoad(values[j], dt) for j in members],
+            duration_s=float(duration),
+            control_rate_hz=float(rate),
+            integration_rate_hz=float(rate) * substeps,
+            observers=FullStateObserver() if state else None,
+            keep_states=False,
+            labels=[runs[j][6] for j in members],
+        )
+        m = _batch_metrics(traj.signals, rate)
+        for pos, j in enumerate(members):
+            ci, cname = runs[j][0], runs[j][1]
+            slot = per[ci].setdefault(cname, {k: [] for k in METRIC_NAMES})
+            for k in METRIC_NAMES:
+                slot[k].append(float(m[k][pos]))
+    out = []
+    for ci, cfg in enumerate(cfgs):
+        row = {}
+        for c in cfg["controllers"]:
+            for k in METRIC_NAMES:
+                row[f"{c['name']}/{k}"] = float(np.array(per[ci][c["name"]][k]).mean())
+        out.append(row)
+    return out
+
+
+def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, float], float]]:
+    """Run one chunk of cells; returns each cell's ``(metrics, wall_s)``.
+
+    The task of a Dask worker as well as of the in-process loop (a module-level function,
+    so that it pickles by reference). Batched kinds share one wall time, split evenly
+    over the chunk's cells.
+    """
+    import jax
+
+    import workbench  # noqa: F401  (sets XLA's flags before JAX starts)
+
+    jax.config.update("jax_enable_x64", True)
+    t0 = time.perf_counter()
+    if kind in BATCHED_KINDS:
+        rows = _batched_quarter_car(cfgs, source)
+        if rows is not None:
+            wall = (time.perf_counter() - t0) / len(cfgs)
+            return [(r, wall) for r in rows]
+    out = []
+    for cfg in cfgs:
+        t1 = time.perf_counter()
+        out.append((_generic_cell(kind, cfg, source), time.perf_counter() - t1))
+    return out
+
+
+# ------------------------------------------------------------------------------ storage
+
+
+def _manifest(sweep: Sweep) -> dict:
+    return {
+        "sweep": sweep.name,
+        "config": sweep.source,
+        "config_id": sweep.config_id,
+        "kind": sweep.kind,
+        "code_version": code_version(),
+        "layout": sweep.layout,
+        "seeds": list(sweep.seeds) if sweep.seeds is not None else None,
+        "cells": [
+            {"index": c.index, "key": c.key, "axes": c.axes, "seed": c.seed} for c in sweep.cells
+        ],
+    }
+
+
+def open_folder(sweep: Sweep, out: Path, resume: bool) -> Path:
+    """The sweep's folder ``out/<sweep>``, checked to be this sweep's own (or new).
+
+    Raises
+    ------
+    ConfigError
+        If the folder holds anything not written by this sweep config (another sweep's
+        results, other files), or this sweep's results without ``resume``.
+    """
+    folder = out / sweep.name
+    man = folder / "sweep.json"
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{folder}: exists and is not a folder; choose another --out")
+    if man.is_file():
+        try:
+            old = json.loads(man.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{man}: unreadable sweep manifest ({exc}); not touched") from exc
+        if old.get("config_id") != sweep.config_id:
+            raise ConfigError(
+                f"{folder}: holds the results of another sweep config ({old.get('config')!r}, "
+                f"content id {old.get('config_id')}; this config {sweep.source!r} has id "
+                f"{sweep.config_id}); nothing written: choose another --out or 'sweep.name'"
+            )
+        if not resume:
+            raise ConfigError(
+                f"{folder}: already holds this sweep's results; `--resume` computes only the "
+                "missing cells (or choose another --out)"
+            )
+    elif folder.is_dir() and any(folder.iterdir()):
+        raise ConfigError(
+            f"{folder}: is not empty and was not written by `workbench sweep` (no sweep.json); "
+            "nothing written: choose another --out or 'sweep.name'"
+        )
+    (folder / "cells").mkdir(parents=True, exist_ok=True)
+    write_json(man, _manifest(sweep))
+    # Temporary files of cell writes that a killed run left (ours: only this folder's).
+    for tmp in (folder / "cells").glob(".*.json.*"):
+        tmp.unlink(missing_ok=True)
+    return folder
+
+
+def read_cell(path: Path) -> dict | None:
+    """A stored cell result, or ``None`` if absent or unreadable."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_cells_csv(folder: Path, manifest: dict, records: dict[str, dict] | None = None) -> int:
+    """Rebuild ``cells.csv`` from the stored cells in the manifest's order; returns the
+    number of rows (cells without a stored result are left out). ``records`` (by key)
+    are cells just written, which need not be read back."""
+    rows, metric_cols = [], {}
+    records = records or {}
+    for c in manifest["cells"]:
+        rec = records.get(c["key"]) or read_cell(folder / "cells" / f"{c['key']}.json")
+        if rec is None:
+            continue
+        rows.append(rec)
+        for k in rec["metrics"]:
+            metric_cols.setdefault(k, None)
+    axes = list(manifest["layout"])
+    head = ["cell", *axes, "seed", *metric_cols, "wall_s", "key"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(head)
+    for r in rows:
+        w.writerow(
+            [
+                r["index"],
+                *[_fmt(r["axes"].get(a)) for a in axes],
+                "" if r["seed"] is None else r["seed"],
+                *[_fmt(r["metrics"].get(m)) for m in metric_cols],
+                f"{r['wall_s']:.6g}",
+                r["key"],
+            ]
+        )
+    atomic_write_text(folder / "cells.csv", buf.getvalue())
+    return len(rows)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)  # shortest round-trip form: the CSV holds the exact double
+    if isinstance(v, list | dict):
+        return _canonical(v)
+    return str(v)
+
+
+# ---------------------------------------------------------------------------- the driver
+
+
+@dataclass(frozen=True)
+class SweepSummary:
+    """What a sweep did: cells in all, stored before, computed now; its folder; the wall
+    time [s] and its parts (``load_s``: parse and validate every cell, open the folder;
+    ``run_s``: the chunks and cell files; ``report_s``: cells.csv, report and plots)."""
+
+    folder: Path
+    n_cells: int
+    n_stored: int
+    n_computed: int
+    wall_s: float
+    timing: dict[str, float]
+
+
+def _progress(total: int, quiet: bool, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        unit="cell",
+        desc=desc,
+        disable=quiet or not sys.stderr.isatty(),
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+
+
+def _connect(scheduler: str, timeout_s: float):
+    from distributed import Client
+
+    try:
+        return Client(scheduler, timeout=f"{timeout_s}s", set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConfigError(
+            f"--scheduler {scheduler!r}: no Dask scheduler answered within {timeout_s:g} s "
+            f"({type(exc).__name__}: {exc}); start one (`dask scheduler`) or check the address"
+        ) from exc
+
+
+def _local_cluster(workers: int):
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=50,
+    )
+    return cluster, Client(cluster, set_as_default=False)
+
+
+def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
+    """``(cell indices, results)`` of each chunk as it finishes."""
+    cells = sweep.cells
+    if client is None:
+        for idx in chunks:
+            yield idx, run_chunk(sweep.kind, sweep.source, [cells[i].cfg for i in idx])
+        return
+    from distributed import as_completed
+
+    futures = {}
+    for idx in chunks:
+        f = client.submit(
+            run_chunk, sweep.kind, sweep.source, [cells[i].cfg for i in idx], pure=False
+        )
+        futures[f] = idx
+    for f in as_completed(futures):
+        yield futures[f], f.result()
+
+
+def run_sweep(
+    sweep: Sweep | str | Path,
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    quiet: bool = False,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
+    on_chunk: Callable[[int], None] | None = None,
+) -> SweepSummary:
+    """Run every cell of ``sweep`` not yet stored into ``out/<sweep>/``.
+
+    Parameters
+    ----------
+    sweep : a :class:`Sweep` or the path of a sweep config.
+    out : results folder; the sweep writes only ``out/<sweep name>/``.
+    workers : run chunks on a Dask ``LocalCluster`` of that many worker processes on
+        127.0.0.1 (``None``: in this process).
+    scheduler : address of a running Dask scheduler (``tcp://host:port``) instead.
+    resume : continue a sweep whose folder exists (only missing cells are computed).
+    quiet : no progress bar (it shows only on a terminal anyway).
+    on_chunk : called with the number of cells stored so far after each chunk.
+
+    Raises
+    ------
+    ConfigError
+        Bad config, a folder that is not this sweep's, a scheduler that does not answer.
+    RunError
+        A cell whose simulation diverged (the cells stored before it are kept).
+    """
+    from workbench.simulate import SimulationDiverged
+
+    if workers is not None and scheduler is not None:
+        raise ConfigError("--workers and --scheduler exclude each other")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers = {workers} must be at least 1")
+    t0 = time.perf_counter()
+    if not isinstance(sweep, Sweep):
+        sweep = load_sweep(sweep)
+    out = Path(out)
+    client = cluster = None
+    if scheduler is not None:
+        client = _connect(scheduler, connect_timeout_s)  # before anything is written
+    folder = open_folder(sweep, out, resume)
+    manifest = _manifest(sweep)
+    cdir = folder / "cells"
+    todo = [c for c in sweep.cells if not (cdir / f"{c.key}.json").is_file()]
+    n_stored = len(sweep.cells) - len(todo)
+    if not quiet:
+        print(
+            f"[workbench] sweep {sweep.name}: {len(sweep.cells)} cells, {n_stored} stored, "
+            f"{len(todo)} to run",
+            file=sys.stderr,
+            flush=True,
+        )
+    done = 0
+    records: dict[str, dict] = {}
+    t_load = time.perf_counter() - t0
+    # Cell files are written by one thread beside the computation (XLA releases the
+    # GIL), each atomically; the pool is drained before cells.csv is built.
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-writer")
+    pending = []
+    try:
+        if workers is not None and todo:
+            cluster, client = _local_cluster(workers)
+        n_workers = len(client.scheduler_info()["workers"]) if client is not None else 1
+        chunks = plan_chunks(sweep, todo, min_chunks=4 * max(1, n_workers) if client else 1)
+        with _progress(len(todo), quiet, sweep.name) as bar:
+            for idx, res in _results(sweep, chunks, client):
+                for i, (metrics, wall) in zip(idx, res, strict=True):
+                    c = sweep.cells[i]
+                    rec = {
+                        "index": c.index,
+                        "key": c.key,
+                        "axes": c.axes,
+                        "seed": c.seed,
+                        "metrics": metrics,
+                        "wall_s": wall,
+                    }
+                    records[c.key] = rec
+                    pending.append(writer.submit(write_json, cdir / f"{c.key}.json", rec))
+                done += len(idx)
+                bar.update(len(idx))
+                if on_chunk is not None:
+                    on_chunk(n_stored + done)
+    except SimulationDiverged as exc:
+        raise RunError(f"{sweep.source}: sweep {sweep.name!r}: {exc}") from exc
+    finally:
+        writer.shutdown(wait=True)
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+        for f in pending:
+            f.result()  # a failed write (disk full) is an error, not a missing cell
+        t_run = time.perf_counter() - t0 - t_load
+        write_cells_csv(folder, manifest, records)
+    from experiments.sweep_report import write_report
+
+    write_report(folder, records)
+    t_all = time.perf_counter() - t0
+    timing = {"load_s": t_load, "run_s": t_run, "report_s": t_all - t_load - t_run}
+    return SweepSummary(folder, len(sweep.cells), n_stored, done, t_all, timing)
