@@ -282,9 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="run on an existing Dask cluster (tcp://host:port)",
     )
-    p_sw.add_argument(
-        "--resume", action="store_true", help="compute only the cells not yet stored"
-    )
+    p_sw.add_argument("--resume", action="store_true", help="compute only the cells not yet stored")
     p_sw.add_argument("--quiet", action="store_true", help="no progress bar")
     p_srep = sub.add_parser(
         "report",
@@ -323,9 +321,7 @@ def _reproduce(args: argparse.Namespace) -> None:
     if not paths:
         raise ConfigError(f"{folder}: no *.toml configs found")
     # A sweep (a config with a [sweep] table) runs through `workbench sweep`, never here.
-    keep = [
-        p for p in paths if (d := load_toml(p)).get("reproduce", True) and "sweep" not in d
-    ]
+    keep = [p for p in paths if (d := load_toml(p)).get("reproduce", True) and "sweep" not in d]
     run_configs(keep, args.out, report_title="Reproduction of the seed paper", retitle=True)
     print(f"[workbench] report written to {args.out / 'report.md'}")
 

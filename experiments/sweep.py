@@ -140,9 +140,7 @@ def _walk(data: dict, key: str, source: str, create: bool) -> tuple[Any, str]:
                 )
             node = named[0]
         else:
-            raise ConfigError(
-                f"{source}: sweep axis {key!r}: {here!r} = {node!r} is not a table"
-            )
+            raise ConfigError(f"{source}: sweep axis {key!r}: {here!r} = {node!r} is not a table")
     if not isinstance(node, dict):
         raise ConfigError(f"{source}: sweep axis {key!r}: {'.'.join(parts[:-1])!r} is not a table")
     return node, parts[-1]
@@ -166,9 +164,7 @@ def _values(table: Any, where: str, source: str) -> list[tuple[str, list]]:
     out = []
     for k, v in table.items():
         if not isinstance(v, list):
-            raise ConfigError(
-                f"{source}: key '{where}.{k}' = {v!r} must be a list of values"
-            )
+            raise ConfigError(f"{source}: key '{where}.{k}' = {v!r} must be a list of values")
         if not v:
             raise ConfigError(f"{source}: key '{where}.{k}' is an empty axis; give it values")
         out.append((k, v))
@@ -267,7 +263,9 @@ def load_sweep(path: str | Path) -> Sweep:
     config_id = hashlib.sha256(_canonical(data).encode()).hexdigest()[:16]
     sw = data.pop("sweep", None)
     if not isinstance(sw, dict):
-        raise ConfigError(f"{source}: no [sweep] table; `workbench sweep` needs one (docs/sweeps.md)")
+        raise ConfigError(
+            f"{source}: no [sweep] table; `workbench sweep` needs one (docs/sweeps.md)"
+        )
     for k in sw:
         if k not in SWEEP_KEYS:
             raise ConfigError(
@@ -302,7 +300,9 @@ def load_sweep(path: str | Path) -> Sweep:
     zipped = _values(sw["zip"], "sweep.zip", source) if "zip" in sw else []
     if zipped and len({len(v) for _, v in zipped}) > 1:
         lengths = ", ".join(f"'sweep.zip.{k}' has {len(v)}" for k, v in zipped)
-        raise ConfigError(f"{source}: key 'sweep.zip': the axes must have equal lengths ({lengths})")
+        raise ConfigError(
+            f"{source}: key 'sweep.zip': the axes must have equal lengths ({lengths})"
+        )
     cases = _cases(sw["cases"], source) if "cases" in sw else []
     rkeys, draws = _random_draws(sw["random"], source) if "random" in sw else ([], [])
     for k, _ in grid:
@@ -392,8 +392,7 @@ def _shape_signature(cfg: dict) -> str:
         if isinstance(v, list):
             return [strip(x, f"{path}[]") for x in v] if path != ".road.seeds" else len(v)
         if isinstance(v, float) and not (
-            path.startswith(".simulation")
-            or path in (".road.duration_s", ".road.sample_rate_hz")
+            path.startswith(".simulation") or path in (".road.duration_s", ".road.sample_rate_hz")
         ):
             return "#"
         return v

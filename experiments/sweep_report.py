@@ -224,7 +224,8 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         for g in agg[:MAX_TABLE_ROWS]:
             vals = [f"{g['metrics'][m][0]:.5g} ± {g['metrics'][m][1]:.2g}" for m in shown]
             md.append(
-                "| " + " | ".join([*[_fmt(g["axes"].get(a)) for a in axes], str(g["n"]), *vals])
+                "| "
+                + " | ".join([*[_fmt(g["axes"].get(a)) for a in axes], str(g["n"]), *vals])
                 + " |"
             )
         if len(agg) > MAX_TABLE_ROWS:
