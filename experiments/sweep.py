@@ -46,6 +46,7 @@ __all__ = [
     "code_version",
     "load_sweep",
     "plan_chunks",
+    "run_cell",
     "run_chunk",
     "run_sweep",
 ]
@@ -57,6 +58,7 @@ BATCHED_KINDS = ("quarter_car",)
 # enough that its trajectories (about 0.6 MB per 20 s quarter-car run) stay modest.
 DEFAULT_RUNS_PER_CHUNK = 256
 CONNECT_TIMEOUT_S = 8.0
+_LABEL_KEYS = ("name", "title", "order", "reproduce")
 
 
 @dataclass(frozen=True)
@@ -360,7 +362,9 @@ def load_sweep(path: str | Path) -> Sweep:
         except ConfigError as exc:
             raise ConfigError(f"{exc} (sweep cell {index}: {_describe(overrides)})") from exc
         cfg["name"] = name
-        key = hashlib.sha256((_canonical(cfg) + code_version()).encode()).hexdigest()[:20]
+        # Labels that do not change what a cell computes stay out of its key.
+        physics = {k: v for k, v in cfg.items() if k not in _LABEL_KEYS}
+        key = hashlib.sha256((_canonical(physics) + code_version()).encode()).hexdigest()[:20]
         cells.append(Cell(index, axes, seed, cfg, key))
     return Sweep(
         name=name,
@@ -435,7 +439,10 @@ def _flat_metrics(metrics: dict) -> dict[str, float]:
     return out
 
 
-def _generic_cell(kind: str, cfg: dict, source: str) -> dict[str, float]:
+def run_cell(kind: str, cfg: dict, source: str) -> dict[str, float]:
+    """One cell through its kind's registered runner (any kind): its metrics flattened
+    to ``{"<controller>/<metric>": value}``. The runner's own files (plots) go to a
+    temporary folder that is removed."""
     from experiments.registry import runners
 
     runner, _ = runners()[kind]
@@ -657,7 +664,7 @@ def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, 
     out = []
     for cfg in cfgs:
         t1 = time.perf_counter()
-        out.append((_generic_cell(kind, cfg, source), time.perf_counter() - t1))
+        out.append((run_cell(kind, cfg, source), time.perf_counter() - t1))
     return out
 
 
