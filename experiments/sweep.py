@@ -404,27 +404,30 @@ def _shape_signature(cfg: dict) -> str:
     return _canonical(strip(cfg, ""))
 
 
-def plan_chunks(sweep: Sweep, todo: list[Cell], min_chunks: int = 1) -> list[list[int]]:
-    """Split the cells to run into chunks (lists of cell indices), the unit of work.
+def plan_chunks(sweep: Sweep, todo: list[Cell]) -> list[list[int]]:
+    """The chunks (lists of cell indices), the unit of work, that hold a cell of ``todo``.
 
     Quarter-car cells are grouped by :func:`_shape_signature` and cut into chunks of
-    about ``sweep.runs_per_chunk`` closed-loop runs (fewer when that gives less than
-    ``min_chunks`` chunks, so that every worker gets work); other kinds get one cell
-    per chunk.
+    about ``sweep.runs_per_chunk`` closed-loop runs; other kinds get one cell per chunk.
+    The cut is made over every cell of the sweep, whatever is stored and however many
+    workers there are: a cell is always computed in the same batch, so its numbers do
+    not depend on how the sweep was run (XLA's batched loop is not bit for bit the same
+    for other batch sizes). A resumed chunk whose other cells are stored recomputes them
+    and keeps their stored results.
     """
+    want = {c.index for c in todo}
     if sweep.kind not in BATCHED_KINDS:
         return [[c.index] for c in todo]
     groups: dict[str, list[Cell]] = {}
-    for c in todo:
+    for c in sweep.cells:
         groups.setdefault(_shape_signature(c.cfg), []).append(c)
-    per_cell = max(1, _runs_per_cell(todo[0].cfg)) if todo else 1
-    size = max(1, sweep.runs_per_chunk // per_cell)
-    if todo:
-        size = min(size, max(1, math.ceil(len(todo) / min_chunks)))
+    size = max(1, sweep.runs_per_chunk // max(1, _runs_per_cell(sweep.cells[0].cfg)))
     chunks = []
     for cells in groups.values():
         for i in range(0, len(cells), size):
-            chunks.append([c.index for c in cells[i : i + size]])
+            idx = [c.index for c in cells[i : i + size]]
+            if want.intersection(idx):
+                chunks.append(idx)
     return chunks
 
 
@@ -850,7 +853,7 @@ def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
             run_chunk, sweep.kind, sweep.source, [cells[i].cfg for i in idx], pure=False
         )
         futures[f] = idx
-    for f in as_completed(futures):
+    for f in as_completed(list(futures), loop=client.loop):
         yield futures[f], f.result()
 
 
@@ -920,12 +923,16 @@ def run_sweep(
     try:
         if workers is not None and todo:
             cluster, client = _local_cluster(workers)
-        n_workers = len(client.scheduler_info()["workers"]) if client is not None else 1
-        chunks = plan_chunks(sweep, todo, min_chunks=4 * max(1, n_workers) if client else 1)
+        chunks = plan_chunks(sweep, todo)
+        stored = {c.key for c in sweep.cells} - {c.key for c in todo}
         with _progress(len(todo), quiet, sweep.name) as bar:
             for idx, res in _results(sweep, chunks, client):
+                new = 0
                 for i, (metrics, wall) in zip(idx, res, strict=True):
                     c = sweep.cells[i]
+                    if c.key in stored:
+                        continue  # a resumed chunk's stored cell: kept as it is
+                    new += 1
                     rec = {
                         "index": c.index,
                         "key": c.key,
@@ -936,8 +943,8 @@ def run_sweep(
                     }
                     records[c.key] = rec
                     pending.append(writer.submit(write_json, cdir / f"{c.key}.json", rec))
-                done += len(idx)
-                bar.update(len(idx))
+                done += new
+                bar.update(new)
                 if on_chunk is not None:
                     on_chunk(n_stored + done)
     except SimulationDiverged as exc:
