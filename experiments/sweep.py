@@ -497,9 +497,9 @@ def _road_kernel():
         import jax.numpy as jnp
 
         @functools.partial(jax.jit, static_argnames=("n",))
-        def kernel(keys, z0_scale, phi, sqrt_q, *, n):
-            def one(key, s0, ph, sq):
-                k0, k1 = jax.random.split(key)
+        def kernel(seeds, z0_scale, phi, sqrt_q, *, n):
+            def one(seed, s0, ph, sq):
+                k0, k1 = jax.random.split(jax.random.PRNGKey(seed))
                 z0 = jax.random.normal(k0) * s0
                 xi = jax.random.normal(k1, (n - 1,)) * sq
 
@@ -510,7 +510,7 @@ def _road_kernel():
                 _, zs = jax.lax.scan(step, z0, xi)
                 return jnp.concatenate([z0[None], zs])
 
-            return jax.vmap(one)(keys, z0_scale, phi, sqrt_q)
+            return jax.vmap(one)(seeds, z0_scale, phi, sqrt_q)
 
         _ROAD_KERNEL = kernel
     return _ROAD_KERNEL
@@ -521,7 +521,6 @@ def batched_roads(road_tables: list[dict], seeds: list[int]):
     seed ``seeds[i]``) for every ``i`` in one compiled call: ``(values (runs, samples),
     dt)``. The tables share ``duration_s`` and ``sample_rate_hz`` and use the
     ``white_noise`` method."""
-    import jax
     import jax.numpy as jnp
 
     from workbench.roads import N0, iso8608_gd
@@ -541,9 +540,23 @@ def batched_roads(road_tables: list[dict], seeds: list[int]):
         s0.append(math.sqrt(b2 / (2.0 * a)))
         phi.append(ph)
         sq.append(math.sqrt(b2 * (1.0 - ph**2) / (2.0 * a)))
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     f = jnp.asarray
-    return _road_kernel()(keys, f(s0), f(phi), f(sq), n=n), dt
+    return _road_kernel()(np.asarray(seeds, dtype=np.int64), f(s0), f(phi), f(sq), n=n), dt
+
+
+_CHECKED_STEPS: set[str] = set()
+
+
+def _as_arrays(tree):
+    """Python numbers of a shared (unbatched) pytree as arrays, as the kind's runner passes
+    them (estimation.evaluate.run_observed_batch): traced, so that cells with other
+    values reuse the compiled loop instead of compiling one per value."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(
+        lambda v: jnp.asarray(v) if isinstance(v, float | int) else v, tree
+    )
 
 
 def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]] | None:
@@ -560,7 +573,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
     from experiments.controllers import BuildContext, build_controller
     from experiments.plants import build_quarter_car, check_step, integration_substeps
     from experiments.quarter_car import METRIC_NAMES, make_roads
-    from workbench.batch import run_batch
+    from workbench.batch import Batched, run_batch
     from workbench.host import is_traceable
     from workbench.quarter_car import QuarterCar
     from workbench.roads import SampledRoad
@@ -582,7 +595,14 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
         pkey = _canonical(cfg["plant"])
         if pkey not in params_cache:
             params = build_quarter_car(cfg, source)
-            check_step(plant, params, sim, source)
+            # The step check linearises the plant (about 0.3 s): once per parameter set
+            # and rates in this process, not once per chunk.
+            skey = pkey + _canonical(sim)
+            if skey not in _CHECKED_STEPS:
+                check_step(plant, params, sim, source)
+                if len(_CHECKED_STEPS) > 4096:
+                    _CHECKED_STEPS.clear()
+                _CHECKED_STEPS.add(skey)
             params_cache[pkey] = params
         params = params_cache[pkey]
         for i, c in enumerate(cfg["controllers"]):
@@ -620,9 +640,9 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
         cs = [runs[j][3] for j in members]
         traj = run_batch(
             plant,
-            ps[0] if all(p is ps[0] for p in ps) else ps,
-            cs[0] if all(c is cs[0] for c in cs) else cs,
-            [SampledRoad(values[j], dt) for j in members],
+            _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
+            _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
+            Batched(SampledRoad(values[np.asarray(members)], dt), 0),
             duration_s=float(duration),
             control_rate_hz=float(rate),
             integration_rate_hz=float(rate) * substeps,

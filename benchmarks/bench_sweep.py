@@ -1,0 +1,213 @@
+"""Sweep engine throughput: ``workbench sweep`` against the bare batched runner, Dask
+workers, memory per cell (docs/scaling.md, "Sweep overhead" to "Memory per cell").
+
+A quarter-car sweep of ``--cells`` cells (the sky-hook's on-current on a grid times 64
+paired road seeds; each cell one 20 s run at 400 Hz control, 2 kHz RK4) is run
+
+(b) through ``experiments.sweep.run_sweep`` in this process, against the bare batched
+    runner (``workbench.batch.run_batch`` on the same chunks with every input built
+    beforehand, so it times the simulations alone); both after one warm-up that
+    compiles the loop, in the same process;
+(c) on a Dask LocalCluster of 1 and of 2 worker processes (throughput over the chunks
+    after each worker's first, which holds its compilation, and end to end);
+(d) memory: the trajectory bytes a run holds while its chunk runs, the bytes a cell
+    takes on disk, the peak resident memory of this process.
+
+Prints ratios measured in one process; the machine's load average is printed with
+them (other processes on the cores slow every column).
+
+    python benchmarks/bench_sweep.py [--cells 4096] [--duration 20] [--no-dask]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import workbench  # noqa: F401  (XLA flags and 64-bit JAX first)
+
+CONFIG = """
+kind = "quarter_car"
+reproduce = false
+[road]
+class = "B"
+gd_m3 = 4.372e-5
+speed_kmh = 20.0
+duration_s = {duration}
+seeds = [0]
+[plant]
+type = "quarter_car"
+preset = "calibrated"
+damper = "calibrated"
+[simulation]
+control_rate_hz = 400.0
+integration_rate_hz = 2000.0
+[[controllers]]
+name = "sky"
+type = "skyhook"
+[sweep]
+name = "bench"
+seeds = {seeds}
+seed_key = "road.seeds"
+runs_per_chunk = {rpc}
+[sweep.grid]
+"controllers.sky.i_max_a" = {currents}
+"""
+
+
+def write_config(folder: Path, cells: int, duration: float, rpc: int) -> Path:
+    n_seeds = 64 if cells >= 64 else cells
+    n_vals = max(1, cells // n_seeds)
+    currents = [round(0.5 + 2.5 * i / max(1, n_vals - 1), 9) for i in range(n_vals)]
+    path = folder / "bench.toml"
+    path.write_text(
+        CONFIG.format(
+            duration=float(duration), seeds=list(range(n_seeds)), rpc=rpc, currents=currents
+        )
+    )
+    return path
+
+
+def _as_arrays(tree):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(
+        lambda v: jnp.asarray(v) if isinstance(v, float | int) else v, tree
+    )
+
+
+def bare_inputs(sw, chunks):
+    """Every chunk's run_batch arguments, built before timing (as a script would)."""
+    from experiments.controllers import BuildContext, build_controller
+    from experiments.plants import build_quarter_car
+    from experiments.sweep import batched_roads
+    from workbench.roads import SampledRoad
+
+    params = build_quarter_car(sw.cells[0].cfg, sw.source)
+    out = []
+    for idx in chunks:
+        cfgs = [sw.cells[i].cfg for i in idx]
+        ctx = BuildContext("quarter_car", params, sw.source, "c", control_rate_hz=400.0)
+        ctrls = [build_controller(c["controllers"][0], ctx) for c in cfgs]
+        values, dt = batched_roads([c["road"] for c in cfgs], [c["road"]["seeds"][0] for c in cfgs])
+        # the arguments the sweep passes: one shared controller when a chunk has one
+        shared = all(c["controllers"] == cfgs[0]["controllers"] for c in cfgs)
+        ctrls = _as_arrays(ctrls[0]) if shared else ctrls
+        out.append((_as_arrays(params), ctrls, [SampledRoad(v, dt) for v in values]))
+    return out
+
+
+def run_bare(inputs, duration: float):
+    from workbench.batch import run_batch
+    from workbench.quarter_car import QuarterCar
+
+    t0 = time.perf_counter()
+    traj = None
+    for params, ctrls, roads in inputs:
+        traj = run_batch(
+            QuarterCar(),
+            params,
+            ctrls,
+            roads,
+            duration_s=duration,
+            control_rate_hz=400.0,
+            integration_rate_hz=2000.0,
+            keep_states=False,
+        )
+        traj.signals["body_acc"].block_until_ready()
+    return time.perf_counter() - t0, traj
+
+
+def dask_rate(cfg: Path, out: Path, workers: int) -> tuple[float, float, int]:
+    """``(cells/s after each worker's first chunk, cells/s end to end, cells)``."""
+    from experiments.sweep import run_sweep
+
+    stamps: list[tuple[float, int]] = []
+    t0 = time.perf_counter()
+    s = run_sweep(
+        cfg,
+        out,
+        workers=workers,
+        quiet=True,
+        on_chunk=lambda n: stamps.append((time.perf_counter(), n)),
+    )
+    total = time.perf_counter() - t0
+    # drop the first chunk of each worker (start-up and compilation)
+    (ta, na), (tb, nb) = stamps[workers - 1], stamps[-1]
+    steady = (nb - na) / (tb - ta) if tb > ta else float("nan")
+    return steady, s.n_computed / total, s.n_computed
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", type=int, default=4096)
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per cell")
+    ap.add_argument("--runs-per-chunk", type=int, default=256)
+    ap.add_argument("--no-dask", action="store_true")
+    args = ap.parse_args()
+
+    from experiments.sweep import load_sweep, plan_chunks, run_chunk, run_sweep
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
+    cfg = write_config(tmp, args.cells, args.duration, args.runs_per_chunk)
+    print(f"load average before: {os.getloadavg()}; {os.cpu_count()} CPUs")
+    t0 = time.perf_counter()
+    sw = load_sweep(cfg)
+    t_load = time.perf_counter() - t0
+    chunks = plan_chunks(sw, list(sw.cells))
+    print(
+        f"sweep: {len(sw.cells)} cells of {args.duration:g} s, {len(chunks)} chunks of "
+        f"{len(chunks[0])} runs; parse + validate every cell: {t_load:.2f} s"
+    )
+    # warm-up: compile the loop (and the road kernel) for the chunk sizes used
+    t0 = time.perf_counter()
+    for size in sorted({len(c) for c in chunks}):
+        first = next(c for c in chunks if len(c) == size)
+        run_chunk(sw.kind, sw.source, [sw.cells[i].cfg for i in first])
+    print(f"warm-up (compilation): {time.perf_counter() - t0:.1f} s")
+
+    inputs = bare_inputs(sw, chunks)
+    bare1, traj = run_bare(inputs, args.duration)
+    s = run_sweep(cfg, tmp / "out_b", quiet=True)
+    bare2, _ = run_bare(inputs, args.duration)
+    bare = statistics.mean([bare1, bare2])
+    over = s.wall_s / bare - 1.0
+    print(
+        f"(b) bare run_batch: {bare1:.2f} s and {bare2:.2f} s (mean {bare:.2f} s, "
+        f"{len(sw.cells) / bare:.0f} runs/s); workbench sweep: {s.wall_s:.2f} s "
+        f"(parse+validate {s.timing['load_s']:.2f}, chunks {s.timing['run_s']:.2f}, "
+        f"csv+report {s.timing['report_s']:.2f}); overhead {100 * over:+.1f} % "
+        f"(target <= 10 %)"
+    )
+
+    per_run = sum(v.nbytes for v in traj.signals.values()) / traj.t.shape[0]
+    per_run += traj.t.nbytes / traj.t.shape[0]
+    files = list((tmp / "out_b" / "bench" / "cells").glob("*.json"))
+    disk = statistics.mean(f.stat().st_size for f in files)
+    csv_row = (tmp / "out_b" / "bench" / "cells.csv").stat().st_size / len(files)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        f"(d) memory per cell: {per_run / 1e6:.2f} MB of trajectory while its chunk runs "
+        f"({per_run * len(chunks[0]) / 1e6:.0f} MB per chunk of {len(chunks[0])}); on disk "
+        f"{disk / 1e3:.2f} kB cell file + {csv_row:.0f} B cells.csv row; peak resident "
+        f"memory of this process {rss:.0f} MB"
+    )
+    if not args.no_dask:
+        r1, e1, _ = dask_rate(cfg, tmp / "out_c1", 1)
+        r2, e2, _ = dask_rate(cfg, tmp / "out_c2", 2)
+        print(
+            f"(c) Dask 1 worker: {r1:.0f} cells/s after compilation ({e1:.0f} end to end); "
+            f"2 workers: {r2:.0f} cells/s ({e2:.0f}); ratio {r2 / r1:.2f}x after "
+            f"compilation, {e2 / e1:.2f}x end to end (target >= 1.6x)"
+        )
+    print(f"load average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
