@@ -314,3 +314,34 @@ def test_sweep_configs_are_not_run_by_reproduce_or_run(tmp_path, capsys):
     from experiments.config import load_toml
 
     assert load_toml(example)["reproduce"] is False
+
+
+def test_generic_path_of_another_kind_equals_workbench_run(tmp_path):
+    """A kind without a batched path (estimation_quarter_car) runs each cell through its
+    registered runner; the cell with the base config's value equals `workbench run` of
+    that config (metrics.json, flattened)."""
+    from experiments.cli import run_config
+
+    base = (ROOT / "experiments" / "estimation_quarter_car.toml").read_text()
+    for old, new in (
+        ("duration_s = 20.0", "duration_s = 1.0"),
+        ("seeds = [0, 1, 2, 3]", "seeds = [0]"),
+        ("settle_s = 2.0", "settle_s = 0.2"),
+        ('kind = "estimation_quarter_car"', 'kind = "estimation_quarter_car"\nreproduce = false'),
+    ):
+        assert old in base, old
+        base = base.replace(old, new)
+    ref_cfg = _write(tmp_path, base, "est.toml")
+    run_config(ref_cfg, tmp_path / "ref")
+    ref = json.loads((tmp_path / "ref" / "est" / "metrics.json").read_text())
+    text = (
+        base + '\n[sweep]\nname = "est_sweep"\n[sweep.grid]\n"sensors.lowpass_hz" = [50.0, 100.0]\n'
+    )
+    run_sweep(_write(tmp_path, text, "est_sweep.toml"), tmp_path / "out", quiet=True)
+    rows = _rows(tmp_path / "out" / "est_sweep" / "cells.csv")
+    assert [float(r["sensors.lowpass_hz"]) for r in rows] == [50.0, 100.0]
+    flat = {f"{k}/{m}": v for k, d in ref.items() for m, v in d.items()}
+    assert set(flat) <= set(rows[1])
+    for k, v in flat.items():
+        assert float(rows[1][k]) == v, k
+    assert any(float(rows[0][k]) != v for k, v in flat.items())
