@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import workbench  # noqa: F401  (XLA flags and 64-bit JAX first)
+import workbench.batch as wbb
 
 CONFIG = """
 kind = "quarter_car"
@@ -174,27 +175,48 @@ def main() -> None:
 
     inputs = bare_inputs(sw, chunks)
     bare1, traj = run_bare(inputs, args.duration)
-    s = run_sweep(cfg, tmp / "out_b", quiet=True)
+    # The sweep's own run_batch calls are timed as well: their sum is the bare runner's
+    # time in the same seconds as the sweep's, which other processes' load cannot skew.
+    inside = [0.0]
+    original = wbb.run_batch
+
+    def timed(*a, **k):
+        t = time.perf_counter()
+        out = original(*a, **k)
+        out.signals["body_acc"].block_until_ready()
+        inside[0] += time.perf_counter() - t
+        return out
+
+    wbb.run_batch = timed
+    try:
+        s = run_sweep(cfg, tmp / "out_b", quiet=True)
+    finally:
+        wbb.run_batch = original
     bare2, _ = run_bare(inputs, args.duration)
     bare = statistics.mean([bare1, bare2])
-    over = s.wall_s / bare - 1.0
     print(
-        f"(b) bare run_batch: {bare1:.2f} s and {bare2:.2f} s (mean {bare:.2f} s, "
-        f"{len(sw.cells) / bare:.0f} runs/s); workbench sweep: {s.wall_s:.2f} s "
-        f"(parse+validate {s.timing['load_s']:.2f}, chunks {s.timing['run_s']:.2f}, "
-        f"csv+report {s.timing['report_s']:.2f}); overhead {100 * over:+.1f} % "
-        f"(target <= 10 %)"
+        f"(b) bare run_batch before and after: {bare1:.2f} s and {bare2:.2f} s (mean "
+        f"{bare:.2f} s, {len(sw.cells) / bare:.0f} runs/s); workbench sweep: {s.wall_s:.2f} s "
+        f"(parse+validate {s.timing['load_s']:.2f}, chunks {s.timing['run_s']:.2f} of which "
+        f"run_batch {inside[0]:.2f}, csv+report {s.timing['report_s']:.2f})"
+    )
+    print(
+        f"(b) overhead of the sweep over its own run_batch calls: "
+        f"{100 * (s.wall_s / inside[0] - 1):+.1f} %; over the mean bare run: "
+        f"{100 * (s.wall_s / bare - 1):+.1f} % (target <= 10 %)"
     )
 
     per_run = sum(v.nbytes for v in traj.signals.values()) / traj.t.shape[0]
     per_run += traj.t.nbytes / traj.t.shape[0]
+    road = inputs[0][2][0].values.nbytes
     files = list((tmp / "out_b" / "bench" / "cells").glob("*.json"))
     disk = statistics.mean(f.stat().st_size for f in files)
     csv_row = (tmp / "out_b" / "bench" / "cells.csv").stat().st_size / len(files)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
-        f"(d) memory per cell: {per_run / 1e6:.2f} MB of trajectory while its chunk runs "
-        f"({per_run * len(chunks[0]) / 1e6:.0f} MB per chunk of {len(chunks[0])}); on disk "
+        f"(d) memory per cell: {per_run / 1e6:.2f} MB of trajectory and {road / 1e6:.2f} MB "
+        f"of road while its chunk runs ({(per_run + road) * len(chunks[0]) / 1e6:.0f} MB per "
+        f"chunk of {len(chunks[0])}); on disk "
         f"{disk / 1e3:.2f} kB cell file + {csv_row:.0f} B cells.csv row; peak resident "
         f"memory of this process {rss:.0f} MB"
     )

@@ -316,6 +316,7 @@ def test_sweep_configs_are_not_run_by_reproduce_or_run(tmp_path, capsys):
     assert load_toml(example)["reproduce"] is False
 
 
+@pytest.mark.slow
 def test_generic_path_of_another_kind_equals_workbench_run(tmp_path):
     """A kind without a batched path (estimation_quarter_car) runs each cell through its
     registered runner; the cell with the base config's value equals `workbench run` of
