@@ -31,6 +31,7 @@ from pathlib import Path
 
 import workbench  # noqa: F401  (XLA flags and 64-bit JAX first)
 import workbench.batch as wbb
+from experiments import sweep as sweep_mod
 
 CONFIG = """
 kind = "quarter_car"
@@ -187,23 +188,37 @@ def main() -> None:
         inside[0] += time.perf_counter() - t
         return out
 
+    roads_s = [0.0]
+    original_roads = sweep_mod.batched_roads
+
+    def timed_roads(*a, **k):
+        t = time.perf_counter()
+        values, dt = original_roads(*a, **k)
+        values.block_until_ready()
+        roads_s[0] += time.perf_counter() - t
+        return values, dt
+
     wbb.run_batch = timed
+    sweep_mod.batched_roads = timed_roads
     try:
         s = run_sweep(cfg, tmp / "out_b", quiet=True)
     finally:
         wbb.run_batch = original
+        sweep_mod.batched_roads = original_roads
     bare2, _ = run_bare(inputs, args.duration)
     bare = statistics.mean([bare1, bare2])
     print(
         f"(b) bare run_batch before and after: {bare1:.2f} s and {bare2:.2f} s (mean "
         f"{bare:.2f} s, {len(sw.cells) / bare:.0f} runs/s); workbench sweep: {s.wall_s:.2f} s "
         f"(parse+validate {s.timing['load_s']:.2f}, chunks {s.timing['run_s']:.2f} of which "
-        f"run_batch {inside[0]:.2f}, csv+report {s.timing['report_s']:.2f})"
+        f"run_batch {inside[0]:.2f} and road generation {roads_s[0]:.2f}, csv+report "
+        f"{s.timing['report_s']:.2f})"
     )
     print(
         f"(b) overhead of the sweep over its own run_batch calls: "
         f"{100 * (s.wall_s / inside[0] - 1):+.1f} %; over the mean bare run: "
-        f"{100 * (s.wall_s / bare - 1):+.1f} % (target <= 10 %)"
+        f"{100 * (s.wall_s / bare - 1):+.1f} % (target <= 10 %); over its run_batch calls "
+        f"and roads (the runs' own input): {100 * (s.wall_s / (inside[0] + roads_s[0]) - 1):+.1f} %"
     )
 
     per_run = sum(v.nbytes for v in traj.signals.values()) / traj.t.shape[0]

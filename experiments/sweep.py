@@ -43,12 +43,16 @@ __all__ = [
     "Cell",
     "Sweep",
     "SweepSummary",
+    "batched_roads",
     "code_version",
     "load_sweep",
+    "open_folder",
     "plan_chunks",
+    "read_cell",
     "run_cell",
     "run_chunk",
     "run_sweep",
+    "write_cells_csv",
 ]
 
 SWEEP_KEYS = ("name", "seeds", "seed_key", "grid", "zip", "cases", "random", "runs_per_chunk")
