@@ -341,6 +341,7 @@ def load_sweep(path: str | Path) -> Sweep:
     draw_list = draws or [{}]
     seed_list = seeds or [None]
     cells = []
+    seen_keys: dict[str, int] = {}
     for g, z, (case, sets), draw, seed in itertools.product(
         grid_combos, zip_combos, case_list, draw_list, seed_list
     ):
@@ -369,6 +370,13 @@ def load_sweep(path: str | Path) -> Sweep:
         # Labels that do not change what a cell computes stay out of its key.
         physics = {k: v for k, v in cfg.items() if k not in _LABEL_KEYS}
         key = hashlib.sha256((_canonical(physics) + code_version()).encode()).hexdigest()[:20]
+        if key in seen_keys:
+            raise ConfigError(
+                f"{source}: sweep cells {seen_keys[key]} and {index} have the same resolved "
+                f"config (cell {index}: {_describe(overrides)}); remove the repeated axis "
+                "value or case"
+            )
+        seen_keys[key] = index
         cells.append(Cell(index, axes, seed, cfg, key))
     return Sweep(
         name=name,
@@ -925,7 +933,12 @@ def run_sweep(
     client = cluster = None
     if scheduler is not None:
         client = _connect(scheduler, connect_timeout_s)  # before anything is written
-    folder = open_folder(sweep, out, resume)
+    try:
+        folder = open_folder(sweep, out, resume)
+    except BaseException:
+        if client is not None:
+            client.close()
+        raise
     manifest = _manifest(sweep)
     cdir = folder / "cells"
     todo = [c for c in sweep.cells if not (cdir / f"{c.key}.json").is_file()]

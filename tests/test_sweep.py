@@ -259,6 +259,7 @@ set = { "controllers.sky.i_max_a" = 1.0 }
         ),
         ('[sweep.random]\nn = 2\n"road.speed_kmh" = { low = 5.0, high = 1.0 }', ["low < high"]),
         ("[sweep]\ngrids = 1", ["unknown key 'sweep.grids'"]),
+        ('[sweep.grid]\n"road.speed_kmh" = [10.0, 10.0]', ["sweep cells 0 and 1 have the same"]),
     ],
 )
 def test_bad_input_names_file_and_key_and_writes_nothing(tmp_path, capsys, sweep, fragments):
