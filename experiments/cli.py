@@ -99,10 +99,33 @@ def parse_data(data: dict, source: str, stem: str) -> dict:
     return cfg
 
 
+def progress_bar(total: int, *, quiet: bool, desc: str, unit: str):
+    """A tqdm progress bar on stderr (items done, rate, ETA); off with ``quiet`` and
+    whenever stderr is not a terminal (a log file or a pipe gets no bar)."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        unit=unit,
+        desc=desc,
+        disable=quiet or not sys.stderr.isatty(),
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+
+
 def run_configs(
-    paths: list[Path], out: Path, *, report_title: str, retitle: bool = False
+    paths: list[Path],
+    out: Path,
+    *,
+    report_title: str,
+    retitle: bool = False,
+    quiet: bool = True,
 ) -> list[ExperimentResult]:
     """Run configs into ``out``; each experiment folder appears only once complete.
+
+    ``quiet = False`` shows a progress bar over the experiments on a terminal
+    (:func:`progress_bar`).
 
     Every config is validated, and the experiment names checked for repeats, before
     anything runs. Each finished experiment is committed and its section merged into
@@ -146,8 +169,10 @@ def run_configs(
             file=sys.stderr,
         )
     results: list[ExperimentResult] = []
+    bar = progress_bar(len(parsed), quiet=quiet, desc="experiments", unit="exp")
     try:
         for cfg, source in parsed:
+            bar.set_postfix_str(cfg["name"])
             runner, _ = runners()[cfg["kind"]]
             stage = staging_dir(out, cfg["name"])
             t0 = time.perf_counter()
@@ -173,9 +198,10 @@ def run_configs(
             with results_lock(out):
                 commit_dir(stage, out / cfg["name"])
                 merge_report(out / "report.md", report_title, [section], retitle=retitle)
-            print(
-                f"[workbench] {cfg['name']}: done in {time.perf_counter() - t0:.1f} s", flush=True
-            )
+            # above the bar on a terminal; a plain line otherwise
+            bar.write(f"[workbench] {cfg['name']}: done in {time.perf_counter() - t0:.1f} s")
+            sys.stdout.flush()
+            bar.update(1)
             results.append(res)
     except BaseException:
         if created and not results:
@@ -183,6 +209,8 @@ def run_configs(
             with contextlib.suppress(OSError):
                 out.rmdir()
         raise
+    finally:
+        bar.close()
     return results
 
 
@@ -241,6 +269,11 @@ def build_parser() -> argparse.ArgumentParser:
         "paper's studies), in their 'order'; report.md collects one section each.",
     )
     p_rep.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
+    p_rep.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bar over the experiments (it shows only on a terminal anyway)",
+    )
     p_rep.add_argument(
         "--experiments",
         type=Path,
@@ -322,7 +355,13 @@ def _reproduce(args: argparse.Namespace) -> None:
         raise ConfigError(f"{folder}: no *.toml configs found")
     # A sweep (a config with a [sweep] table) runs through `workbench sweep`, never here.
     keep = [p for p in paths if (d := load_toml(p)).get("reproduce", True) and "sweep" not in d]
-    run_configs(keep, args.out, report_title="Reproduction of the seed paper", retitle=True)
+    run_configs(
+        keep,
+        args.out,
+        report_title="Reproduction of the seed paper",
+        retitle=True,
+        quiet=args.quiet,
+    )
     print(f"[workbench] report written to {args.out / 'report.md'}")
 
 

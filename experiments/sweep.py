@@ -832,16 +832,9 @@ class SweepSummary:
 
 
 def _progress(total: int, quiet: bool, desc: str):
-    from tqdm import tqdm
+    from experiments.cli import progress_bar  # the one bar of the long commands
 
-    return tqdm(
-        total=total,
-        unit="cell",
-        desc=desc,
-        disable=quiet or not sys.stderr.isatty(),
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
+    return progress_bar(total, quiet=quiet, desc=desc, unit="cell")
 
 
 def _connect(scheduler: str, timeout_s: float):
