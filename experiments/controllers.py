@@ -458,8 +458,8 @@ def _qp_mpc(c, ctx):
     }
     updates = c.get("jax_set_updates")  # no default: None (absent) is allowed
     if c["solver"] == "jax":
-        n = 20 if updates is None else updates
-        return qp_mpc_jax(ctx.plant_model, ctx.params, iterations=n, **opts)
+        limit = {} if updates is None else {"iterations": updates}  # else the twin's default
+        return qp_mpc_jax(ctx.plant_model, ctx.params, **limit, **opts)
     if updates is not None:
         raise ConfigError(
             f"{ctx.source}: key '{ctx.where}.jax_set_updates' = {updates!r} "

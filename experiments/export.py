@@ -285,7 +285,7 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
             ctx = BuildContext("quarter_car", params, source, where, rate, state_feedback=True)
             ctrl = build_controller(table, ctx)
             if table["type"] == "qp_mpc":
-                program = _mpc_program(table, ctx, prefix, precision, rate)
+                program = _mpc_program(ctrl, table, ctx, prefix, precision, rate)
             else:
                 program = quarter_car_program(ctrl, prefix, precision, rate)
             return program, ctrl, None, params
@@ -297,7 +297,7 @@ def build_export(request: ExportRequest, *, prefix: str, precision: str):
         ctrl = build_controller(table, ctx)
         est = None if lqr else _estimator(config, params, source)
         if table["type"] == "qp_mpc":
-            program = _mpc_program(table, ctx, prefix, precision, rate)
+            program = _mpc_program(ctrl, table, ctx, prefix, precision, rate)
         else:
             program = full_vehicle_program(ctrl, est, params, prefix, precision, rate)
         return program, ctrl, est, params
@@ -572,15 +572,17 @@ def _export_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _mpc_program(table: dict, ctx, prefix: str, precision: str, rate: float):
-    """The C of a ``qp_mpc`` table: the QP is the same whichever solver the table names
-    (the C solves it by its own active-set method); a ``solver = "jax"`` table keeps its
-    set-update limit, since the C runs the same method as design.boxqp."""
+def _mpc_program(ctrl, table: dict, ctx, prefix: str, precision: str, rate: float):
+    """The C of a ``qp_mpc`` table's controller ``ctrl``: the QP is the same whichever
+    solver the table names (the C solves it by its own active-set method); the JAX twin
+    (``solver = "jax"``) keeps its set-update limit, since the C runs the same method as
+    design.boxqp, and its QP comes from the host QP-MPC of the same table."""
     from design.export.qp_mpc import MAX_ITERATIONS, qp_mpc_program
+    from design.mpc import QPMPCJax
     from experiments.controllers import build_controller
 
     limit = MAX_ITERATIONS
-    if table.get("solver") == "jax":
-        limit = table.get("jax_set_updates") or 20  # the twin's default (design.mpc)
-        table = {**table, "solver": "daqp", "jax_set_updates": None}
-    return qp_mpc_program(build_controller(table, ctx), prefix, precision, rate, limit)
+    if isinstance(ctrl, QPMPCJax):
+        limit = ctrl.iterations
+        ctrl = build_controller({**table, "solver": "daqp", "jax_set_updates": None}, ctx)
+    return qp_mpc_program(ctrl, prefix, precision, rate, limit)

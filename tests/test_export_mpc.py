@@ -50,9 +50,15 @@ def mpc():
 @pytest.fixture(scope="module")
 def records():
     """Plant state and road along 20 s of sky-hook, per road."""
+    return sky_hook_records(DURATION_S)
+
+
+def sky_hook_records(duration_s: float) -> dict:
+    """``{road: observations}``: the quarter car's state and road along ``duration_s`` of
+    sky-hook on ISO 8608 class B (20 km/h) and on the torture pits (10 km/h)."""
     plant, dt = QuarterCar(), 1.0 / 2000.0
-    iso = iso8608_white_noise(jax.random.PRNGKey(3), iso8608_gd("B"), 20 / 3.6, DURATION_S, dt)
-    pits = four_wheel_road(make_track("torture_pits"), 2.8, 10.0, DURATION_S, dt)
+    iso = iso8608_white_noise(jax.random.PRNGKey(3), iso8608_gd("B"), 20 / 3.6, duration_s, dt)
+    pits = four_wheel_road(make_track("torture_pits"), 2.8, 10.0, duration_s, dt)
     n = min(iso.values.shape[0], pits.values.shape[0])
     roads = {
         "iso_b": SampledRoad(iso.values[:n], dt),
@@ -60,7 +66,7 @@ def records():
     }
     out = {}
     for name, road in roads.items():
-        traj = simulate(plant, CALIBRATED, SkyHook(), road, DURATION_S)
+        traj = simulate(plant, CALIBRATED, SkyHook(), road, duration_s)
         obs = export_harness.record_observations(plant, CALIBRATED, FullStateObserver(), traj, road)
         out[name] = jax.tree_util.tree_map(np.asarray, obs)
     return out

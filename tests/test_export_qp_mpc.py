@@ -34,12 +34,12 @@ from experiments.export import config_hash, controller_table, load_export
 from experiments.plants import build_full_vehicle
 from experiments.quarter_car import run_study
 from experiments.registry import load_kinds
+from tests.test_export_mpc import sky_hook_records
 from workbench.attitude import CornerSkyHook
-from workbench.controllers import SkyHook
 from workbench.full_vehicle import FullVehicle
 from workbench.host import simulate_host, skyhook_fallback
 from workbench.quarter_car import CALIBRATED, QuarterCar
-from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise
+from workbench.roads import SampledRoad
 from workbench.simulate import FullStateObserver, simulate
 from workbench.tracks import four_wheel_road, make_track
 
@@ -78,19 +78,9 @@ def modules(mpc):
 def records(mpc):
     """Plant state and road along 20 s of sky-hook per road, and the Python QP-MPC's
     currents and first moves replayed on them."""
-    plant, dt = QuarterCar(), 1.0 / 2000.0
-    iso = iso8608_white_noise(jax.random.PRNGKey(3), iso8608_gd("B"), 20 / 3.6, DURATION_S, dt)
-    pits = four_wheel_road(make_track("torture_pits"), 2.8, 10.0, DURATION_S, dt)
-    n = min(iso.values.shape[0], pits.values.shape[0])
-    roads = {
-        "iso_b": SampledRoad(iso.values[:n], dt),
-        "torture_pits": SampledRoad(pits.values[:n, 0], dt),
-    }
+    plant = QuarterCar()
     out = {}
-    for name, road in roads.items():
-        traj = simulate(plant, CALIBRATED, SkyHook(), road, DURATION_S)
-        obs = export_harness.record_observations(plant, CALIBRATED, FullStateObserver(), traj, road)
-        obs = jax.tree_util.tree_map(np.asarray, obs)
+    for name, obs in sky_hook_records(DURATION_S).items():
         k_n = obs.x.shape[0]
         state = mpc.init(plant, CALIBRATED)
         u_py, f_py = np.zeros(k_n), np.zeros(k_n)

@@ -18,21 +18,11 @@ import pytest
 
 from experiments.cli import main
 from experiments.sweep import run_sweep
-from tests.test_sweep_resume import csv_without_wall_time
+from tests.test_sweep_resume import BASE, csv_without_wall_time
 
-CONFIG = """
-kind = "quarter_car"
-reproduce = false
-[road]
-class = "B"
-duration_s = 1.0
-seeds = [0]
-[plant]
-type = "quarter_car"
-[[controllers]]
-name = "sky"
-type = "skyhook"
-[sweep]
+CONFIG = (
+    BASE
+    + """[sweep]
 name = "dask"
 seeds = [0, 1, 2, 3]
 seed_key = "road.seeds"
@@ -41,6 +31,7 @@ runs_per_chunk = 4
 "controllers.sky.i_max_a" = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
 "road.speed_kmh" = [10.0, 20.0]
 """
+)
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,8 @@ from pathlib import Path
 from experiments.sweep import run_sweep
 from tests.conftest import ROOT
 
-CONFIG = """
+# a 1 s quarter-car config with one sky-hook; each sweep test appends its [sweep] table
+BASE = """
 kind = "quarter_car"
 reproduce = false
 [road]
@@ -32,7 +33,10 @@ type = "quarter_car"
 [[controllers]]
 name = "sky"
 type = "skyhook"
-[sweep]
+"""
+CONFIG = (
+    BASE
+    + """[sweep]
 name = "resume"
 seeds = [0, 1, 2, 3, 4, 5, 6, 7]
 seed_key = "road.seeds"
@@ -40,6 +44,7 @@ runs_per_chunk = 2
 [sweep.grid]
 "controllers.sky.i_max_a" = [0.5, 1.0, 1.5, 2.0, 2.25, 2.5, 2.75, 3.0]
 """
+)
 
 
 def csv_without_wall_time(path: Path) -> list[list[str]]:

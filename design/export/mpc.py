@@ -45,6 +45,7 @@ import numpy as np
 
 from design.export.codegen import CField, Constant, CProgram, ExportError
 from design.export.harness import GCC_FLAGS, CModule, driver_source, find_gcc
+from design.export.qp_mpc import mpc_inputs, mpc_outputs
 from design.mpc import QPMPC
 
 __all__ = ["OSQP_FLAGS", "MPCModule", "compile_mpc", "mpc_program"]
@@ -209,16 +210,9 @@ s->n_steps++;
         precision="float64",
         law=f"QP-MPC (horizon {ctrl.horizon}, OSQP embedded)",
         rate_hz=float(rate_hz),
-        inputs=(
-            CField("x_plant", ns, doc="plant state (the plant's state_names, SI units)"),
-            CField("road_m", nr, doc="road height under each tyre"),
-        ),
-        outputs=(
-            CField("current_a", m, doc="current commands"),
-            CField("force_kn", m, doc="the plan's first move: the controllable force [kN]"),
-            CField("span_n", m, doc="the force span F(I_max) - F(I_min) now [N]"),
-            CField("solved", ctype="uint8_t", doc="1: OSQP solved; 0: I_min given"),
-            CField("iterations", ctype="uint32_t", doc="OSQP's ADMM iterations"),
+        inputs=mpc_inputs(ns, nr),
+        outputs=mpc_outputs(
+            m, solved="1: OSQP solved; 0: I_min given", iterations="OSQP's ADMM iterations"
         ),
         state=(
             CField("plan_kn", nu, doc="the last solution (controllable forces) [kN]"),

@@ -48,7 +48,7 @@ from design.export.codegen import (
 )
 from design.mpc import QPMPC
 
-__all__ = ["MAX_ITERATIONS", "qp_mpc_program", "skyhook_rows"]
+__all__ = ["MAX_ITERATIONS", "mpc_inputs", "mpc_outputs", "qp_mpc_program", "skyhook_rows"]
 
 MAX_ITERATIONS = 30  # PDAS set updates per step before the sky-hook fallback
 
@@ -295,6 +295,28 @@ def _indent(text: str) -> str:
     return "".join(("    " + line if line.strip() else line) for line in text.splitlines(True))
 
 
+def mpc_inputs(n_states: int, n_roads: int) -> tuple[CField, ...]:
+    """The exported QP-MPCs' input struct: the plant state and the road (both exports,
+    so that one harness reads either)."""
+    return (
+        CField("x_plant", n_states, doc="plant state (the plant's state_names, SI units)"),
+        CField("road_m", n_roads, doc="road height under each tyre"),
+    )
+
+
+def mpc_outputs(n_dampers: int, *, solved: str, iterations: str) -> tuple[CField, ...]:
+    """The exported QP-MPCs' output struct; ``solved`` and ``iterations`` document what
+    those two fields mean for the export's solver."""
+    m = n_dampers
+    return (
+        CField("current_a", m, doc="current commands"),
+        CField("force_kn", m, doc="the plan's first move: the controllable force [kN]"),
+        CField("span_n", m, doc="the force span F(I_max) - F(I_min) now [N]"),
+        CField("solved", ctype="uint8_t", doc=solved),
+        CField("iterations", ctype="uint32_t", doc=iterations),
+    )
+
+
 def qp_mpc_program(
     ctrl: QPMPC,
     prefix: str = "qp_mpc",
@@ -409,16 +431,11 @@ def qp_mpc_program(
         precision=precision,
         law=f"{plant} QP-MPC (horizon {ctrl.horizon}, box QP by primal-dual active sets)",
         rate_hz=float(rate_hz),
-        inputs=(
-            CField("x_plant", ns, doc="plant state (the plant's state_names, SI units)"),
-            CField("road_m", nr, doc="road height under each tyre"),
-        ),
-        outputs=(
-            CField("current_a", m, doc="current commands"),
-            CField("force_kn", m, doc="the plan's first move: the controllable force [kN]"),
-            CField("span_n", m, doc="the force span F(I_max) - F(I_min) now [N]"),
-            CField("solved", ctype="uint8_t", doc="1: QP solved; 0: sky-hook fallback"),
-            CField("iterations", ctype="uint32_t", doc="active-set updates of this step"),
+        inputs=mpc_inputs(ns, nr),
+        outputs=mpc_outputs(
+            m,
+            solved="1: QP solved; 0: sky-hook fallback",
+            iterations="active-set updates of this step",
         ),
         state=(
             CField("plan_kn", nu, doc="the last solution (controllable forces) [kN]"),
