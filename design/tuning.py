@@ -687,6 +687,7 @@ def lbfgsb_tune(
     scale: float,
     max_iter: int = 20,
     max_evaluations: int | None = None,
+    callback: Callable[[int, np.ndarray, float], None] | None = None,
 ) -> TuningResult:
     """SciPy's L-BFGS-B on the parameters themselves, their bounds as box constraints
     (reachable: no transform), the smooth objective at a fixed width ``scale`` and its
@@ -694,7 +695,8 @@ def lbfgsb_tune(
 
     ``max_evaluations`` caps the gradient evaluations (each one closed loop per road);
     the run then returns the evaluated point of lowest loss. A non-finite loss stops
-    the run with the last good values.
+    the run with the last good values. ``callback(k, values, loss)`` follows each
+    gradient evaluation ``k``.
     """
     from scipy.optimize import minimize
 
@@ -719,6 +721,8 @@ def lbfgsb_tune(
         history.append(loss)
         ses.append(tuple(float(v) for v in se))
         good.append(x)
+        if callback is not None:
+            callback(len(history) - 1, x, loss)
         return loss, g
 
     diverged, message = False, ""
@@ -779,6 +783,7 @@ def adam_pareto(
     learning_rate: float = 0.3,
     scale_start: float = 1.0,
     scale_end: float = 0.3,
+    callback: Callable[[int, np.ndarray], None] | None = None,
 ) -> ParetoResult:
     """Adam on ``K`` weightings at once, batched by ``vmap``: weighting ``k`` minimises
     ``J_k = sum_{r, m} coef[k, r, m] * metric_m(road r)`` (``coef`` of shape
@@ -787,7 +792,8 @@ def adam_pareto(
     their forward-mode derivatives and the exact law's metrics at the same points;
     the returned values are, per weighting, the iterate of lowest exact ``J_k`` (all
     on ``roads``, the tuning roads). A weighting whose loss turns non-finite stops
-    there (its last good iterate stays eligible)."""
+    there (its last good iterate stays eligible). ``callback(k, exact_objectives)``
+    follows step ``k`` (the exact ``J`` per weighting, ``inf`` where stopped)."""
     space = problem.space
     coef = np.asarray(coef, float)
     n_k = coef.shape[0]
@@ -812,6 +818,8 @@ def adam_pareto(
         smooth_h.append(np.where(alive, loss, np.nan))
         exact_h.append(np.where(alive & np.isfinite(j_ex), j_ex, np.inf))
         pts_h.append(x)
+        if callback is not None:
+            callback(len(exact_h) - 1, exact_h[-1])
         if not alive.any():
             break
         g_u = np.where(alive[:, None], g_x * (hi - lo) * sig * (1.0 - sig), 0.0)

@@ -26,6 +26,7 @@ from experiments.compare import CompareError, add_compare_command
 from experiments.config import ConfigError, Field, RunError, Tagged, load_toml, validate
 from experiments.export import add_export_command
 from experiments.identify_cli import add_identify_command
+from experiments.progress import progress_bar, showing
 from experiments.registry import load_kinds, runners
 from experiments.results import (
     OUT_HELP,
@@ -99,33 +100,19 @@ def parse_data(data: dict, source: str, stem: str) -> dict:
     return cfg
 
 
-def progress_bar(total: int, *, quiet: bool, desc: str, unit: str):
-    """A tqdm progress bar on stderr (items done, rate, ETA); off with ``quiet`` and
-    whenever stderr is not a terminal (a log file or a pipe gets no bar)."""
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total,
-        unit=unit,
-        desc=desc,
-        disable=quiet or not sys.stderr.isatty(),
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
-
-
 def run_configs(
     paths: list[Path],
     out: Path,
     *,
     report_title: str,
     retitle: bool = False,
-    quiet: bool = True,
+    quiet: bool | None = True,
 ) -> list[ExperimentResult]:
     """Run configs into ``out``; each experiment folder appears only once complete.
 
     ``quiet = False`` shows a progress bar over the experiments on a terminal
-    (:func:`progress_bar`).
+    (:func:`experiments.progress.progress_bar`); ``None`` follows
+    :func:`experiments.progress.showing`.
 
     Every config is validated, and the experiment names checked for repeats, before
     anything runs. Each finished experiment is committed and its section merged into
@@ -262,6 +249,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_run.add_argument("config", type=Path, help="experiment config file (TOML)")
     p_run.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
+    p_run.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bars (they show only on a terminal anyway)",
+    )
     p_rep = sub.add_parser(
         "reproduce",
         help="run every reproduction config of the paper",
@@ -387,21 +379,23 @@ def main(argv: list[str] | None = None) -> int:
 
             # The workbench's references and calibrations are float64 throughout.
             jax.config.update("jax_enable_x64", True)
-        if args.command == "run":
-            run_config(args.config, args.out)
-        elif args.command == "reproduce":
-            _reproduce(args)
-        elif args.command == "kinds":
-            _kinds(args)
-        elif args.command == "sweep":
-            _sweep(args)
-        elif args.command == "report":
-            from experiments.sweep_report import report_folder
+        # Bars on a terminal unless --quiet; inner stages (tuning steps, fits) too.
+        with showing(not getattr(args, "quiet", False)):
+            if args.command == "run":
+                run_config(args.config, args.out)
+            elif args.command == "reproduce":
+                _reproduce(args)
+            elif args.command == "kinds":
+                _kinds(args)
+            elif args.command == "sweep":
+                _sweep(args)
+            elif args.command == "report":
+                from experiments.sweep_report import report_folder
 
-            for path in report_folder(args.dir):
-                print(f"[workbench] report written to {path}")
-        else:
-            return int(args.func(args) or 0)
+                for path in report_folder(args.dir):
+                    print(f"[workbench] report written to {path}")
+            else:
+                return int(args.func(args) or 0)
     except BrokenPipeError:
         # Output piped into a reader that stopped (``| head``): not an error of ours.
         sys.stderr.close()

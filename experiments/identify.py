@@ -31,6 +31,7 @@ from experiments.identify_report import (
     plot_residuals,
     plot_timeseries,
 )
+from experiments.progress import progress_bar
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from identification.data import (
@@ -153,6 +154,14 @@ def _run_fit(
     model, datasets, fcfg: dict, source: str, init: dict[str, float]
 ) -> tuple[FitResult, FitProblem]:
     _check_fit_cfg(model, fcfg, source)
+    bar = progress_bar(fcfg["n_starts"], desc=f"fit {model.name}", unit="start", leave=False)
+
+    def tick(start: int, iteration: int, cost: float) -> None:
+        if iteration < 0:
+            bar.update(1)
+        else:
+            bar.set_postfix_str(f"start {start + 1}, iteration {iteration}, cost {cost:.4g}")
+
     try:
         return fit(
             model,
@@ -170,9 +179,12 @@ def _run_fit(
             adam_steps=fcfg["adam_steps"],
             learning_rate=fcfg["learning_rate"],
             ftol=fcfg["ftol"],
+            callback=tick,
         )
     except (BoundsError, ParameterError, DataError) as exc:
         raise ConfigError(f"{source}: [fit]: {exc}") from exc
+    finally:
+        bar.close()
 
 
 def _start_values(model, truth: dict, fcfg: dict, offset_pct: float, source: str) -> dict:

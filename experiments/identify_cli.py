@@ -23,7 +23,13 @@ def identify(args: argparse.Namespace) -> int:
                 f"{path}: key 'kind' = {kind!r} is not an identification kind; allowed: "
                 f"{', '.join(IDENTIFY_KINDS)} (use `workbench run` for other kinds)"
             )
-    run_configs(list(args.config), args.out, report_title="Identification report")
+    # One bar over the configs (more than one), and one over each fit's starts.
+    run_configs(
+        list(args.config),
+        args.out,
+        report_title="Identification report",
+        quiet=True if len(args.config) == 1 else None,
+    )
     print(f"[workbench] report written to {args.out / 'report.md'}")
     return 0
 
@@ -38,4 +44,9 @@ def add_identify_command(subparsers) -> None:
     )
     p.add_argument("config", type=Path, nargs="+", help="identification config file(s) (TOML)")
     p.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bars (they show only on a terminal anyway)",
+    )
     p.set_defaults(func=identify)

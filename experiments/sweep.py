@@ -832,7 +832,7 @@ class SweepSummary:
 
 
 def _progress(total: int, quiet: bool, desc: str):
-    from experiments.cli import progress_bar  # the one bar of the long commands
+    from experiments.progress import progress_bar  # the one bar of the long commands
 
     return progress_bar(total, quiet=quiet, desc=desc, unit="cell")
 

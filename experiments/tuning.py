@@ -46,6 +46,7 @@ from experiments.full_vehicle import (
     appendix_d_table,
 )
 from experiments.plants import SIMULATION_SCHEMA, build_full_vehicle, check_step, plant_schema
+from experiments.progress import progress_bar
 from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from identification.params import BoundsError
@@ -285,25 +286,35 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     table = {"type": setup.controller_type}
     opt = cfg["optimiser"]
     t0 = time.perf_counter()
-    if opt["method"] == "adam":
-        res = adam_tune(
-            prob,
-            start,
-            T,
-            steps=opt["steps"],
-            learning_rate=opt["learning_rate"],
-            scale_start=opt["scale_start"],
-            scale_end=opt["scale_end"],
-        )
-    else:
-        res = lbfgsb_tune(
-            prob,
-            start,
-            T,
-            scale=opt["scale_end"],
-            max_iter=opt["max_iter"],
-            max_evaluations=opt["max_evaluations"],
-        )
+    # Adam takes exactly `steps` evaluations; L-BFGS-B's count is known only as a cap.
+    total = opt["steps"] if opt["method"] == "adam" else opt["max_evaluations"]
+    with progress_bar(total, desc=f"{cfg['name']}: tuning", unit="grad", leave=False) as bar:
+
+        def tick(k, values, loss):
+            bar.set_postfix_str(f"loss {loss:.4g}")
+            bar.update(1)
+
+        if opt["method"] == "adam":
+            res = adam_tune(
+                prob,
+                start,
+                T,
+                steps=opt["steps"],
+                learning_rate=opt["learning_rate"],
+                scale_start=opt["scale_start"],
+                scale_end=opt["scale_end"],
+                callback=tick,
+            )
+        else:
+            res = lbfgsb_tune(
+                prob,
+                start,
+                T,
+                scale=opt["scale_end"],
+                max_iter=opt["max_iter"],
+                max_evaluations=opt["max_evaluations"],
+                callback=tick,
+            )
     t_tune = time.perf_counter() - t0
     n_tune = res.n_simulations
     tuned = res.values

@@ -39,6 +39,7 @@ from experiments.full_vehicle import (
     trajectory_metrics,
 )
 from experiments.plants import build_full_vehicle, check_step
+from experiments.progress import progress_bar
 from experiments.results import ExperimentResult, write_json
 from experiments.tuning import GAINS_VERSION, config_hash, git_commit, tuning_space
 from workbench.attitude import MixedController
@@ -244,18 +245,25 @@ def run_tracks(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     )
     opt = cfg["optimiser"]
     t0 = time.perf_counter()
-    res = adam_pareto(
-        prob,
-        start,
-        prob.stack(t_roads),
-        jnp.stack(t_keys),
-        ANGLES,
-        coef,
-        steps=opt["steps"],
-        learning_rate=opt["learning_rate"],
-        scale_start=opt["scale_start"],
-        scale_end=opt["scale_end"],
-    )
+    with progress_bar(opt["steps"], desc=f"{cfg['name']}: tuning", unit="step", leave=False) as bar:
+
+        def tick(k, exact):
+            bar.set_postfix_str(f"best J {np.min(exact):.4g}")
+            bar.update(1)
+
+        res = adam_pareto(
+            prob,
+            start,
+            prob.stack(t_roads),
+            jnp.stack(t_keys),
+            ANGLES,
+            coef,
+            steps=opt["steps"],
+            learning_rate=opt["learning_rate"],
+            scale_start=opt["scale_start"],
+            scale_end=opt["scale_end"],
+            callback=tick,
+        )
     t_tune = time.perf_counter() - t0
 
     # Ratios per weighting and track on the tuning seeds (exact law): choose there.

@@ -10,6 +10,7 @@ Standard errors come from the Gauss-Newton covariance
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -265,6 +266,7 @@ def levenberg_marquardt(
     xtol: float = 1e-10,
     gtol: float = 1e-10,
     lambda0: float = 1e-3,
+    callback: Callable[[int, float], None] | None = None,
 ) -> LMResult:
     """Minimise ``0.5 |fun(u)|^2`` by Levenberg-Marquardt with Marquardt scaling.
 
@@ -273,6 +275,7 @@ def levenberg_marquardt(
     that make the simulation non-finite are rejected. Stops when the relative
     cost decrease is below ``ftol``, the step below ``xtol (|u| + xtol)``, or the
     largest cosine between the residual and a Jacobian column below ``gtol``.
+    ``callback(iteration, cost)`` follows each accepted step.
     """
     u = np.asarray(u0, dtype=float).copy()
     r, J = fun_and_jac(u)
@@ -324,6 +327,8 @@ def levenberg_marquardt(
         rel = actual / max(cost, 1e-300)
         cost = cost_new
         history.append(cost)
+        if callback is not None:
+            callback(it, cost)
         if small_step:
             message = "step tolerance reached"
             break
@@ -535,6 +540,7 @@ def fit(
     xtol: float = 1e-10,
     gtol: float = 1e-10,
     with_covariance: bool = True,
+    callback: Callable[[int, int, float], None] | None = None,
 ) -> tuple[FitResult, FitProblem]:
     """Fit ``model`` to ``datasets`` by free-run simulation error.
 
@@ -550,6 +556,9 @@ def fit(
         ``"lm"`` (Levenberg-Marquardt), ``"adam"`` or ``"adam+lm"`` (Adam, then LM polish).
     n_starts, start_spread, seed
         Multi-start: the best of ``n_starts`` runs from :func:`multistart_points`.
+    callback
+        ``callback(start, iteration, cost)`` after each Levenberg-Marquardt step, and
+        with ``iteration = -1`` when start ``start`` has finished (progress display).
     """
     if method not in ("lm", "adam", "adam+lm"):
         raise DataError(f"method = {method!r}; allowed: 'lm', 'adam', 'adam+lm'")
@@ -576,8 +585,9 @@ def fit(
     t0 = time.perf_counter()
     theta0 = space.vector(values)
     results = []
-    for th in multistart_points(space, theta0, n_starts, start_spread, seed):
+    for k_start, th in enumerate(multistart_points(space, theta0, n_starts, start_spread, seed)):
         u0 = space.to_u(th)
+        step_cb = None if callback is None else functools.partial(callback, k_start)
         if method in ("adam", "adam+lm"):
             res = problem.adam(u0, steps=adam_steps, learning_rate=learning_rate)
             if method == "adam+lm":
@@ -590,6 +600,7 @@ def fit(
                     ftol=ftol,
                     xtol=xtol,
                     gtol=gtol,
+                    callback=step_cb,
                 )
                 res.history = hist + res.history
         else:
@@ -601,8 +612,11 @@ def fit(
                 ftol=ftol,
                 xtol=xtol,
                 gtol=gtol,
+                callback=step_cb,
             )
         results.append(res)
+        if callback is not None:
+            callback(k_start, -1, res.cost)
     costs = [r.cost for r in results]
     best = int(np.nanargmin(np.where(np.isfinite(costs), costs, np.nan)))
     res = results[best]

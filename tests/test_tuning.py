@@ -314,7 +314,25 @@ def test_lbfgsb_reaches_a_bound_and_adam_descends():
             return float((x[0] - 0.2) ** 2 + (x[1] - 0.8) ** 2), 2 * (x - [0.2, 0.8]), np.zeros(2)
 
     space = TuningSpace.create("mixed", {"rho": 0.45, "mu": 0.3}, {"rho": [0.0, 0.5]})
-    res = lbfgsb_tune(Clean(space), [0.45, 0.3], None, scale=1.0, max_iter=50)
+    seen = []  # the progress callback: one call per gradient evaluation, in order
+    res = lbfgsb_tune(
+        Clean(space),
+        [0.45, 0.3],
+        None,
+        scale=1.0,
+        max_iter=50,
+        callback=lambda k, x, loss: seen.append((k, loss)),
+    )
     assert_allclose(res.values, [0.2, 0.8], atol=1e-6)
-    res = adam_tune(Clean(space), [0.45, 0.3], None, steps=20, learning_rate=0.2)
+    assert seen == list(enumerate(res.history))
+    seen.clear()
+    res = adam_tune(
+        Clean(space),
+        [0.45, 0.3],
+        None,
+        steps=20,
+        learning_rate=0.2,
+        callback=lambda k, x, loss: seen.append((k, loss)),
+    )
     assert res.history[-1] < 0.2 * res.history[0]
+    assert seen == list(enumerate(res.history))

@@ -110,7 +110,20 @@ def test_adam_pareto_descends_every_weighting_and_keeps_the_best_iterate():
     wk = np.array([1.0, 0.5, 0.0])
     coef = np.stack([np.stack([np.full(2, w), np.full(2, 1 - w)]) for w in wk])
     prob = _Quadratic(space)
-    res = adam_pareto(prob, [0.5, 0.5], None, None, ("a", "b"), coef, steps=60, learning_rate=0.1)
+    seen = []  # the progress callback: step index and exact J of every weighting
+    res = adam_pareto(
+        prob,
+        [0.5, 0.5],
+        None,
+        None,
+        ("a", "b"),
+        coef,
+        steps=60,
+        learning_rate=0.1,
+        callback=lambda k, exact: seen.append((k, np.array(exact))),
+    )
+    assert [k for k, _ in seen] == list(range(60))
+    assert_allclose(np.stack([j for _, j in seen]), res.exact_history, rtol=0)
     want = wk[:, None] * prob.target[0] + (1 - wk[:, None]) * prob.target[1]
     assert_allclose(res.values, want, atol=0.05)
     assert np.all(res.exact_objective <= res.exact_history[0] + 1e-12)
