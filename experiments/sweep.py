@@ -27,6 +27,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -44,6 +45,7 @@ __all__ = [
     "Sweep",
     "SweepSummary",
     "batched_roads",
+    "cached_roads",
     "code_version",
     "load_sweep",
     "open_folder",
@@ -556,6 +558,43 @@ def batched_roads(road_tables: list[dict], seeds: list[int]):
     return _road_kernel()(np.asarray(seeds, dtype=np.int64), f(s0), f(phi), f(sq), n=n), dt
 
 
+# Road samples by (road table, seed): a paired sweep drives every cell over the same few
+# roads, so each is drawn once per process (the draws cost about as much as a third
+# of the closed loops they feed). Bounded in bytes; oldest out first.
+_ROAD_CACHE: OrderedDict[str, np.ndarray] = OrderedDict()
+ROAD_CACHE_BYTES = 512 << 20
+
+
+def cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray, float]:
+    """:func:`batched_roads` with each distinct (road table, seed) drawn once per process:
+    ``(values (runs, samples) as NumPy, dt)``. A road's samples do not depend on the
+    other roads of the call (each is its own draw and recursion; a test checks this
+    bit for bit), so they do not depend on the chunk that drew them first."""
+    keys = [
+        _canonical({k: v for k, v in r.items() if k != "seeds"}) + f"|seed={int(s)}"
+        for r, s in zip(road_tables, seeds, strict=True)
+    ]
+    first = road_tables[0]
+    dt = 1.0 / first["sample_rate_hz"]
+    missing: dict[str, int] = {}
+    for j, k in enumerate(keys):
+        if k not in _ROAD_CACHE and k not in missing:
+            missing[k] = j
+    if missing:
+        drawn, dt = batched_roads(
+            [road_tables[j] for j in missing.values()], [seeds[j] for j in missing.values()]
+        )
+        for k, row in zip(missing, np.asarray(drawn), strict=True):
+            _ROAD_CACHE[k] = row
+    for k in dict.fromkeys(keys):
+        _ROAD_CACHE.move_to_end(k)
+    values = np.stack([_ROAD_CACHE[k] for k in keys])
+    used = sum(v.nbytes for v in _ROAD_CACHE.values())
+    while used > ROAD_CACHE_BYTES and len(_ROAD_CACHE) > len(set(keys)):
+        used -= _ROAD_CACHE.popitem(last=False)[1].nbytes
+    return values, dt
+
+
 _CHECKED_STEPS: set[str] = set()
 
 
@@ -637,7 +676,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
                 runs.append((ci, c["name"], params, ctrl, cfg["road"], seed, label))
     white = all(r[4]["method"] == "white_noise" for r in runs)
     if white:
-        values, dt = batched_roads([r[4] for r in runs], [r[5] for r in runs])
+        values, dt = cached_roads([r[4] for r in runs], [r[5] for r in runs])
     else:
         rows = [make_roads(r[4], [r[5]]) for r in runs]
         values, dt = jax.numpy.concatenate([r.values for r in rows]), rows[0].dt
@@ -654,7 +693,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             plant,
             _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
             _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
-            Batched(SampledRoad(values[np.asarray(members)], dt), 0),
+            Batched(SampledRoad(jax.numpy.asarray(values[np.asarray(members)]), dt), 0),
             duration_s=float(duration),
             control_rate_hz=float(rate),
             integration_rate_hz=float(rate) * substeps,

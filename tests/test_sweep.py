@@ -347,3 +347,44 @@ def test_generic_path_of_another_kind_equals_workbench_run(tmp_path):
     for k, v in flat.items():
         assert float(rows[1][k]) == v, k
     assert any(float(rows[0][k]) != v for k, v in flat.items())
+
+
+def test_cached_roads_draw_each_road_once_and_equal_a_batched_draw():
+    """A road's samples do not depend on the other roads drawn with it (bit for bit),
+    so the per-process cache gives every cell the road a single batched draw gives."""
+    from experiments import sweep as sweep_mod
+
+    road = {
+        "profile": "iso8608",
+        "class": "B",
+        "gd_m3": None,
+        "speed_kmh": 15.25,  # a road no other test draws: not yet in the cache
+        "duration_s": 0.5,
+        "method": "white_noise",
+        "n1_per_m": 0.011,
+        "paper_eq12_scaling": False,
+        "sample_rate_hz": 2000.0,
+        "seeds": [0],
+    }
+    other = {**road, "speed_kmh": 40.25}
+    tables = [road, other, road, road, other]
+    seeds = [3, 3, 4, 3, 4]
+    direct, dt = batched_roads(tables, seeds)
+    alone, _ = batched_roads([road], [4])
+    np.testing.assert_array_equal(np.asarray(direct)[2], np.asarray(alone)[0])
+    calls = []
+    original = sweep_mod.batched_roads
+
+    def counting(t, s):
+        calls.append(len(t))
+        return original(t, s)
+
+    try:
+        sweep_mod.batched_roads = counting
+        values, dt2 = sweep_mod.cached_roads(tables, seeds)
+        again, _ = sweep_mod.cached_roads(tables[:2], seeds[:2])
+    finally:
+        sweep_mod.batched_roads = original
+    assert calls == [4] and dt2 == dt  # four distinct (table, seed) pairs, each drawn once
+    np.testing.assert_array_equal(values, np.asarray(direct))
+    np.testing.assert_array_equal(again, np.asarray(direct)[:2])
