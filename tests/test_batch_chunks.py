@@ -10,12 +10,13 @@ agree to a relative 1e-12 (the benchmark measures about 1e-14 over 1024 runs of 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from tests.conftest import assert_allclose
 from workbench import ParameterError
-from workbench.batch import MIN_AUTO_CHUNK, auto_chunk_size, run_batch
+from workbench.batch import MIN_AUTO_CHUNK, auto_chunk_size, run_batch, stack_trees
 from workbench.controllers import SkyHook
 from workbench.quarter_car import CALIBRATED, QuarterCar
 from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise, kmh_to_ms
@@ -105,3 +106,24 @@ def test_divergence_in_a_later_chunk_names_its_run():
         )
     with pytest.raises(ParameterError, match=r"chunk_size = -1 must be None, 0 or a whole"):
         run_batch(PLANT, CALIBRATED, SkyHook(), [ok, ok], duration_s=DURATION, chunk_size=-1)
+
+
+def test_stack_trees_gives_the_arrays_of_one_stack_per_leaf():
+    """Leaf by leaf: Python numbers become float arrays (ints included), arrays keep
+    their dtype, mixed leaves are promoted as ``jnp.stack`` does; a structure that
+    differs names the item."""
+    a = {"g": 1.5, "n": 2, "v": np.array([1.0, 2.0]), "w": jnp.array([3, 4]), "m": 0.25}
+    b = {"g": -0.5, "n": 7, "v": np.array([5.0, 6.0]), "w": jnp.array([1, 2]), "m": jnp.array(2.0)}
+    out = stack_trees([a, b])
+    expect = {
+        "g": jnp.asarray([1.5, -0.5]),
+        "n": jnp.asarray([2.0, 7.0]),
+        "v": jnp.asarray([[1.0, 2.0], [5.0, 6.0]]),
+        "w": jnp.asarray([[3, 4], [1, 2]]),
+        "m": jnp.stack([jnp.asarray(0.25, dtype=float), jnp.asarray(2.0)]),
+    }
+    for k, want in expect.items():
+        assert out[k].dtype == want.dtype, k
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(want), err_msg=k)
+    with pytest.raises(ParameterError, match="item 1"):
+        stack_trees([a, {**b, "extra": 1.0}])

@@ -72,15 +72,39 @@ def stack_trees(trees: Sequence[Any]) -> Any:
     ParameterError
         If the trees differ in structure (other types or static fields).
     """
-    trees = [_as_leaves(t) for t in trees]
-    first = jax.tree_util.tree_structure(trees[0])
-    for i, t in enumerate(trees[1:], start=1):
-        if jax.tree_util.tree_structure(t) != first:
+    flat = [jax.tree_util.tree_flatten(t) for t in trees]
+    first = flat[0][1]
+    for i, (_, treedef) in enumerate(flat[1:], start=1):
+        if treedef != first:
             raise ParameterError(
-                f"run_batch: item {i} ({type(t).__name__}) has another structure than item 0 "
-                f"({type(trees[0]).__name__}); batched items must share type and static fields"
+                f"run_batch: item {i} ({type(trees[i]).__name__}) has another structure than "
+                f"item 0 ({type(trees[0]).__name__}); batched items must share type and static "
+                "fields"
             )
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+    columns = zip(*(leaves for leaves, _ in flat), strict=True)
+    return jax.tree_util.tree_unflatten(first, [_stack_leaf(list(xs)) for xs in columns])
+
+
+def _on_host(x: Any) -> bool:
+    """A concrete JAX array in CPU memory (not a tracer, not on an accelerator)."""
+    return (
+        isinstance(x, jax.Array)
+        and not isinstance(x, jax.core.Tracer)
+        and all(d.platform == "cpu" for d in x.devices())
+    )
+
+
+def _stack_leaf(xs: list) -> jax.Array:
+    """One leaf of every tree stacked: the values :func:`_as_leaves` and ``jnp.stack``
+    give, assembled in NumPy (one transfer instead of one dispatch per item, which
+    for a chunk of a few hundred controllers took seconds)."""
+    if all(isinstance(x, float | int) for x in xs):
+        return jnp.asarray(np.asarray(xs, dtype=float))
+    if all(isinstance(x, np.ndarray) or _on_host(x) for x in xs):
+        dtypes = {x.dtype for x in xs}
+        if len(dtypes) == 1 and len({x.shape for x in xs}) == 1:
+            return jnp.asarray(np.stack([np.asarray(x) for x in xs]))
+    return jnp.stack([jnp.asarray(_as_leaves(x)) for x in xs])
 
 
 class SelectController(eqx.Module):
@@ -119,7 +143,8 @@ class SelectController(eqx.Module):
 def stack_controllers(controllers: Sequence[Any]) -> Any:
     """One batched controller for a list of controllers (a :class:`SelectController`
     with stacked branches when their types differ)."""
-    keys = [jax.tree_util.tree_structure(_as_leaves(c)) for c in controllers]
+    # Python numbers and arrays are both leaves: the structure is that of the converted tree.
+    keys = [jax.tree_util.tree_structure(c) for c in controllers]
     groups: list[Any] = []
     for k in keys:
         if k not in groups:
