@@ -121,11 +121,15 @@ def run_configs(
     report_title: str,
     retitle: bool = False,
     quiet: bool = True,
+    sweeps: bool = False,
 ) -> list[ExperimentResult]:
     """Run configs into ``out``; each experiment folder appears only once complete.
 
     ``quiet = False`` shows a progress bar over the experiments on a terminal
-    (:func:`progress_bar`).
+    (:func:`progress_bar`). ``sweeps = True`` (``workbench reproduce``) runs a config
+    with a ``[sweep]`` table as a sweep (:func:`experiments.sweep.sweep_experiment`):
+    its folder holds the sweep's files beside ``metrics.json``; otherwise such a
+    config is refused.
 
     Every config is validated, and the experiment names checked for repeats, before
     anything runs. Each finished experiment is committed and its section merged into
@@ -148,16 +152,17 @@ def run_configs(
     from workbench.validate import ParameterError
 
     load_kinds()
-    parsed = [parse_config(p) for p in paths]  # validate everything before running anything
+    # validate everything (every cell of a sweep) before running anything
+    parsed = [_parse_experiment(p, sweeps) for p in paths]
     seen: dict[str, str] = {}
-    for cfg, source in parsed:
+    for cfg, source, _ in parsed:
         if cfg["name"] in seen:
             raise ConfigError(
                 f"{source}: key 'name' = {cfg['name']!r} is also the name of {seen[cfg['name']]}; "
                 "experiment names must differ (each is a folder of the results)"
             )
         seen[cfg["name"]] = source
-    parsed.sort(key=lambda cs: (cs[0]["order"], cs[0]["name"]))
+    parsed.sort(key=lambda item: (item[0]["order"], item[0]["name"]))
     created = not out.exists()
     removed, reported = clean_leftovers(out)
     for name in removed:
@@ -171,13 +176,18 @@ def run_configs(
     results: list[ExperimentResult] = []
     bar = progress_bar(len(parsed), quiet=quiet, desc="experiments", unit="exp")
     try:
-        for cfg, source in parsed:
+        for cfg, source, sweep in parsed:
             bar.set_postfix_str(cfg["name"])
             runner, _ = runners()[cfg["kind"]]
             stage = staging_dir(out, cfg["name"])
             t0 = time.perf_counter()
             try:
-                res = runner(cfg, source, stage)
+                if sweep is None:
+                    res = runner(cfg, source, stage)
+                else:
+                    from experiments.sweep import sweep_experiment
+
+                    res = sweep_experiment(sweep, stage)
                 # The one writer of the metrics contract (README, "Results"); wall-clock
                 # times apart, so that metrics.json depends only on config and seeds.
                 write_json(stage / "metrics.json", res.metrics)
@@ -212,6 +222,21 @@ def run_configs(
     finally:
         bar.close()
     return results
+
+
+def _parse_experiment(path: Path, sweeps: bool) -> tuple[dict, str, object]:
+    """``(cfg, source, sweep)`` of one config: ``sweep`` is the validated
+    :class:`experiments.sweep.Sweep` of a config with a ``[sweep]`` table (allowed only
+    with ``sweeps``), whose first cell's config stands for the experiment; else ``None``."""
+    if not (sweeps and "sweep" in load_toml(path)):
+        return (*parse_config(path), None)
+    from experiments.sweep import check_experiment, load_sweep
+
+    sweep = load_sweep(path)
+    check_experiment(sweep)
+    cfg = dict(sweep.cells[0].cfg)
+    cfg["name"] = sweep.name
+    return cfg, sweep.source, sweep
 
 
 def run_config(path: Path, out: Path) -> ExperimentResult:
@@ -266,7 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce",
         help="run every reproduction config of the paper",
         description="Run every config of a folder whose 'reproduce' is true (the "
-        "paper's studies), in their 'order'; report.md collects one section each.",
+        "paper's studies), in their 'order'; report.md collects one section each. A "
+        "config with a [sweep] table runs as a sweep into its experiment folder "
+        "(docs/sweeps.md).",
     )
     p_rep.add_argument("--out", type=Path, default=Path("results"), help=OUT_HELP)
     p_rep.add_argument(
@@ -353,14 +380,15 @@ def _reproduce(args: argparse.Namespace) -> None:
     paths = sorted(folder.glob("*.toml"))
     if not paths:
         raise ConfigError(f"{folder}: no *.toml configs found")
-    # A sweep (a config with a [sweep] table) runs through `workbench sweep`, never here.
-    keep = [p for p in paths if (d := load_toml(p)).get("reproduce", True) and "sweep" not in d]
+    # A config with a [sweep] table runs as a sweep into its experiment folder.
+    keep = [p for p in paths if load_toml(p).get("reproduce", True)]
     run_configs(
         keep,
         args.out,
         report_title="Reproduction of the seed paper",
         retitle=True,
         quiet=args.quiet,
+        sweeps=True,
     )
     print(f"[workbench] report written to {args.out / 'report.md'}")
 

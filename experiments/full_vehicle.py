@@ -8,13 +8,17 @@ road realisations and sensor-noise draws, ``repetitions`` times, all batched by
 ``vmap`` in one compiled loop. Metrics are means over the repetitions; the
 per-repetition values go to ``repetitions.json``.
 
-``full_vehicle_appendix_d``: the mixed rule on a ``rho`` x ``mu`` grid under 1-10 Hz
-white-noise excitation at the four wheels, index = peak body acceleration (mean over
-seeds), batched by ``vmap``; heat map and argmin beside the paper's 0.70/0.10.
+``full_vehicle_appendix_d``: one controller on one 1-10 Hz white-noise road at the four
+wheels (peak and RMS body acceleration). ``experiments/appendix_d.toml`` sweeps it over
+a ``rho`` x ``mu`` grid of the mixed rule and the seeds (a ``[sweep]`` table): the cells
+of one seed run as one ``vmap`` batch (:func:`appendix_d_chunk`), and the summary hook
+(:func:`appendix_d_summary`) gives the index = peak body acceleration (mean over seeds),
+heat map and argmin beside the paper's 0.70/0.10.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -38,7 +42,7 @@ from experiments.plants import (
     integration_substeps,
     plant_schema,
 )
-from experiments.registry import register_kind
+from experiments.registry import SweepHooks, register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.batch import run_batch as run_closed_loops
 from workbench.damper import MRDamperParams
@@ -68,8 +72,10 @@ __all__ = [
     "ACC_BANDS_HZ",
     "METRIC_NAMES",
     "PAPER_TABLES",
+    "appendix_d_chunk",
+    "appendix_d_summary",
     "band_rms",
-    "run_appendix_d",
+    "run_appendix_d_cell",
     "run_road_test",
     "sensor_spec",
     "simulate_road_test",
@@ -731,7 +737,7 @@ GRID_KEYS = ("rho", "mu")
 def _grid_types() -> dict[str, dict]:
     """The registered types with ``rho`` and ``mu`` keys, those keys left unset (the grid
     sets them: a value given in the table is refused by :func:`appendix_d_table`)."""
-    unset = Field((float,), default=None, doc="set by the grid (n_rho, n_mu); do not give")
+    unset = Field((float,), default=None, doc="set by the tuning and its grid; do not give")
     return {
         name: {**t.schema, **dict.fromkeys(GRID_KEYS, unset)}
         for name, t in controller_types().items()
@@ -739,8 +745,8 @@ def _grid_types() -> dict[str, dict]:
     }
 
 
-# The one [[controllers]] table of Appendix D: a type with rho and mu keys (mixed);
-# its name is optional (a label in the report).
+# The one [[controllers]] table of the tuning kind on Appendix D's case
+# (experiments/tuning.py): a type with rho and mu keys (mixed); its name is optional.
 APPENDIX_D_CONTROLLER = Tagged(
     tag="type",
     common={
@@ -786,77 +792,200 @@ def appendix_d_table(cfg: dict, source: str) -> dict:
     return c
 
 
+REMOVED_GRID_KEY = Field(
+    (int,), default=None, doc="removed: the grid is a [sweep] table (experiments/appendix_d.toml)"
+)
+APPENDIX_D_CELL_DEFAULT = {"name": "combined", "type": "mixed"}
 APPENDIX_D_SCHEMA = {
     "duration_s": duration_field(10.0),
-    "n_rho": Field((int,), default=11, lo=2, hi=101),
-    "n_mu": Field((int,), default=11, lo=2, hi=101),
-    "seeds": Field((int,), default=3, lo=1, hi=32, doc="white-noise realisations"),
-    "seed": Field((int,), default=0, lo=0),
+    "seed": Field(
+        (int,), default=0, lo=0, doc="white-noise realisation (and the sensor-noise key)"
+    ),
     "f_lo_hz": Field((float,), default=1.0, lo=0.0),
     "f_hi_hz": Field((float,), default=10.0, lo=0.0, lo_open=True),
     "rms_mm": Field((float,), default=5.0, lo=0.0, lo_open=True, doc="road RMS per wheel"),
     "independent_wheels": Field((bool,), default=True, doc="four independent inputs"),
     "road_dt_s": Field((float,), default=1e-3, lo=0.0, lo_open=True),
+    "n_rho": REMOVED_GRID_KEY,
+    "n_mu": REMOVED_GRID_KEY,
+    "seeds": REMOVED_GRID_KEY,
     "plant": plant_schema("full_vehicle"),
     "controller": REMOVED_CONTROLLER,
-    "controllers": [APPENDIX_D_CONTROLLER],
+    "controllers": [controller_schema()],
     "sensors": {**SENSOR_SCHEMA, "enabled": Field((bool,), default=False)},
     "simulation": SIMULATION_SCHEMA,
 }
+_CELL_LABELS = ("name", "title", "order", "reproduce", "controllers")
 
 
-@register_kind("full_vehicle_appendix_d", APPENDIX_D_SCHEMA)
-def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
-    """Peak body acceleration over a rho x mu grid (Appendix D)."""
-    veh, _ = build_full_vehicle(cfg, source)
-    observer, sensor_rate = build_observer(cfg, source)
-    sim, c = cfg["simulation"], appendix_d_table(cfg, source)
-    rhos = np.linspace(0.0, 1.0, cfg["n_rho"])
-    mus = np.linspace(0.0, 1.0, cfg["n_mu"])
-    try:
-        roads = [
-            white_noise_road(
-                cfg["seed"] + s,
-                cfg["duration_s"],
-                cfg["road_dt_s"],
-                f_lo_hz=cfg["f_lo_hz"],
-                f_hi_hz=cfg["f_hi_hz"],
-                rms_m=cfg["rms_mm"] * 1e-3,
-                independent=cfg["independent_wheels"],
+def appendix_d_cell_table(cfg: dict, source: str) -> dict:
+    """The one validated controller table of an Appendix D cell (default: the mixed
+    rule named ``combined`` with the paper's rho/mu); refuses the grid keys of earlier
+    versions (the grid is a ``[sweep]`` table now)."""
+    for key in ("n_rho", "n_mu", "seeds"):
+        if cfg.get(key) is not None:
+            raise ConfigError(
+                f"{source}: key {key!r} = {cfg[key]!r} is no longer read: the rho/mu grid "
+                "and the seeds are a [sweep] table (grid over 'controllers.<name>.rho' and "
+                "'controllers.<name>.mu', seeds = [...]; experiments/appendix_d.toml, "
+                "docs/sweeps.md); see CHANGELOG.md"
             )
-            for s in range(cfg["seeds"])
-        ]
+    refuse_controller_table(
+        cfg, source, "give the controller as one [[controllers]] table with name and type"
+    )
+    tables = cfg["controllers"]
+    if len(tables) > 1:
+        raise ConfigError(
+            f"{source}: key 'controllers' takes one [[controllers]] table (the controller "
+            f"of the cell; a [sweep] table varies it); got {len(tables)}"
+        )
+    if tables:
+        return tables[0]
+    return validate(APPENDIX_D_CELL_DEFAULT, controller_schema(), source, "controllers[0].")
+
+
+def appendix_d_road(cfg: dict, source: str):
+    """The four-wheel white-noise road of an Appendix D cell (seed ``cfg['seed']``)."""
+    try:
+        return white_noise_road(
+            cfg["seed"],
+            cfg["duration_s"],
+            cfg["road_dt_s"],
+            f_lo_hz=cfg["f_lo_hz"],
+            f_hi_hz=cfg["f_hi_hz"],
+            rms_m=cfg["rms_mm"] * 1e-3,
+            independent=cfg["independent_wheels"],
+        )
     except ParameterError as exc:
         raise ConfigError(f"{source}: {exc}") from exc
+
+
+def appendix_d_chunk_key(cfg: dict) -> str:
+    """Cells that may share one batch: equal in everything (vehicle, road, seed, rates)
+    but the numbers of their controller table."""
+
+    def strip(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: strip(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [strip(x) for x in v]
+        return "#" if isinstance(v, float) else v
+
+    rest = {k: v for k, v in cfg.items() if k not in _CELL_LABELS}
+    return json.dumps(
+        {"cell": rest, "controllers": strip(cfg["controllers"])}, sort_keys=True, default=str
+    )
+
+
+def _cell_label(c: dict, seed: int) -> str:
+    grid = ", ".join(f"{k} = {c[k]:g}" for k in GRID_KEYS if isinstance(c.get(k), float))
+    return f"controller {c['name']!r}{f' ({grid})' if grid else ''}, road seed {seed}"
+
+
+def appendix_d_chunk(cfgs: list[dict], source: str) -> list[dict[str, float]]:
+    """Every cell of a chunk (cells of one :func:`appendix_d_chunk_key`) in one
+    vmapped closed-loop batch on their common road; each cell's
+    ``{"<controller>/peak_body_acc": m/s², "<controller>/rms_body_acc": m/s²}``."""
+    cfg = cfgs[0]
+    veh, _ = build_full_vehicle(cfg, source)
+    observer, sensor_rate = build_observer(cfg, source)
+    sim = cfg["simulation"]
+    tables = [appendix_d_cell_table(c, source) for c in cfgs]
+    road = appendix_d_road(cfg, source)
     plant = FullVehicle.for_params(veh, signal_set="body_acc")
     check_step(plant, veh, sim, source, sensor_rate)
     ctx = BuildContext("full_vehicle", veh, source, "controllers[0]")
-    grid_ctrls = [
-        build_controller({**c, "rho": float(r), "mu": float(u)}, ctx) for r in rhos for u in mus
+    ctrls = [build_controller(c, ctx) for c in tables]
+    n = len(ctrls)
+    sig = run_batch(
+        plant,
+        [veh] * n,
+        ctrls,
+        [road] * n,
+        [jax.random.PRNGKey(cfg["seed"])] * n,
+        observer,
+        cfg["duration_s"],
+        sim["control_rate_hz"],
+        sim["integration_rate_hz"],
+        [_cell_label(c, cfg["seed"]) for c in tables],
+    )
+    acc = sig["body_acc"]
+    peaks = np.max(np.abs(acc), axis=1)
+    rmss = np.sqrt(np.mean(acc**2, axis=1))
+    return [
+        {f"{c['name']}/peak_body_acc": float(p), f"{c['name']}/rms_body_acc": float(r)}
+        for c, p, r in zip(tables, peaks, rmss, strict=True)
     ]
-    peaks = np.zeros((cfg["seeds"], len(rhos), len(mus)))
-    rmss = np.zeros_like(peaks)
-    for s, road in enumerate(roads):
-        n = len(grid_ctrls)
-        sig = run_batch(
-            plant,
-            [veh] * n,
-            grid_ctrls,
-            [road] * n,
-            [jax.random.PRNGKey(cfg["seed"] * 1000 + s)] * n,
-            observer,
-            cfg["duration_s"],
-            sim["control_rate_hz"],
-            sim["integration_rate_hz"],
-            [f"rho = {r:g}, mu = {u:g}, road seed {cfg['seed'] + s}" for r in rhos for u in mus],
+
+
+def _grid_axes(sweep) -> tuple[str, str]:
+    """The rho and mu axes of an Appendix D sweep, checked to fit the summary."""
+    cfg = sweep.cells[0].cfg
+    name = appendix_d_cell_table(cfg, sweep.source)["name"]
+    want = (f"controllers.{name}.rho", f"controllers.{name}.mu")
+    where = f"{sweep.source}: key 'sweep.grid'"
+    if set(sweep.layout) != set(want) or any(sweep.layout[k] != "grid" for k in want):
+        raise ConfigError(
+            f"{where}: the Appendix D summary (`workbench reproduce`) needs a [sweep.grid] "
+            f"over exactly {want[0]!r} and {want[1]!r} (no zip, cases or random axes); "
+            f"got {', '.join(f'{k!r} ({v})' for k, v in sweep.layout.items()) or 'none'}"
         )
-        acc = sig["body_acc"]
-        peaks[s] = np.max(np.abs(acc), axis=1).reshape(len(rhos), len(mus))
-        rmss[s] = np.sqrt(np.mean(acc**2, axis=1)).reshape(len(rhos), len(mus))
+    for key, point in zip(want, (1.0, 0.0), strict=True):
+        values = list(dict.fromkeys(c.axes[key] for c in sweep.cells))
+        if len(values) < 2 or point not in values:
+            raise ConfigError(
+                f"{where}.{key}' = {values!r}: the Appendix D summary needs at least 2 "
+                f"values, {point!r} among them (the sky-hook point rho = 1, mu = 0)"
+            )
+    if any(c.seed is not None and c.cfg["seed"] != c.seed for c in sweep.cells):
+        raise ConfigError(
+            f"{sweep.source}: key 'sweep.seed_key': an Appendix D sweep's seeds are the road "
+            "seeds: give seed_key = 'seed' (the default)"
+        )
+    return want
+
+
+def check_appendix_d_sweep(sweep) -> None:
+    """Raise ``ConfigError`` (file and ``[sweep]`` key) unless ``sweep`` is a rho x mu
+    grid of the cell's controller that :func:`appendix_d_summary` can summarise."""
+    _grid_axes(sweep)
+
+
+def appendix_d_summary(sweep, records: list[dict], out_dir: Path) -> ExperimentResult:
+    """The Appendix D experiment from a sweep's stored cells: argmin, paper point and
+    sky-hook (``metrics.json``), ``grid.json``, ``heat_map.png`` and the report section
+    with the paired difference argmin - paper and the modal table."""
+    rho_key, mu_key = _grid_axes(sweep)
+    cfg = sweep.cells[0].cfg
+    c = appendix_d_cell_table(cfg, sweep.source)
+    rho_list = list(dict.fromkeys(cell.axes[rho_key] for cell in sweep.cells))
+    mu_list = list(dict.fromkeys(cell.axes[mu_key] for cell in sweep.cells))
+    seed_list = list(dict.fromkeys(cell.seed for cell in sweep.cells))
+    peaks = np.full((len(seed_list), len(rho_list), len(mu_list)), np.nan)
+    rmss = np.full_like(peaks, np.nan)
+    for cell, rec in zip(sweep.cells, records, strict=True):
+        at = (
+            seed_list.index(cell.seed),
+            rho_list.index(cell.axes[rho_key]),
+            mu_list.index(cell.axes[mu_key]),
+        )
+        peaks[at] = rec["metrics"][f"{c['name']}/peak_body_acc"]
+        rmss[at] = rec["metrics"][f"{c['name']}/rms_body_acc"]
+    veh, _ = build_full_vehicle(cfg, sweep.source)
+    return _appendix_d_result(
+        cfg, c, veh, np.asarray(rho_list), np.asarray(mu_list), peaks, rmss, out_dir
+    )
+
+
+def _appendix_d_result(cfg, c, veh, rhos, mus, peaks, rmss, out_dir) -> ExperimentResult:
+    """Metrics, grid.json, heat map and report of peak/RMS body acceleration
+    ``(seeds, rho, mu)`` [m/s²]."""
+    n_s = peaks.shape[0]
     mean_peak = peaks.mean(axis=0)
     i, j = np.unravel_index(np.argmin(mean_peak), mean_peak.shape)
     rho_p, mu_p = SECTION34_MIXED_RULE["rho"], SECTION34_MIXED_RULE["mu"]
     ip, jp = int(np.argmin(np.abs(rhos - rho_p))), int(np.argmin(np.abs(mus - mu_p)))
+    i_s, j_s = int(np.flatnonzero(rhos == 1.0)[0]), int(np.flatnonzero(mus == 0.0)[0])
     metrics = {
         f"argmin_rho{rhos[i]:.2f}_mu{mus[j]:.2f}": {
             "peak_body_acc": float(mean_peak[i, j]),
@@ -867,8 +996,8 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "rms_body_acc": float(rmss.mean(0)[ip, jp]),
         },
         "skyhook_rho1.00_mu0.00": {
-            "peak_body_acc": float(mean_peak[-1, 0]),
-            "rms_body_acc": float(rmss.mean(0)[-1, 0]),
+            "peak_body_acc": float(mean_peak[i_s, j_s]),
+            "rms_body_acc": float(rmss.mean(0)[i_s, j_s]),
         },
     }
     write_json(
@@ -877,14 +1006,13 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "rho": rhos,
             "mu": mus,
             "mean_peak_body_acc": mean_peak,
-            "std_peak_body_acc": peaks.std(axis=0, ddof=1) if cfg["seeds"] > 1 else 0 * mean_peak,
+            "std_peak_body_acc": peaks.std(axis=0, ddof=1) if n_s > 1 else 0 * mean_peak,
             "mean_rms_body_acc": rmss.mean(axis=0),
             "argmin": {"rho": rhos[i], "mu": mus[j]},
         },
     )
     _heat_map(out_dir, rhos, mus, mean_peak, (i, j), (ip, jp))
     spread = (mean_peak.max() - mean_peak.min()) / mean_peak.min() * 100
-    n_s = cfg["seeds"]
     se = peaks.std(axis=0, ddof=1).mean() / math.sqrt(n_s) if n_s > 1 else 0.0
     # common random numbers: every grid point sees the same roads, so the paired
     # difference to the paper's point is much less noisy than each value
@@ -898,7 +1026,7 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             f"{len(rhos)} x {len(mus)} grid of rho and mu of {label}, {cfg['f_lo_hz']:g}-"
             f"{cfg['f_hi_hz']:g} Hz white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
             f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
-            f"{cfg['duration_s']:g} s, {cfg['seeds']} seed(s); index = peak body acceleration "
+            f"{cfg['duration_s']:g} s, {n_s} seed(s); index = peak body acceleration "
             "at the centre of mass (mean over seeds). Heat map: `heat_map.png`.",
             "",
             "| | rho | mu | peak body acc. [m/s²] | RMS body acc. [m/s²] |",
@@ -907,8 +1035,8 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             f"{rmss.mean(0)[i, j]:.4f} |",
             f"| paper (Appendix D) | {rho_p:.2f} | {mu_p:.2f} | {mean_peak[ip, jp]:.4f} | "
             f"{rmss.mean(0)[ip, jp]:.4f} |",
-            f"| sky-hook (rho 1, mu 0) | 1.00 | 0.00 | {mean_peak[-1, 0]:.4f} | "
-            f"{rmss.mean(0)[-1, 0]:.4f} |",
+            f"| sky-hook (rho 1, mu 0) | 1.00 | 0.00 | {mean_peak[i_s, j_s]:.4f} | "
+            f"{rmss.mean(0)[i_s, j_s]:.4f} |",
             "",
             f"Spread of the index over the grid: {spread:.1f} %; mean standard error of one "
             f"grid value over seeds: {se:.4f} m/s².",
@@ -920,6 +1048,38 @@ def run_appendix_d(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         ]
     )
     return ExperimentResult(cfg["name"], report, metrics)
+
+
+@register_kind(
+    "full_vehicle_appendix_d",
+    APPENDIX_D_SCHEMA,
+    sweep=SweepHooks(
+        chunk_key=appendix_d_chunk_key,
+        run_chunk=appendix_d_chunk,
+        check=check_appendix_d_sweep,
+        summary=appendix_d_summary,
+    ),
+)
+def run_appendix_d_cell(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
+    """One controller on one Appendix D white-noise road: peak and RMS body
+    acceleration [m/s²]. The rho x mu grid over seeds is a sweep of these cells
+    (``experiments/appendix_d.toml``; :func:`appendix_d_summary`)."""
+    c = appendix_d_cell_table(cfg, source)
+    row = appendix_d_chunk([cfg], source)[0]
+    m = {k: row[f"{c['name']}/{k}"] for k in ("peak_body_acc", "rms_body_acc")}
+    report = "\n".join(
+        [
+            f"## {cfg['title'] or 'Appendix D white noise'}",
+            "",
+            f"`{c['name']}` (type `{c['type']}`) on {cfg['f_lo_hz']:g}-{cfg['f_hi_hz']:g} Hz "
+            f"white noise ({cfg['rms_mm']:g} mm RMS per wheel, "
+            f"{'independent' if cfg['independent_wheels'] else 'identical'} wheels), "
+            f"{cfg['duration_s']:g} s, road seed {cfg['seed']}: peak body acceleration "
+            f"{m['peak_body_acc']:.4f} m/s², RMS {m['rms_body_acc']:.4f} m/s².",
+            "",
+        ]
+    )
+    return ExperimentResult(cfg["name"], report, {c["name"]: m})
 
 
 def _modal_table(veh: FullVehicleParams) -> str:

@@ -44,6 +44,7 @@ __all__ = [
     "Sweep",
     "SweepSummary",
     "batched_roads",
+    "check_experiment",
     "code_version",
     "load_sweep",
     "open_folder",
@@ -52,6 +53,7 @@ __all__ = [
     "run_cell",
     "run_chunk",
     "run_sweep",
+    "sweep_experiment",
     "write_cells_csv",
 ]
 
@@ -164,13 +166,39 @@ def _get(data: dict, key: str, source: str) -> Any:
     return node[last]
 
 
+LINSPACE_KEYS = ("start", "stop", "num")
+
+
+def _linspace(spec: dict, where: str) -> list[float]:
+    """The values of a ``{ start, stop, num }`` axis: ``numpy.linspace(start, stop, num)``
+    as Python floats (bit for bit, so ``0.30000000000000004``, not ``0.3``)."""
+    if set(spec) != set(LINSPACE_KEYS):
+        raise ConfigError(
+            f"{where} = {spec!r}: a table axis takes exactly the keys start, stop, num "
+            "(numpy.linspace); otherwise give a list of values"
+        )
+    lo, hi, num = spec["start"], spec["stop"], spec["num"]
+    if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in (lo, hi)) or not (
+        math.isfinite(lo) and math.isfinite(hi)
+    ):
+        raise ConfigError(f"{where}: start = {lo!r}, stop = {hi!r} must be finite numbers")
+    if not isinstance(num, int) or isinstance(num, bool) or not 1 <= num <= 100_000:
+        raise ConfigError(f"{where}: num = {num!r} must be an integer in [1, 100000]")
+    return [float(v) for v in np.linspace(float(lo), float(hi), num)]
+
+
 def _values(table: Any, where: str, source: str) -> list[tuple[str, list]]:
     if not isinstance(table, dict):
         raise ConfigError(f"{source}: key '{where}' must be a table of axes")
     out = []
     for k, v in table.items():
+        if isinstance(v, dict):
+            v = _linspace(v, f"{source}: key '{where}.{k}'")
         if not isinstance(v, list):
-            raise ConfigError(f"{source}: key '{where}.{k}' = {v!r} must be a list of values")
+            raise ConfigError(
+                f"{source}: key '{where}.{k}' = {v!r} must be a list of values or "
+                "{ start, stop, num }"
+            )
         if not v:
             raise ConfigError(f"{source}: key '{where}.{k}' is an empty axis; give it values")
         out.append((k, v))
@@ -419,20 +447,27 @@ def _shape_signature(cfg: dict) -> str:
 def plan_chunks(sweep: Sweep, todo: list[Cell]) -> list[list[int]]:
     """The chunks (lists of cell indices), the unit of work, that hold a cell of ``todo``.
 
-    Quarter-car cells are grouped by :func:`_shape_signature` and cut into chunks of
-    about ``sweep.runs_per_chunk`` closed-loop runs; other kinds get one cell per chunk.
+    Quarter-car cells are grouped by :func:`_shape_signature`, and the cells of a kind
+    with a batched chunk runner (:class:`experiments.registry.SweepHooks`) by its
+    ``chunk_key``, and cut into chunks of about ``sweep.runs_per_chunk`` closed-loop
+    runs; other kinds get one cell per chunk.
     The cut is made over every cell of the sweep, whatever is stored and however many
     workers there are: a cell is always computed in the same batch, so its numbers do
     not depend on how the sweep was run (XLA's batched loop is not bit for bit the same
     for other batch sizes). A resumed chunk whose other cells are stored recomputes them
     and keeps their stored results.
     """
+    from experiments.registry import sweep_hooks
+
     want = {c.index for c in todo}
-    if sweep.kind not in BATCHED_KINDS:
+    chunk_key = sweep_hooks(sweep.kind).chunk_key
+    if sweep.kind in BATCHED_KINDS:
+        chunk_key = _shape_signature
+    if chunk_key is None:
         return [[c.index] for c in todo]
     groups: dict[str, list[Cell]] = {}
     for c in sweep.cells:
-        groups.setdefault(_shape_signature(c.cfg), []).append(c)
+        groups.setdefault(chunk_key(c.cfg), []).append(c)
     size = max(1, sweep.runs_per_chunk // max(1, _runs_per_cell(sweep.cells[0].cfg)))
     chunks = []
     for cells in groups.values():
@@ -688,11 +723,16 @@ def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, 
     import jax
 
     import workbench  # noqa: F401  (sets XLA's flags before JAX starts)
+    from experiments.registry import load_kinds, sweep_hooks
 
     jax.config.update("jax_enable_x64", True)
+    load_kinds()  # a Dask worker process has not imported the kinds yet
     t0 = time.perf_counter()
+    batched = sweep_hooks(kind).run_chunk
     if kind in BATCHED_KINDS:
-        rows = _batched_quarter_car(cfgs, source)
+        batched = _batched_quarter_car
+    if batched is not None:
+        rows = batched(cfgs, source)
         if rows is not None:
             wall = (time.perf_counter() - t0) / len(cfgs)
             return [(r, wall) for r in rows]
@@ -721,8 +761,9 @@ def _manifest(sweep: Sweep) -> dict:
     }
 
 
-def open_folder(sweep: Sweep, out: Path, resume: bool) -> Path:
-    """The sweep's folder ``out/<sweep>``, checked to be this sweep's own (or new).
+def open_folder(sweep: Sweep, out: Path, resume: bool, folder: Path | None = None) -> Path:
+    """The sweep's folder ``out/<sweep>`` (or ``folder``), checked to be this sweep's own
+    (or new).
 
     Raises
     ------
@@ -730,7 +771,7 @@ def open_folder(sweep: Sweep, out: Path, resume: bool) -> Path:
         If the folder holds anything not written by this sweep config (another sweep's
         results, other files), or this sweep's results without ``resume``.
     """
-    folder = out / sweep.name
+    folder = out / sweep.name if folder is None else folder
     man = folder / "sweep.json"
     if folder.exists() and not folder.is_dir():
         raise ConfigError(f"{folder}: exists and is not a folder; choose another --out")
@@ -892,6 +933,7 @@ def run_sweep(
     quiet: bool = False,
     connect_timeout_s: float = CONNECT_TIMEOUT_S,
     on_chunk: Callable[[int], None] | None = None,
+    folder: Path | None = None,
 ) -> SweepSummary:
     """Run every cell of ``sweep`` not yet stored into ``out/<sweep>/``.
 
@@ -905,6 +947,8 @@ def run_sweep(
     resume : continue a sweep whose folder exists (only missing cells are computed).
     quiet : no progress bar (it shows only on a terminal anyway).
     on_chunk : called with the number of cells stored so far after each chunk.
+    folder : write into this folder (new or empty) instead of ``out/<sweep name>/``
+        (``workbench reproduce`` runs a sweep in its staging folder).
 
     Raises
     ------
@@ -927,7 +971,7 @@ def run_sweep(
     if scheduler is not None:
         client = _connect(scheduler, connect_timeout_s)  # before anything is written
     try:
-        folder = open_folder(sweep, out, resume)
+        folder = open_folder(sweep, out, resume, folder)
     except BaseException:
         if client is not None:
             client.close()
@@ -995,3 +1039,68 @@ def run_sweep(
     t_all = time.perf_counter() - t0
     timing = {"load_s": t_load, "run_s": t_run, "report_s": t_all - t_load - t_run}
     return SweepSummary(folder, len(sweep.cells), n_stored, done, t_all, timing)
+
+
+# ------------------------------------------------------------- sweeps in `workbench reproduce`
+
+
+def check_experiment(sweep: Sweep) -> None:
+    """Check, before any cell runs, that ``sweep`` fits its kind's summary hook
+    (:class:`experiments.registry.SweepHooks`); a kind without one needs nothing.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and the ``[sweep]`` key that does not fit.
+    """
+    from experiments.registry import sweep_hooks
+
+    check = sweep_hooks(sweep.kind).check
+    if check is not None:
+        check(sweep)
+
+
+def _generic_summary(sweep: Sweep, records: list[dict], folder: Path):
+    """The sweep's own report (docs/sweeps.md) as the experiment's section, and the
+    means over seeds of every cell's metrics as its ``metrics.json`` (cell label ->
+    ``"<controller>/<metric>"`` -> mean)."""
+    from experiments.results import ExperimentResult
+    from experiments.sweep_report import aggregate
+
+    metrics: dict[str, dict[str, float]] = {}
+    for g in aggregate(records, list(sweep.axis_names)):
+        label = ", ".join(f"{a} = {_fmt(g['axes'].get(a))}" for a in sweep.axis_names)
+        metrics[label or "all"] = {m: mean for m, (mean, _se) in g["metrics"].items()}
+    lines = (folder / "report.md").read_text().splitlines()
+    # one heading level down: the section sits under the reproduction's title
+    body = [f"#{ln}" if ln.startswith("#") else ln for ln in lines]
+    title = sweep.cells[0].cfg.get("title")
+    if title and body and body[0].startswith("## "):
+        body[0] = f"## {title}"
+    return ExperimentResult(sweep.name, "\n".join(body) + "\n", metrics)
+
+
+def sweep_experiment(sweep: Sweep, folder: Path, *, quiet: bool = True):
+    """Run every cell of ``sweep`` into the new or empty ``folder`` (sweep.json, cells/,
+    cells.csv, report.md, plots) and summarise it as an experiment:
+    an :class:`experiments.results.ExperimentResult` from the kind's summary hook
+    (which may write more files into ``folder``), or from the generic sweep report.
+
+    ``workbench reproduce`` calls it with its staging folder, so that a failed or
+    killed sweep leaves the earlier experiment folder as it was.
+    """
+    from experiments.registry import sweep_hooks
+
+    folder = Path(folder)
+    s = run_sweep(sweep, folder.parent, quiet=quiet, folder=folder)
+    records = [read_cell(folder / "cells" / f"{c.key}.json") for c in sweep.cells]
+    missing = [c.index for c, r in zip(sweep.cells, records, strict=True) if r is None]
+    if missing:
+        raise RunError(f"{sweep.source}: sweep {sweep.name!r}: cells {missing[:5]} not stored")
+    summary = sweep_hooks(sweep.kind).summary
+    if summary is None:
+        res = _generic_summary(sweep, records, folder)
+    else:
+        res = summary(sweep, records, folder)
+    res.timing = {**{f"sweep_{k}": v for k, v in s.timing.items()}, **res.timing}
+    return res
