@@ -831,7 +831,11 @@ def appendix_d_cell_table(cfg: dict, source: str) -> dict:
                 "docs/sweeps.md); see CHANGELOG.md"
             )
     refuse_controller_table(
-        cfg, source, "give the controller as one [[controllers]] table with name and type"
+        cfg,
+        source,
+        "give the mixed rule as one [[controllers]] table with type = 'mixed' and "
+        "theta_threshold_deg, phi_threshold_deg, eq7, i_max_a (a [sweep] table sets rho "
+        "and mu)",
     )
     tables = cfg["controllers"]
     if len(tables) > 1:
@@ -937,11 +941,6 @@ def _grid_axes(sweep) -> tuple[str, str]:
                 f"{where}.{key}' = {values!r}: the Appendix D summary needs at least 2 "
                 f"values, {point!r} among them (the sky-hook point rho = 1, mu = 0)"
             )
-    if any(c.seed is not None and c.cfg["seed"] != c.seed for c in sweep.cells):
-        raise ConfigError(
-            f"{sweep.source}: key 'sweep.seed_key': an Appendix D sweep's seeds are the road "
-            "seeds: give seed_key = 'seed' (the default)"
-        )
     return want
 
 

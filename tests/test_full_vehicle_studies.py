@@ -165,34 +165,48 @@ def test_band_rms_is_a_parseval_split():
     assert np.sum(band_rms(y, rate) ** 2, axis=-1) == pytest.approx(np.mean(y**2, axis=-1))
 
 
-def test_appendix_d_grid_runs_batched(tmp_path):
-    p = tmp_path / "d.toml"
-    p.write_text(
-        textwrap.dedent("""
-        kind = "full_vehicle_appendix_d"
-        duration_s = 1.0
-        n_rho = 3
-        n_mu = 2
-        seeds = 1
-        """)
-    )
-    run_config(p, tmp_path / "out")
-    folder = tmp_path / "out" / "d"
-    grid = json.loads((folder / "grid.json").read_text())
-    assert len(grid["rho"]) == 3 and len(grid["mu"]) == 2
-    assert len(grid["mean_peak_body_acc"]) == 3 and len(grid["mean_peak_body_acc"][0]) == 2
-    metrics = json.loads((folder / "metrics.json").read_text())
-    assert any(k.startswith("argmin_rho") for k in metrics)
-    assert (folder / "heat_map.png").stat().st_size > 1000
+def test_appendix_d_chunk_equals_the_kinds_runner(tmp_path):
+    """One batch of several cells (the sweep's chunk) against `workbench run` of each
+    cell alone (a batch of one)."""
+    from experiments.full_vehicle import appendix_d_chunk
+
+    paths, cfgs = [], []
+    for k, (rho, mu) in enumerate(((0.7, 0.1), (0.0, 1.0), (1.0, 0.0))):
+        p = tmp_path / f"c{k}.toml"
+        p.write_text(
+            textwrap.dedent(f"""
+            kind = "full_vehicle_appendix_d"
+            duration_s = 0.5
+            seed = 2
+            [[controllers]]
+            name = "combined"
+            type = "mixed"
+            rho = {rho}
+            mu = {mu}
+            """)
+        )
+        paths.append(p)
+        cfgs.append(parse_config(p)[0])
+    rows = appendix_d_chunk(cfgs, "cells")
+    assert rows[0] != rows[1]
+    for p, row in zip(paths, rows, strict=True):
+        run_config(p, tmp_path / "out")
+        m = json.loads((tmp_path / "out" / p.stem / "metrics.json").read_text())["combined"]
+        for k in ("peak_body_acc", "rms_body_acc"):
+            assert row[f"combined/{k}"] == pytest.approx(m[k], rel=1e-9, abs=0), k
 
 
 APPENDIX_D = """
 kind = "full_vehicle_appendix_d"
 duration_s = 0.5
-n_rho = 2
-n_mu = 2
-seeds = 1
 {extra}
+"""
+GRID_2X2 = """
+[sweep]
+seeds = [0]
+[sweep.grid]
+"controllers.off.rho" = [0.0, 1.0]
+"controllers.off.mu" = [0.0, 1.0]
 """
 
 
@@ -204,33 +218,36 @@ def _appendix_d(tmp_path, extra):
 
 def test_appendix_d_grid_reads_its_controller_table(tmp_path):
     # i_max_a = 0 in the [[controllers]] table: every grid point is the MR damper at 0 A
-    path = _appendix_d(tmp_path, '[[controllers]]\nname = "off"\ntype = "mixed"\ni_max_a = 0.0\n')
-    res = run_config(path, tmp_path / "out")
-    grid = json.loads((tmp_path / "out" / "d" / "grid.json").read_text())
+    exp = tmp_path / "exp"
+    exp.mkdir()
+    table = '[[controllers]]\nname = "off"\ntype = "mixed"\ni_max_a = 0.0\n'
+    (exp / "d.toml").write_text(textwrap.dedent(APPENDIX_D.format(extra=table + GRID_2X2)))
+    out = tmp_path / "out"
+    assert main(["reproduce", "--quiet", "--experiments", str(exp), "--out", str(out)]) == 0
+    grid = json.loads((out / "d" / "grid.json").read_text())
     peak = np.asarray(grid["mean_peak_body_acc"])
     assert peak.shape == (2, 2) and peak[0, 0] > 0
     assert np.all(peak == peak[0, 0])
-    assert "grid of rho and mu of `off` (type `mixed`)" in res.report_md
+    assert "grid of rho and mu of `off` (type `mixed`)" in (out / "report.md").read_text()
 
 
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
         (
-            '[[controllers]]\ntype = "mixed"\nrho = 0.5\n',
-            r"key 'controllers\[0\]\.rho' = 0.5 is set by the grid",
+            "n_rho = 11\n",
+            r"key 'n_rho' = 11 is no longer read: the rho/mu grid and the seeds are a "
+            r"\[sweep\] table .*; see CHANGELOG\.md$",
         ),
+        ("seeds = 3\n", r"key 'seeds' = 3 is no longer read"),
         (
-            '[[controllers]]\ntype = "mixed"\nmu = 0.2\n',
-            r"key 'controllers\[0\]\.mu' = 0.2 is set by the grid",
-        ),
-        (
-            '[[controllers]]\ntype = "skyhook"\n',
-            r"key 'controllers\[0\]\.type' = 'skyhook' is not allowed; allowed: 'mixed'",
-        ),
-        (
-            '[[controllers]]\ntype = "mixed"\n\n[[controllers]]\ntype = "mixed"\n',
+            '[[controllers]]\nname = "a"\ntype = "mixed"\n\n[[controllers]]\nname = "b"\n'
+            'type = "mixed"\n',
             r"key 'controllers' takes one \[\[controllers\]\] table .*; got 2",
+        ),
+        (
+            '[[controllers]]\nname = "a"\ntype = "mixed"\nrho = 1.5\n',
+            r"key 'controllers\[0\]\.rho' = 1\.5 is out of range",
         ),
         (
             '[controller]\neq7 = "principle"\ni_max_a = 3.0\n',
@@ -277,9 +294,12 @@ def test_experiment_configs_parse():
 
     load_kinds()
     root = Path(__file__).resolve().parents[1] / "experiments"
-    for path in [*sorted(root.glob("road_*.toml")), root / "appendix_d.toml"]:
+    for path in sorted(root.glob("road_*.toml")):
         cfg, _ = parse_config(path)
         assert cfg["kind"].startswith("full_vehicle_")
+    from experiments.sweep import load_sweep
+
+    assert load_sweep(root / "appendix_d.toml").kind == "full_vehicle_appendix_d"
 
 
 def test_paper_reduction_ratios_recomputed_from_its_own_values():
