@@ -927,10 +927,10 @@ def _grid_axes(sweep) -> tuple[str, str]:
     cfg = sweep.cells[0].cfg
     name = appendix_d_cell_table(cfg, sweep.source)["name"]
     want = (f"controllers.{name}.rho", f"controllers.{name}.mu")
-    where = f"{sweep.source}: key 'sweep.grid'"
+    where = f"{sweep.source}: key 'sweep.grid"
     if set(sweep.layout) != set(want) or any(sweep.layout[k] != "grid" for k in want):
         raise ConfigError(
-            f"{where}: the Appendix D summary (`workbench reproduce`) needs a [sweep.grid] "
+            f"{where}': the Appendix D summary (`workbench reproduce`) needs a [sweep.grid] "
             f"over exactly {want[0]!r} and {want[1]!r} (no zip, cases or random axes); "
             f"got {', '.join(f'{k!r} ({v})' for k, v in sweep.layout.items()) or 'none'}"
         )

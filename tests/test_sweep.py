@@ -304,7 +304,7 @@ def test_folder_of_another_sweep_config_is_refused(tmp_path, capsys):
     assert sorted(p.name for p in (out / "small2").iterdir()) == ["notes.txt"]
 
 
-def test_sweep_configs_are_not_run_by_reproduce_or_run(tmp_path, capsys):
+def test_example_sweep_is_not_reproduced_and_run_refuses_sweeps(tmp_path, capsys):
     example = ROOT / "experiments" / "sweep_quarter_car_skyhook.toml"
     sw = load_sweep(example)
     assert len(sw.cells) >= 4

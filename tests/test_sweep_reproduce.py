@@ -183,7 +183,7 @@ def test_killed_sweep_in_reproduce_keeps_the_earlier_folder(reproduced, tmp_path
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     left = [p for p in out.iterdir() if p.name.startswith(".appendix_d.partial-")]
-    assert len(left) == 1 and list((left[0] / "cells").glob("*.json"))  # cells of chunk 1
+    assert len(left) == 1 and (left[0] / "sweep.json").is_file()
     assert {k: v for k, v in _snapshot(out).items() if not k.startswith(".")} == before
     from experiments.results import clean_leftovers
 
@@ -231,6 +231,7 @@ def test_every_reproduce_config_parses():
 BAD_SWEEP = """
 kind = "full_vehicle_appendix_d"
 duration_s = 0.5
+{top}
 [[controllers]]
 name = "c"
 type = "mixed"
@@ -271,18 +272,25 @@ type = "mixed"
             '\n"controllers.c.mu" = [0.0, 1.0]',
             ["key 'controllers[0].rho' = 2.0 is out of range", "sweep cell 4"],
         ),
-        (
-            'n_rho = 11\n[sweep]\n[sweep.grid]\n"controllers.c.rho" = [0.0, 1.0]\n'
-            '"controllers.c.mu" = [0.0, 1.0]',
-            ["key 'n_rho' = 11 is no longer read", "[sweep] table"],
-        ),
     ],
 )
 def test_bad_sweep_in_reproduce_names_file_and_key(tmp_path, capsys, extra, fragments):
+    _refused(tmp_path, capsys, "", extra, fragments)
+
+
+def test_old_grid_keys_in_a_sweep_are_refused_before_anything_runs(tmp_path, capsys):
+    grid = (
+        '[sweep]\n[sweep.grid]\n"controllers.c.rho" = [0.0, 1.0]\n"controllers.c.mu" = [0.0, 1.0]'
+    )
+    fragments = ["key 'n_rho' = 11 is no longer read", "[sweep] table"]
+    _refused(tmp_path, capsys, "n_rho = 11", grid, fragments)
+
+
+def _refused(tmp_path, capsys, top, extra, fragments):
     exp = tmp_path / "exp"
     exp.mkdir()
     path = exp / "d.toml"
-    path.write_text(BAD_SWEEP.format(extra=extra))
+    path.write_text(BAD_SWEEP.format(top=top, extra=extra))
     out = tmp_path / "out"
     assert _reproduce(exp, out) == 2
     err = capsys.readouterr().err
