@@ -57,6 +57,7 @@ __all__ = [
     "QUARTER_CAR_SCHEMA",
     "make_roads",
     "quarter_car_metrics",
+    "reduction_metrics",
     "run_controller",
     "run_quarter_car_batch",
 ]
@@ -87,6 +88,12 @@ ROAD_SCHEMA = {
 }
 QUARTER_CAR_SCHEMA = {
     "reference": Field((str,), default="none", choices=("none", *REFERENCES)),
+    "reduction_against": Field(
+        (str,),
+        default=None,
+        doc="name of a controller: the metrics gain each other controller's eq. (13) "
+        "reduction ratios against it, '<metric>_reduction_pct' [%] (unset: none)",
+    ),
     "road": ROAD_SCHEMA,
     "plant": plant_schema("quarter_car"),
     "simulation": SIMULATION_SCHEMA,
@@ -229,6 +236,36 @@ def batch_metrics(traj, fs: float) -> dict[str, dict[str, float]]:
     return out
 
 
+def reduction_metrics(
+    metrics: dict[str, dict[str, float]], against: str | None, source: str = "config"
+) -> dict[str, dict[str, float]]:
+    """``metrics`` (controller -> contract metrics, means over seeds) with, for every
+    controller but ``against``, the eq. (13) reduction ratio [%] of each metric against
+    that controller's, as ``'<metric>_reduction_pct'`` (ratios of the means, as Table 3).
+    ``against = None`` returns ``metrics`` unchanged.
+
+    Raises
+    ------
+    ConfigError
+        If ``against`` names no controller of ``metrics``.
+    """
+    if against is None:
+        return metrics
+    if against not in metrics:
+        raise ConfigError(
+            f"{source}: key 'reduction_against' = {against!r} names no controller; "
+            f"allowed: {', '.join(map(repr, metrics))}"
+        )
+    base = metrics[against]
+    out = {}
+    for name, m in metrics.items():
+        out[name] = dict(m)
+        if name != against:
+            for k in METRIC_NAMES:
+                out[name][f"{k}_reduction_pct"] = reduction_ratio(base[k], m[k])
+    return out
+
+
 def _fmt(v: float) -> str:
     if v == 0 or not math.isfinite(v):
         return f"{v}"
@@ -354,6 +391,7 @@ def quarter_car_study(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
     names = list(metrics)
     ref = REFERENCES.get(cfg["reference"])
     contract = {n: {k: m[k] for k in METRIC_NAMES} for n, m in metrics.items()}
+    contract = reduction_metrics(contract, cfg["reduction_against"], source)
     write_json(
         out_dir / "metrics_std.json",
         {n: {k: m[k + "_std"] for k in METRIC_NAMES} for n, m in metrics.items()},

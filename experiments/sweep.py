@@ -41,6 +41,7 @@ from experiments.results import atomic_write_text, write_json
 __all__ = [
     "BATCHED_KINDS",
     "Cell",
+    "CellFailed",
     "Sweep",
     "SweepSummary",
     "batched_roads",
@@ -95,6 +96,14 @@ class Sweep:
     seeds: tuple[int, ...] | None
     config_id: str
     runs_per_chunk: int
+
+
+@dataclass(frozen=True)
+class CellFailed:
+    """A cell whose simulation diverged: stored with this message instead of metrics
+    (``"error"`` in its cell file and in ``cells.csv``), so that the sweep goes on."""
+
+    message: str
 
 
 def _canonical(obj: Any) -> str:
@@ -584,7 +593,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
 
     from experiments.controllers import BuildContext, build_controller
     from experiments.plants import build_quarter_car, check_step, integration_substeps
-    from experiments.quarter_car import METRIC_NAMES, make_roads
+    from experiments.quarter_car import METRIC_NAMES, make_roads, reduction_metrics
     from workbench.batch import Batched, run_batch
     from workbench.host import is_traceable
     from workbench.quarter_car import QuarterCar
@@ -670,36 +679,50 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
                 slot[k].append(float(m[k][pos]))
     out = []
     for ci, cfg in enumerate(cfgs):
-        row = {}
-        for c in cfg["controllers"]:
-            for k in METRIC_NAMES:
-                row[f"{c['name']}/{k}"] = float(np.array(per[ci][c["name"]][k]).mean())
-        out.append(row)
+        means = {
+            c["name"]: {k: float(np.array(per[ci][c["name"]][k]).mean()) for k in METRIC_NAMES}
+            for c in cfg["controllers"]
+        }
+        means = reduction_metrics(means, cfg["reduction_against"], source)
+        out.append({f"{n}/{k}": v for n, m in means.items() for k, v in m.items()})
     return out
 
 
-def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, float], float]]:
-    """Run one chunk of cells; returns each cell's ``(metrics, wall_s)``.
+def run_chunk(
+    kind: str, source: str, cfgs: list[dict]
+) -> list[tuple[dict[str, float] | CellFailed, float]]:
+    """Run one chunk of cells; returns each cell's ``(metrics, wall_s)``, or
+    ``(CellFailed(message), wall_s)`` for a cell whose simulation diverged.
 
     The task of a Dask worker as well as of the in-process loop (a module-level function,
     so that it pickles by reference). Batched kinds share one wall time, split evenly
-    over the chunk's cells.
+    over the chunk's cells. When a batched chunk diverges, its cells run one by one
+    through the kind's runner (so only the cells that diverge fail); that is the same
+    for every run of the sweep, since a chunk always holds the same cells.
     """
     import jax
 
     import workbench  # noqa: F401  (sets XLA's flags before JAX starts)
+    from workbench.simulate import SimulationDiverged
 
     jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
     if kind in BATCHED_KINDS:
-        rows = _batched_quarter_car(cfgs, source)
+        try:
+            rows = _batched_quarter_car(cfgs, source)
+        except SimulationDiverged:
+            rows = None  # each cell on its own below, to tell which diverged
         if rows is not None:
             wall = (time.perf_counter() - t0) / len(cfgs)
             return [(r, wall) for r in rows]
-    out = []
+    out: list[tuple[dict[str, float] | CellFailed, float]] = []
     for cfg in cfgs:
         t1 = time.perf_counter()
-        out.append((run_cell(kind, cfg, source), time.perf_counter() - t1))
+        try:
+            res: dict[str, float] | CellFailed = run_cell(kind, cfg, source)
+        except SimulationDiverged as exc:
+            res = CellFailed(str(exc))
+        out.append((res, time.perf_counter() - t1))
     return out
 
 
@@ -775,17 +798,19 @@ def write_cells_csv(folder: Path, manifest: dict, records: dict[str, dict] | Non
     """Rebuild ``cells.csv`` from the stored cells in the manifest's order; returns the
     number of rows (cells without a stored result are left out). ``records`` (by key)
     are cells just written, which need not be read back."""
-    rows, metric_cols = [], {}
+    rows, metric_cols, failed = [], {}, False
     records = records or {}
     for c in manifest["cells"]:
         rec = records.get(c["key"]) or read_cell(folder / "cells" / f"{c['key']}.json")
         if rec is None:
             continue
         rows.append(rec)
+        failed = failed or "error" in rec
         for k in rec["metrics"]:
             metric_cols.setdefault(k, None)
     axes = list(manifest["layout"])
-    head = ["cell", *axes, "seed", *metric_cols, "wall_s", "key"]
+    errors = ["error"] if failed else []  # the column only when a cell failed
+    head = ["cell", *axes, "seed", *metric_cols, *errors, "wall_s", "key"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(head)
@@ -796,6 +821,7 @@ def write_cells_csv(folder: Path, manifest: dict, records: dict[str, dict] | Non
                 *[_fmt(r["axes"].get(a)) for a in axes],
                 "" if r["seed"] is None else r["seed"],
                 *[_fmt(r["metrics"].get(m)) for m in metric_cols],
+                *([r.get("error", "")] if failed else []),
                 f"{r['wall_s']:.6g}",
                 r["key"],
             ]
@@ -911,7 +937,8 @@ def run_sweep(
     ConfigError
         Bad config, a folder that is not this sweep's, a scheduler that does not answer.
     RunError
-        A cell whose simulation diverged (the cells stored before it are kept).
+        A simulation that diverged outside any cell's own run (a cell whose simulation
+        diverges is stored as failed, with the message, and the sweep goes on).
     """
     from workbench.simulate import SimulationDiverged
 
@@ -968,9 +995,11 @@ def run_sweep(
                         "key": c.key,
                         "axes": c.axes,
                         "seed": c.seed,
-                        "metrics": metrics,
+                        "metrics": {} if isinstance(metrics, CellFailed) else metrics,
                         "wall_s": wall,
                     }
+                    if isinstance(metrics, CellFailed):
+                        rec["error"] = metrics.message
                     records[c.key] = rec
                     pending.append(writer.submit(write_json, cdir / f"{c.key}.json", rec))
                 done += new

@@ -196,9 +196,12 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
     from experiments.sweep import write_cells_csv
 
     folder = Path(folder)
-    manifest, cells = _load(folder, records)
+    manifest, stored = _load(folder, records)
     if records is None:
         write_cells_csv(folder, manifest)
+    # cells whose simulation diverged are listed, and left out of every mean and plot
+    failed = [c for c in stored if "error" in c]
+    cells = [c for c in stored if "error" not in c]
     axes = list(manifest["layout"])
     metrics = list(dict.fromkeys(m for rec in cells for m in rec["metrics"]))
     files = _plots(folder, manifest, cells, metrics) if cells else []
@@ -209,13 +212,23 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         "",
         f"Config `{manifest['config']}` (kind `{manifest['kind']}`, content id "
         f"`{manifest['config_id']}`, code version `{manifest['code_version']}`): "
-        f"{len(cells)} of {n_total} cells stored"
+        f"{len(stored)} of {n_total} cells stored"
         + (f"; seeds {seeds} (paired: every cell runs each seed)" if seeds else "")
         + ". Values: mean ± standard error over seeds. Every cell: `cells.csv`.",
         "",
     ]
-    if len(cells) < n_total:
-        md += [f"**Incomplete:** {n_total - len(cells)} cells missing (`--resume`).", ""]
+    if len(stored) < n_total:
+        md += [f"**Incomplete:** {n_total - len(stored)} cells missing (`--resume`).", ""]
+    if failed:
+        md += [
+            f"**Failed:** {len(failed)} cells diverged (left out below; `error` in `cells.csv`):",
+            "",
+        ]
+        for c in failed[:MAX_TABLE_ROWS]:
+            where = ", ".join(f"{a} = {_fmt(c['axes'].get(a))}" for a in axes)
+            seed = "" if c["seed"] is None else f", seed {c['seed']}"
+            md.append(f"- cell {c['index']} ({where}{seed}): {c['error'].split(';')[0]}")
+        md.append("")
     agg = aggregate(cells, axes)
     shown = metrics[:MAX_PLOTTED_METRICS]
     if agg and shown:

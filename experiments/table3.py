@@ -40,7 +40,7 @@ from experiments.registry import register_kind
 from experiments.results import ExperimentResult, write_json
 from workbench.batch import Batched, run_batch
 from workbench.controllers import Passive, SkyHook, SmoothSkyHook
-from workbench.damper import TABLE1_CORRECTED, TABLE1_PRINTED, dissipation_check
+from workbench.damper import TABLE1_CORRECTED, dissipation_check
 from workbench.metrics import reduction_ratio
 from workbench.paper import TABLE3, TABLE3_REDUCTION
 from workbench.quarter_car import (
@@ -52,7 +52,6 @@ from workbench.quarter_car import (
     QuarterCarParams,
 )
 from workbench.roads import SampledRoad, iso8608_gd
-from workbench.simulate import SimulationDiverged
 
 __all__ = ["TABLE3_SCHEMA", "Table3Fit", "calibrate_table3", "table3_residuals"]
 
@@ -81,7 +80,6 @@ TABLE3_SCHEMA = {
         "weight_skyhook_other": Field((float,), default=0.25, lo=0.0),
         "validation_seeds": Field((list,), default=[100, 101, 102, 103], item_types=(int,)),
     },
-    "sensitivity": Field((bool,), default=True),
 }
 
 
@@ -254,7 +252,8 @@ def _row(m: dict) -> list[float]:
 
 @register_kind("quarter_car_table3", TABLE3_SCHEMA)
 def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
-    """Calibrate to Table 3, report residuals, sensitivity and sign evidence."""
+    """Calibrate to Table 3 and report the residuals (the ablations of the calibrated set
+    are sweep configs: experiments/ablation_table3*.toml, docs/sweeps.md)."""
     cal, road = cfg["calibration"], cfg["road"]
     # integration steps per control period, from the two rates
     sim = {**cfg["simulation"], "substeps": integration_substeps(cfg["simulation"], source)}
@@ -384,154 +383,13 @@ def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
         else:
             res, resv = f"{o - pv:+.2f} points", f"{ov - pv:+.2f} points"
         md.append(f"| {lab} | {pv:.4g} | {o:.4g} | {res} | {ov:.4g} | {resv} |")
-    md += ["", comparison_table(results, TABLE3, ["passive", "sky-hook"])]
-
-    if cfg["sensitivity"]:
-        md += [
-            "",
-            "### Sensitivity to each interpretation",
-            "",
-            "Each row changes one choice from the calibrated set (same seeds, exact law).",
-            "",
-            "| variant | passive acc | passive travel [mm] | passive tyre [N] | Γ acc [%] "
-            "| Γ travel [%] | Γ tyre [%] |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        sens = _sensitivity(best, best_params, road, sim)
-        for name, row in sens:
-            if isinstance(row, str):
-                md.append(f"| {name} | {row} | | | | | |")
-            else:
-                md.append(
-                    f"| {name} | {row[0]:.4g} | {row[1] * 1e3:.3g} | {row[2]:.4g} | "
-                    f"{row[3]:.2f} | {row[4]:.2f} | {row[5]:.2f} |"
-                )
-        md += ["", "### Can the sign of the tyre-load change be matched?", ""]
-        md += _sign_evidence(best, bounds, road, sim)
+    md += [
+        "",
+        comparison_table(results, TABLE3, ["passive", "sky-hook"]),
+        "",
+        "Sensitivity of these numbers to each interpretation, and the sign of the tyre-load "
+        "change over the search box: `workbench sweep experiments/ablation_table3.toml` and "
+        "`experiments/ablation_table3_sign.toml` (docs/sweeps.md).",
+    ]
     md += ["", "Plots: " + ", ".join(f"`{cfg['name']}/{p}`" for p in plots)]
     return ExperimentResult(cfg["name"], "\n".join(md), contract)
-
-
-def _metrics_row(params, gd, road, sim, seeds=None, scaling=None):
-    rc = dict(road)
-    if scaling is not None:
-        rc["paper_eq12_scaling"] = scaling
-    try:
-        m, _ = _evaluate(params, gd, rc, road["seeds"] if seeds is None else seeds, sim)
-    except SimulationDiverged as exc:
-        return f"diverged: {exc}".split(";")[0]
-    return _row(m)
-
-
-def _sensitivity(best, best_params, road, sim):
-    """One-at-a-time variations around the calibrated set."""
-    seeds = road["seeds"][:4]
-    gd = best.gd
-    other = "printed" if best.assignment == "swapped" else "swapped"
-    rows = [("calibrated set", _metrics_row(best_params, gd, road, sim, seeds))]
-    rows.append(
-        (
-            f"ks/kt {other}",
-            _metrics_row(
-                _params(ASSIGNMENTS[other], best.alpha, best.tau_coil), gd, road, sim, seeds
-            ),
-        )
-    )
-    rows.append(
-        (
-            "eq. (12) noise scaling as printed (PSD ×2)",
-            _metrics_row(best_params, gd, road, sim, seeds, scaling=True),
-        )
-    )
-    rows.append(("G_d = class B mean 6.4e-5", _metrics_row(best_params, 64e-6, road, sim, seeds)))
-    rows.append(("G_d = 16e-6 (class A mean)", _metrics_row(best_params, 16e-6, road, sim, seeds)))
-    rows.append(
-        (
-            "eq. (12) with n0 = 0.01 and G_d(0.1) of class B (G_d/100)",
-            _metrics_row(best_params, 64e-6 / 100.0, road, sim, seeds),
-        )
-    )
-    rows.append(("G_d × 1.25", _metrics_row(best_params, gd * 1.25, road, sim, seeds)))
-    for a in (0.0, best.alpha * 2 + 50.0, 1327.9):
-        rows.append(
-            (
-                f"α = {a:.4g} N",
-                _metrics_row(
-                    _params(ASSIGNMENTS[best.assignment], a, best.tau_coil), gd, road, sim, seeds
-                ),
-            )
-        )
-    for tau in (0.002, 0.04):
-        rows.append(
-            (
-                f"τ_coil = {tau * 1e3:g} ms",
-                _metrics_row(
-                    _params(ASSIGNMENTS[best.assignment], best.alpha, tau), gd, road, sim, seeds
-                ),
-            )
-        )
-    printed = eqx.tree_at(lambda p: p.damper, ASSIGNMENTS[best.assignment], TABLE1_PRINTED)
-    rows.append(("Table 1 exactly as printed (A < 0)", _metrics_row(printed, gd, road, sim, seeds)))
-    corrected = eqx.tree_at(lambda p: p.damper, ASSIGNMENTS[best.assignment], TABLE1_CORRECTED)
-    rows.append(("Table 1 with A > 0, α as printed", _metrics_row(corrected, gd, road, sim, seeds)))
-    return rows
-
-
-def _sign_evidence(best, bounds, road, sim) -> list[str]:
-    """Grid over the whole search box: the largest tyre-load increase sky-hook gives."""
-    lo, hi = np.asarray(bounds.lo), np.asarray(bounds.hi)
-    seeds = road["seeds"][:4]
-    alphas = np.linspace(lo[1], hi[1], 4)
-    taus = np.geomspace(lo[2], hi[2], 3)
-    gds = np.geomspace(lo[0], hi[0], 3)
-    worst = None
-    rows: list[tuple[float, float]] = []
-    lines = [
-        "| assignment | G_d [m³] | α [N] | τ [ms] | Γ acc [%] | Γ tyre [%] |",
-        "|---|---|---|---|---|---|",
-    ]
-    for a in ASSIGNMENTS:
-        for gd in gds:
-            for al in alphas:
-                for tau in taus:
-                    row = _metrics_row(
-                        _params(ASSIGNMENTS[a], float(al), float(tau)), float(gd), road, sim, seeds
-                    )
-                    if isinstance(row, str):
-                        continue
-                    lines.append(
-                        f"| {a} | {gd:.3g} | {al:.4g} | {tau * 1e3:.3g} | "
-                        f"{row[3]:.2f} | {row[5]:.2f} |"
-                    )
-                    rows.append((row[3], row[5]))
-                    if worst is None or row[5] < worst[0]:
-                        worst = (row[5], a, gd, al, tau)
-    head = []
-    if worst is None:
-        return ["Every grid point diverged.", "", *lines]
-    target = TABLE3_REDUCTION["rms_body_acc"]
-    joint = [r for r in rows if abs(r[0] - target) <= 5.0]
-    best_joint = min(joint, key=lambda r: r[1]) if joint else None
-    head.append(
-        f"Over the whole search box ({len(rows)} grid points below, both ks/kt assignments) "
-        f"the smallest Γ tyre is {worst[0]:.2f} % at {worst[1]}, G_d = {worst[2]:.3g} m³, "
-        f"α = {worst[3]:.4g} N, τ = {worst[4] * 1e3:.3g} ms (paper: −8.39 %, i.e. sky-hook "
-        f"raises the tyre load)."
-    )
-    if best_joint is None or best_joint[1] >= 0:
-        smallest = "none" if best_joint is None else f"{best_joint[1]:.2f} %"
-        head.append(
-            f"Among the points where sky-hook keeps Γ acc within 5 points of the paper's "
-            f"{target} %, the smallest Γ tyre is {smallest}: no valid parameter set in the "
-            f"searched bounds matches the sign of the tyre-load change together with the "
-            f"body-acceleration gain. Table 1's damper is softest at 0 A, so on/off switching "
-            f"only adds damping to modes that are under-damped (ζ ≈ 0.1), which lowers the "
-            f"tyre load; a sign change appears only where the hysteretic force dominates and "
-            f"sky-hook no longer lowers the body acceleration."
-        )
-    else:
-        head.append(
-            f"Jointly with Γ acc within 5 points of {target} %, the smallest Γ tyre is "
-            f"{best_joint[1]:.2f} % (Γ acc {best_joint[0]:.2f} %)."
-        )
-    return [*head, "", *lines]
