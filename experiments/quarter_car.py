@@ -55,6 +55,7 @@ from workbench.simulate import FullStateObserver, SimulationDiverged
 
 __all__ = [
     "QUARTER_CAR_SCHEMA",
+    "check_reduction_against",
     "make_roads",
     "quarter_car_metrics",
     "reduction_metrics",
@@ -236,26 +237,27 @@ def batch_metrics(traj, fs: float) -> dict[str, dict[str, float]]:
     return out
 
 
-def reduction_metrics(
-    metrics: dict[str, dict[str, float]], against: str | None, source: str = "config"
-) -> dict[str, dict[str, float]]:
-    """``metrics`` (controller -> contract metrics, means over seeds) with, for every
-    controller but ``against``, the eq. (13) reduction ratio [%] of each metric against
-    that controller's, as ``'<metric>_reduction_pct'`` (ratios of the means, as Table 3).
-    ``against = None`` returns ``metrics`` unchanged.
-
-    Raises
-    ------
-    ConfigError
-        If ``against`` names no controller of ``metrics``.
-    """
-    if against is None:
-        return metrics
-    if against not in metrics:
+def check_reduction_against(cfg: dict, source: str) -> None:
+    """Raise :class:`ConfigError` unless ``reduction_against`` is unset or names one of
+    the config's controllers."""
+    against = cfg["reduction_against"]
+    names = [c["name"] for c in cfg["controllers"]]
+    if against is not None and against not in names:
         raise ConfigError(
             f"{source}: key 'reduction_against' = {against!r} names no controller; "
-            f"allowed: {', '.join(map(repr, metrics))}"
+            f"allowed: {', '.join(map(repr, names))}"
         )
+
+
+def reduction_metrics(
+    metrics: dict[str, dict[str, float]], against: str | None
+) -> dict[str, dict[str, float]]:
+    """``metrics`` (controller -> contract metrics, means over seeds) with, for every
+    controller but ``against`` (one of them), the eq. (13) reduction ratio [%] of each
+    metric against that controller's, as ``'<metric>_reduction_pct'`` (ratios of the
+    means, as Table 3). ``against = None`` returns ``metrics`` unchanged."""
+    if against is None:
+        return metrics
     base = metrics[against]
     out = {}
     for name, m in metrics.items():
@@ -387,11 +389,12 @@ def run_study(cfg: dict, source: str, params: QuarterCarParams | None = None):
 @register_kind("quarter_car", QUARTER_CAR_SCHEMA)
 def quarter_car_study(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Kind ``quarter_car``: controllers on ISO 8608 roads, metrics beside the paper's."""
+    check_reduction_against(cfg, source)
     metrics, trajs = run_study(cfg, source)
     names = list(metrics)
     ref = REFERENCES.get(cfg["reference"])
     contract = {n: {k: m[k] for k in METRIC_NAMES} for n, m in metrics.items()}
-    contract = reduction_metrics(contract, cfg["reduction_against"], source)
+    contract = reduction_metrics(contract, cfg["reduction_against"])
     write_json(
         out_dir / "metrics_std.json",
         {n: {k: m[k + "_std"] for k in METRIC_NAMES} for n, m in metrics.items()},

@@ -593,7 +593,12 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
 
     from experiments.controllers import BuildContext, build_controller
     from experiments.plants import build_quarter_car, check_step, integration_substeps
-    from experiments.quarter_car import METRIC_NAMES, make_roads, reduction_metrics
+    from experiments.quarter_car import (
+        METRIC_NAMES,
+        check_reduction_against,
+        make_roads,
+        reduction_metrics,
+    )
     from workbench.batch import Batched, run_batch
     from workbench.host import is_traceable
     from workbench.quarter_car import QuarterCar
@@ -613,6 +618,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]]")
         if not cfg["road"]["seeds"]:
             raise ConfigError(f"{source}: key 'road.seeds' must list at least one seed")
+        check_reduction_against(cfg, source)
         pkey = _canonical(cfg["plant"])
         if pkey not in params_cache:
             params = build_quarter_car(cfg, source)
@@ -683,7 +689,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             c["name"]: {k: float(np.array(per[ci][c["name"]][k]).mean()) for k in METRIC_NAMES}
             for c in cfg["controllers"]
         }
-        means = reduction_metrics(means, cfg["reduction_against"], source)
+        means = reduction_metrics(means, cfg["reduction_against"])
         out.append({f"{n}/{k}": v for n, m in means.items() for k, v in m.items()})
     return out
 
