@@ -56,7 +56,17 @@ __all__ = [
     "write_cells_csv",
 ]
 
-SWEEP_KEYS = ("name", "seeds", "seed_key", "grid", "zip", "cases", "random", "runs_per_chunk")
+SWEEP_KEYS = (
+    "name",
+    "seeds",
+    "seed_key",
+    "grid",
+    "zip",
+    "cases",
+    "random",
+    "runs_per_chunk",
+    "report_metrics",
+)
 # Kinds whose cells (differing in numbers and seeds) share one vmapped batch per chunk.
 BATCHED_KINDS = ("quarter_car",)
 # Closed-loop runs per task: large enough that a task is a real vmapped batch, small
@@ -96,6 +106,7 @@ class Sweep:
     seeds: tuple[int, ...] | None
     config_id: str
     runs_per_chunk: int
+    report_metrics: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -309,6 +320,17 @@ def load_sweep(path: str | Path) -> Sweep:
     rpc = sw.get("runs_per_chunk", DEFAULT_RUNS_PER_CHUNK)
     if not isinstance(rpc, int) or isinstance(rpc, bool) or rpc < 1:
         raise ConfigError(f"{source}: key 'sweep.runs_per_chunk' = {rpc!r} must be an integer >= 1")
+    shown = sw.get("report_metrics")
+    if shown is not None and (
+        not isinstance(shown, list)
+        or not shown
+        or any(not isinstance(m, str) or not m for m in shown)
+        or len(set(shown)) != len(shown)
+    ):
+        raise ConfigError(
+            f"{source}: key 'sweep.report_metrics' = {shown!r} must be a non-empty list of "
+            "distinct metric columns of cells.csv ('<controller>/<metric>')"
+        )
 
     layout: dict[str, str] = {}
     grid = _values(sw["grid"], "sweep.grid", source) if "grid" in sw else []
@@ -397,6 +419,7 @@ def load_sweep(path: str | Path) -> Sweep:
         seeds=tuple(seeds) if seeds is not None else None,
         config_id=config_id,
         runs_per_chunk=rpc,
+        report_metrics=tuple(shown) if shown is not None else None,
     )
 
 
@@ -736,7 +759,7 @@ def run_chunk(
 
 
 def _manifest(sweep: Sweep) -> dict:
-    return {
+    man = {
         "sweep": sweep.name,
         "config": sweep.source,
         "config_id": sweep.config_id,
@@ -748,6 +771,9 @@ def _manifest(sweep: Sweep) -> dict:
             {"index": c.index, "key": c.key, "axes": c.axes, "seed": c.seed} for c in sweep.cells
         ],
     }
+    if sweep.report_metrics is not None:
+        man["report_metrics"] = list(sweep.report_metrics)
+    return man
 
 
 def open_folder(sweep: Sweep, out: Path, resume: bool) -> Path:

@@ -204,6 +204,10 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
     cells = [c for c in stored if "error" not in c]
     axes = list(manifest["layout"])
     metrics = list(dict.fromkeys(m for rec in cells for m in rec["metrics"]))
+    chosen = manifest.get("report_metrics")  # [sweep] report_metrics: shown first
+    unknown = [m for m in chosen or [] if m not in metrics] if cells else []
+    if chosen:
+        metrics = [m for m in chosen if m in metrics] + [m for m in metrics if m not in chosen]
     files = _plots(folder, manifest, cells, metrics) if cells else []
     n_total = len(manifest["cells"])
     seeds = manifest.get("seeds")
@@ -219,6 +223,8 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
     ]
     if len(stored) < n_total:
         md += [f"**Incomplete:** {n_total - len(stored)} cells missing (`--resume`).", ""]
+    if unknown:
+        md += [f"`sweep.report_metrics` names no stored metric: {', '.join(unknown)}.", ""]
     if failed:
         md += [
             f"**Failed:** {len(failed)} cells diverged (left out below; `error` in `cells.csv`):",

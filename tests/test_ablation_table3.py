@@ -85,6 +85,17 @@ def test_case_equals_a_direct_quarter_car_run(tmp_path):
     assert not any(k.startswith("passive/") and k.endswith("_pct") for k in m_case)
 
 
+@pytest.mark.parametrize("value", ["[]", '["a", "a"]', '"passive/rms_body_acc"', "[1]"])
+def test_bad_report_metrics_is_a_config_error(tmp_path, value):
+    path = tmp_path / "bad.toml"
+    text = ABLATION.read_text()
+    i = text.index("report_metrics = [")
+    j = text.index("]\n", i) + 2
+    path.write_text(text[:i] + f"report_metrics = {value}\n" + text[j:])
+    with pytest.raises(ConfigError, match=r"'sweep\.report_metrics' = .* must be a non-empty"):
+        load_sweep(path)
+
+
 def test_reduction_against_must_name_a_controller(tmp_path):
     text = _short(ABLATION, tmp_path).read_text()
     path = tmp_path / "bad.toml"
@@ -106,6 +117,7 @@ def test_diverged_cell_is_stored_as_failed_and_the_sweep_goes_on(tmp_path):
         + """[sweep]
 name = "div"
 runs_per_chunk = 4
+report_metrics = ["sky-hook/rms_tyre_load_reduction_pct", "nope/rms"]
 [[sweep.cases]]
 name = "calm"
 set = { "road.gd_m3" = 1e-5 }
@@ -130,6 +142,8 @@ set = { "road.gd_m3" = 1.0 }
     assert rec["metrics"] == {} and "simulation diverged" in rec["error"]
     report = (folder / "report.md").read_text()
     assert "**Failed:** 1 cells diverged" in report and "cell 1 (case = rough)" in report
+    assert "| case | n | sky-hook/rms_tyre_load_reduction_pct | passive/rms_body_acc |" in report
+    assert "`sweep.report_metrics` names no stored metric: nope/rms." in report
     assert np.isfinite(float(rows[0]["sky-hook/rms_tyre_load_reduction_pct"]))
     # stored as failed: a resume does not recompute it
     assert run_sweep(path, out, resume=True, quiet=True).n_computed == 0
