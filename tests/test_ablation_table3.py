@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.config import ConfigError
+from experiments.config import ConfigError, RunError
 from experiments.quarter_car import batch_metrics, make_roads, run_quarter_car_batch
-from experiments.sweep import CellFailed, load_sweep, run_chunk, run_sweep
+from experiments.sweep import CellFailed, load_sweep, run_chunk, run_sweep, sweep_experiment
 from tests.conftest import ROOT, assert_allclose
 from workbench.controllers import Passive, SkyHook
 from workbench.damper import TABLE1_CORRECTED
@@ -105,10 +105,8 @@ def test_reduction_against_must_name_a_controller(tmp_path):
         run_chunk("quarter_car", sw.source, [sw.cells[0].cfg])
 
 
-def test_diverged_cell_is_stored_as_failed_and_the_sweep_goes_on(tmp_path):
-    """A road far rougher than any class (G_d = 1 m³) drives Table 1's damper into a
-    diverging hysteretic state; that cell is stored with the message, the other is not
-    affected, and the report lists it."""
+def _diverging(tmp_path: Path) -> Path:
+    """Two cases on 0.2 s roads: a calm road and one far rougher than any class."""
     text = _short(ABLATION, tmp_path, duration=0.2).read_text()
     head = text[: text.index("[sweep]")]
     path = tmp_path / "div.toml"
@@ -126,6 +124,14 @@ name = "rough"
 set = { "road.gd_m3" = 1.0 }
 """
     )
+    return path
+
+
+def test_diverged_cell_is_stored_as_failed_and_the_sweep_goes_on(tmp_path):
+    """A road far rougher than any class (G_d = 1 m³) drives Table 1's damper into a
+    diverging hysteretic state; that cell is stored with the message, the other is not
+    affected, and the report lists it."""
+    path = _diverging(tmp_path)
     sw = load_sweep(path)
     res = run_chunk("quarter_car", sw.source, [sw.cells[1].cfg])
     assert isinstance(res[0][0], CellFailed) and "diverged" in res[0][0].message
@@ -147,3 +153,10 @@ set = { "road.gd_m3" = 1.0 }
     assert np.isfinite(float(rows[0]["sky-hook/rms_tyre_load_reduction_pct"]))
     # stored as failed: a resume does not recompute it
     assert run_sweep(path, out, resume=True, quiet=True).n_computed == 0
+
+
+def test_reproduce_refuses_a_sweep_with_failed_cells(tmp_path):
+    """As an experiment of `workbench reproduce` a sweep with a failed cell is an error
+    (the earlier experiment folder is kept), not a summary over the other cells."""
+    with pytest.raises(RunError, match=r"1 cells diverged; cell 1: .*simulation diverged"):
+        sweep_experiment(load_sweep(_diverging(tmp_path)), tmp_path / "exp", quiet=True)
