@@ -42,6 +42,7 @@ from experiments.results import atomic_write_text, write_json
 __all__ = [
     "BATCHED_KINDS",
     "Cell",
+    "CellFailed",
     "Sweep",
     "SweepSummary",
     "batched_roads",
@@ -59,7 +60,17 @@ __all__ = [
     "write_cells_csv",
 ]
 
-SWEEP_KEYS = ("name", "seeds", "seed_key", "grid", "zip", "cases", "random", "runs_per_chunk")
+SWEEP_KEYS = (
+    "name",
+    "seeds",
+    "seed_key",
+    "grid",
+    "zip",
+    "cases",
+    "random",
+    "runs_per_chunk",
+    "report_metrics",
+)
 # Kinds whose cells (differing in numbers and seeds) share one vmapped batch per chunk.
 BATCHED_KINDS = ("quarter_car",)
 # Closed-loop runs per task: large enough that a task is a real vmapped batch, small
@@ -99,6 +110,15 @@ class Sweep:
     seeds: tuple[int, ...] | None
     config_id: str
     runs_per_chunk: int
+    report_metrics: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class CellFailed:
+    """A cell whose simulation diverged: stored with this message instead of metrics
+    (``"error"`` in its cell file and in ``cells.csv``), so that the sweep goes on."""
+
+    message: str
 
 
 def _canonical(obj: Any) -> str:
@@ -330,6 +350,17 @@ def load_sweep(path: str | Path) -> Sweep:
     rpc = sw.get("runs_per_chunk", DEFAULT_RUNS_PER_CHUNK)
     if not isinstance(rpc, int) or isinstance(rpc, bool) or rpc < 1:
         raise ConfigError(f"{source}: key 'sweep.runs_per_chunk' = {rpc!r} must be an integer >= 1")
+    shown = sw.get("report_metrics")
+    if shown is not None and (
+        not isinstance(shown, list)
+        or not shown
+        or any(not isinstance(m, str) or not m for m in shown)
+        or len(set(shown)) != len(shown)
+    ):
+        raise ConfigError(
+            f"{source}: key 'sweep.report_metrics' = {shown!r} must be a non-empty list of "
+            "distinct metric columns of cells.csv ('<controller>/<metric>')"
+        )
 
     layout: dict[str, str] = {}
     grid = _values(sw["grid"], "sweep.grid", source) if "grid" in sw else []
@@ -418,6 +449,7 @@ def load_sweep(path: str | Path) -> Sweep:
         seeds=tuple(seeds) if seeds is not None else None,
         config_id=config_id,
         runs_per_chunk=rpc,
+        report_metrics=tuple(shown) if shown is not None else None,
     )
 
 
@@ -658,7 +690,12 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
 
     from experiments.controllers import BuildContext, build_controller
     from experiments.plants import build_quarter_car, check_step, integration_substeps
-    from experiments.quarter_car import METRIC_NAMES, make_roads
+    from experiments.quarter_car import (
+        METRIC_NAMES,
+        check_reduction_against,
+        make_roads,
+        reduction_metrics,
+    )
     from workbench.batch import Batched, run_batch
     from workbench.host import is_traceable
     from workbench.quarter_car import QuarterCar
@@ -678,6 +715,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             raise ConfigError(f"{source}: key 'controllers' needs at least one [[controllers]]")
         if not cfg["road"]["seeds"]:
             raise ConfigError(f"{source}: key 'road.seeds' must list at least one seed")
+        check_reduction_against(cfg, source)
         pkey = _canonical(cfg["plant"])
         if pkey not in params_cache:
             params = build_quarter_car(cfg, source)
@@ -744,25 +782,32 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
                 slot[k].append(float(m[k][pos]))
     out = []
     for ci, cfg in enumerate(cfgs):
-        row = {}
-        for c in cfg["controllers"]:
-            for k in METRIC_NAMES:
-                row[f"{c['name']}/{k}"] = float(np.array(per[ci][c["name"]][k]).mean())
-        out.append(row)
+        means = {
+            c["name"]: {k: float(np.array(per[ci][c["name"]][k]).mean()) for k in METRIC_NAMES}
+            for c in cfg["controllers"]
+        }
+        means = reduction_metrics(means, cfg["reduction_against"])
+        out.append({f"{n}/{k}": v for n, m in means.items() for k, v in m.items()})
     return out
 
 
-def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, float], float]]:
-    """Run one chunk of cells; returns each cell's ``(metrics, wall_s)``.
+def run_chunk(
+    kind: str, source: str, cfgs: list[dict]
+) -> list[tuple[dict[str, float] | CellFailed, float]]:
+    """Run one chunk of cells; returns each cell's ``(metrics, wall_s)``, or
+    ``(CellFailed(message), wall_s)`` for a cell whose simulation diverged.
 
     The task of a Dask worker as well as of the in-process loop (a module-level function,
     so that it pickles by reference). Batched kinds share one wall time, split evenly
-    over the chunk's cells.
+    over the chunk's cells. When a batched chunk diverges, its cells run one by one
+    through the kind's runner (so only the cells that diverge fail); that is the same
+    for every run of the sweep, since a chunk always holds the same cells.
     """
     import jax
 
     import workbench  # noqa: F401  (sets XLA's flags before JAX starts)
     from experiments.registry import load_kinds, sweep_hooks
+    from workbench.simulate import SimulationDiverged
 
     jax.config.update("jax_enable_x64", True)
     load_kinds()  # a Dask worker process has not imported the kinds yet
@@ -771,14 +816,21 @@ def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, 
     if kind in BATCHED_KINDS:
         batched = _batched_quarter_car
     if batched is not None:
-        rows = batched(cfgs, source)
+        try:
+            rows = batched(cfgs, source)
+        except SimulationDiverged:
+            rows = None  # each cell on its own below, to tell which diverged
         if rows is not None:
             wall = (time.perf_counter() - t0) / len(cfgs)
             return [(r, wall) for r in rows]
-    out = []
+    out: list[tuple[dict[str, float] | CellFailed, float]] = []
     for cfg in cfgs:
         t1 = time.perf_counter()
-        out.append((run_cell(kind, cfg, source), time.perf_counter() - t1))
+        try:
+            res: dict[str, float] | CellFailed = run_cell(kind, cfg, source)
+        except SimulationDiverged as exc:
+            res = CellFailed(str(exc))
+        out.append((res, time.perf_counter() - t1))
     return out
 
 
@@ -786,7 +838,7 @@ def run_chunk(kind: str, source: str, cfgs: list[dict]) -> list[tuple[dict[str, 
 
 
 def _manifest(sweep: Sweep) -> dict:
-    return {
+    man = {
         "sweep": sweep.name,
         "config": sweep.source,
         "config_id": sweep.config_id,
@@ -798,6 +850,9 @@ def _manifest(sweep: Sweep) -> dict:
             {"index": c.index, "key": c.key, "axes": c.axes, "seed": c.seed} for c in sweep.cells
         ],
     }
+    if sweep.report_metrics is not None:
+        man["report_metrics"] = list(sweep.report_metrics)
+    return man
 
 
 def open_folder(sweep: Sweep, out: Path, resume: bool, folder: Path | None = None) -> Path:
@@ -855,17 +910,19 @@ def write_cells_csv(folder: Path, manifest: dict, records: dict[str, dict] | Non
     """Rebuild ``cells.csv`` from the stored cells in the manifest's order; returns the
     number of rows (cells without a stored result are left out). ``records`` (by key)
     are cells just written, which need not be read back."""
-    rows, metric_cols = [], {}
+    rows, metric_cols, failed = [], {}, False
     records = records or {}
     for c in manifest["cells"]:
         rec = records.get(c["key"]) or read_cell(folder / "cells" / f"{c['key']}.json")
         if rec is None:
             continue
         rows.append(rec)
+        failed = failed or "error" in rec
         for k in rec["metrics"]:
             metric_cols.setdefault(k, None)
     axes = list(manifest["layout"])
-    head = ["cell", *axes, "seed", *metric_cols, "wall_s", "key"]
+    errors = ["error"] if failed else []  # the column only when a cell failed
+    head = ["cell", *axes, "seed", *metric_cols, *errors, "wall_s", "key"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(head)
@@ -876,6 +933,7 @@ def write_cells_csv(folder: Path, manifest: dict, records: dict[str, dict] | Non
                 *[_fmt(r["axes"].get(a)) for a in axes],
                 "" if r["seed"] is None else r["seed"],
                 *[_fmt(r["metrics"].get(m)) for m in metric_cols],
+                *([r.get("error", "")] if failed else []),
                 f"{r['wall_s']:.6g}",
                 r["key"],
             ]
@@ -997,7 +1055,8 @@ def run_sweep(
     ConfigError
         Bad config, a folder that is not this sweep's, a scheduler that does not answer.
     RunError
-        A cell whose simulation diverged (the cells stored before it are kept).
+        A simulation that diverged outside any cell's own run (a cell whose simulation
+        diverges is stored as failed, with the message, and the sweep goes on).
     """
     from workbench.simulate import SimulationDiverged
 
@@ -1054,9 +1113,11 @@ def run_sweep(
                         "key": c.key,
                         "axes": c.axes,
                         "seed": c.seed,
-                        "metrics": metrics,
+                        "metrics": {} if isinstance(metrics, CellFailed) else metrics,
                         "wall_s": wall,
                     }
+                    if isinstance(metrics, CellFailed):
+                        rec["error"] = metrics.message
                     records[c.key] = rec
                     pending.append(writer.submit(write_json, cdir / f"{c.key}.json", rec))
                 done += new
@@ -1139,6 +1200,12 @@ def sweep_experiment(sweep: Sweep, folder: Path, *, quiet: bool | None = None):
     missing = [c.index for c, r in zip(sweep.cells, records, strict=True) if r is None]
     if missing:
         raise RunError(f"{sweep.source}: sweep {sweep.name!r}: cells {missing[:5]} not stored")
+    failed = [r for r in records if "error" in r]
+    if failed:  # an experiment of the reproduction has no failed cells
+        raise RunError(
+            f"{sweep.source}: sweep {sweep.name!r}: {len(failed)} cells diverged; cell "
+            f"{failed[0]['index']}: {failed[0]['error']}"
+        )
     summary = sweep_hooks(sweep.kind).summary
     if summary is None:
         res = _generic_summary(sweep, records, folder)
