@@ -388,8 +388,9 @@ def table3_experiment(cfg: dict, source: str, out_dir: Path) -> ExperimentResult
         comparison_table(results, TABLE3, ["passive", "sky-hook"]),
         "",
         "Sensitivity of these numbers to each interpretation, and the sign of the tyre-load "
-        "change over the search box: `workbench sweep experiments/ablation_table3.toml` and "
-        "`experiments/ablation_table3_sign.toml` (docs/sweeps.md).",
+        "change over the search box: the next two sections (sweep configs "
+        "`experiments/ablation_table3.toml` and `experiments/ablation_table3_sign.toml`, "
+        "docs/sweeps.md).",
     ]
     md += ["", "Plots: " + ", ".join(f"`{cfg['name']}/{p}`" for p in plots)]
     return ExperimentResult(cfg["name"], "\n".join(md), contract)

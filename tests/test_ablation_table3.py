@@ -58,7 +58,9 @@ def test_ablation_configs_parse_and_every_case_validates():
     sign = load_sweep(SIGN)
     assert len(sign.cells) == 2 * 3 * 4 * 3
     assert sign.axis_names == ("plant.preset", "road.gd_m3", "plant.alpha_n", "plant.tau_coil_s")
-    assert {c.cfg["reproduce"] for c in [*sw.cells, *sign.cells]} == {False}
+    # both are experiments of `workbench reproduce`, right after Table 3 (order 10)
+    assert {c.cfg["reproduce"] for c in [*sw.cells, *sign.cells]} == {True}
+    assert (sw.cells[0].cfg["order"], sign.cells[0].cfg["order"]) == (11, 12)
 
 
 def test_case_equals_a_direct_quarter_car_run(tmp_path):
