@@ -26,6 +26,7 @@ import math
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -632,11 +633,20 @@ _ROAD_CACHE: OrderedDict[str, np.ndarray] = OrderedDict()
 ROAD_CACHE_BYTES = 512 << 20
 
 
+_ROAD_LOCK = threading.Lock()
+_LOOP_LOCK = threading.Lock()
+
+
 def cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray, float]:
     """:func:`batched_roads` with each distinct (road table, seed) drawn once per process:
     ``(values (runs, samples) as NumPy, dt)``. A road's samples do not depend on the
     other roads of the call (each is its own draw and recursion; a test checks this
     bit for bit), so they do not depend on the chunk that drew them first."""
+    with _ROAD_LOCK:  # the pipeline's two chunk threads share the cache
+        return _cached_roads(road_tables, seeds)
+
+
+def _cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray, float]:
     keys = [
         _canonical({k: v for k, v in r.items() if k != "seeds"}) + f"|seed={int(s)}"
         for r, s in zip(road_tables, seeds, strict=True)
@@ -762,18 +772,20 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
     for (_, _, state), members in groups.items():
         ps = [runs[j][2] for j in members]
         cs = [runs[j][3] for j in members]
-        traj = run_batch(
-            plant,
-            _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
-            _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
-            Batched(SampledRoad(jax.numpy.asarray(values[np.asarray(members)]), dt), 0),
-            duration_s=float(duration),
-            control_rate_hz=float(rate),
-            integration_rate_hz=float(rate) * substeps,
-            observers=FullStateObserver() if state else None,
-            keep_states=False,
-            labels=[runs[j][6] for j in members],
-        )
+        with _LOOP_LOCK:  # one compiled loop at a time (the in-process chunk pipeline)
+            traj = run_batch(
+                plant,
+                _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
+                _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
+                Batched(SampledRoad(jax.numpy.asarray(values[np.asarray(members)]), dt), 0),
+                duration_s=float(duration),
+                control_rate_hz=float(rate),
+                integration_rate_hz=float(rate) * substeps,
+                observers=FullStateObserver() if state else None,
+                keep_states=False,
+                labels=[runs[j][6] for j in members],
+            )
+            jax.block_until_ready(traj.signals)
         m = _batch_metrics(traj.signals, rate)
         for pos, j in enumerate(members):
             ci, cname = runs[j][0], runs[j][1]
@@ -1005,6 +1017,29 @@ def _local_cluster(workers: int):
 def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
     """``(cell indices, results)`` of each chunk as it finishes."""
     cells = sweep.cells
+    if client is None and sweep.kind in BATCHED_KINDS and len(chunks) > 1:
+        # A pipeline of two chunks: one chunk's compiled loop runs (one at a time, under
+        # _LOOP_LOCK, on one core) while the next one's cells, controllers and roads
+        # are built and the last one's metrics computed (JAX releases the GIL in the
+        # loop). Each chunk computes exactly what it computes alone.
+        pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sweep-chunk")
+
+        def submit(idx):
+            return idx, pool.submit(
+                run_chunk, sweep.kind, sweep.source, [cells[i].cfg for i in idx]
+            )
+
+        try:
+            pending = [submit(idx) for idx in chunks[:2]]
+            for nxt in range(2, len(chunks) + 2):
+                idx, fut = pending.pop(0)
+                res = fut.result()
+                if nxt < len(chunks):
+                    pending.append(submit(chunks[nxt]))
+                yield idx, res
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+        return
     if client is None:
         for idx in chunks:
             yield idx, run_chunk(sweep.kind, sweep.source, [cells[i].cfg for i in idx])
