@@ -218,7 +218,12 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         f"`{manifest['config_id']}`, code version `{manifest['code_version']}`): "
         f"{len(stored)} of {n_total} cells stored"
         + (f"; seeds {seeds} (paired: every cell runs each seed)" if seeds else "")
-        + ". Values: mean ± standard error over seeds. Every cell: `cells.csv`.",
+        + (
+            ". Values: mean ± standard error over seeds."
+            if seeds and len(seeds) > 1
+            else ". One value per cell (no seeds axis): no standard errors."
+        )
+        + " Every cell: `cells.csv`.",
         "",
     ]
     if len(stored) < n_total:
@@ -241,7 +246,10 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         head = [*axes, "n", *shown]
         md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for g in agg[:MAX_TABLE_ROWS]:
-            vals = [f"{g['metrics'][m][0]:.5g} ± {g['metrics'][m][1]:.2g}" for m in shown]
+            vals = [
+                f"{g['metrics'][m][0]:.5g}" + (f" ± {g['metrics'][m][1]:.2g}" if g["n"] > 1 else "")
+                for m in shown
+            ]
             md.append(
                 "| "
                 + " | ".join([*[_fmt(g["axes"].get(a)) for a in axes], str(g["n"]), *vals])
@@ -254,9 +262,12 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         md.append("")
     if "case" in manifest["layout"]:
         diffs = paired_differences(cells, "case", "baseline")
+        paired = bool(seeds) and len(seeds) > 1
         if diffs:
             md += [
-                "Cases against `baseline` (mean paired difference ± paired-seed standard error):",
+                "Cases against `baseline` (mean paired difference ± paired-seed standard error):"
+                if paired
+                else "Cases against `baseline` (difference; one value per cell):",
                 "",
                 "| case | " + " | ".join(shown) + " |",
                 "|" + "---|" * (len(shown) + 1),
@@ -264,7 +275,9 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
             for case, d in diffs.items():
                 md.append(
                     f"| {case} | "
-                    + " | ".join(f"{d[m][0]:+.4g} ± {d[m][1]:.2g}" for m in shown)
+                    + " | ".join(
+                        f"{d[m][0]:+.4g}" + (f" ± {d[m][1]:.2g}" if paired else "") for m in shown
+                    )
                     + " |"
                 )
             md.append("")
