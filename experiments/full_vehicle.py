@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from estimation.baseline import PaperEstimator, SensorObserver
+from estimation.full_vehicle_kf import KalmanObserver, full_vehicle_kalman
 from experiments.config import ConfigError, Field, Tagged, duration_field, validate
 from experiments.controllers import (
     BuildContext,
@@ -66,6 +67,7 @@ from workbench.validate import ParameterError
 
 __all__ = [
     "ACC_BANDS_HZ",
+    "BAND_METRIC_NAMES",
     "METRIC_NAMES",
     "PAPER_TABLES",
     "band_rms",
@@ -286,6 +288,21 @@ CONTROLLER_TABLE = controller_schema({"damper": ROAD_TEST_DAMPER})
 # with a message saying how to migrate (refuse_controller_table).
 REMOVED_CONTROLLER = Field((dict,), default=None, doc="removed: use [[controllers]] tables")
 # Without [[controllers]] tables a road test runs the paper's three (Tables 6-10).
+# The road test's [sensors] table: the shared sensor chain plus the estimator that feeds
+# the controllers (the paper's, or the Kalman filter of docs/estimation-full-vehicle.md).
+ROAD_TEST_ESTIMATORS = ("paper", "kalman")
+ROAD_TEST_SENSOR_SCHEMA = {
+    **SENSOR_SCHEMA,
+    "estimator": Field(
+        (str,),
+        default="paper",
+        choices=ROAD_TEST_ESTIMATORS,
+        doc="'paper': section 3.1's estimator; 'kalman': estimation.full_vehicle_kf's filter "
+        "on the raw samples (sensors.enabled only)",
+    ),
+}
+# Acceleration bands of band_metrics (ACC_BANDS_HZ): metric-name suffixes.
+BAND_METRIC_NAMES = ("rms_body_acc_0_3hz", "rms_body_acc_3_10hz", "rms_body_acc_above_10hz")
 PAPER_CONTROLLERS = (
     {"name": "passive", "type": "passive", "damper": "passive"},
     {"name": "skyhook", "type": "skyhook"},
@@ -300,13 +317,28 @@ ROAD_TEST_SCHEMA = {
         (str,), default="none", choices=("none", *PAPER_TABLES), doc="Table 6-10 to compare with"
     ),
     "road_dt_s": Field((float,), default=5e-4, lo=0.0, lo_open=True, doc="road sampling step"),
+    "linkage_ratio": Field(
+        (float,),
+        default=1.0,
+        lo=0.0,
+        lo_open=True,
+        hi=10.0,
+        doc="damper-to-wheel force ratio (eq. 9's lambda / cos(beta) = 0.557 of the quarter "
+        "car): every force term of the MR and the passive damper times this",
+    ),
+    "band_metrics": Field(
+        (bool,),
+        default=False,
+        doc="also report each controller's RMS body acceleration in the bands 0-3, 3-10 "
+        "and > 10 Hz (" + ", ".join(BAND_METRIC_NAMES) + ") in metrics.json",
+    ),
     "reference": Field(
         (str,), default="passive", doc="controller that eq. (13) compares the others with"
     ),
     "plant": plant_schema("full_vehicle"),
     "controller": REMOVED_CONTROLLER,
     "controllers": [CONTROLLER_TABLE],
-    "sensors": SENSOR_SCHEMA,
+    "sensors": ROAD_TEST_SENSOR_SCHEMA,
     "simulation": SIMULATION_SCHEMA,
     "track": track_schema(),
 }
@@ -383,11 +415,27 @@ def road_test_controllers(cfg: dict, source: str, veh, passive) -> dict[str, tup
     return runs
 
 
+def _kalman_observer(cfg: dict, source: str, veh, speed: float, spec) -> KalmanObserver:
+    """The sensors of ``spec`` feeding the full-vehicle Kalman filter (default tuning,
+    gains scheduled over the whole run) instead of the paper's estimator."""
+    try:
+        kalman = full_vehicle_kalman(
+            veh, spec, speed_kmh=speed, gain_schedule_s=float(cfg["duration_s"])
+        )
+        return KalmanObserver(spec, kalman)
+    except ParameterError as exc:
+        raise ConfigError(
+            f"{source}: key 'sensors.estimator' = 'kalman': {exc} (the filter models a "
+            "damper without a hysteretic force: plant.damper = 'section22_linear' with "
+            "plant.yield_share = 0, or 'calibrated')"
+        ) from exc
+
+
 def simulate_road_test(
     cfg: dict,
     source: str,
     extra_controllers: Callable[[FullVehicleParams], dict[str, Any]] | None = None,
-    damper_scale: float = 1.0,
+    damper_scale: float | None = None,
 ) -> dict[str, Any]:
     """Run a validated road-test config; the engine of :func:`run_road_test`.
 
@@ -396,19 +444,26 @@ def simulate_road_test(
     (sensitivity studies);
     ``damper_scale`` multiplies every force term of both the MR and the passive
     damper (a force ratio between damper and wheel, as ``lambda / cos(beta)`` of
-    eq. 9 at the damper's own velocity). Returns a dict with
+    eq. 9 at the damper's own velocity; default: the config's ``linkage_ratio``).
+    ``sensors.estimator = "kalman"`` feeds the controllers from
+    :class:`estimation.full_vehicle_kf.KalmanObserver` (the filter built for the MR
+    vehicle at the track's speed) instead of the paper's estimator. Returns a dict with
     ``track``, ``speed``, ``vehicle``, ``names``, ``signals`` (numpy, run
     ``i * repetitions + r``), ``per_rep`` and ``metrics`` (means over repetitions).
     """
     track = build_track(cfg["track"], source)
     speed = _speed(cfg, track.name, source)
     veh, passive = build_full_vehicle(cfg, source)
+    if damper_scale is None:
+        damper_scale = cfg["linkage_ratio"]
     if not (math.isfinite(damper_scale) and damper_scale > 0):
         raise ParameterError(f"damper_scale = {damper_scale!r} must be > 0")
     if damper_scale != 1.0:
         veh = veh.replace(damper=_scaled_force(veh.damper, damper_scale))
         passive = passive.replace(damper=_scaled_force(passive.damper, damper_scale))
     observer, sensor_rate = build_observer(cfg, source)
+    if observer is not None and cfg["sensors"]["estimator"] == "kalman":
+        observer = _kalman_observer(cfg, source, veh, speed, observer.sensors)
     sim = cfg["simulation"]
     n_rep = cfg["repetitions"]
     try:
@@ -504,6 +559,14 @@ def run_road_test(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         {"bands_hz": [list(b) for b in ACC_BANDS_HZ], **{k: v for k, v in bands.items()}},
     )
     report = _road_report(cfg, track, speed, metrics, per_rep, bands)
+    if cfg["band_metrics"]:
+        metrics = {
+            name: {
+                **row,
+                **{k: float(v) for k, v in zip(BAND_METRIC_NAMES, bands[name], strict=True)},
+            }
+            for name, row in metrics.items()
+        }
     return ExperimentResult(cfg["name"], report, metrics)
 
 

@@ -55,7 +55,17 @@ __all__ = [
     "write_cells_csv",
 ]
 
-SWEEP_KEYS = ("name", "seeds", "seed_key", "grid", "zip", "cases", "random", "runs_per_chunk")
+SWEEP_KEYS = (
+    "name",
+    "seeds",
+    "seed_key",
+    "grid",
+    "zip",
+    "cases",
+    "random",
+    "runs_per_chunk",
+    "metrics",
+)
 # Kinds whose cells (differing in numbers and seeds) share one vmapped batch per chunk.
 BATCHED_KINDS = ("quarter_car",)
 # Closed-loop runs per task: large enough that a task is a real vmapped batch, small
@@ -83,7 +93,8 @@ class Sweep:
     ``axis_names`` lists the columns of the axes (grid keys, zip keys, ``case``, random
     keys), ``layout`` which kind of axis each is (``grid``, ``zip``, ``case``,
     ``random``); ``config_id`` hashes the whole config file's content, so that a results
-    folder can tell its own sweep from another.
+    folder can tell its own sweep from another; ``metrics`` names the metrics the report
+    shows first (``[sweep] metrics``; ``None``: the first ones a cell has).
     """
 
     name: str
@@ -95,6 +106,7 @@ class Sweep:
     seeds: tuple[int, ...] | None
     config_id: str
     runs_per_chunk: int
+    metrics: tuple[str, ...] | None = None
 
 
 def _canonical(obj: Any) -> str:
@@ -301,6 +313,18 @@ def load_sweep(path: str | Path) -> Sweep:
     if not isinstance(rpc, int) or isinstance(rpc, bool) or rpc < 1:
         raise ConfigError(f"{source}: key 'sweep.runs_per_chunk' = {rpc!r} must be an integer >= 1")
 
+    shown = sw.get("metrics")
+    if shown is not None and (
+        not isinstance(shown, list)
+        or not shown
+        or any(not isinstance(m, str) or not m for m in shown)
+        or len(set(shown)) != len(shown)
+    ):
+        raise ConfigError(
+            f"{source}: key 'sweep.metrics' = {shown!r} must be a non-empty list of distinct "
+            "metric names as in cells.csv ('<controller>/<metric>')"
+        )
+
     layout: dict[str, str] = {}
     grid = _values(sw["grid"], "sweep.grid", source) if "grid" in sw else []
     zipped = _values(sw["zip"], "sweep.zip", source) if "zip" in sw else []
@@ -388,6 +412,7 @@ def load_sweep(path: str | Path) -> Sweep:
         seeds=tuple(seeds) if seeds is not None else None,
         config_id=config_id,
         runs_per_chunk=rpc,
+        metrics=tuple(shown) if shown is not None else None,
     )
 
 
@@ -715,6 +740,7 @@ def _manifest(sweep: Sweep) -> dict:
         "code_version": code_version(),
         "layout": sweep.layout,
         "seeds": list(sweep.seeds) if sweep.seeds is not None else None,
+        **({"metrics": list(sweep.metrics)} if sweep.metrics is not None else {}),
         "cells": [
             {"index": c.index, "key": c.key, "axes": c.axes, "seed": c.seed} for c in sweep.cells
         ],

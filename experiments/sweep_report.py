@@ -97,6 +97,15 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _shown(manifest: dict, metrics: list[str]) -> list[str]:
+    """The metrics the report's tables and plots show: the manifest's ``metrics`` (the
+    ``[sweep] metrics`` key) that the cells have, else the first ones."""
+    chosen = manifest.get("metrics")
+    if chosen:
+        return [m for m in chosen if m in metrics][:MAX_PLOTTED_METRICS] or metrics[:1]
+    return metrics[:MAX_PLOTTED_METRICS]
+
+
 def _plots(folder: Path, manifest: dict, cells: list[dict], metrics: list[str]) -> list[str]:
     import matplotlib
 
@@ -107,7 +116,7 @@ def _plots(folder: Path, manifest: dict, cells: list[dict], metrics: list[str]) 
     axes = list(layout)
     files: list[str] = []
     agg = aggregate(cells, axes)
-    shown = metrics[:MAX_PLOTTED_METRICS]
+    shown = _shown(manifest, metrics)
     grid = [a for a in axes if layout[a] == "grid"]
     if len(axes) == 2 and len(grid) == 2:
         xa, ya = grid
@@ -217,7 +226,7 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
     if len(cells) < n_total:
         md += [f"**Incomplete:** {n_total - len(cells)} cells missing (`--resume`).", ""]
     agg = aggregate(cells, axes)
-    shown = metrics[:MAX_PLOTTED_METRICS]
+    shown = _shown(manifest, metrics)
     if agg and shown:
         head = [*axes, "n", *shown]
         md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -231,7 +240,7 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         if len(agg) > MAX_TABLE_ROWS:
             md.append(f"\n({len(agg) - MAX_TABLE_ROWS} more rows in `cells.csv`.)")
         if len(metrics) > len(shown):
-            md.append(f"\nThe first {len(shown)} of {len(metrics)} metrics; all in `cells.csv`.")
+            md.append(f"\n{len(shown)} of {len(metrics)} metrics; all in `cells.csv`.")
         md.append("")
     if "case" in manifest["layout"]:
         diffs = paired_differences(cells, "case", "baseline")
