@@ -93,6 +93,7 @@ def test_ablations_cover_the_tables_6_to_10_tracks():
     assert tracks >= {"same_sine", "opposite_sine", "torture_pits", "impact_bump", "random_mix"}
 
 
+@pytest.mark.slow
 def test_new_keys_at_their_defaults_leave_the_metrics_unchanged(tmp_path):
     load_kinds()
     plain = run_config(_write(tmp_path, ROAD.format(extra=""), "plain.toml"), tmp_path / "a")
@@ -120,6 +121,7 @@ def test_linkage_ratio_is_the_damper_scale(tmp_path):
     assert simulate_road_test(cfg, src)["metrics"] != by_key
 
 
+@pytest.mark.slow
 def test_kalman_estimator_feeds_the_controllers(tmp_path):
     load_kinds()
     cfg, src = parse_config(_write(tmp_path, ROAD.format(extra="")))
@@ -133,6 +135,7 @@ def test_kalman_estimator_feeds_the_controllers(tmp_path):
     assert all(np.isfinite(v) for row in kalman.values() for v in row.values())
 
 
+@pytest.mark.slow
 def test_report_paired_standard_error_equals_direct_computation(tmp_path):
     # the lowpass ablation, shortened to 1 s and two of its cases, two seeds
     text = (ROOT / "experiments" / "ablation_lowpass.toml").read_text()
