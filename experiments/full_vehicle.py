@@ -287,7 +287,6 @@ CONTROLLER_TABLE = controller_schema({"damper": ROAD_TEST_DAMPER})
 # The [controller] table of earlier versions: still a known key, so that it is refused
 # with a message saying how to migrate (refuse_controller_table).
 REMOVED_CONTROLLER = Field((dict,), default=None, doc="removed: use [[controllers]] tables")
-# Without [[controllers]] tables a road test runs the paper's three (Tables 6-10).
 # The road test's [sensors] table: the shared sensor chain plus the estimator that feeds
 # the controllers (the paper's, or the Kalman filter of docs/estimation-full-vehicle.md).
 ROAD_TEST_ESTIMATORS = ("paper", "kalman")
@@ -303,6 +302,7 @@ ROAD_TEST_SENSOR_SCHEMA = {
 }
 # Acceleration bands of band_metrics (ACC_BANDS_HZ): metric-name suffixes.
 BAND_METRIC_NAMES = ("rms_body_acc_0_3hz", "rms_body_acc_3_10hz", "rms_body_acc_above_10hz")
+# Without [[controllers]] tables a road test runs the paper's three (Tables 6-10).
 PAPER_CONTROLLERS = (
     {"name": "passive", "type": "passive", "damper": "passive"},
     {"name": "skyhook", "type": "skyhook"},
