@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from experiments.cli import parse_config, run_config
+from experiments.config import ConfigError
 from experiments.full_vehicle import BAND_METRIC_NAMES, METRIC_NAMES, simulate_road_test
 from experiments.registry import load_kinds
 from experiments.sweep import load_sweep, run_sweep
@@ -159,3 +160,12 @@ def test_report_paired_standard_error_equals_direct_computation(tmp_path):
     head = next(line for line in report.splitlines() if line.startswith("| case |"))
     assert m in head and "passive/peak_body_acc" not in head
     assert (folder / "tornado.png").is_file()
+
+
+@pytest.mark.parametrize("value", ['"combined/rms_roll_deg"', "[]", '["a", "a"]', "[1]"])
+def test_bad_sweep_metrics_key_names_file_and_key(tmp_path, value):
+    text = (ROOT / "experiments" / "ablation_lowpass.toml").read_text()
+    text = re.sub(r"^metrics = \[.*?\]\n", f"metrics = {value}\n", text, flags=re.M | re.S)
+    path = _write(tmp_path, text, "bad.toml")
+    with pytest.raises(ConfigError, match=r"bad\.toml: key 'sweep\.metrics'"):
+        load_sweep(path)
