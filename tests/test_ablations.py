@@ -1,7 +1,8 @@
 """Ablation and sensitivity sweep configs over the road test (docs/sweeps.md, "Ablations").
 
 Every ``experiments/ablation_*.toml`` and ``experiments/sensitivity_*.toml`` parses and
-every cell validates; the road test's added keys (``sensors.estimator``,
+every cell validates (and builds its track, vehicles, sensors and
+integration step); the road test's added keys (``sensors.estimator``,
 ``linkage_ratio``, ``band_metrics``) leave its metrics unchanged at their defaults;
 ``linkage_ratio`` is :func:`simulate_road_test`'s ``damper_scale``; the report's paired
 standard error of an ablation is the one computed directly from its cells.
@@ -20,11 +21,19 @@ import pytest
 
 from experiments.cli import parse_config, run_config
 from experiments.config import ConfigError
-from experiments.full_vehicle import BAND_METRIC_NAMES, METRIC_NAMES, simulate_road_test
+from experiments.full_vehicle import (
+    BAND_METRIC_NAMES,
+    METRIC_NAMES,
+    build_observer,
+    build_track,
+    simulate_road_test,
+)
+from experiments.plants import build_full_vehicle, check_step
 from experiments.registry import load_kinds
 from experiments.sweep import load_sweep, run_sweep
 from experiments.sweep_report import paired_differences
 from tests.conftest import ROOT, assert_allclose
+from workbench.full_vehicle import FullVehicle
 
 CONFIGS = sorted(
     [
@@ -82,6 +91,20 @@ def test_config_parses_and_every_cell_validates(path):
         assert sweep.axis_names == ("case",)
         assert all(c.cfg["repetitions"] == 1 for c in sweep.cells)
         assert any(c.axes["case"] == "baseline" for c in sweep.cells)
+    # what a cell builds before it runs: the track, the vehicles, the sensor chain, and
+    # the integration step against the plant's fastest mode (a 1 ms coil lag fails it)
+    seen = set()
+    for c in sweep.cells:
+        cfg = c.cfg
+        key = repr((cfg["plant"], cfg["simulation"], cfg["sensors"], cfg["track"]))
+        if key in seen:
+            continue
+        seen.add(key)
+        build_track(cfg["track"], str(path))
+        veh, passive = build_full_vehicle(cfg, str(path))
+        _, rate = build_observer(cfg, str(path))
+        plant = FullVehicle.for_params(veh, signal_set="full")
+        check_step(plant, [veh, passive], cfg["simulation"], str(path), rate)
 
 
 def test_ablations_cover_the_tables_6_to_10_tracks():
@@ -111,6 +134,7 @@ def test_new_keys_at_their_defaults_leave_the_metrics_unchanged(tmp_path):
         assert np.all(b > 0)
 
 
+@pytest.mark.slow
 def test_linkage_ratio_is_the_damper_scale(tmp_path):
     load_kinds()
     cfg, src = parse_config(_write(tmp_path, ROAD.format(extra="linkage_ratio = 0.5574\n")))
