@@ -99,7 +99,8 @@ class Sweep:
     ``axis_names`` lists the columns of the axes (grid keys, zip keys, ``case``, random
     keys), ``layout`` which kind of axis each is (``grid``, ``zip``, ``case``,
     ``random``); ``config_id`` hashes the whole config file's content, so that a results
-    folder can tell its own sweep from another.
+    folder can tell its own sweep from another; ``metrics`` names the metrics the report
+    shows first (``[sweep] metrics``; ``None``: the first ones a cell has).
     """
 
     name: str

@@ -97,6 +97,12 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _shown(metrics: list[str]) -> list[str]:
+    """The metrics the report's tables and plots show: the first ones (``[sweep]
+    report_metrics`` puts its metrics first)."""
+    return metrics[:MAX_PLOTTED_METRICS]
+
+
 def _plots(folder: Path, manifest: dict, cells: list[dict], metrics: list[str]) -> list[str]:
     import matplotlib
 
@@ -107,7 +113,7 @@ def _plots(folder: Path, manifest: dict, cells: list[dict], metrics: list[str]) 
     axes = list(layout)
     files: list[str] = []
     agg = aggregate(cells, axes)
-    shown = metrics[:MAX_PLOTTED_METRICS]
+    shown = _shown(metrics)
     grid = [a for a in axes if layout[a] == "grid"]
     if len(axes) == 2 and len(grid) == 2:
         xa, ya = grid
@@ -241,7 +247,7 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
             md.append(f"- cell {c['index']} ({where}{seed}): {c['error'].split(';')[0]}")
         md.append("")
     agg = aggregate(cells, axes)
-    shown = metrics[:MAX_PLOTTED_METRICS]
+    shown = _shown(metrics)
     if agg and shown:
         head = [*axes, "n", *shown]
         md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -258,7 +264,7 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
         if len(agg) > MAX_TABLE_ROWS:
             md.append(f"\n({len(agg) - MAX_TABLE_ROWS} more rows in `cells.csv`.)")
         if len(metrics) > len(shown):
-            md.append(f"\nThe first {len(shown)} of {len(metrics)} metrics; all in `cells.csv`.")
+            md.append(f"\n{len(shown)} of {len(metrics)} metrics; all in `cells.csv`.")
         md.append("")
     if "case" in manifest["layout"]:
         diffs = paired_differences(cells, "case", "baseline")
