@@ -34,11 +34,15 @@ from experiments.sweep_report import paired_differences
 from tests.conftest import ROOT, assert_allclose
 from workbench.full_vehicle import FullVehicle
 
+# The road-test ablations and studies; the quarter-car ones around Table 3
+# (ablation_table3*.toml) are tests/test_ablation_table3.py's.
 CONFIGS = sorted(
-    [
+    p
+    for p in [
         *(ROOT / "experiments").glob("ablation_*.toml"),
         *(ROOT / "experiments").glob("sensitivity_*.toml"),
     ]
+    if not p.stem.startswith("ablation_table3")
 )
 
 ROAD = """
