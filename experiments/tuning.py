@@ -43,6 +43,7 @@ from experiments.controllers import BuildContext, build_controller
 from experiments.full_vehicle import (
     APPENDIX_D_CONTROLLER,
     REMOVED_CONTROLLER,
+    appendix_d_road,
     appendix_d_table,
 )
 from experiments.plants import SIMULATION_SCHEMA, build_full_vehicle, check_step, plant_schema
@@ -52,7 +53,6 @@ from experiments.results import ExperimentResult, write_json
 from identification.params import BoundsError
 from workbench.full_vehicle import FullVehicle
 from workbench.paper import SECTION34_MIXED_RULE
-from workbench.tracks import white_noise_road
 from workbench.validate import ParameterError
 
 __all__ = [
@@ -168,21 +168,8 @@ def _objective(cfg: dict, source: str) -> Objective:
 
 
 def _roads(cfg: dict, source: str, first: int, n: int) -> list:
-    try:
-        return [
-            white_noise_road(
-                first + s,
-                cfg["duration_s"],
-                cfg["road_dt_s"],
-                f_lo_hz=cfg["f_lo_hz"],
-                f_hi_hz=cfg["f_hi_hz"],
-                rms_m=cfg["rms_mm"] * 1e-3,
-                independent=cfg["independent_wheels"],
-            )
-            for s in range(n)
-        ]
-    except ParameterError as exc:
-        raise ConfigError(f"{source}: {exc}") from exc
+    """The Appendix D roads of seeds ``first``, ..., ``first + n - 1``."""
+    return [appendix_d_road({**cfg, "seed": first + s}, source) for s in range(n)]
 
 
 def git_commit() -> str:
