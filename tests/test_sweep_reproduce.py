@@ -30,6 +30,7 @@ from experiments.cli import main, parse_config
 from experiments.config import ConfigError, load_toml
 from experiments.sweep import load_sweep, plan_chunks
 from tests.conftest import ROOT, edited_config
+from tests.test_sweep_resume import BASE
 
 APPENDIX_D = ROOT / "experiments" / "appendix_d.toml"
 SMALL = (
@@ -316,25 +317,17 @@ def test_a_cell_runs_alone_and_old_grid_keys_are_refused(tmp_path):
     assert not (tmp_path / "out2").exists()
 
 
-QUARTER_CAR = """
-kind = "quarter_car"
-title = "Sky-hook current"
-[road]
-class = "B"
-duration_s = 1.0
-seeds = [0]
-[plant]
-type = "quarter_car"
-[[controllers]]
-name = "sky"
-type = "skyhook"
-[sweep]
+# the 1 s sky-hook config of the resume tests, here part of the reproduction
+QUARTER_CAR = (
+    BASE.replace("reproduce = false\n", 'title = "Sky-hook current"\n')
+    + """[sweep]
 name = "qc"
 seeds = [3, 4]
 seed_key = "road.seeds"
 [sweep.grid]
 "controllers.sky.i_max_a" = [1.0, 3.0]
 """
+)
 
 
 def test_a_kind_without_summary_gets_the_generic_sweep_report(tmp_path):
