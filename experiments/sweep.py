@@ -99,8 +99,8 @@ class Sweep:
     ``axis_names`` lists the columns of the axes (grid keys, zip keys, ``case``, random
     keys), ``layout`` which kind of axis each is (``grid``, ``zip``, ``case``,
     ``random``); ``config_id`` hashes the whole config file's content, so that a results
-    folder can tell its own sweep from another; ``metrics`` names the metrics the report
-    shows first (``[sweep] metrics``; ``None``: the first ones a cell has).
+    folder can tell its own sweep from another; ``report_metrics`` names the metrics the
+    report shows first (``[sweep] report_metrics``; ``None``: the first ones a cell has).
     """
 
     name: str
@@ -652,14 +652,13 @@ def _cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray
         _canonical({k: v for k, v in r.items() if k != "seeds"}) + f"|seed={int(s)}"
         for r, s in zip(road_tables, seeds, strict=True)
     ]
-    first = road_tables[0]
-    dt = 1.0 / first["sample_rate_hz"]
+    dt = 1.0 / road_tables[0]["sample_rate_hz"]  # as batched_roads: the tables share it
     missing: dict[str, int] = {}
     for j, k in enumerate(keys):
         if k not in _ROAD_CACHE and k not in missing:
             missing[k] = j
     if missing:
-        drawn, dt = batched_roads(
+        drawn, _ = batched_roads(
             [road_tables[j] for j in missing.values()], [seeds[j] for j in missing.values()]
         )
         for k, row in zip(missing, np.asarray(drawn), strict=True):
