@@ -804,7 +804,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
 
 
 def run_chunk(
-    kind: str, source: str, cfgs: list[dict]
+    kind: str, source: str, cfgs: list[dict], threads: int | None = None
 ) -> list[tuple[dict[str, float] | CellFailed, float]]:
     """Run one chunk of cells; returns each cell's ``(metrics, wall_s)``, or
     ``(CellFailed(message), wall_s)`` for a cell whose simulation diverged.
@@ -814,15 +814,32 @@ def run_chunk(
     over the chunk's cells. When a batched chunk diverges, its cells run one by one
     through the kind's runner (so only the cells that diverge fail); that is the same
     for every run of the sweep, since a chunk always holds the same cells.
+
+    ``threads``: the threads of each batched call (:func:`workbench.batch.batch_threads`;
+    ``None``: the CPUs of the process). A Dask worker gets 1: its own threads already
+    run one task per core.
     """
     import jax
 
     import workbench  # noqa: F401  (sets XLA's flags before JAX starts)
-    from experiments.registry import load_kinds, sweep_hooks
-    from workbench.simulate import SimulationDiverged
+    from experiments.registry import load_kinds
 
     jax.config.update("jax_enable_x64", True)
     load_kinds()  # a Dask worker process has not imported the kinds yet
+    if threads is None:
+        return _run_chunk(kind, source, cfgs)
+    from workbench.batch import batch_threads
+
+    with batch_threads(threads):
+        return _run_chunk(kind, source, cfgs)
+
+
+def _run_chunk(
+    kind: str, source: str, cfgs: list[dict]
+) -> list[tuple[dict[str, float] | CellFailed, float]]:
+    from experiments.registry import sweep_hooks
+    from workbench.simulate import SimulationDiverged
+
     t0 = time.perf_counter()
     batched = sweep_hooks(kind).run_chunk
     if kind in BATCHED_KINDS:
@@ -1019,7 +1036,7 @@ def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
     cells = sweep.cells
     if client is None and sweep.kind in BATCHED_KINDS and len(chunks) > 1:
         # A pipeline of two chunks: one chunk's compiled loop runs (one at a time, under
-        # _LOOP_LOCK, on one core) while the next one's cells, controllers and roads
+        # _LOOP_LOCK, its chunks on the process's cores) while the next one's cells, controllers and roads
         # are built and the last one's metrics computed (JAX releases the GIL in the
         # loop). Each chunk computes exactly what it computes alone.
         pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sweep-chunk")
@@ -1049,7 +1066,7 @@ def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
     futures = {}
     for idx in chunks:
         f = client.submit(
-            run_chunk, sweep.kind, sweep.source, [cells[i].cfg for i in idx], pure=False
+            run_chunk, sweep.kind, sweep.source, [cells[i].cfg for i in idx], 1, pure=False
         )
         futures[f] = idx
     for f in as_completed(list(futures), loop=client.loop):

@@ -127,3 +127,34 @@ def test_stack_trees_gives_the_arrays_of_one_stack_per_leaf():
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(want), err_msg=k)
     with pytest.raises(ParameterError, match="item 1"):
         stack_trees([a, {**b, "extra": 1.0}])
+
+
+def test_threaded_chunks_equal_the_one_program_bit_for_bit():
+    """The chunks run as separate calls on several threads (outside a trace) give the
+    numbers of the chunks of one compiled program (``lax.map``, the path under
+    ``jax.jit``) to the last bit, whatever the thread count; 7 runs in chunks of 2 (the
+    last chunk padded)."""
+    from workbench.batch import batch_threads, default_threads
+
+    roads = [_road(s) for s in range(7)]
+
+    def run(rs, **kw):
+        return run_batch(PLANT, CALIBRATED, SkyHook(), rs, duration_s=DURATION, chunk_size=2, **kw)
+
+    traced = jax.jit(lambda rs: run(rs, check=False))(roads)
+    for threads in (1, 2, 3):
+        out = run(roads, threads=threads)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(traced), strict=True
+        ):
+            assert isinstance(a, jax.Array)
+            assert a.shape == b.shape and a.dtype == b.dtype
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert default_threads() >= 1
+    with batch_threads(1):
+        assert default_threads() == 1
+    with pytest.raises(ParameterError, match=r"threads = 0 must be None or a whole number"):
+        run(roads, threads=0)
+    with pytest.raises(ParameterError, match=r"n = 0 must be a whole number >= 1"):
+        with batch_threads(0):
+            pass

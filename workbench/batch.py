@@ -10,10 +10,14 @@ simulations through here.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import inspect
 import math
 import os
 import re
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -43,6 +47,8 @@ __all__ = [
     "Batched",
     "SelectController",
     "auto_chunk_size",
+    "batch_threads",
+    "default_threads",
     "run_batch",
     "stack_controllers",
     "stack_trees",
@@ -94,6 +100,25 @@ def _on_host(x: Any) -> bool:
     )
 
 
+_ALIGN = 64  # bytes: XLA:CPU takes a host buffer this aligned without copying it
+
+
+def _host_buffer(shape, dtype) -> np.ndarray:
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    raw = np.empty(nbytes + _ALIGN, dtype=np.uint8)
+    off = (-raw.ctypes.data) % _ALIGN
+    return raw[off : off + nbytes].view(dtype).reshape(shape)
+
+
+_MAY_ALIAS = "may_alias" in inspect.signature(jax.device_put).parameters
+
+
+def _to_jax(buf: np.ndarray) -> jax.Array:
+    # The buffer is ours alone from here on, so the array may share its memory.
+    return jax.device_put(buf, may_alias=True) if _MAY_ALIAS else jnp.asarray(buf)
+
+
 def _stack_leaf(xs: list) -> jax.Array:
     """One leaf of every tree stacked: the values :func:`_as_leaves` and ``jnp.stack``
     give, assembled in NumPy (one transfer instead of one dispatch per item, which
@@ -103,7 +128,10 @@ def _stack_leaf(xs: list) -> jax.Array:
     if all(isinstance(x, np.ndarray) or _on_host(x) for x in xs):
         dtypes = {x.dtype for x in xs}
         if len(dtypes) == 1 and len({x.shape for x in xs}) == 1:
-            return jnp.asarray(np.stack([np.asarray(x) for x in xs]))
+            x0 = np.asarray(xs[0])
+            buf = _host_buffer((len(xs), *x0.shape), x0.dtype)
+            np.stack([np.asarray(x) for x in xs], out=buf)
+            return _to_jax(buf)
     return jnp.stack([jnp.asarray(_as_leaves(x)) for x in xs])
 
 
@@ -260,6 +288,97 @@ def _run(plant, values, axes, setup, n: int, chunk: int | None):
     return _chunked(plant, values, axes, setup, n, chunk)
 
 
+@eqx.filter_jit
+def _one_chunk(plant, values, axes, setup, chunk: int):
+    # The program of one chunk is that of the lax.map body (a map of one trip), so a
+    # chunk run alone gives the numbers of the same chunk inside _run to the last bit.
+    return _chunked(plant, values, axes, setup, chunk, chunk)
+
+
+_THREADS: contextvars.ContextVar[int | None] = contextvars.ContextVar(
+    "workbench_batch_threads", default=None
+)
+
+
+@contextlib.contextmanager
+def batch_threads(n: int):
+    """Within the block (in this thread), :func:`run_batch` runs its chunks on ``n``
+    threads by default; for a Dask worker, whose own threads already run one task per
+    core."""
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ParameterError(f"batch_threads: n = {n!r} must be a whole number >= 1")
+    token = _THREADS.set(n)
+    try:
+        yield
+    finally:
+        _THREADS.reset(token)
+
+
+def default_threads() -> int:
+    """Threads of :func:`run_batch`: those set by :func:`batch_threads`, else the CPUs
+    this process may run on."""
+    set_n = _THREADS.get()
+    if set_n is not None:
+        return set_n
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):
+        return max(os.cpu_count() or 1, 1)
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(tree))
+
+
+def _threaded(plant, values, axes, setup, n: int, chunk: int, threads: int):
+    """The chunks of :func:`_chunked` as separate calls of one compiled chunk, run on
+    ``threads`` threads (JAX releases the GIL while a chunk runs), each chunk's outputs
+    copied into one host buffer per output as it finishes.
+
+    A compiled chunk loop is one kernel on one core (``_chunked``), so the chunks of a
+    single program run one after the other; separate calls run side by side. The
+    numbers are those of :func:`_run` to the last bit (a test).
+    """
+    treedef, flat_axes, mapped, rest = _split_batched(values, axes)
+    n_chunks = -(-n // chunk)
+
+    def chunk_values(i):
+        lo, hi = i * chunk, min((i + 1) * chunk, n)
+
+        def part(v):
+            p = v[lo:hi]
+            if hi - lo < chunk:  # the last chunk: padded with copies of run 0
+                p = jnp.concatenate([p, jnp.broadcast_to(v[:1], (chunk - (hi - lo), *v.shape[1:]))])
+            return p
+
+        m = jax.tree_util.tree_map(part, mapped)
+        subs = [
+            r if ax is None else eqx.combine(mi, r)
+            for ax, mi, r in zip(flat_axes, m, rest, strict=True)
+        ]
+        return treedef.unflatten(subs)
+
+    shapes = eqx.filter_eval_shape(_one_chunk, plant, chunk_values(0), axes, setup, chunk)
+    out_leaves, out_def = jax.tree_util.tree_flatten(shapes)
+    bufs = [_host_buffer((n, *s.shape[1:]), s.dtype) for s in out_leaves]
+
+    def work(i):
+        lo, hi = i * chunk, min((i + 1) * chunk, n)
+        out = _one_chunk(plant, chunk_values(i), axes, setup, chunk)
+        for buf, leaf in zip(bufs, jax.tree_util.tree_leaves(out), strict=True):
+            np.copyto(buf[lo:hi], np.asarray(leaf)[: hi - lo])
+
+    workers = max(1, min(threads, n_chunks))
+    if workers == 1:
+        for i in range(n_chunks):
+            work(i)
+    else:
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="run-batch") as pool:
+            for _ in pool.map(work, range(n_chunks)):
+                pass
+    return jax.tree_util.tree_unflatten(out_def, [_to_jax(b) for b in bufs])
+
+
 # Chunks smaller than this keep the plain vmap: their one-kernel loops would run too
 # few runs side by side to fill the vector units and amortise the loop overhead.
 MIN_AUTO_CHUNK = 32
@@ -394,6 +513,7 @@ def run_batch(
     check: bool = True,
     labels: Sequence[str] | None = None,
     chunk_size: int | None = None,
+    threads: int | None = None,
 ) -> Trajectory:
     """Closed loops over a batch; the trajectory has a leading run axis.
 
@@ -414,11 +534,14 @@ def run_batch(
         for use inside ``jax.grad``, ``jax.jacfwd`` or a user's ``jit``.
     labels : one name per run for that error (such as ``"controller 'skyhook', seed
         3"``); default ``"run i"``.
-    chunk_size : runs per compiled chunk; the chunks run one after the other, each as
-        one ``vmap``. ``None`` (default) picks it with :func:`auto_chunk_size` (64 for
-        20 s quarter-car runs on the CPU, about twice as fast as one ``vmap`` of 1024);
+    chunk_size : runs per compiled chunk, each chunk one ``vmap``. ``None`` (default)
+        picks it with :func:`auto_chunk_size` (64 for 20 s quarter-car runs on the CPU);
         ``0`` runs all runs in one ``vmap``. Results agree with one ``vmap`` to the
         rounding of fused multiply-adds (relative 1e-13 in the quarter-car metrics).
+    threads : threads that run the chunks side by side (each chunk loop is one kernel on
+        one core); ``None`` (default): :func:`default_threads`, the CPUs of the process.
+        The numbers do not depend on it. Under a trace (``jax.jit``, ``jax.grad`` of a
+        call with ``check=False``) the chunks run one after the other in one program.
 
     Raises
     ------
@@ -443,7 +566,19 @@ def run_batch(
         raise ParameterError(
             f"run_batch: chunk_size = {chunk_size!r} must be None, 0 or a whole number >= 1"
         )
-    traj, bad, (x_bad, x_prev, ref_bad) = _run(plant, vals, axes, setup, n_runs, chunk)
+    if threads is None:
+        n_threads = default_threads()
+    elif isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1:
+        n_threads = threads
+    else:
+        raise ParameterError(
+            f"run_batch: threads = {threads!r} must be None or a whole number >= 1"
+        )
+    if chunk is not None and chunk < n_runs and not _is_traced(vals):
+        out = _threaded(plant, vals, axes, setup, n_runs, chunk, n_threads)
+    else:
+        out = _run(plant, vals, axes, setup, n_runs, chunk)
+    traj, bad, (x_bad, x_prev, ref_bad) = out
     if not check:
         return traj
     bad = np.asarray(bad)
