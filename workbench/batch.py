@@ -541,7 +541,8 @@ def run_batch(
     threads : threads that run the chunks side by side (each chunk loop is one kernel on
         one core); ``None`` (default): :func:`default_threads`, the CPUs of the process.
         The numbers do not depend on it. Under a trace (``jax.jit``, ``jax.grad`` of a
-        call with ``check=False``) the chunks run one after the other in one program.
+        call with ``check=False``) and off the CPU the chunks run one after the other in
+        one program.
 
     Raises
     ------
@@ -574,7 +575,8 @@ def run_batch(
         raise ParameterError(
             f"run_batch: threads = {threads!r} must be None or a whole number >= 1"
         )
-    if chunk is not None and chunk < n_runs and not _is_traced(vals):
+    threaded = jax.default_backend() == "cpu" and not _is_traced(vals)
+    if chunk is not None and chunk < n_runs and threaded:
         out = _threaded(plant, vals, axes, setup, n_runs, chunk, n_threads)
     else:
         out = _run(plant, vals, axes, setup, n_runs, chunk)
