@@ -16,28 +16,42 @@ solver failure the C gives ``I_min`` and ``solved = 0`` (the Python step falls b
 sky-hook). OSQP's workspace is its generated global ``PREFIXsolver``: mutable state
 outside the caller's struct, one controller per program.
 
-OSQP's generated sources do not compile with ``-std=c99 -Wall -Wextra -Werror
--pedantic -O2`` (OSQP 1.1.3, gcc 12.2): 15 diagnostics in 5 files, none in our wrapper,
-which is compiled with :data:`design.export.harness.GCC_FLAGS`:
+OSQP's generated sources (OSQP 1.1.3, gcc 12.2) give 15 diagnostics in 5 files under
+``-std=c99 -Wall -Wextra -Werror -pedantic -O2``; :func:`patch_osqp_sources` fixes them
+in the emitted text, behaviour unchanged (:data:`OSQP_PATCHES`, and the workspace's
+three matrices), after which every file passes those flags (:data:`OSQP_FLAGS`, the
+same as :data:`design.export.harness.GCC_FLAGS`) with no diagnostic switched off:
 
 - ``-Wmissing-field-initializers``: ``PREFIX_workspace.c`` (3: the generated
-  ``OSQPCscMatrix`` initialisers leave out the field ``owned``);
+  ``OSQPCscMatrix`` initialisers leave out the field ``owned``): the initialiser gets
+  ``0`` (the value C gives an omitted member; the arrays are static, not OSQP's);
 - ``-Wunused-function``: ``csc_utils.c`` (3: ``prea_int_vec_copy``, ``prea_vec_copy``,
-  ``int_vec_set_scalar``), ``kkt.c`` (2: ``_kkt_shifts_param1``, ``_kkt_shifts_param2``);
+  ``int_vec_set_scalar``), ``kkt.c`` (2: ``_kkt_shifts_param1``, ``_kkt_shifts_param2``):
+  each inside ``#ifndef OSQP_EMBEDDED_MODE``, the guard around its only callers;
 - ``-Wunused-parameter`` (4) and ``-Wempty-body`` (2): ``error.c`` (``_osqp_error``
-  and ``_osqp_error_line`` with printing compiled out);
+  and ``_osqp_error_line`` with printing compiled out): the parameters ``(void)``-cast,
+  the ``if``'s body in braces;
 - ``-Wparentheses``: ``auxil.c`` (1: ``from_setup && adaptive_rho < 0 || ...`` in the
-  settings check).
+  settings check): parentheses as C groups it, ``(from_setup && ...) || ...``.
 
-They are compiled with :data:`OSQP_FLAGS`. :mod:`design.export.qp_mpc` is the
+Each edit is an exact-match replacement: a text that is not there once, as OSQP 1.1.3
+emits it, raises :class:`~design.export.codegen.ExportError` (an OSQP upgrade cannot
+skip a fix). ``compile_mpc(..., patch_osqp=False)`` builds OSQP's sources as emitted
+with :data:`UNPATCHED_OSQP_FLAGS` (the strictest they pass), the reference the tests
+compare the patched build against, bit for bit.
+:mod:`design.export.qp_mpc` is the
 self-contained export (no OSQP, caller-owned state, the strict flags, float32 too),
 the one ``workbench export`` writes.
 """
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import tempfile
+from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -48,10 +62,240 @@ from design.export.harness import GCC_FLAGS, CModule, driver_source, find_gcc
 from design.export.qp_mpc import mpc_inputs, mpc_outputs
 from design.mpc import QPMPC
 
-__all__ = ["OSQP_FLAGS", "MPCModule", "compile_mpc", "mpc_program"]
+__all__ = [
+    "OSQP_FLAGS",
+    "OSQP_PATCHES",
+    "OSQP_VERSION",
+    "UNPATCHED_OSQP_FLAGS",
+    "MPCModule",
+    "SourcePatch",
+    "compile_mpc",
+    "mpc_program",
+    "patch_osqp_sources",
+]
 
-# the strictest flags OSQP 1.1's generated sources pass (checked in the tests)
-OSQP_FLAGS = ("-std=c99", "-pedantic", "-Werror", "-O2")
+#: the OSQP whose emitted sources :data:`OSQP_PATCHES` are written for
+OSQP_VERSION = "1.1.3"
+#: flags of OSQP's patched sources: the strict ones, as for our wrapper
+OSQP_FLAGS = GCC_FLAGS
+#: the strictest flags OSQP 1.1.3's sources pass as emitted (15 diagnostics under
+#: -Wall -Wextra); only for the unpatched reference build
+UNPATCHED_OSQP_FLAGS = ("-std=c99", "-pedantic", "-Werror", "-O2")
+
+
+@dataclass(frozen=True)
+class SourcePatch:
+    """One exact-match text replacement in a file OSQP's code generation emits.
+
+    Attributes
+    ----------
+    path : str
+        The file, relative to the generated folder (``src/kkt.c``).
+    old : str
+        The text as OSQP emits it; it must occur exactly once.
+    new : str
+        Its replacement (same behaviour, no diagnostic).
+    fixes : str
+        The gcc diagnostics it removes.
+    """
+
+    path: str
+    old: str
+    new: str
+    fixes: str
+
+
+_EMBEDDED_GUARD = "#ifndef OSQP_EMBEDDED_MODE /* its only callers are outside embedded mode */\n"
+
+
+def _guarded(path: str, function: str) -> SourcePatch:
+    """A static function inside the ``#ifndef OSQP_EMBEDDED_MODE`` of its callers."""
+    name = function.split("(", 1)[0].split()[-1]
+    return SourcePatch(
+        path, function, _EMBEDDED_GUARD + function + "#endif\n", f"-Wunused-function ({name})"
+    )
+
+
+#: the edits of OSQP 1.1.3's fixed sources (the workspace's are made per problem:
+#: :func:`patch_osqp_sources`)
+OSQP_PATCHES: tuple[SourcePatch, ...] = (
+    _guarded(
+        "src/csc_utils.c",
+        "static void prea_int_vec_copy(const OSQPInt* a, OSQPInt* b, OSQPInt n) {\n"
+        "  OSQPInt i;\n"
+        "  for (i = 0; i < n; i++) b[i] = a[i];\n"
+        "}\n",
+    ),
+    _guarded(
+        "src/csc_utils.c",
+        "static void prea_vec_copy(const OSQPFloat* a, OSQPFloat* b, OSQPInt n) {\n"
+        "  OSQPInt i;\n"
+        "  for (i = 0; i < n; i++)  b[i] = a[i];\n"
+        "}\n",
+    ),
+    _guarded(
+        "src/csc_utils.c",
+        "static void int_vec_set_scalar(OSQPInt* a, OSQPInt sc, OSQPInt n) {\n"
+        "  OSQPInt i;\n"
+        "  for (i = 0; i < n; i++) a[i] = sc;\n"
+        "}\n",
+    ),
+    _guarded(
+        "src/kkt.c",
+        "static void _kkt_shifts_param1(OSQPCscMatrix* KKT,\n"
+        "                               OSQPFloat      param1,\n"
+        "                               OSQPInt        n,\n"
+        "                               OSQPInt        format) {\n"
+        "  OSQPInt i;\n"
+        "  OSQPInt offset = format == 0 ? 1 : 0;\n"
+        "  for(i = 0; i < n; i++){ KKT->x[KKT->p[i+offset]-offset] += param1;}\n"
+        "  return;\n"
+        "}\n",
+    ),
+    _guarded(
+        "src/kkt.c",
+        "static void _kkt_shifts_param2(OSQPCscMatrix* KKT,\n"
+        "                               OSQPFloat*     param2,\n"
+        "                               OSQPFloat      param2_sc,\n"
+        "                               OSQPInt        startcol,\n"
+        "                               OSQPInt        blockwidth,\n"
+        "                               OSQPInt        format) {\n"
+        "\n"
+        "  OSQPInt i;\n"
+        "  OSQPInt offset = format == 0 ? 1 : 0;\n"
+        "\n"
+        "  if(param2){\n"
+        "    for(i = 0; i < blockwidth; i++){ "
+        "KKT->x[KKT->p[i + startcol + offset]-offset] -= param2[i];}\n"
+        "  }else{\n"
+        "    for(i = 0; i < blockwidth; i++){ "
+        "KKT->x[KKT->p[i + startcol + offset]-offset] -= param2_sc;}\n"
+        "  }\n"
+        "}\n",
+    ),
+    SourcePatch(
+        "src/error.c",
+        "\n  /* Don't print anything if there was no error */\n"
+        "  if (error_code != OSQP_NO_ERROR)\n"
+        '    c_print("ERROR in %s: %s\\n", function_name, OSQP_ERROR_MESSAGE[error_code-1]);\n',
+        "  (void)function_name; /* unused when printing is compiled out */\n"
+        "\n  /* Don't print anything if there was no error */\n"
+        "  if (error_code != OSQP_NO_ERROR) {\n"
+        '    c_print("ERROR in %s: %s\\n", function_name, OSQP_ERROR_MESSAGE[error_code-1]);\n'
+        "  }\n",
+        "-Wunused-parameter (function_name), -Wempty-body (_osqp_error)",
+    ),
+    SourcePatch(
+        "src/error.c",
+        "\n  /* Don't print anything if there was no error */\n"
+        "  if (error_code != OSQP_NO_ERROR)\n"
+        '    c_print("ERROR in %s (%s:%" OSQP_INT_FMT "): %s\\n", function_name, filename, '
+        "line_number, OSQP_ERROR_MESSAGE[error_code-1]);\n",
+        "  (void)function_name; /* unused when printing is compiled out */\n"
+        "  (void)filename;\n"
+        "  (void)line_number;\n"
+        "\n  /* Don't print anything if there was no error */\n"
+        "  if (error_code != OSQP_NO_ERROR) {\n"
+        '    c_print("ERROR in %s (%s:%" OSQP_INT_FMT "): %s\\n", function_name, filename, '
+        "line_number, OSQP_ERROR_MESSAGE[error_code-1]);\n"
+        "  }\n",
+        "-Wunused-parameter (function_name, filename, line_number), -Wempty-body "
+        "(_osqp_error_line)",
+    ),
+    SourcePatch(
+        "src/auxil.c",
+        "  if (from_setup &&\n"
+        "      settings->adaptive_rho < 0 ||\n"
+        "      settings->adaptive_rho >= _OSQP_ADAPTIVE_RHO_UPDATE_LAST_VALUE) {\n",
+        "  if ((from_setup &&\n"
+        "       settings->adaptive_rho < 0) ||\n"
+        "      settings->adaptive_rho >= _OSQP_ADAPTIVE_RHO_UPDATE_LAST_VALUE) {\n",
+        "-Wparentheses (validate_settings; grouped as C parses it)",
+    ),
+)
+
+# the generated workspace's CSC matrices (qdldl's factor L among them)
+_WORKSPACE_MATRICES = ("data_P_csc", "data_A_csc", "linsys_L")
+
+
+def _osqp_installed() -> str:
+    try:
+        return metadata.version("osqp")
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def _workspace_patches(text: str, prefix: str) -> tuple[SourcePatch, ...]:
+    """The ``owned`` member for each ``OSQPCscMatrix`` initialiser of the workspace."""
+    path = f"{prefix}workspace.c"
+    n_defs = len(re.findall(r"^OSQPCscMatrix \w+ = \{$", text, flags=re.M))
+    if n_defs != len(_WORKSPACE_MATRICES):
+        raise ExportError(
+            f"OSQP {_osqp_installed()} emitted {path} with {n_defs} OSQPCscMatrix "
+            f"initialisers; the patches are written for OSQP {OSQP_VERSION}'s "
+            f"{len(_WORKSPACE_MATRICES)}: {', '.join(prefix + m for m in _WORKSPACE_MATRICES)}"
+        )
+    out = []
+    for m in _WORKSPACE_MATRICES:
+        name = re.escape(prefix + m)
+        pattern = (
+            rf"^OSQPCscMatrix {name} = \{{\n  \d+,\n  \d+,\n  {name}_p,\n  {name}_i,\n"
+            rf"  {name}_x,\n  \d+,\n  -1,\n\}};\n"
+        )
+        found = re.findall(pattern, text, flags=re.M)
+        if len(found) != 1:
+            raise ExportError(
+                f"OSQP {_osqp_installed()} emitted {path} without the expected initialiser "
+                f"of {prefix + m} (found {len(found)}; the patches are written for OSQP "
+                f"{OSQP_VERSION}); expected, m, n and nzmax being numbers:\n"
+                f"OSQPCscMatrix {prefix + m} = {{ m, n, {prefix + m}_p, {prefix + m}_i, "
+                f"{prefix + m}_x, nzmax, -1, }};"
+            )
+        old = found[0]
+        new = old[: -len("};\n")] + "  0,\n};\n"
+        out.append(SourcePatch(path, old, new, f"-Wmissing-field-initializers ({prefix + m})"))
+    return tuple(out)
+
+
+def patch_osqp_sources(osqp_dir: str | Path, prefix: str) -> tuple[SourcePatch, ...]:
+    """Apply :data:`OSQP_PATCHES` and the workspace's ``owned`` members to the files
+    OSQP's code generation wrote into ``osqp_dir`` (with ``prefix``, e.g. ``"qp_mpc_"``).
+
+    Every edit is checked before any file is written; each file is replaced at once.
+
+    Returns
+    -------
+    tuple of SourcePatch
+        The edits made, in order.
+
+    Raises
+    ------
+    ExportError
+        When an edit's text is not in its file exactly once (another OSQP than
+        :data:`OSQP_VERSION`, or a file already patched), naming the file, the text and
+        the OSQP versions.
+    """
+    osqp_dir = Path(osqp_dir)
+    ws = osqp_dir / f"{prefix}workspace.c"
+    patches = OSQP_PATCHES + _workspace_patches(ws.read_text(encoding="utf-8"), prefix)
+    texts: dict[str, str] = {}
+    for patch in patches:
+        if patch.path not in texts:
+            texts[patch.path] = (osqp_dir / patch.path).read_text(encoding="utf-8")
+        n = texts[patch.path].count(patch.old)
+        if n != 1:
+            raise ExportError(
+                f"OSQP {_osqp_installed()} emitted {osqp_dir / patch.path} with the text to "
+                f"patch ({patch.fixes}) {n} times, not once (the patches are written for "
+                f"OSQP {OSQP_VERSION}); expected:\n{patch.old}"
+            )
+        texts[patch.path] = texts[patch.path].replace(patch.old, patch.new)
+    for rel, text in texts.items():
+        target = osqp_dir / rel
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, target)
+    return patches
 
 
 def _ints(name: str, values) -> str:
@@ -244,14 +488,24 @@ def compile_mpc(
     prefix: str = "qp_mpc",
     folder: str | Path | None = None,
     rate_hz: float = 400.0,
+    *,
+    patch_osqp: bool = True,
 ) -> MPCModule:
     """Generate OSQP's solver for ``ctrl`` (:meth:`QPMPC.init`'s OSQP problem, vector
     updates), our wrapper, compile both with gcc and load them.
 
+    Parameters
+    ----------
+    patch_osqp : bool
+        ``True`` (default): OSQP's sources with :func:`patch_osqp_sources`'s edits,
+        compiled with :data:`OSQP_FLAGS` (the strict flags). ``False``: as OSQP emits
+        them, with :data:`UNPATCHED_OSQP_FLAGS` (the reference build of the tests).
+
     Raises
     ------
     ExportError
-        Without gcc, when OSQP's code generation fails, or when gcc rejects a source.
+        Without gcc, when OSQP's code generation fails, when its sources differ from
+        the ones the patches are written for, or when gcc rejects a source.
     """
     gcc = find_gcc()
     if gcc is None:
@@ -267,6 +521,9 @@ def compile_mpc(
         )
     except Exception as exc:  # OSQP raises plain exceptions
         raise ExportError(f"OSQP's code generation failed: {exc}") from exc
+    if patch_osqp:
+        patch_osqp_sources(osqp_dir, f"{prefix}_")
+    osqp_flags = OSQP_FLAGS if patch_osqp else UNPATCHED_OSQP_FLAGS
     p = prefix
     (folder / f"{p}.h").write_text(program.header({"source": "compile_mpc"}))
     (folder / f"{p}.c").write_text(program.source())
@@ -276,7 +533,7 @@ def compile_mpc(
     for src in sorted([*osqp_dir.glob("src/*.c"), osqp_dir / f"{p}_workspace.c"]):
         obj = f"osqp_{src.stem}.o"
         _run(
-            gcc, [*OSQP_FLAGS, "-fPIC", *inc, "-c", str(src.relative_to(folder)), "-o", obj], folder
+            gcc, [*osqp_flags, "-fPIC", *inc, "-c", str(src.relative_to(folder)), "-o", obj], folder
         )
         objs.append(obj)
     for name in (p, f"{p}_driver"):
