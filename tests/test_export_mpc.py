@@ -7,9 +7,16 @@ The C is OSQP's embedded solver (vector updates: no polishing, no adaptive rho) 
 our generated QP vectors and current inversion, so the two agree to OSQP's tolerance,
 not to rounding: the first move within ``U_TOL_KN`` and the current within 1e-4 A
 wherever that force tolerance maps to less (the current is the force over the span).
+OSQP's sources are patched (:func:`design.export.mpc.patch_osqp_sources`) and compiled
+with the strict flags; the build of them as emitted, with the weaker flags they pass,
+gives the same outputs bit for bit.
 """
 
 from __future__ import annotations
+
+import re
+import shutil
+import subprocess
 
 import jax
 import numpy as np
@@ -18,8 +25,16 @@ import pytest
 import workbench  # noqa: F401
 from design.export import find_gcc
 from design.export import harness as export_harness
+from design.export.codegen import ExportError
 from design.export.harness import GCC_FLAGS, CController, c_inputs
-from design.export.mpc import OSQP_FLAGS, compile_mpc
+from design.export.mpc import (
+    OSQP_FLAGS,
+    OSQP_PATCHES,
+    OSQP_VERSION,
+    UNPATCHED_OSQP_FLAGS,
+    compile_mpc,
+    patch_osqp_sources,
+)
 from design.mpc import qp_mpc
 from workbench.controllers import SkyHook
 from workbench.host import simulate_host
@@ -36,21 +51,39 @@ DURATION_S = 20.0
 EPS_ABS = 1e-7  # QPMPC's OSQP setting (eps_abs = eps_rel)
 
 
+ROADS = ("iso_b", "torture_pits")
+
+
 @pytest.fixture(scope="module")
-def mpc():
-    """The quarter car's QP-MPC (the control benchmark's weights, horizon 20, OSQP),
-    compiled once with OSQP's generated solver."""
+def controller():
+    """The quarter car's QP-MPC (the control benchmark's weights, horizon 20, OSQP)."""
     plant = QuarterCar()
-    ctrl = qp_mpc(
+    return qp_mpc(
         plant, CALIBRATED, weights={"body_acc": 1.0}, force_weight=1e-7, horizon=20, solver="osqp"
     )
-    return ctrl, compile_mpc(ctrl, "qc_mpc")
+
+
+@pytest.fixture(scope="module")
+def mpc(controller):
+    """The controller compiled once with OSQP's generated solver (patched, strict flags)."""
+    return controller, compile_mpc(controller, "qc_mpc")
 
 
 @pytest.fixture(scope="module")
 def records():
     """Plant state and road along 20 s of sky-hook, per road."""
     return sky_hook_records(DURATION_S)
+
+
+def c_replays(module, records) -> dict:
+    """``{road: outputs}`` of a freshly loaded module, the roads in :data:`ROADS` order."""
+    return {road: module.run(c_inputs("quarter_car", records[road])) for road in ROADS}
+
+
+@pytest.fixture(scope="module")
+def replays(mpc, records):
+    """The compiled MPC's outputs on each record (computed first, as a fresh library)."""
+    return c_replays(mpc[1], records)
 
 
 def sky_hook_records(duration_s: float) -> dict:
@@ -72,9 +105,9 @@ def sky_hook_records(duration_s: float) -> dict:
     return out
 
 
-@pytest.mark.parametrize("road", ["iso_b", "torture_pits"])
-def test_osqp_generated_mpc_replay_matches_python(mpc, records, road):
-    ctrl, module = mpc
+@pytest.mark.parametrize("road", ROADS)
+def test_osqp_generated_mpc_replay_matches_python(mpc, records, replays, road):
+    ctrl, _ = mpc
     obs = records[road]
     n = obs.x.shape[0]
     assert n == round(DURATION_S * 400)
@@ -84,7 +117,7 @@ def test_osqp_generated_mpc_replay_matches_python(mpc, records, road):
         state, u = ctrl.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
         u_py[k], f_py[k] = float(u), state["u"][0]
     assert state["fallbacks"] == 0
-    out = module.run(c_inputs("quarter_car", obs))
+    out = replays[road]
     assert out["solved"].all()
     # the first move [kN]: OSQP stops at residuals of eps_abs (the QP's Hessian is
     # scaled to a unit diagonal, its smallest eigenvalue bounds the error's growth)
@@ -124,10 +157,99 @@ def test_osqp_generated_mpc_in_the_host_loop(mpc, records):
 
 
 def test_our_mpc_sources_pass_the_strict_flags(mpc):
-    """Our wrapper is compiled with the issue's flags; OSQP's own sources with
-    :data:`OSQP_FLAGS` (they fail -Wall -Wextra -Werror)."""
+    """Our wrapper and OSQP's patched sources, every file, are compiled with the issue's
+    flags, none switched off."""
     _, module = mpc
-    assert {"-Wall", "-Wextra", "-Werror", "-pedantic"} <= set(GCC_FLAGS)
-    assert "-pedantic" in OSQP_FLAGS and "-Werror" in OSQP_FLAGS
+    strict = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
+    assert tuple(GCC_FLAGS) == strict and tuple(OSQP_FLAGS) == strict
+    assert not any(f.startswith("-Wno-") for f in OSQP_FLAGS)
     assert (module.folder / "qc_mpc.o").exists()
-    assert (module.folder / "osqp" / "qc_mpc_workspace.c").exists()
+    osqp = module.folder / "osqp"
+    sources = [*osqp.glob("src/*.c"), osqp / "qc_mpc_workspace.c"]
+    assert len(sources) > 10
+    for src in sources:
+        assert (module.folder / f"osqp_{src.stem}.o").exists(), src
+        assert "#pragma GCC diagnostic" not in src.read_text(encoding="utf-8"), src
+    # the patched text is there; patching it again fails (the emitted text is gone)
+    assert "(void)line_number;" in (osqp / "src" / "error.c").read_text(encoding="utf-8")
+    before = {f: f.read_bytes() for f in sources}
+    with pytest.raises(ExportError, match=f"written for OSQP {re.escape(OSQP_VERSION)}"):
+        patch_osqp_sources(osqp, "qc_mpc_")
+    assert {f: f.read_bytes() for f in sources} == before
+
+
+def test_unpatched_osqp_sources_fail_the_strict_flags_and_the_patches_fail_loudly(mpc, tmp_path):
+    """OSQP's sources as emitted give the diagnostics the patches fix; a changed text
+    (as from another OSQP) raises, naming the file and the expected text."""
+    gcc = find_gcc()
+    ctrl, _ = mpc
+    folder = tmp_path / "osqp"
+    ctrl.init(ctrl.plant, ctrl.params)["osqp"].codegen(
+        str(folder), parameters="vectors", prefix="qc_mpc_", force_rewrite=True
+    )
+    inc = ["-I", "inc/public", "-I", "inc/private", "-I", "."]
+    diagnostics = {}
+    for src in ("src/error.c", "src/auxil.c", "src/kkt.c", "src/csc_utils.c", "qc_mpc_workspace.c"):
+        res = subprocess.run(
+            [gcc, *GCC_FLAGS, *inc, "-c", src, "-o", "/dev/null"],
+            cwd=folder,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        assert res.returncode != 0, src
+        diagnostics[src] = res.stderr.count("error:")
+    assert diagnostics == {
+        "src/error.c": 6,
+        "src/auxil.c": 1,
+        "src/kkt.c": 2,
+        "src/csc_utils.c": 3,
+        "qc_mpc_workspace.c": 3,
+    }
+    assert {p.path for p in OSQP_PATCHES} == {
+        "src/error.c",
+        "src/auxil.c",
+        "src/kkt.c",
+        "src/csc_utils.c",
+    }
+    kkt = folder / "src" / "kkt.c"
+    kkt.write_text(kkt.read_text(encoding="utf-8").replace("param2_sc;}", "param2_sc; }"))
+    before = (folder / "src" / "error.c").read_text(encoding="utf-8")
+    with pytest.raises(ExportError, match=r"kkt\.c with the text to patch .*_kkt_shifts_param2"):
+        patch_osqp_sources(folder, "qc_mpc_")
+    assert (folder / "src" / "error.c").read_text(encoding="utf-8") == before  # nothing written
+    ws = folder / "qc_mpc_workspace.c"
+    ws.write_text(ws.read_text(encoding="utf-8").replace("  -1,\n};", "  -1,\n  0,\n};", 1))
+    with pytest.raises(ExportError, match=r"qc_mpc_workspace\.c without the expected initialiser"):
+        patch_osqp_sources(folder, "qc_mpc_")
+
+
+def test_patched_strict_build_equals_the_unpatched_one_bit_for_bit(mpc, records, replays, tmp_path):
+    """OSQP's sources as emitted, compiled with the weaker flags they pass, give every
+    output of the patched strict build, bit for bit, on both records (float64)."""
+    ctrl, module = mpc
+    ref = compile_mpc(ctrl, "qc_mpc", patch_osqp=False)
+    assert "-Wall" not in UNPATCHED_OSQP_FLAGS
+    ref_out = c_replays(ref, records)
+    assert module.program.precision == "float64"
+    for road in ROADS:
+        for name, got in replays[road].items():
+            want = ref_out[road][name]
+            assert got.dtype == want.dtype and got.shape == want.shape, (road, name)
+            assert got.tobytes() == want.tobytes(), (road, name)
+    # the two builds' sources differ by the patches alone (and OSQP's time stamps)
+    emitted = tmp_path / "osqp"
+    shutil.copytree(ref.folder / "osqp", emitted)
+    assert len(patch_osqp_sources(emitted, "qc_mpc_")) == len(OSQP_PATCHES) + 3
+    files = sorted(f.relative_to(emitted) for f in emitted.rglob("*") if f.is_file())
+    assert files == sorted(
+        f.relative_to(module.folder / "osqp")
+        for f in (module.folder / "osqp").rglob("*")
+        if f.is_file()
+    )
+
+    def text(path):
+        return re.sub(r"autogenerated by OSQP on .*", "", path.read_text(encoding="utf-8"))
+
+    for f in files:
+        assert text(emitted / f) == text(module.folder / "osqp" / f), f
