@@ -33,12 +33,21 @@ from design.export.harness import (
     find_gcc,
     record_observations,
 )
-from design.export.mpc import OSQP_FLAGS, compile_mpc, mpc_program
+from design.export.mpc import (
+    OSQP_FLAGS,
+    OSQP_PATCHES,
+    UNPATCHED_OSQP_FLAGS,
+    compile_mpc,
+    mpc_program,
+    patch_osqp_sources,
+)
 from design.export.qp_mpc import qp_mpc_program
 
 __all__ = [
     "EXPORTABLE",
     "OSQP_FLAGS",
+    "OSQP_PATCHES",
+    "UNPATCHED_OSQP_FLAGS",
     "CController",
     "CModule",
     "CProgram",
@@ -53,6 +62,7 @@ __all__ = [
     "find_gcc",
     "full_vehicle_program",
     "mpc_program",
+    "patch_osqp_sources",
     "qp_mpc_program",
     "quarter_car_program",
     "record_observations",
