@@ -39,9 +39,9 @@ emits it, raises :class:`~design.export.codegen.ExportError` (an OSQP upgrade ca
 skip a fix). ``compile_mpc(..., patch_osqp=False)`` builds OSQP's sources as emitted
 with :data:`UNPATCHED_OSQP_FLAGS` (the strictest they pass), the reference the tests
 compare the patched build against, bit for bit.
-:mod:`design.export.qp_mpc` is the
-self-contained export (no OSQP, caller-owned state, the strict flags, float32 too),
-the one ``workbench export`` writes.
+
+:mod:`design.export.qp_mpc` is the self-contained export (no OSQP, caller-owned state,
+float32 too), the one ``workbench export`` writes.
 """
 
 from __future__ import annotations
