@@ -1035,10 +1035,11 @@ def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
     """``(cell indices, results)`` of each chunk as it finishes."""
     cells = sweep.cells
     if client is None and sweep.kind in BATCHED_KINDS and len(chunks) > 1:
-        # A pipeline of two chunks: one chunk's compiled loop runs (one at a time, under
-        # _LOOP_LOCK, its chunks on the process's cores) while the next one's cells, controllers and roads
-        # are built and the last one's metrics computed (JAX releases the GIL in the
-        # loop). Each chunk computes exactly what it computes alone.
+        # A pipeline of two chunks: one chunk's compiled loops run (one batch at a time,
+        # under _LOOP_LOCK, on the process's cores) while the next one's cells,
+        # controllers and roads are built and the last one's metrics computed (JAX
+        # releases the GIL in the loop). Each chunk computes exactly what it computes
+        # alone.
         pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sweep-chunk")
 
         def submit(idx):
