@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import itertools
 import json
 import os
 import re
@@ -88,18 +89,33 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+_TMP_NUMBERS = itertools.count()
+_NEW_FILE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+
+
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write to a temporary name in the same folder, then rename over ``path``."""
+    """Write to a temporary name in the same folder, then rename over ``path``.
+
+    The temporary file ``.NAME.PID-N`` is created exclusively with mode 0666, which the
+    umask reduces as for any other file of the user (a sweep writes thousands of cell
+    files, so this avoids ``tempfile``'s private file and the ``chmod`` after it).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    data = text.encode("utf-8")
+    while True:
+        tmp = path.parent / f".{path.name}.{os.getpid()}-{next(_TMP_NUMBERS)}"
+        try:
+            fd = os.open(tmp, _NEW_FILE, 0o666)
+            break
+        except FileExistsError:  # a leftover of an earlier process with this id
+            continue
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        _apply_umask(Path(tmp), 0o666)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
 
 

@@ -706,7 +706,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
         make_roads,
         reduction_metrics,
     )
-    from workbench.batch import Batched, run_batch
+    from workbench.batch import Batched, run_batch, take_rows
     from workbench.host import is_traceable
     from workbench.quarter_car import QuarterCar
     from workbench.roads import SampledRoad
@@ -777,7 +777,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
                 plant,
                 _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
                 _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
-                Batched(SampledRoad(jax.numpy.asarray(values[np.asarray(members)]), dt), 0),
+                Batched(SampledRoad(take_rows(values, members), dt), 0),
                 duration_s=float(duration),
                 control_rate_hz=float(rate),
                 integration_rate_hz=float(rate) * substeps,

@@ -158,3 +158,14 @@ def test_threaded_chunks_equal_the_one_program_bit_for_bit():
     with pytest.raises(ParameterError, match=r"n = 0 must be a whole number >= 1"):
         with batch_threads(0):
             pass
+
+
+def test_take_rows_gives_the_rows_numpy_takes():
+    from workbench.batch import take_rows
+
+    values = np.arange(5 * 7, dtype=float).reshape(5, 7) / 3.0
+    out = take_rows(values, [4, 0, 0, 2])
+    assert isinstance(out, jax.Array) and out.dtype == values.dtype
+    np.testing.assert_array_equal(np.asarray(out), values[[4, 0, 0, 2]])
+    values[0] = -1.0  # the result is a copy, not a view of the input
+    assert float(out[1, 0]) == 0.0

@@ -52,6 +52,7 @@ __all__ = [
     "run_batch",
     "stack_controllers",
     "stack_trees",
+    "take_rows",
 ]
 
 
@@ -117,6 +118,16 @@ _MAY_ALIAS = "may_alias" in inspect.signature(jax.device_put).parameters
 def _to_jax(buf: np.ndarray) -> jax.Array:
     # The buffer is ours alone from here on, so the array may share its memory.
     return jax.device_put(buf, may_alias=True) if _MAY_ALIAS else jnp.asarray(buf)
+
+
+def take_rows(values: np.ndarray, rows: Sequence[int] | np.ndarray) -> jax.Array:
+    """``values[rows]`` as a JAX array on the CPU, copied once (into a buffer that JAX
+    takes without a second copy); the values of ``jnp.asarray(values[rows])``."""
+    values = np.asarray(values)
+    rows = np.asarray(rows, dtype=np.intp)
+    buf = _host_buffer((rows.size, *values.shape[1:]), values.dtype)
+    np.take(values, rows, axis=0, out=buf)
+    return _to_jax(buf)
 
 
 def _stack_leaf(xs: list) -> jax.Array:
