@@ -152,7 +152,16 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per cell")
     ap.add_argument("--runs-per-chunk", type=int, default=256)
     ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument(
+        "--keep-freed-memory",
+        action="store_true",
+        help="keep freed memory mapped (workbench.batch.keep_freed_memory, as the CLI does)",
+    )
     args = ap.parse_args()
+    if args.keep_freed_memory:
+        from workbench.batch import keep_freed_memory
+
+        print(f"# keep_freed_memory(): {keep_freed_memory()}")
 
     from experiments.sweep import load_sweep, plan_chunks, run_chunk, run_sweep
 

@@ -260,8 +260,17 @@ def main() -> None:
     ap.add_argument("--float32", action="store_true", help="also compare float32 and float64")
     ap.add_argument("--seeds", type=int, default=64, help="road seeds of the float32 check")
     ap.add_argument("--float-child", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--keep-freed-memory",
+        action="store_true",
+        help="keep freed memory mapped (workbench.batch.keep_freed_memory, as the CLI does)",
+    )
     args = ap.parse_args()
     sys.stdout.reconfigure(line_buffering=True)
+    if args.keep_freed_memory:
+        from workbench.batch import keep_freed_memory
+
+        print(f"# keep_freed_memory(): {keep_freed_memory()}")
     if args.float_child:
         _float_child(args.float_child)
         return

@@ -407,6 +407,12 @@ def main(argv: list[str] | None = None) -> int:
 
             # The workbench's references and calibrations are float64 throughout.
             jax.config.update("jax_enable_x64", True)
+        if args.command in ("run", "reproduce", "sweep"):
+            from workbench.batch import keep_freed_memory
+
+            # A simulating command owns its process: batched calls reuse freed memory
+            # instead of faulting fresh pages in on every call (docs/scaling.md).
+            keep_freed_memory()
         # Bars on a terminal unless --quiet; inner stages (tuning steps, fits) too.
         with showing(not getattr(args, "quiet", False)):
             if args.command == "run":

@@ -1028,7 +1028,13 @@ def _local_cluster(workers: int):
         dashboard_address=None,
         silence_logs=50,
     )
-    return cluster, Client(cluster, set_as_default=False)
+    client = Client(cluster, set_as_default=False)
+    from workbench.batch import keep_freed_memory
+
+    # The workers are this sweep's own processes: they keep freed memory mapped, as the
+    # workbench commands do (a cluster given by --scheduler is left as it is).
+    client.run(keep_freed_memory)
+    return cluster, client
 
 
 def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:

@@ -169,3 +169,16 @@ def test_take_rows_gives_the_rows_numpy_takes():
     np.testing.assert_array_equal(np.asarray(out), values[[4, 0, 0, 2]])
     values[0] = -1.0  # the result is a copy, not a view of the input
     assert float(out[1, 0]) == 0.0
+
+
+def test_keep_freed_memory_takes_glibcs_settings():
+    """In a child process (the setting is the process's): glibc accepts both thresholds."""
+    import platform
+    import subprocess
+    import sys
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("keep_freed_memory sets glibc's mallopt; this C library is not glibc")
+    code = "from workbench.batch import keep_freed_memory; print(keep_freed_memory())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "True"

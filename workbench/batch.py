@@ -49,6 +49,7 @@ __all__ = [
     "auto_chunk_size",
     "batch_threads",
     "default_threads",
+    "keep_freed_memory",
     "run_batch",
     "stack_controllers",
     "stack_trees",
@@ -335,6 +336,43 @@ def default_threads() -> int:
         return max(len(os.sched_getaffinity(0)), 1)
     except (AttributeError, OSError):
         return max(os.cpu_count() or 1, 1)
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+_KEEP_BYTES = 1 << 30
+
+
+def keep_freed_memory() -> bool:
+    """Keep freed host memory mapped in this process for reuse (glibc only).
+
+    A batched call writes its trajectory and XLA's temporaries into fresh memory, and
+    glibc gives blocks above its mmap threshold (at most 32 MB unless set) back to the
+    system when they are freed, so every call pays the page faults of mapping them
+    again (about 0.8 s of system time for 1024 quarter-car runs of 20 s,
+    docs/scaling.md). This raises glibc's mmap and trim thresholds (``mallopt``) to
+    1 GiB: freed blocks stay mapped and the process keeps its peak memory. The
+    ``workbench`` commands that simulate call it; a script may. The numbers of a run
+    do not depend on it.
+
+    Returns
+    -------
+    bool
+        Whether glibc took both settings (``False`` off glibc: nothing changed).
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        mallopt = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, 2 * _KEEP_BYTES - 1)
+    )
 
 
 def _is_traced(tree) -> bool:
