@@ -16,6 +16,7 @@ other kind through its registered runner, one cell at a time.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import hashlib
@@ -822,45 +823,34 @@ def run_chunk(
     import jax
 
     import workbench  # noqa: F401  (sets XLA's flags before JAX starts)
-    from experiments.registry import load_kinds
+    from experiments.registry import load_kinds, sweep_hooks
+    from workbench.batch import batch_threads
+    from workbench.simulate import SimulationDiverged
 
     jax.config.update("jax_enable_x64", True)
     load_kinds()  # a Dask worker process has not imported the kinds yet
-    if threads is None:
-        return _run_chunk(kind, source, cfgs)
-    from workbench.batch import batch_threads
-
-    with batch_threads(threads):
-        return _run_chunk(kind, source, cfgs)
-
-
-def _run_chunk(
-    kind: str, source: str, cfgs: list[dict]
-) -> list[tuple[dict[str, float] | CellFailed, float]]:
-    from experiments.registry import sweep_hooks
-    from workbench.simulate import SimulationDiverged
-
-    t0 = time.perf_counter()
-    batched = sweep_hooks(kind).run_chunk
-    if kind in BATCHED_KINDS:
-        batched = _batched_quarter_car
-    if batched is not None:
-        try:
-            rows = batched(cfgs, source)
-        except SimulationDiverged:
-            rows = None  # each cell on its own below, to tell which diverged
-        if rows is not None:
-            wall = (time.perf_counter() - t0) / len(cfgs)
-            return [(r, wall) for r in rows]
-    out: list[tuple[dict[str, float] | CellFailed, float]] = []
-    for cfg in cfgs:
-        t1 = time.perf_counter()
-        try:
-            res: dict[str, float] | CellFailed = run_cell(kind, cfg, source)
-        except SimulationDiverged as exc:
-            res = CellFailed(str(exc))
-        out.append((res, time.perf_counter() - t1))
-    return out
+    with contextlib.nullcontext() if threads is None else batch_threads(threads):
+        t0 = time.perf_counter()
+        batched = sweep_hooks(kind).run_chunk
+        if kind in BATCHED_KINDS:
+            batched = _batched_quarter_car
+        if batched is not None:
+            try:
+                rows = batched(cfgs, source)
+            except SimulationDiverged:
+                rows = None  # each cell on its own below, to tell which diverged
+            if rows is not None:
+                wall = (time.perf_counter() - t0) / len(cfgs)
+                return [(r, wall) for r in rows]
+        out: list[tuple[dict[str, float] | CellFailed, float]] = []
+        for cfg in cfgs:
+            t1 = time.perf_counter()
+            try:
+                res: dict[str, float] | CellFailed = run_cell(kind, cfg, source)
+            except SimulationDiverged as exc:
+                res = CellFailed(str(exc))
+            out.append((res, time.perf_counter() - t1))
+        return out
 
 
 # ------------------------------------------------------------------------------ storage

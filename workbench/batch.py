@@ -262,6 +262,13 @@ def _split_batched(values, axes):
     return treedef, flat_axes, mapped, rest
 
 
+def _padded(rows, v, size: int):
+    """``rows`` (of ``v``) padded to ``size`` with copies of run 0 of ``v``."""
+    if rows.shape[0] == size:
+        return rows
+    return jnp.concatenate([rows, jnp.broadcast_to(v[:1], (size - rows.shape[0], *v.shape[1:]))])
+
+
 def _chunked(plant, values, axes, setup, n: int, chunk: int):
     """:func:`_vmapped` over chunks of ``chunk`` runs, one after the other (``lax.map``).
 
@@ -272,12 +279,9 @@ def _chunked(plant, values, axes, setup, n: int, chunk: int):
     ``vmap``; only the rounding of fused multiply-adds may differ (about 1e-14).
     """
     n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
 
     def to_chunks(v):
-        if pad:
-            v = jnp.concatenate([v, jnp.broadcast_to(v[:1], (pad, *v.shape[1:]))])
-        return v.reshape(n_chunks, chunk, *v.shape[1:])
+        return _padded(v, v, n_chunks * chunk).reshape(n_chunks, chunk, *v.shape[1:])
 
     treedef, flat_axes, mapped, rest = _split_batched(values, axes)
     mapped = jax.tree_util.tree_map(to_chunks, mapped)
@@ -394,13 +398,7 @@ def _threaded(plant, values, axes, setup, n: int, chunk: int, threads: int):
     def chunk_values(i):
         lo, hi = i * chunk, min((i + 1) * chunk, n)
 
-        def part(v):
-            p = v[lo:hi]
-            if hi - lo < chunk:  # the last chunk: padded with copies of run 0
-                p = jnp.concatenate([p, jnp.broadcast_to(v[:1], (chunk - (hi - lo), *v.shape[1:]))])
-            return p
-
-        m = jax.tree_util.tree_map(part, mapped)
+        m = jax.tree_util.tree_map(lambda v: _padded(v[lo:hi], v, chunk), mapped)
         subs = [
             r if ax is None else eqx.combine(mi, r)
             for ax, mi, r in zip(flat_axes, m, rest, strict=True)
