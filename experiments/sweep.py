@@ -57,6 +57,7 @@ __all__ = [
     "read_cell",
     "run_cell",
     "run_chunk",
+    "run_roads",
     "run_sweep",
     "sweep_experiment",
     "write_cells_csv",
@@ -177,6 +178,18 @@ def _walk(data: dict, key: str, source: str, create: bool) -> tuple[Any, str]:
     if not isinstance(node, dict):
         raise ConfigError(f"{source}: sweep axis {key!r}: {'.'.join(parts[:-1])!r} is not a table")
     return node, parts[-1]
+
+
+def _plain_copy(obj: Any) -> Any:
+    """A deep copy of parsed TOML or a validated config (tables, arrays and scalars);
+    ``copy.deepcopy`` for anything else."""
+    if isinstance(obj, dict):
+        return {k: _plain_copy(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_plain_copy(v) for v in obj]
+    if obj is None or isinstance(obj, str | int | float):
+        return obj
+    return copy.deepcopy(obj)
 
 
 def _set(data: dict, key: str, value: Any, source: str) -> None:
@@ -390,7 +403,7 @@ def load_sweep(path: str | Path) -> Sweep:
     if not layout and seeds is None:
         raise ConfigError(f"{source}: key 'sweep' names no axis (grid, zip, cases, random, seeds)")
 
-    base = parse_data(copy.deepcopy(data), source, path.stem)
+    base = parse_data(_plain_copy(data), source, path.stem)
     wrap_seed = False
     if seeds is not None:
         try:
@@ -406,6 +419,14 @@ def load_sweep(path: str | Path) -> Sweep:
     seed_list = seeds or [None]
     cells = []
     seen_keys: dict[str, int] = {}
+    # A cell that differs from a validated one only in its seed is that config with the
+    # seed key's validated value (a seed is checked on its own: a non-negative integer).
+    # Every seed is validated in full with the first combination of the other axes, and
+    # every combination with the first seed; when a seed's config is not the first
+    # seed's with the seed key swapped there, every cell is validated in full.
+    first_seed: dict[tuple, dict] = {}  # combination -> its validated first-seed config
+    seed_value: dict[Any, Any] = {}  # seed -> validated value at the seed key
+    derive = seeds is not None and len(seeds) > 1
     for g, z, (case, sets), draw, seed in itertools.product(
         grid_combos, zip_combos, case_list, draw_list, seed_list
     ):
@@ -422,15 +443,28 @@ def load_sweep(path: str | Path) -> Sweep:
             axes[k] = overrides[k] = v
         if seed is not None:
             overrides[seed_key] = [seed] if wrap_seed else seed
-        resolved = copy.deepcopy(data)
         index = len(cells)
-        try:
-            for k, v in overrides.items():
-                _set(resolved, k, v, source)
-            cfg = parse_data(resolved, source, path.stem)
-        except ConfigError as exc:
-            raise ConfigError(f"{exc} (sweep cell {index}: {_describe(overrides)})") from exc
-        cfg["name"] = name
+        combo = (g, z, case, tuple(sorted(draw.items())))
+        if derive and combo in first_seed and seed in seed_value:
+            cfg = _plain_copy(first_seed[combo])
+            _set(cfg, seed_key, _plain_copy(seed_value[seed]), source)
+        else:
+            resolved = _plain_copy(data)
+            try:
+                for k, v in overrides.items():
+                    _set(resolved, k, v, source)
+                cfg = parse_data(resolved, source, path.stem)
+            except ConfigError as exc:
+                raise ConfigError(f"{exc} (sweep cell {index}: {_describe(overrides)})") from exc
+            cfg["name"] = name
+            if derive:
+                if combo not in first_seed:
+                    first_seed[combo] = cfg
+                if seed not in seed_value:
+                    seed_value[seed] = _get(cfg, seed_key, source)
+                    swapped = _plain_copy(first_seed[combo])
+                    _set(swapped, seed_key, _plain_copy(seed_value[seed]), source)
+                    derive = swapped == cfg
         # Labels that do not change what a cell computes stay out of its key.
         physics = {k: v for k, v in cfg.items() if k not in _LABEL_KEYS}
         key = hashlib.sha256((_canonical(physics) + code_version()).encode()).hexdigest()[:20]
@@ -648,11 +682,45 @@ def cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray,
         return _cached_roads(road_tables, seeds)
 
 
-def _cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray, float]:
-    keys = [
+def _road_keys(road_tables: list[dict], seeds: list[int]) -> list[str]:
+    return [
         _canonical({k: v for k, v in r.items() if k != "seeds"}) + f"|seed={int(s)}"
         for r, s in zip(road_tables, seeds, strict=True)
     ]
+
+
+# The JAX arrays of the last few runs' road sequences: the chunks of a paired sweep
+# repeat one sequence (every chunk runs the same seeds), so its roads go to JAX once.
+_RUN_ROADS: OrderedDict[tuple[str, ...], Any] = OrderedDict()
+RUN_ROAD_SETS = 2
+
+
+def run_roads(road_tables: list[dict], seeds: list[int]):
+    """The roads of :func:`cached_roads` as one JAX array ``(runs, samples)`` (and
+    ``dt``), the same sequence of roads given back as the same array (immutable)."""
+    from workbench.batch import take_rows
+
+    keys = tuple(_road_keys(road_tables, seeds))
+    with _ROAD_LOCK:
+        hit = _RUN_ROADS.get(keys)
+        if hit is not None:
+            _RUN_ROADS.move_to_end(keys)
+            return hit
+        first: dict[str, int] = {}
+        for j, k in enumerate(keys):
+            first.setdefault(k, j)
+        distinct = list(first.values())
+        table, dt = _cached_roads([road_tables[j] for j in distinct], [seeds[j] for j in distinct])
+        row = {k: i for i, k in enumerate(first)}
+        out = (take_rows(table, [row[k] for k in keys]), dt)
+        _RUN_ROADS[keys] = out
+        while len(_RUN_ROADS) > RUN_ROAD_SETS:
+            _RUN_ROADS.popitem(last=False)
+        return out
+
+
+def _cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray, float]:
+    keys = _road_keys(road_tables, seeds)
     dt = 1.0 / road_tables[0]["sample_rate_hz"]  # as batched_roads: the tables share it
     missing: dict[str, int] = {}
     for j, k in enumerate(keys):
@@ -759,9 +827,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
                 label = f"cell {ci}, controller {c['name']!r}, road seed {seed}"
                 runs.append((ci, c["name"], params, ctrl, cfg["road"], seed, label))
     white = all(r[4]["method"] == "white_noise" for r in runs)
-    if white:
-        values, dt = cached_roads([r[4] for r in runs], [r[5] for r in runs])
-    else:
+    if not white:
         rows = [make_roads(r[4], [r[5]]) for r in runs]
         values, dt = jax.numpy.concatenate([r.values for r in rows]), rows[0].dt
     groups: dict[Any, list[int]] = {}
@@ -770,6 +836,12 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
         sig = (jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(ctrl), state)
         groups.setdefault(sig, []).append(j)
     per: list[dict[str, dict[str, list[float]]]] = [{} for _ in cfgs]
+
+    def group_roads(members):
+        if white:
+            return run_roads([runs[j][4] for j in members], [runs[j][5] for j in members])
+        return take_rows(values, members), dt
+
     for (_, _, state), members in groups.items():
         ps = [runs[j][2] for j in members]
         cs = [runs[j][3] for j in members]
@@ -778,7 +850,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
                 plant,
                 _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
                 _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
-                Batched(SampledRoad(take_rows(values, members), dt), 0),
+                Batched(SampledRoad(*group_roads(members)), 0),
                 duration_s=float(duration),
                 control_rate_hz=float(rate),
                 integration_rate_hz=float(rate) * substeps,

@@ -182,3 +182,54 @@ def test_keep_freed_memory_takes_glibcs_settings():
     code = "from workbench.batch import keep_freed_memory; print(keep_freed_memory())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip().splitlines()[-1] == "True"
+
+
+_REUSE_CHILD = """
+import resource
+import jax
+import numpy as np
+jax.config.update("jax_enable_x64", True)
+from workbench.batch import keep_freed_memory, run_batch
+from workbench.controllers import SkyHook
+from workbench.quarter_car import CALIBRATED, QuarterCar
+from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
+
+keys = jax.random.split(jax.random.PRNGKey(0), 256)
+roads = [iso8608_white_noise(k, iso8608_gd("B"), kmh_to_ms(20.0), 2.0, 5e-4) for k in keys]
+
+def call():
+    out = run_batch(QuarterCar(), CALIBRATED, SkyHook(), roads, duration_s=2.0,
+                    chunk_size=32, threads=2)
+    return [np.asarray(v) for v in jax.tree_util.tree_leaves(jax.block_until_ready(out))]
+
+before = call()
+assert keep_freed_memory()
+for _ in range(2):
+    call()
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+after = call()
+faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+same = all(np.array_equal(a, b) for a, b in zip(before, after, strict=True))
+print(same, faults, sum(v.nbytes for v in after) // 4096)
+"""
+
+
+def test_kept_memory_is_reused_by_the_threaded_chunks():
+    """In a child process: with freed memory kept, a threaded call maps (almost) no fresh
+    pages once warm, and gives the numbers of the call before the setting bit for bit.
+
+    Reference: the 7200 pages of the call's outputs (256 runs of 2 s); measured with
+    glibc 2.36: about 250 faults a warm call with the setting, 5000-8000 without it (the
+    chunk threads' heaps unmapped and mapped again)."""
+    import platform
+    import subprocess
+    import sys
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("keep_freed_memory sets glibc's mallopt; this C library is not glibc")
+    out = subprocess.run(
+        [sys.executable, "-c", _REUSE_CHILD], capture_output=True, text=True, check=True
+    )
+    same, faults, pages = out.stdout.split()
+    assert same == "True"
+    assert int(faults) < 0.25 * int(pages), (faults, pages)

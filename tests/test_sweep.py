@@ -124,6 +124,62 @@ seed = 7
     assert [x.key for x in again.cells] == [x.key for x in sw.cells]
 
 
+def _validated_alone(sw, path, data_patch=None):
+    """Each cell's config validated on its own: the file's tables with the cell's axis
+    values and seed set, through the kind's schema (experiments.cli.parse_data)."""
+    import copy
+    import tomllib
+
+    from experiments.cli import parse_data
+
+    data = tomllib.loads(Path(path).read_text())
+    data.pop("sweep")
+    out = []
+    for c in sw.cells:
+        resolved = copy.deepcopy(data)
+        for key, value in [*c.axes.items(), ("road.seeds", [c.seed])]:
+            table = resolved
+            *parts, last = key.split(".")
+            for part in parts:
+                table = (
+                    next(t for t in table if t["name"] == part)
+                    if isinstance(table, list)
+                    else table[part]
+                )
+            table[last] = value
+        cfg = parse_data(resolved, str(path), Path(path).stem)
+        cfg["name"] = sw.name
+        out.append(cfg)
+    return out
+
+
+def test_every_cell_is_its_config_validated_alone(tmp_path, monkeypatch):
+    """The cells of other seeds are not validated again but derived (docs/sweeps.md);
+    they must equal a validation of each cell alone, and a schema under which a seed's
+    config depends on another key must fall back to validating every cell."""
+    import experiments.cli
+
+    path = _write(tmp_path, SMALL)
+    sw = load_sweep(path)
+    assert [c.cfg for c in sw.cells] == _validated_alone(sw, path)
+
+    original = experiments.cli.parse_data
+
+    def seed_dependent(data, source, stem):
+        cfg = original(data, source, stem)
+        # a made-up rule: the duration depends on both the seed and the speed
+        cfg["road"]["duration_s"] += cfg["road"]["seeds"][0] * cfg["road"]["speed_kmh"]
+        return cfg
+
+    monkeypatch.setattr(experiments.cli, "parse_data", seed_dependent)
+    sw = load_sweep(path)
+    durations = {
+        (c.cfg["road"]["speed_kmh"], c.seed): c.cfg["road"]["duration_s"] for c in sw.cells
+    }
+    assert durations == {(10.0, 3): 31.0, (10.0, 4): 41.0, (20.0, 3): 61.0, (20.0, 4): 81.0}
+    assert [c.cfg for c in sw.cells] == _validated_alone(sw, path)
+
+
 def test_batched_roads_equal_make_roads():
     road = {
         "profile": "iso8608",
@@ -383,8 +439,15 @@ def test_cached_roads_draw_each_road_once_and_equal_a_batched_draw():
         sweep_mod.batched_roads = counting
         values, dt2 = sweep_mod.cached_roads(tables, seeds)
         again, _ = sweep_mod.cached_roads(tables[:2], seeds[:2])
+        # the runs' roads as one JAX array: the same sequence gives the same array back
+        runs, dt3 = sweep_mod.run_roads(tables, seeds)
+        runs_again, _ = sweep_mod.run_roads(list(tables), list(seeds))
+        fewer, _ = sweep_mod.run_roads(tables[1:], seeds[1:])
     finally:
         sweep_mod.batched_roads = original
-    assert calls == [4] and dt2 == dt  # four distinct (table, seed) pairs, each drawn once
+    assert calls == [4] and dt2 == dt == dt3  # four distinct (table, seed) pairs, each drawn once
     np.testing.assert_array_equal(values, np.asarray(direct))
     np.testing.assert_array_equal(again, np.asarray(direct)[:2])
+    np.testing.assert_array_equal(np.asarray(runs), np.asarray(direct))
+    np.testing.assert_array_equal(np.asarray(fewer), np.asarray(direct)[1:])
+    assert runs_again is runs and fewer is not runs

@@ -16,6 +16,7 @@ import inspect
 import math
 import os
 import re
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
@@ -344,6 +345,36 @@ def default_threads() -> int:
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
 _KEEP_BYTES = 1 << 30
+_KEEPING = False  # keep_freed_memory() took effect in this process
+
+
+class _ChunkThreads:
+    """The threads that run the chunks of :func:`_threaded`: one pool per thread count,
+    kept up between calls (so that their heaps and last outputs stay, see
+    :func:`keep_freed_memory`) and made afresh after a fork (a forked child has none of
+    its parent's threads)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pools: dict[int, ThreadPoolExecutor] = {}
+        self._pid = os.getpid()
+
+    def get(self, workers: int) -> ThreadPoolExecutor:
+        with self._lock:
+            if self._pid != os.getpid():
+                self._pools, self._pid = {}, os.getpid()
+            pool = self._pools.get(workers)
+            if pool is None:
+                pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="run-batch")
+                self._pools[workers] = pool
+            return pool
+
+
+_CHUNK_THREADS = _ChunkThreads()
+# With freed memory kept, each thread's last chunk outputs: its glibc heap then never
+# falls empty, so the next chunk's outputs reuse mapped pages instead of faulting in
+# fresh ones (keep_freed_memory).
+_LAST_CHUNK = threading.local()
 
 
 def keep_freed_memory() -> bool:
@@ -354,9 +385,14 @@ def keep_freed_memory() -> bool:
     system when they are freed, so every call pays the page faults of mapping them
     again (about 0.8 s of system time for 1024 quarter-car runs of 20 s,
     docs/scaling.md). This raises glibc's mmap and trim thresholds (``mallopt``) to
-    1 GiB: freed blocks stay mapped and the process keeps its peak memory. The
-    ``workbench`` commands that simulate call it; a script may. The numbers of a run
-    do not depend on it.
+    1 GiB: freed blocks stay mapped and the process keeps its peak memory. A thread
+    other than the main one allocates from its own glibc arena, whose heaps are
+    unmapped whenever they fall empty whatever the thresholds; so from then on each
+    thread that runs chunks of :func:`run_batch` also keeps its last chunk's outputs
+    (at most one chunk per thread, e.g. 74 MB for 64 quarter-car runs of 20 s) until
+    its next chunk, and those threads stay up between calls. The ``workbench``
+    commands that simulate call it; a script may. The numbers of a run do not depend
+    on it.
 
     Returns
     -------
@@ -374,9 +410,12 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES)) and bool(
+    kept = bool(mallopt(_M_MMAP_THRESHOLD, _KEEP_BYTES)) and bool(
         mallopt(_M_TRIM_THRESHOLD, 2 * _KEEP_BYTES - 1)
     )
+    global _KEEPING
+    _KEEPING = _KEEPING or kept
+    return kept
 
 
 def _is_traced(tree) -> bool:
@@ -414,15 +453,16 @@ def _threaded(plant, values, axes, setup, n: int, chunk: int, threads: int):
         out = _one_chunk(plant, chunk_values(i), axes, setup, chunk)
         for buf, leaf in zip(bufs, jax.tree_util.tree_leaves(out), strict=True):
             np.copyto(buf[lo:hi], np.asarray(leaf)[: hi - lo])
+        # Released when this thread's next chunk has its own outputs (see _LAST_CHUNK).
+        _LAST_CHUNK.out = out if _KEEPING else None
 
     workers = max(1, min(threads, n_chunks))
     if workers == 1:
         for i in range(n_chunks):
             work(i)
     else:
-        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="run-batch") as pool:
-            for _ in pool.map(work, range(n_chunks)):
-                pass
+        for _ in _CHUNK_THREADS.get(workers).map(work, range(n_chunks)):
+            pass
     return jax.tree_util.tree_unflatten(out_def, [_to_jax(b) for b in bufs])
 
 
