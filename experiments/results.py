@@ -98,30 +98,40 @@ def atomic_write_text(path: Path, text: str) -> None:
 
     The temporary file ``.NAME.PID-N`` is created exclusively with mode 0666, which the
     umask reduces as for any other file of the user (a sweep writes thousands of cell
-    files, so this avoids ``tempfile``'s private file and the ``chmod`` after it).
+    files, so this avoids ``tempfile``'s private file and the ``chmod`` after it). The
+    folder is made when it is missing.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    folder, name = os.path.split(os.fspath(path))
     data = text.encode("utf-8")
+    pid = os.getpid()
     while True:
-        tmp = path.parent / f".{path.name}.{os.getpid()}-{next(_TMP_NUMBERS)}"
+        tmp = os.path.join(folder, f".{name}.{pid}-{next(_TMP_NUMBERS)}")
         try:
             fd = os.open(tmp, _NEW_FILE, 0o666)
             break
         except FileExistsError:  # a leftover of an earlier process with this id
             continue
+        except FileNotFoundError:
+            if not folder or os.path.isdir(folder):
+                raise
+            os.makedirs(folder, exist_ok=True)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
         raise
 
 
-def write_json(path: Path, obj: Any) -> None:
-    """Atomic JSON write with numpy/JAX scalars converted."""
-    atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, sort_keys=False) + "\n")
+def write_json(path: Path, obj: Any, *, indent: int | None = 2) -> None:
+    """Atomic JSON write with numpy/JAX scalars converted (``indent=None``: one line)."""
+    atomic_write_text(path, json.dumps(_jsonable(obj), indent=indent, sort_keys=False) + "\n")
 
 
 def staging_dir(parent: Path, name: str) -> Path:

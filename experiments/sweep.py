@@ -1240,7 +1240,9 @@ def run_sweep(
                     if isinstance(metrics, CellFailed):
                         rec["error"] = metrics.message
                     records[c.key] = rec
-                    pending.append(writer.submit(write_json, cdir / f"{c.key}.json", rec))
+                    pending.append(
+                        writer.submit(write_json, cdir / f"{c.key}.json", rec, indent=None)
+                    )
                 done += new
                 bar.update(new)
                 if on_chunk is not None:

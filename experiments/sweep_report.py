@@ -103,7 +103,9 @@ def _shown(metrics: list[str]) -> list[str]:
     return metrics[:MAX_PLOTTED_METRICS]
 
 
-def _plots(folder: Path, manifest: dict, cells: list[dict], metrics: list[str]) -> list[str]:
+def _plots(
+    folder: Path, manifest: dict, cells: list[dict], metrics: list[str], agg: list[dict]
+) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,7 +114,6 @@ def _plots(folder: Path, manifest: dict, cells: list[dict], metrics: list[str]) 
     layout = manifest["layout"]
     axes = list(layout)
     files: list[str] = []
-    agg = aggregate(cells, axes)
     shown = _shown(metrics)
     grid = [a for a in axes if layout[a] == "grid"]
     if len(axes) == 2 and len(grid) == 2:
@@ -214,7 +215,8 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
     unknown = [m for m in chosen or [] if m not in metrics] if cells else []
     if chosen:
         metrics = [m for m in chosen if m in metrics] + [m for m in metrics if m not in chosen]
-    files = _plots(folder, manifest, cells, metrics) if cells else []
+    agg = aggregate(cells, axes)
+    files = _plots(folder, manifest, cells, metrics, agg) if cells else []
     n_total = len(manifest["cells"])
     seeds = manifest.get("seeds")
     md = [
@@ -246,7 +248,6 @@ def write_report(folder: Path, records: dict[str, dict] | None = None) -> Path:
             seed = "" if c["seed"] is None else f", seed {c['seed']}"
             md.append(f"- cell {c['index']} ({where}{seed}): {c['error'].split(';')[0]}")
         md.append("")
-    agg = aggregate(cells, axes)
     shown = _shown(metrics)
     if agg and shown:
         head = [*axes, "n", *shown]
