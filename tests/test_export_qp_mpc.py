@@ -304,6 +304,41 @@ def test_full_vehicle_replay_matches_python():
         assert err <= tol, (precision, err)
 
 
+@pytest.mark.parametrize(
+    ("track", "angles"),
+    [("torture_pits", ("body_acc", "pitch_acc", "pitch")), ("opposite_sine", ("roll_acc", "roll"))],
+)
+def test_full_vehicle_closed_loop_on_float32_c(track, angles):
+    """Done-when 2 for (d) on the full vehicle: the float32 C QP-MPC (4 dampers, horizon
+    5) in the host loop against the Python QP-MPC (DAQP) there, 2 s of the track at its
+    Table 5 speed (10 km/h): RMS and peak of the motions the track excites (the pits are
+    symmetric, so they excite no roll; the opposite sine excites no heave or pitch),
+    suspension travel, tyre load and current within 0.5 %, no fallback."""
+    load_kinds()
+    cfg, src = parse_config(
+        Path(__file__).resolve().parents[1] / "experiments/road_torture_pits.toml"
+    )
+    veh, _ = build_full_vehicle(cfg, src)
+    plant = FullVehicle.for_params(veh)
+    road = four_wheel_road(make_track(track), float(veh.wheelbase), 10.0, 2.0, 5e-4)
+    weights = {"body_acc": 1.0, "pitch_acc": 1.0, "roll_acc": 1.0}
+    ctrl = qp_mpc(plant, veh, weights=weights, force_weight=1e-7, horizon=5, solver="daqp")
+    module = compile_program(qp_mpc_program(ctrl, "fv_qp_32", "float32"))
+    runs = {
+        name: simulate_host(plant, veh, c, road, 2.0, observer=FullStateObserver())
+        for name, c in (("c", CController(module, "full_vehicle")), ("py", ctrl))
+    }
+    assert runs["c"].stats["fallbacks"] == 0.0 and runs["py"].stats["fallbacks"] == 0.0
+    sig = {n: r.trajectory.signals for n, r in runs.items()}
+    assert np.ptp(np.asarray(sig["py"]["current"])) > 1.0  # the currents switch
+    for key in (*angles, "suspension_travel", "tyre_load", "current"):
+        for metric in (lambda v: np.sqrt(np.mean(v**2)), lambda v: np.max(np.abs(v))):
+            ref = float(metric(np.asarray(sig["py"][key])))
+            got = float(metric(np.asarray(sig["c"][key])))
+            assert ref > 1e-3, (key, ref)  # excited (SI: m/s^2, rad, m, N, A), not rounding
+            assert abs(got - ref) <= 5e-3 * ref, (key, got, ref)
+
+
 def test_a_jax_solver_table_exports_the_same_qp_with_its_set_update_limit(tmp_path):
     """``solver = "jax"`` (the twin, design.boxqp) runs the method the C runs: the export
     is the DAQP table's code with the twin's limit of set updates in place of the C's
