@@ -386,8 +386,8 @@ def keep_freed_memory() -> bool:
     again (about 0.8 s of system time for 1024 quarter-car runs of 20 s,
     docs/scaling.md). This raises glibc's mmap and trim thresholds (``mallopt``) to
     1 GiB: freed blocks stay mapped and the process keeps its peak memory. A thread
-    other than the main one allocates from its own glibc arena, whose heaps are
-    unmapped whenever they fall empty whatever the thresholds; so from then on each
+    other than the main one allocates from its own glibc arena, whose newest heap is
+    unmapped when it falls empty whatever the thresholds; so from then on each
     thread that runs chunks of :func:`run_batch` also keeps its last chunk's outputs
     (at most one chunk per thread, e.g. 74 MB for 64 quarter-car runs of 20 s) until
     its next chunk, and those threads stay up between calls. The ``workbench``
