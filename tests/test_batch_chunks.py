@@ -189,13 +189,14 @@ import resource
 import jax
 import numpy as np
 jax.config.update("jax_enable_x64", True)
-from workbench.batch import keep_freed_memory, run_batch
+from workbench.batch import Batched, keep_freed_memory, run_batch
 from workbench.controllers import SkyHook
 from workbench.quarter_car import CALIBRATED, QuarterCar
-from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
+from workbench.roads import SampledRoad, iso8608_gd, iso8608_white_noise, kmh_to_ms
 
-keys = jax.random.split(jax.random.PRNGKey(0), 256)
-roads = [iso8608_white_noise(k, iso8608_gd("B"), kmh_to_ms(20.0), 2.0, 5e-4) for k in keys]
+road = iso8608_white_noise(jax.random.PRNGKey(0), iso8608_gd("B"), kmh_to_ms(20.0), 2.0, 5e-4)
+# 256 runs (one road each, the same road: a memory test needs no other)
+roads = Batched(SampledRoad(np.tile(np.asarray(road.values), (256, 1)), road.dt), 0)
 
 def call():
     out = run_batch(QuarterCar(), CALIBRATED, SkyHook(), roads, duration_s=2.0,
@@ -219,7 +220,7 @@ def test_kept_memory_is_reused_by_the_threaded_chunks():
     pages once warm, and gives the numbers of the call before the setting bit for bit.
 
     Reference: the 7200 pages of the call's outputs (256 runs of 2 s); measured with
-    glibc 2.36: about 250 faults a warm call with the setting, 5000-8000 without it (the
+    glibc 2.36: 50-850 faults a warm call with the setting, 5000-8000 without it (the
     chunk threads' heaps unmapped and mapped again)."""
     import platform
     import subprocess
