@@ -826,22 +826,24 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             for seed in cfg["road"]["seeds"]:
                 label = f"cell {ci}, controller {c['name']!r}, road seed {seed}"
                 runs.append((ci, c["name"], params, ctrl, cfg["road"], seed, label))
-    white = all(r[4]["method"] == "white_noise" for r in runs)
-    if not white:
+    if all(r[4]["method"] == "white_noise" for r in runs):
+
+        def group_roads(members):
+            return run_roads([runs[j][4] for j in members], [runs[j][5] for j in members])
+
+    else:
         rows = [make_roads(r[4], [r[5]]) for r in runs]
         values, dt = jax.numpy.concatenate([r.values for r in rows]), rows[0].dt
+
+        def group_roads(members):
+            return take_rows(values, members), dt
+
     groups: dict[Any, list[int]] = {}
     for j, (_, _, params, ctrl, *_rest) in enumerate(runs):
         state = getattr(ctrl, "observation", "signals") == "state"
         sig = (jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(ctrl), state)
         groups.setdefault(sig, []).append(j)
     per: list[dict[str, dict[str, list[float]]]] = [{} for _ in cfgs]
-
-    def group_roads(members):
-        if white:
-            return run_roads([runs[j][4] for j in members], [runs[j][5] for j in members])
-        return take_rows(values, members), dt
-
     for (_, _, state), members in groups.items():
         ps = [runs[j][2] for j in members]
         cs = [runs[j][3] for j in members]

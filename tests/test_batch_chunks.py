@@ -171,14 +171,19 @@ def test_take_rows_gives_the_rows_numpy_takes():
     assert float(out[1, 0]) == 0.0
 
 
-def test_keep_freed_memory_takes_glibcs_settings():
-    """In a child process (the setting is the process's): glibc accepts both thresholds."""
+def _needs_glibc() -> None:
     import platform
-    import subprocess
-    import sys
 
     if platform.libc_ver()[0] != "glibc":
         pytest.skip("keep_freed_memory sets glibc's mallopt; this C library is not glibc")
+
+
+def test_keep_freed_memory_takes_glibcs_settings():
+    """In a child process (the setting is the process's): glibc accepts both thresholds."""
+    import subprocess
+    import sys
+
+    _needs_glibc()
     code = "from workbench.batch import keep_freed_memory; print(keep_freed_memory())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip().splitlines()[-1] == "True"
@@ -222,12 +227,10 @@ def test_kept_memory_is_reused_by_the_threaded_chunks():
     Reference: the 7200 pages of the call's outputs (256 runs of 2 s); measured with
     glibc 2.36: 50-850 faults a warm call with the setting, 5000-8000 without it (the
     chunk threads' heaps unmapped and mapped again)."""
-    import platform
     import subprocess
     import sys
 
-    if platform.libc_ver()[0] != "glibc":
-        pytest.skip("keep_freed_memory sets glibc's mallopt; this C library is not glibc")
+    _needs_glibc()
     out = subprocess.run(
         [sys.executable, "-c", _REUSE_CHILD], capture_output=True, text=True, check=True
     )

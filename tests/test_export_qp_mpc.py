@@ -275,23 +275,30 @@ def test_preview_is_refused_by_key(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_full_vehicle_replay_matches_python():
-    """The full vehicle's QP-MPC (4 dampers, horizon 5, body, pitch and roll
-    acceleration weighted) on 2 s of the plant state and road of corner sky-hook on the
-    torture track at 10 km/h: every step solved, currents within 1e-4 A (float64) and
-    1e-3 A (float32) of the Python QP-MPC (DAQP) on every step."""
+def _full_vehicle_mpc(track: str):
+    """The road tests' SUV, 2 s of ``track`` at 10 km/h under its four wheels, and its
+    QP-MPC (4 dampers, horizon 5, body, pitch and roll acceleration weighted, DAQP)."""
     load_kinds()
     cfg, src = parse_config(
         Path(__file__).resolve().parents[1] / "experiments/road_torture_pits.toml"
     )
     veh, _ = build_full_vehicle(cfg, src)
     plant = FullVehicle.for_params(veh)
-    road = four_wheel_road(make_track("torture_pits"), float(veh.wheelbase), 10.0, 2.0, 5e-4)
+    road = four_wheel_road(make_track(track), float(veh.wheelbase), 10.0, 2.0, 5e-4)
+    weights = {"body_acc": 1.0, "pitch_acc": 1.0, "roll_acc": 1.0}
+    ctrl = qp_mpc(plant, veh, weights=weights, force_weight=1e-7, horizon=5, solver="daqp")
+    return plant, veh, road, ctrl
+
+
+def test_full_vehicle_replay_matches_python():
+    """The full vehicle's QP-MPC (4 dampers, horizon 5, body, pitch and roll
+    acceleration weighted) on 2 s of the plant state and road of corner sky-hook on the
+    torture track at 10 km/h: every step solved, currents within 1e-4 A (float64) and
+    1e-3 A (float32) of the Python QP-MPC (DAQP) on every step."""
+    plant, veh, road, ctrl = _full_vehicle_mpc("torture_pits")
     traj = simulate(plant, veh, CornerSkyHook(), road, 2.0)
     obs = export_harness.record_observations(plant, veh, FullStateObserver(), traj, road)
     obs = jax.tree_util.tree_map(np.asarray, obs)
-    weights = {"body_acc": 1.0, "pitch_acc": 1.0, "roll_acc": 1.0}
-    ctrl = qp_mpc(plant, veh, weights=weights, force_weight=1e-7, horizon=5, solver="daqp")
     state, u_py = ctrl.init(plant, veh), np.zeros((obs.x.shape[0], 4))
     for k in range(obs.x.shape[0]):
         state, u_py[k] = ctrl.step(state, obs._replace(x=obs.x[k], road=obs.road[k]), None)
@@ -314,15 +321,7 @@ def test_full_vehicle_closed_loop_on_float32_c(track, angles):
     Table 5 speed (10 km/h): RMS and peak of the motions the track excites (the pits are
     symmetric, so they excite no roll; the opposite sine excites no heave or pitch),
     suspension travel, tyre load and current within 0.5 %, no fallback."""
-    load_kinds()
-    cfg, src = parse_config(
-        Path(__file__).resolve().parents[1] / "experiments/road_torture_pits.toml"
-    )
-    veh, _ = build_full_vehicle(cfg, src)
-    plant = FullVehicle.for_params(veh)
-    road = four_wheel_road(make_track(track), float(veh.wheelbase), 10.0, 2.0, 5e-4)
-    weights = {"body_acc": 1.0, "pitch_acc": 1.0, "roll_acc": 1.0}
-    ctrl = qp_mpc(plant, veh, weights=weights, force_weight=1e-7, horizon=5, solver="daqp")
+    plant, veh, road, ctrl = _full_vehicle_mpc(track)
     module = compile_program(qp_mpc_program(ctrl, "fv_qp_32", "float32"))
     runs = {
         name: simulate_host(plant, veh, c, road, 2.0, observer=FullStateObserver())
