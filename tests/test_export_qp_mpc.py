@@ -8,11 +8,16 @@ of tests/test_export_mpc.py). The C solves the same strictly convex QP by primal
 active sets (design.boxqp's method), so both give its unique solution: the float64
 build to rounding. The current is ``I_GAIN * u_0 / span``; where the span (the force
 the current can still change, in N) is tiny, the rounding of ``u_0`` [kN] is amplified
-by ``I_GAIN / span``: such steps are explained by that bound.
+by ``I_GAIN / span`` (the test checks every step against that bound). A first move
+at its bound gives exactly I_min or I_max: the C divides it by that bound, which is
+the same number (the Python law divides by the span computed apart, equal to it in
+exact arithmetic; in float32 the two roundings differed by 0.3 % at a span of 2.7 mN,
+8.9e-3 A, before the C used the bound).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 from pathlib import Path
@@ -22,7 +27,7 @@ import numpy as np
 import pytest
 
 import workbench  # noqa: F401
-from design.export import compile_program, find_gcc
+from design.export import ExportError, compile_program, find_gcc
 from design.export import harness as export_harness
 from design.export.harness import CController, c_inputs
 from design.export.qp_mpc import MAX_ITERATIONS, qp_mpc_program
@@ -96,9 +101,8 @@ def records(mpc):
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 def test_replay_matches_python(mpc, modules, records, precision, road):
     """Done-when 1 for (d): every step solved, the first move within rounding of the
-    Python QP-MPC's, the current within 1e-4 A (float64) on every step and within
-    1e-3 A (float32) on at least 99.9 % of them, each other step explained by a small
-    span."""
+    Python QP-MPC's, the current within 1e-4 A (float64) and 1e-3 A (float32) on every
+    step, and each step's error within the force's rounding times ``I_GAIN / span``."""
     rec = records[road]
     n = rec["obs"].x.shape[0]
     assert n == round(DURATION_S * 400)
@@ -111,10 +115,12 @@ def test_replay_matches_python(mpc, modules, records, precision, road):
     span = np.abs(out["span_n"][:, 0])
     sens = float(mpc.model.i_gain[0]) / np.maximum(span, float(mpc.model.span_tol[0]))
     assert np.all(err <= TOL_FORCE_KN[precision] * sens + 1e-12)
-    tol = TOL_CURRENT_A[precision]
-    if precision == "float64":
-        assert np.max(err) <= tol, np.max(err)
-    assert np.mean(err <= tol) >= 0.999, np.sum(err > tol)
+    assert np.max(err) <= TOL_CURRENT_A[precision], (np.argmax(err), np.max(err))
+    # a first move at its bound is that bound over itself: I_min or I_max to rounding
+    ends = np.isin(rec["current_a"], (mpc.model.i_min[0], mpc.model.i_max[0]))
+    # (measured: 65-71 % of the steps, error 0.0 in both builds; 1e-6 A is four float32
+    # ulps of 3 A, where a separately rounded span gave 8.9e-3 A at 2.7 mN)
+    assert np.mean(ends) > 0.5 and np.max(err[ends]) <= 1e-6, np.max(err[ends])
     print(road, precision, "max |du| kN", np.max(du), "max err A", np.max(err))
     assert np.ptp(rec["current_a"]) > 1.0  # the record exercises the current's range
 
@@ -274,7 +280,6 @@ def test_preview_is_refused_by_key(tmp_path, capsys):
     assert sorted(p.name for p in Path(tmp_path).iterdir()) == ["law.toml"]
 
 
-@pytest.mark.slow
 def _full_vehicle_mpc(track: str):
     """The road tests' SUV, 2 s of ``track`` at 10 km/h under its four wheels, and its
     QP-MPC (4 dampers, horizon 5, body, pitch and roll acceleration weighted, DAQP)."""
@@ -290,6 +295,7 @@ def _full_vehicle_mpc(track: str):
     return plant, veh, road, ctrl
 
 
+@pytest.mark.slow
 def test_full_vehicle_replay_matches_python():
     """The full vehicle's QP-MPC (4 dampers, horizon 5, body, pitch and roll
     acceleration weighted) on 2 s of the plant state and road of corner sky-hook on the
@@ -351,3 +357,21 @@ def test_a_jax_solver_table_exports_the_same_qp_with_its_set_update_limit(tmp_pa
         out[solver] = (folder / "mpc.c").read_text()
     assert "MAX_ITERATIONS = 30 }" in out["daqp"] and "MAX_ITERATIONS = 7 }" in out["jax"]
     assert out["jax"].replace("MAX_ITERATIONS = 7 }", "MAX_ITERATIONS = 30 }") == out["daqp"]
+
+
+def test_a_span_row_other_than_span_now_is_refused(mpc):
+    """The C divides the first move by its bound, the first span row of ``[q; span] =
+    G_C + G_Z z``; a model whose row is not ``f_span + j_span (x - x_eq)`` in kN (here
+    its state columns scaled by 1 + 1e-9) is refused, naming the fields."""
+    md = mpc.model
+    g_z = md.g_z.copy()
+    g_z[md.n_u, : md.x_eq.size] *= 1.0 + 1e-9
+    bad = dataclasses.replace(mpc, model=dataclasses.replace(md, g_z=g_z))
+    with pytest.raises(ExportError, match=r"QPMPC\.model\.g_z, g_c: the first move's span row"):
+        qp_mpc_program(bad, "qc_bad", "float32")
+    g_c = md.g_c.copy()
+    g_c[md.n_u] += 1e-6
+    bad = dataclasses.replace(mpc, model=dataclasses.replace(md, g_c=g_c))
+    with pytest.raises(ExportError, match=r"QPMPC\.model\.g_z, g_c"):
+        qp_mpc_program(bad, "qc_bad", "float32")
+    assert qp_mpc_program(mpc, "qc_ok", "float32").prefix == "qc_ok"

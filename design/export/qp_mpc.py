@@ -253,14 +253,17 @@ if (ok) {
     s->fallbacks++;
 }
 for (j = 0; j < NM; ++j) {
-    d = span_now[j];
+    /* the span the QP bounded the first move by: span_now's own map, so a move at its
+       bound is exactly that span (fraction 1) or 0 in any precision; span_now rounds
+       differently, which in float32 moved I_max by up to 1e-2 A at sub-mN spans */
+    d = out_v[NU + j] * (({R})1000);
     out->force_kn[j] = s->plan_kn[j];
-    out->span_n[j] = d;
+    out->span_n[j] = span_now[j];
     if (ok) {
         /* the affine law solved for the current; no authority (a zero span): I_min */
         i = {C}_I_MIN_A[j];
         if (ABS(d) > {C}_SPAN_TOL_N[j]) {
-            i += s->plan_kn[j] * {C}_I_GAIN_A[j] / d;
+            i += (s->plan_kn[j] / out_v[NU + j]) * ({C}_I_MAX_A[j] - {C}_I_MIN_A[j]);
         }
         i = i < {C}_I_MIN_A[j] ? {C}_I_MIN_A[j] : (i > {C}_I_MAX_A[j] ? {C}_I_MAX_A[j] : i);
     } else {
@@ -371,6 +374,19 @@ def qp_mpc_program(
     n_fc = m if md.lag else 0
     if nz != ns + n_fc + md.hold_idx.size + nu:
         raise ExportError(f"QPMPC.model.g_z has {nz} columns; the layout needs a different z")
+    # the C's current law divides the first move by its bound, the first span row of
+    # [q; span] = G_C + G_Z z: that row must be span_now's map in kN, and nothing else
+    rows0 = md.g_z[nu : nu + m]
+    want = np.zeros_like(rows0)
+    want[:, :ns] = md.j_span / 1e3
+    if not (
+        np.allclose(rows0, want, rtol=1e-12, atol=0.0)
+        and np.allclose(md.g_c[nu : nu + m], md.f_span / 1e3, rtol=1e-12, atol=0.0)
+    ):
+        raise ExportError(
+            "QPMPC.model.g_z, g_c: the first move's span row is not f_span + j_span (x - "
+            "x_eq) in kN; the exported current law needs it so"
+        )
     sky_off, sky_rows = skyhook_rows(ctrl.plant, ctrl.params, md.x_eq)
     # without preview the road of every step is the road now: its N + 1 column blocks
     # of g_z act on the same values and are summed once here
