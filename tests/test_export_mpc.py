@@ -29,6 +29,7 @@ from design.export.codegen import ExportError
 from design.export.harness import GCC_FLAGS, CController, c_inputs
 from design.export.mpc import (
     OSQP_FLAGS,
+    OSQP_HOST_FILES,
     OSQP_PATCHES,
     OSQP_VERSION,
     UNPATCHED_OSQP_FLAGS,
@@ -167,6 +168,11 @@ def test_our_mpc_sources_pass_the_strict_flags(mpc):
     osqp = module.folder / "osqp"
     sources = [*osqp.glob("src/*.c"), osqp / "qc_mpc_workspace.c"]
     assert len(sources) > 10
+    # the folder holds no other source: OSQP's demo main, its Python extension (C++)
+    # and their build files are gone
+    others = {f.name for f in module.folder.rglob("*") if f.suffix in {".c", ".cpp", ".py"}}
+    assert others == {f.name for f in sources} | {"qc_mpc.c", "qc_mpc_driver.c"}
+    assert not any((osqp / name).exists() for name in OSQP_HOST_FILES)
     for src in sources:
         assert (module.folder / f"osqp_{src.stem}.o").exists(), src
         assert "#pragma GCC diagnostic" not in src.read_text(encoding="utf-8"), src

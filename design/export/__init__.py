@@ -35,6 +35,7 @@ from design.export.harness import (
 )
 from design.export.mpc import (
     OSQP_FLAGS,
+    OSQP_HOST_FILES,
     OSQP_PATCHES,
     UNPATCHED_OSQP_FLAGS,
     compile_mpc,
@@ -46,6 +47,7 @@ from design.export.qp_mpc import qp_mpc_program
 __all__ = [
     "EXPORTABLE",
     "OSQP_FLAGS",
+    "OSQP_HOST_FILES",
     "OSQP_PATCHES",
     "UNPATCHED_OSQP_FLAGS",
     "CController",

@@ -40,6 +40,12 @@ skip a fix). ``compile_mpc(..., patch_osqp=False)`` builds OSQP's sources as emi
 with :data:`UNPATCHED_OSQP_FLAGS` (the strictest they pass), the reference the tests
 compare the patched build against, bit for bit.
 
+OSQP also emits files for the host, not for the embedded solver: ``emosqp.c`` (a demo
+``main`` that prints with ``<stdio.h>``), ``bindings.cpp`` (its Python extension, C++
+on pybind11) and their builds ``Makefile``, ``CMakeLists.txt`` and ``setup.py``
+(:data:`OSQP_HOST_FILES`). ``compile_mpc`` removes them from the folder it generated,
+so that every source left there is one the strict build compiles.
+
 :mod:`design.export.qp_mpc` is the self-contained export (no OSQP, caller-owned state,
 float32 too), the one ``workbench export`` writes.
 """
@@ -64,6 +70,7 @@ from design.mpc import QPMPC
 
 __all__ = [
     "OSQP_FLAGS",
+    "OSQP_HOST_FILES",
     "OSQP_PATCHES",
     "OSQP_VERSION",
     "UNPATCHED_OSQP_FLAGS",
@@ -76,6 +83,8 @@ __all__ = [
 
 #: the OSQP whose emitted sources :data:`OSQP_PATCHES` are written for
 OSQP_VERSION = "1.1.3"
+#: what OSQP's code generation writes for the host, not the target (module docstring)
+OSQP_HOST_FILES = ("emosqp.c", "bindings.cpp", "Makefile", "CMakeLists.txt", "setup.py")
 #: flags of OSQP's patched sources: the strict ones, as for our wrapper
 OSQP_FLAGS = GCC_FLAGS
 #: the strictest flags OSQP 1.1.3's sources pass as emitted (15 diagnostics under
@@ -521,6 +530,8 @@ def compile_mpc(
         )
     except Exception as exc:  # OSQP raises plain exceptions
         raise ExportError(f"OSQP's code generation failed: {exc}") from exc
+    for name in OSQP_HOST_FILES:  # the demo program, the Python extension, their builds
+        (osqp_dir / name).unlink(missing_ok=True)
     if patch_osqp:
         patch_osqp_sources(osqp_dir, f"{prefix}_")
     osqp_flags = OSQP_FLAGS if patch_osqp else UNPATCHED_OSQP_FLAGS
