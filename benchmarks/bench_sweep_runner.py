@@ -24,7 +24,10 @@ the controller), without a loop; the CPU limit is the float64 FMA peak of the co
 
 ``--float32`` adds the accuracy check: ``--seeds`` runs in float64 and, in a second
 process with 64-bit JAX off, in float32; the relative change of each metric against the
-seed-to-seed standard error, and the time of both.
+seed-to-seed standard error, and the time of both. It also times the ``--batch`` runs
+through ``run_batch`` in float32 (a second process with 64-bit JAX off, the same roads,
+``--keep-freed-memory`` passed on), the median of ``--repeats`` calls against the same
+target, and compares their metrics with this process's float64 runs.
 
 Run: ``python benchmarks/bench_sweep_runner.py [--batch 1024] [--repeats 3] [--float32]``.
 """
@@ -210,29 +213,58 @@ def _timed(cases: dict, repeats: int) -> dict[str, float]:
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def _float_child(n_seeds: int) -> None:
+def _float_child(n_seeds: int, seed: int, repeats: int) -> None:
     """Child process: run the seeds (in the precision set by the environment), print JSON."""
     # The same roads in both precisions: drawn in float64 (the PRNG stream depends on it).
-    values = [np.asarray(r.values) for r in _roads(n_seeds, seed=7)]
+    values = [np.asarray(r.values) for r in _roads(n_seeds, seed=seed)]
     if os.environ.get("BENCH_FLOAT32") == "1":
         jax.config.update("jax_enable_x64", False)
     roads = [SampledRoad(jnp.asarray(v), DT_ROAD) for v in values]
     run = lambda: run_batch(PLANT, PARAMS, CONTROLLER, roads, duration_s=DURATION)  # noqa: E731
     traj = jax.block_until_ready(run())
-    t = _timed({"run": run}, 3)["run"]
+    del traj  # as in the parent: the first call's outputs are not held through the timing
+    t = _timed({"run": run}, repeats)["run"]
+    traj = run()
     out = {k: v.tolist() for k, v in metrics(traj.signals).items()}
     out["time_s"] = t
     out["dtype"] = str(traj.states.dtype)
     print(json.dumps(out))
 
 
+def _child(n_seeds: int, seed: int, float32: bool, repeats: int, keep: bool) -> dict:
+    env = dict(os.environ, BENCH_FLOAT32="1" if float32 else "0")
+    cmd = [sys.executable, __file__, "--float-child", str(n_seeds), "--float-seed", str(seed)]
+    cmd += ["--repeats", str(repeats)] + (["--keep-freed-memory"] if keep else [])
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def float32_batch(n: int, m_f64: dict, repeats: int, keep: bool) -> None:
+    """The ``n`` runs of the target through ``run_batch`` in float32 (a child process,
+    the roads of this one), against this process's float64 metrics."""
+    f32 = _child(n, 1, True, repeats, keep)
+    t = f32["time_s"]
+    rel = {k: np.abs(np.asarray(f32[k]) - m_f64[k]) / np.abs(m_f64[k]) for k in METRICS}
+    print(f"\n## {n} runs through run_batch in float32 (64-bit JAX off, {_load()})\n")
+    print(f"dtype of the states: {f32['dtype']}")
+    print(
+        f"target: {n} runs through run_batch <= {TARGET_S} s in float32: "
+        f"{'PASS' if t <= TARGET_S else 'FAIL'} ({t:.3f} s, median of {repeats})"
+    )
+    print("relative change of each run's metric against float64:")
+    for k, r in rel.items():
+        # the same metric's mean over the runs, and its relative standard error
+        sem = float(np.std(m_f64[k], ddof=1) / np.sqrt(n) / np.mean(m_f64[k]))
+        mean_rel = abs(float(np.mean(np.asarray(f32[k])) / np.mean(m_f64[k]) - 1.0))
+        print(
+            f"  {k:24s} median {np.median(r):.1e}, 99th percentile {np.quantile(r, 0.99):.1e}, "
+            f"largest {np.max(r):.1e} (run {int(np.argmax(r))}); of the {n}-run mean "
+            f"{mean_rel:.1e} against its relative standard error {sem:.1e}"
+        )
+
+
 def float32_check(n_seeds: int) -> None:
-    res = {}
-    for name, flag in (("float64", "0"), ("float32", "1")):
-        env = dict(os.environ, BENCH_FLOAT32=flag)
-        cmd = [sys.executable, __file__, "--float-child", str(n_seeds)]
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
-        res[name] = json.loads(out.strip().splitlines()[-1])
+    res = {name: _child(n_seeds, 7, name == "float32", 3, False) for name in ("float64", "float32")}
     f64, f32 = res["float64"], res["float32"]
     print(f"\n## float32 against float64 ({n_seeds} road seeds, {_load()})\n")
     print(f"dtypes of the states: {f64['dtype']}, {f32['dtype']}")
@@ -260,6 +292,7 @@ def main() -> None:
     ap.add_argument("--float32", action="store_true", help="also compare float32 and float64")
     ap.add_argument("--seeds", type=int, default=64, help="road seeds of the float32 check")
     ap.add_argument("--float-child", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--float-seed", type=int, default=7, help=argparse.SUPPRESS)
     ap.add_argument(
         "--keep-freed-memory",
         action="store_true",
@@ -272,7 +305,7 @@ def main() -> None:
 
         print(f"# keep_freed_memory(): {keep_freed_memory()}")
     if args.float_child:
-        _float_child(args.float_child)
+        _float_child(args.float_child, args.float_seed, args.repeats)
         return
 
     n = args.batch
@@ -357,6 +390,8 @@ def main() -> None:
     )
     print(f"chunk size chosen: {_auto(roads)}")
     if args.float32:
+        del new, old  # the float32 child needs the memory
+        float32_batch(n, m_new, args.repeats, args.keep_freed_memory)
         float32_check(args.seeds)
     print(f"\n{_load()} at the end")
 
