@@ -28,6 +28,7 @@ from design.export import harness as export_harness
 from design.export.codegen import ExportError
 from design.export.harness import GCC_FLAGS, CController, c_inputs
 from design.export.mpc import (
+    GENERATED_EPS,
     OSQP_FLAGS,
     OSQP_HOST_FILES,
     OSQP_PATCHES,
@@ -49,7 +50,6 @@ pytestmark = pytest.mark.skipif(
 )
 
 DURATION_S = 20.0
-EPS_ABS = 1e-7  # QPMPC's OSQP setting (eps_abs = eps_rel)
 
 
 ROADS = ("iso_b", "torture_pits")
@@ -120,10 +120,11 @@ def test_osqp_generated_mpc_replay_matches_python(mpc, records, replays, road):
     assert state["fallbacks"] == 0
     out = replays[road]
     assert out["solved"].all()
-    # the first move [kN]: OSQP stops at residuals of eps_abs (the QP's Hessian is
-    # scaled to a unit diagonal, its smallest eigenvalue bounds the error's growth)
+    # the first move [kN]: the generated OSQP stops at residuals of GENERATED_EPS (the
+    # QP's Hessian is scaled to a unit diagonal, its smallest eigenvalue bounds the
+    # error's growth); the Python step's is polished (the exact solution)
     lam = float(np.linalg.eigvalsh(ctrl.model.H)[0])
-    u_tol_kn = 4 * EPS_ABS / lam
+    u_tol_kn = 4 * GENERATED_EPS / lam
     du = np.abs(out["force_kn"][:, 0] - f_py)
     assert np.max(du) <= u_tol_kn, (np.max(du), u_tol_kn)
     # the current is i_gain * force / span: within 1e-4 A wherever the force tolerance
@@ -135,9 +136,10 @@ def test_osqp_generated_mpc_replay_matches_python(mpc, records, replays, road):
     err = np.abs(out["current_a"][:, 0] - u_py)
     assert np.all(err[~live] == 0.0)
     assert np.all(err <= u_tol_kn * sens + 1e-12)
-    # within 1e-4 A on all but a few steps; each of those explained above (a small span)
-    assert np.mean(err <= 1e-4) >= 0.995, np.sum(err > 1e-4)
-    print(road, "max |du| kN", np.max(du), "steps over 1e-4 A", np.sum(err > 1e-4))
+    # and within 1e-4 A on every step (measured: 9.2e-6 A on ISO B, 4.6e-5 A on the pits;
+    # at the Python setting's 1e-7, 11 and 20 of the 8000 steps were over, up to 2.4e-3 A)
+    assert np.max(err) <= 1e-4, (np.argmax(err), np.max(err))
+    print(road, "max |du| kN", np.max(du), "max err A", np.max(err))
     assert np.ptp(u_py) > 1.0  # the record exercises the current's range
 
 
@@ -259,3 +261,12 @@ def test_patched_strict_build_equals_the_unpatched_one_bit_for_bit(mpc, records,
 
     for f in files:
         assert text(emitted / f) == text(module.folder / "osqp" / f), f
+
+
+@pytest.mark.parametrize("eps", [0.0, -1e-9, 1e-2, float("nan"), float("inf"), True, "1e-9"])
+def test_a_bad_generated_tolerance_is_refused_before_anything_is_written(mpc, tmp_path, eps):
+    ctrl, _ = mpc
+    folder = tmp_path / "out"
+    with pytest.raises(ExportError, match=r"compile_mpc: eps = .* allowed: \(0, 1e-3\]"):
+        compile_mpc(ctrl, "qc_mpc", folder, eps=eps)
+    assert not folder.exists()

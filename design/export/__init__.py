@@ -34,6 +34,7 @@ from design.export.harness import (
     record_observations,
 )
 from design.export.mpc import (
+    GENERATED_EPS,
     OSQP_FLAGS,
     OSQP_HOST_FILES,
     OSQP_PATCHES,
@@ -46,6 +47,7 @@ from design.export.qp_mpc import qp_mpc_program
 
 __all__ = [
     "EXPORTABLE",
+    "GENERATED_EPS",
     "OSQP_FLAGS",
     "OSQP_HOST_FILES",
     "OSQP_PATCHES",

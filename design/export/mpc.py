@@ -11,10 +11,14 @@ and the force-to-current inversion of the first move.
 
 What differs from the Python step, by OSQP's embedded mode: no solution polishing and
 no adaptive rho (both need a refactorisation, absent with vector updates), so the C
-solution is OSQP's ADMM iterate at ``eps_abs`` / ``eps_rel``, not the polished one; on a
-solver failure the C gives ``I_min`` and ``solved = 0`` (the Python step falls back to
-sky-hook). OSQP's workspace is its generated global ``PREFIXsolver``: mutable state
-outside the caller's struct, one controller per program.
+solution is OSQP's ADMM iterate, not the polished one. The generated solver therefore
+stops at ``eps_abs = eps_rel =`` :data:`GENERATED_EPS` (1e-9; ``compile_mpc(...,
+eps=)``), tighter than the Python controller's 1e-7: the current divides the first
+move by the span, so at a span of a few mN the 1e-7 of ADMM's iterate alone moved it
+by up to 2.4e-3 A against the polished solution. On a solver failure the C gives
+``I_min`` and ``solved = 0`` (the Python step falls back to sky-hook). OSQP's
+workspace is its generated global ``PREFIXsolver``: mutable state outside the caller's
+struct, one controller per program.
 
 OSQP's generated sources (OSQP 1.1.3, gcc 12.2) give 15 diagnostics in 5 files under
 ``-std=c99 -Wall -Wextra -Werror -pedantic -O2``; :func:`patch_osqp_sources` fixes them
@@ -69,6 +73,7 @@ from design.export.qp_mpc import mpc_inputs, mpc_outputs
 from design.mpc import QPMPC
 
 __all__ = [
+    "GENERATED_EPS",
     "OSQP_FLAGS",
     "OSQP_HOST_FILES",
     "OSQP_PATCHES",
@@ -85,6 +90,8 @@ __all__ = [
 OSQP_VERSION = "1.1.3"
 #: what OSQP's code generation writes for the host, not the target (module docstring)
 OSQP_HOST_FILES = ("emosqp.c", "bindings.cpp", "Makefile", "CMakeLists.txt", "setup.py")
+#: eps_abs = eps_rel of the generated solver (module docstring)
+GENERATED_EPS = 1e-9
 #: flags of OSQP's patched sources: the strict ones, as for our wrapper
 OSQP_FLAGS = GCC_FLAGS
 #: the strictest flags OSQP 1.1.3's sources pass as emitted (15 diagnostics under
@@ -499,6 +506,7 @@ def compile_mpc(
     rate_hz: float = 400.0,
     *,
     patch_osqp: bool = True,
+    eps: float = GENERATED_EPS,
 ) -> MPCModule:
     """Generate OSQP's solver for ``ctrl`` (:meth:`QPMPC.init`'s OSQP problem, vector
     updates), our wrapper, compile both with gcc and load them.
@@ -509,13 +517,19 @@ def compile_mpc(
         ``True`` (default): OSQP's sources with :func:`patch_osqp_sources`'s edits,
         compiled with :data:`OSQP_FLAGS` (the strict flags). ``False``: as OSQP emits
         them, with :data:`UNPATCHED_OSQP_FLAGS` (the reference build of the tests).
+    eps : float
+        ``eps_abs`` and ``eps_rel`` of the generated solver, in (0, 1e-3]; its other
+        settings are the controller's.
 
     Raises
     ------
     ExportError
-        Without gcc, when OSQP's code generation fails, when its sources differ from
-        the ones the patches are written for, or when gcc rejects a source.
+        Without gcc, for an ``eps`` out of range, when OSQP's code generation fails, when
+        its sources differ from the ones the patches are written for, or when gcc
+        rejects a source.
     """
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 < eps <= 1e-3:
+        raise ExportError(f"compile_mpc: eps = {eps!r} is out of range; allowed: (0, 1e-3]")
     gcc = find_gcc()
     if gcc is None:
         raise ExportError("gcc not found on PATH: compiling the generated C needs gcc")
@@ -525,6 +539,7 @@ def compile_mpc(
     state: dict[str, Any] = ctrl.init(ctrl.plant, ctrl.params)
     osqp_dir = folder / "osqp"
     try:
+        state["osqp"].update_settings(eps_abs=float(eps), eps_rel=float(eps))
         state["osqp"].codegen(
             str(osqp_dir), parameters="vectors", prefix=f"{prefix}_", force_rewrite=True
         )
