@@ -255,7 +255,7 @@ if (ok) {
 for (j = 0; j < NM; ++j) {
     /* the span the QP bounded the first move by: span_now's own map, so a move at its
        bound is exactly that span (fraction 1) or 0 in any precision; span_now rounds
-       differently, which in float32 moved I_max by up to 1e-2 A at sub-mN spans */
+       differently (in float32, by 8.9e-3 A of I_max at a span of 2.7 mN) */
     d = out_v[NU + j] * (({R})1000);
     out->force_kn[j] = s->plan_kn[j];
     out->span_n[j] = span_now[j];
@@ -407,7 +407,6 @@ def qp_mpc_program(
         Constant("I_MIN_A", md.i_min, "current limits [A]"),
         Constant("I_MAX_A", md.i_max),
         Constant("INV_SPAN_PER_A", md.inv_span, "1 / (I_max - I_min), 0 where equal"),
-        Constant("I_GAIN_A", md.i_gain, "(I_max - I_min) * 1e3: current per span, from kN"),
         Constant("SPAN_TOL_N", md.span_tol, "spans below this leave the damper at I_min"),
         Constant("SKY_OFFSET", sky_off, "[v_s; v_u] = SKY_OFFSET + SKY_ROWS x [m/s]"),
         Constant("SKY_ROWS", sky_rows, "see SKY_OFFSET (the sky-hook fallback)"),
