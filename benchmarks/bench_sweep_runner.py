@@ -84,7 +84,10 @@ def _road(key):
     return iso8608_white_noise(key, iso8608_gd("B"), SPEED, DURATION, DT_ROAD)
 
 
-def _roads(n: int, seed: int = 1):
+BATCH_SEED = 1  # the road key of the --batch runs (both precisions)
+
+
+def _roads(n: int, seed: int = BATCH_SEED):
     return [_road(k) for k in jax.random.split(jax.random.PRNGKey(seed), n)]
 
 
@@ -222,13 +225,17 @@ def _float_child(n_seeds: int, seed: int, repeats: int) -> None:
     roads = [SampledRoad(jnp.asarray(v), DT_ROAD) for v in values]
     run = lambda: run_batch(PLANT, PARAMS, CONTROLLER, roads, duration_s=DURATION)  # noqa: E731
     traj = jax.block_until_ready(run())
-    del traj  # as in the parent: the first call's outputs are not held through the timing
-    t = _timed({"run": run}, repeats)["run"]
-    traj = run()
     out = {k: v.tolist() for k, v in metrics(traj.signals).items()}
-    out["time_s"] = t
     out["dtype"] = str(traj.states.dtype)
+    del traj  # as in the parent: the first call's outputs are not held through the timing
+    out["time_s"] = _timed({"run": run}, repeats)["run"]
     print(json.dumps(out))
+
+
+def _rel_sem(a) -> float:
+    """Relative standard error of the mean of ``a``."""
+    a = np.asarray(a)
+    return float(np.std(a, ddof=1) / np.sqrt(a.size) / np.mean(a))
 
 
 def _child(n_seeds: int, seed: int, float32: bool, repeats: int, keep: bool) -> dict:
@@ -242,7 +249,7 @@ def _child(n_seeds: int, seed: int, float32: bool, repeats: int, keep: bool) -> 
 def float32_batch(n: int, m_f64: dict, repeats: int, keep: bool) -> None:
     """The ``n`` runs of the target through ``run_batch`` in float32 (a child process,
     the roads of this one), against this process's float64 metrics."""
-    f32 = _child(n, 1, True, repeats, keep)
+    f32 = _child(n, BATCH_SEED, True, repeats, keep)
     t = f32["time_s"]
     rel = {k: np.abs(np.asarray(f32[k]) - m_f64[k]) / np.abs(m_f64[k]) for k in METRICS}
     print(f"\n## {n} runs through run_batch in float32 (64-bit JAX off, {_load()})\n")
@@ -254,7 +261,7 @@ def float32_batch(n: int, m_f64: dict, repeats: int, keep: bool) -> None:
     print("relative change of each run's metric against float64:")
     for k, r in rel.items():
         # the same metric's mean over the runs, and its relative standard error
-        sem = float(np.std(m_f64[k], ddof=1) / np.sqrt(n) / np.mean(m_f64[k]))
+        sem = _rel_sem(m_f64[k])
         mean_rel = abs(float(np.mean(np.asarray(f32[k])) / np.mean(m_f64[k]) - 1.0))
         print(
             f"  {k:24s} median {np.median(r):.1e}, 99th percentile {np.quantile(r, 0.99):.1e}, "
@@ -276,7 +283,7 @@ def float32_check(n_seeds: int) -> None:
     for k in METRICS:
         a, b = np.asarray(f64[k]), np.asarray(f32[k])
         rel = float(np.max(np.abs(b - a) / np.abs(a)))
-        sem = float(np.std(a, ddof=1) / np.sqrt(a.size) / np.mean(a))
+        sem = _rel_sem(a)
         print(f"| {k:24s} | {np.mean(a):11.5g} | {rel:15.2e} | {sem:15.2e} | {rel / sem:7.1e} |")
     print(
         f"\ntime for {n_seeds} runs: float64 {f64['time_s']:.3f} s, float32 "
