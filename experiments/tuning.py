@@ -9,9 +9,13 @@ every reported number is the exact law's on the evaluation seeds, which must dif
 from the tuning seeds. The grid (``grid_n_rho`` x ``grid_n_mu`` points of rho and mu)
 runs on both seed sets: its argmin on the tuning seeds is the grid search's own answer,
 its minimum on the evaluation seeds the best any grid point does there. Both counts of
-closed-loop simulations are reported. The run writes ``gains.json`` (values, bounds,
-objective on tuning and evaluation seeds, roads, config hash, git commit), which any
-``[[controllers]]`` table loads with ``from_gains = "path"``.
+closed-loop simulations are reported. With ``validation_seeds`` > 0 the optimum, the
+start and every grid point are scored once more on that many further roads, which
+picked nothing: the evaluation seeds' best grid point is chosen on the seeds it is
+scored on, and only new roads show how much of its lead is that selection. The run
+writes ``gains.json`` (values, bounds, objective on tuning and evaluation seeds, roads,
+config hash, git commit), which any ``[[controllers]]`` table loads with
+``from_gains = "path"``.
 
 ``case = "tracks"`` (:mod:`experiments.tuning_tracks`) tunes the combined controller
 jointly over road-test tracks (Tables 7-10) against sky-hook instead.
@@ -117,6 +121,15 @@ TUNING_SCHEMA = {
     "tuning_seed": Field((int,), default=100, lo=0, doc="first tuning road seed"),
     "eval_seeds": Field((int,), default=6, lo=1, hi=32, doc="unseen roads for the report"),
     "eval_seed": Field((int,), default=0, lo=0, doc="first evaluation road seed"),
+    "validation_seeds": Field(
+        (int,),
+        default=0,
+        lo=0,
+        hi=256,
+        doc="case 'appendix_d': more roads, neither tuned on nor used to pick a grid point, "
+        "that score the optimum and every grid point once more (0: none)",
+    ),
+    "validation_seed": Field((int,), default=200, lo=0, doc="first validation road seed"),
     "grid_n_rho": Field((int,), default=11, lo=2, hi=101, doc="grid beside the optimum"),
     "grid_n_mu": Field((int,), default=11, lo=2, hi=101),
     "f_lo_hz": Field((float,), default=1.0, lo=0.0),
@@ -207,6 +220,8 @@ class TuningSetup:
     tuning_seeds: tuple[int, ...]
     eval_seeds: tuple[int, ...]
     controller_type: str
+    validation_roads: Any = None
+    validation_seeds: tuple[int, ...] = ()
 
 
 def build_tuning(cfg: dict, source: str) -> TuningSetup:
@@ -223,6 +238,14 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
             f"{list(eval_ids)} overlap the tuning seeds {list(tune_ids)}; reported "
             "numbers must come from roads not used for tuning"
         )
+    val_ids = tuple(range(cfg["validation_seed"], cfg["validation_seed"] + cfg["validation_seeds"]))
+    for ids, what in ((tune_ids, "tuning"), (eval_ids, "evaluation")):
+        if set(val_ids) & set(ids):
+            raise ConfigError(
+                f"{source}: keys 'validation_seed'/'validation_seeds': the validation seeds "
+                f"{val_ids[0]}-{val_ids[-1]} overlap the {what} seeds {list(ids)}; "
+                "validation roads must be new roads"
+            )
     tune_roads = _roads(cfg, source, cfg["tuning_seed"], cfg["tuning_seeds"])
     eval_roads = _roads(cfg, source, cfg["eval_seed"], cfg["eval_seeds"])
     # Only body acceleration wanted: the lighter signal set (Appendix D's).
@@ -255,6 +278,8 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
         tune_ids,
         eval_ids,
         table["type"],
+        prob.stack(_roads(cfg, source, cfg["validation_seed"], len(val_ids))) if val_ids else None,
+        val_ids,
     )
 
 
@@ -263,6 +288,12 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Tune rho/mu (and any other free parameter) of the mixed rule by gradients."""
     if cfg["case"] == "tracks":
         from experiments.tuning_tracks import run_tracks
+
+        if cfg["validation_seeds"]:
+            raise ConfigError(
+                f"{source}: key 'validation_seeds' = {cfg['validation_seeds']} is read only "
+                "in case 'appendix_d'; remove it or set it to 0"
+            )
 
         return run_tracks(cfg, source, out_dir)
     t_all = time.perf_counter()
@@ -328,15 +359,12 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         g_eval = g_eval_all.mean(axis=1)
         k_t, k_e = int(np.argmin(g_tune)), int(np.argmin(g_eval))
         shape = (len(rhos), len(mus))
-        write_json(
-            out_dir / "grid.json",
-            {
-                "rho": rhos,
-                "mu": mus,
-                "objective_tuning_seeds": g_tune.reshape(shape),
-                "objective_eval_seeds": g_eval.reshape(shape),
-            },
-        )
+        grid_file = {
+            "rho": rhos,
+            "mu": mus,
+            "objective_tuning_seeds": g_tune.reshape(shape),
+            "objective_eval_seeds": g_eval.reshape(shape),
+        }
         grid = {
             "n_simulations_tuning_seeds": n_grid,
             "n_simulations_eval_seeds": int(g_eval_all.size),
@@ -346,7 +374,34 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             "argmin_eval": pts[k_e],
             "min_eval": float(g_eval[k_e]),
             "argmin_eval_per_seed": g_eval_all[k_e],
+            "k_tuning": k_t,
+            "k_eval": k_e,
         }
+    # Validation: every grid point and the optimum once more, on roads that picked
+    # nothing (the evaluation seeds' best grid point is chosen on the seeds it is scored
+    # on, so only new roads tell how much of its lead is selection).
+    validation: dict[str, Any] = {}
+    V = setup.validation_roads
+    if V is not None:
+        t0 = time.perf_counter()
+        tuned_val = prob.exact_values(tuned, V)
+        start_val = prob.exact_values(start, V)
+        validation = {"seeds": setup.validation_seeds, "tuned": tuned_val, "start": start_val}
+        if has_grid:
+            g_val_all = prob.exact_grid(pts, V)
+            g_val = g_val_all.mean(axis=1)
+            k_v = int(np.argmin(g_val))
+            validation.update(
+                grid=g_val_all,
+                argmin_tuning=g_val_all[grid["k_tuning"]],
+                argmin_eval=g_val_all[grid["k_eval"]],
+                argmin_validation=pts[k_v],
+                min_validation=g_val_all[k_v],
+            )
+            grid_file["objective_validation_seeds"] = g_val.reshape(shape)
+        validation["wall_s"] = time.perf_counter() - t0
+    if has_grid:
+        write_json(out_dir / "grid.json", grid_file)
     gains = {
         "version": GAINS_VERSION,
         "controller": table["type"],
@@ -378,6 +433,9 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         "config_sha256": config_hash(source),
         "git_commit": git_commit(),
     }
+    if validation:
+        gains["objective_validation_seeds_exact"] = float(validation["tuned"].mean())
+        gains["roads"]["validation_seeds"] = list(validation["seeds"])
     write_json(out_dir / "gains.json", gains)
     write_json(
         out_dir / "history.json",
@@ -394,12 +452,27 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     if has_grid:
         metrics["grid_argmin_tuning_seeds"] = {"objective": grid["argmin_tuning_eval"]}
         metrics["grid_best_eval_seeds"] = {"objective": grid["min_eval"]}
+    if validation:
+        metrics["validation_tuned"] = {"objective": float(validation["tuned"].mean())}
+        metrics["validation_start"] = {"objective": float(validation["start"].mean())}
+        if has_grid:
+            for name, key in (
+                ("validation_grid_argmin_tuning_seeds", "argmin_tuning"),
+                ("validation_grid_best_eval_seeds", "argmin_eval"),
+                ("validation_grid_best_validation_seeds", "min_validation"),
+            ):
+                metrics[name] = {"objective": float(validation[key].mean())}
     report = _report(
         cfg, space, res, tuned, start, exact_eval, start_eval, exact_tune, n_tune, grid, objective
     )
+    if validation:
+        report += "\n" + _validation_report(space, validation, tuned, start, grid)
+    report += "\n\nFiles: `gains.json` (load with `from_gains`), `history.json`.\n"
     timing = {"tuning_s": t_tune, "total_s": time.perf_counter() - t_all}
     if has_grid:
         timing["grid_tuning_seeds_s"] = grid["wall_s"]
+    if validation:
+        timing["validation_s"] = validation["wall_s"]
     return ExperimentResult(cfg["name"], report, metrics, timing)
 
 
@@ -455,5 +528,52 @@ def _report(
             f"paired difference {diff.mean():+.5f} ± {d_se:.5f} (mean ± standard error "
             "over the seeds, same roads).",
         ]
-    lines += ["", "Files: `gains.json` (load with `from_gains`), `history.json`.", ""]
+    return "\n".join(lines)
+
+
+def _mean_se(x: np.ndarray) -> str:
+    se = x.std(ddof=1) / math.sqrt(x.size) if x.size > 1 else float("nan")
+    return f"{x.mean():.5f} ± {se:.5f}"
+
+
+def _diff_se(a: np.ndarray, b: np.ndarray) -> str:
+    d = np.asarray(a) - np.asarray(b)
+    se = d.std(ddof=1) / math.sqrt(d.size) if d.size > 1 else float("nan")
+    return f"{d.mean():+.5f} ± {se:.5f}"
+
+
+def _validation_report(space, val, tuned, start, grid) -> str:
+    """The optimum and the grid's picks scored once more on the validation roads."""
+    seeds = val["seeds"]
+    n = len(seeds)
+    lines = [
+        "",
+        f"On {n} validation seed(s) ({seeds[0]}-{seeds[-1]}: roads that neither tuned nor "
+        "picked anything; exact law; mean ± standard error over the seeds):",
+        "",
+        "| | parameters | J, validation seeds | optimum - this (paired) |",
+        "|---|---|---|---|",
+        f"| gradient optimum | {_fmt(space.names, tuned)} | {_mean_se(val['tuned'])} | - |",
+        f"| start | {_fmt(space.names, start)} | {_mean_se(val['start'])} | "
+        f"{_diff_se(val['tuned'], val['start'])} |",
+    ]
+    if grid:
+        for label, point, key in (
+            ("grid argmin on the tuning seeds", grid["argmin_tuning"], "argmin_tuning"),
+            ("best grid point on the unseen seeds", grid["argmin_eval"], "argmin_eval"),
+            (
+                "best grid point on the validation seeds (in-sample)",
+                val["argmin_validation"],
+                "min_validation",
+            ),
+        ):
+            lines.append(
+                f"| {label} | {_fmt(space.names, point)} | {_mean_se(val[key])} | "
+                f"{_diff_se(val['tuned'], val[key])} |"
+            )
+        lines += [
+            "",
+            f"The validation grid ({val['grid'].size} closed-loop runs) is in `grid.json` "
+            "(`objective_validation_seeds`).",
+        ]
     return "\n".join(lines)

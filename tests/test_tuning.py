@@ -167,6 +167,65 @@ def test_gains_round_trip_reproduces_the_reported_objective(tuned):
     assert_allclose(j, res.metrics["tuned"]["objective"], rtol=1e-12)
 
 
+def _peak_plus_rms(veh, ctrl, seeds) -> np.ndarray:
+    """The short config's objective (peak + RMS body acceleration, 0.5 s) of ``ctrl`` on
+    each of the white-noise roads ``seeds``, through the batched runner."""
+    roads = [white_noise_road(s, 0.5, 1e-3, rms_m=5e-3) for s in seeds]
+    plant = FullVehicle.for_params(veh, signal_set="body_acc")
+    n = len(roads)
+    keys = [jax.random.PRNGKey(0)] * n
+    sig = run_batch(plant, [veh] * n, [ctrl] * n, roads, keys, None, 0.5, 400.0, 2000.0)
+    acc = np.asarray(sig["body_acc"])
+    return np.max(np.abs(acc), axis=1) + np.sqrt(np.mean(acc**2, axis=1))
+
+
+def test_validation_seeds_score_the_optimum_and_the_grid_again(tuned, tmp_path):
+    """``validation_seeds = 2`` from seed 21: the optimum, the start and the 2 x 2 grid
+    scored on roads 21-22 equal the batched runner's exact objective on those roads
+    (1e-12 relative); the tuning and the other metrics are those of the same config
+    without validation, bit for bit; the report and gains.json name the seeds."""
+    _, res0, gains0, _ = tuned
+    path = write(tmp_path, extra="validation_seeds = 2\nvalidation_seed = 21")
+    res = run_config(path, tmp_path / "out")
+    folder = tmp_path / "out" / "tune"
+    gains = json.loads((folder / "gains.json").read_text())
+    grid = json.loads((folder / "grid.json").read_text())
+    for k in res0.metrics:
+        assert res.metrics[k] == res0.metrics[k]
+    assert gains["values"] == gains0["values"]
+    assert gains["roads"]["validation_seeds"] == [21, 22]
+    assert "On 2 validation seed(s) (21-22" in res.report_md
+    veh, _ = build_full_vehicle(*parse_config(path))
+    ctx = BuildContext("full_vehicle", veh, str(path), "controllers[0]")
+    base = {
+        "name": "combined",
+        "type": "mixed",
+        "theta_threshold_deg": 0.1,
+        "phi_threshold_deg": 0.1,
+        "eq7": "principle",
+        "i_min_a": 0.0,
+        "i_max_a": 3.0,
+    }
+    tuned_j = _peak_plus_rms(veh, build_controller({**base, **gains["values"]}, ctx), (21, 22))
+    assert_allclose(res.metrics["validation_tuned"]["objective"], tuned_j.mean(), rtol=1e-12)
+    assert_allclose(gains["objective_validation_seeds_exact"], tuned_j.mean(), rtol=1e-12)
+    start_j = _peak_plus_rms(veh, build_controller({**base, "rho": 0.6, "mu": 0.3}, ctx), (21, 22))
+    assert_allclose(res.metrics["validation_start"]["objective"], start_j.mean(), rtol=1e-12)
+    g = np.array(grid["objective_validation_seeds"])
+    assert g.shape == (2, 2)
+    for i, rho in enumerate(grid["rho"]):
+        for j, mu in enumerate(grid["mu"]):
+            ctrl = build_controller({**base, "rho": rho, "mu": mu}, ctx)
+            assert_allclose(g[i, j], _peak_plus_rms(veh, ctrl, (21, 22)).mean(), rtol=1e-12)
+    assert_allclose(
+        res.metrics["validation_grid_best_validation_seeds"]["objective"], g.min(), rtol=1e-15
+    )
+    # the best grid point of the evaluation seeds, scored on the validation seeds
+    e = np.array(grid["objective_eval_seeds"])
+    k = np.unravel_index(np.argmin(e), e.shape)
+    assert_allclose(res.metrics["validation_grid_best_eval_seeds"]["objective"], g[k], rtol=1e-15)
+
+
 def test_from_gains_errors_name_the_file_and_key(tuned, tmp_path):
     path, _, gains, _ = tuned
     veh = SUV_DEFAULT.with_damper(SECTION22_LINEAR)
@@ -215,6 +274,20 @@ def test_from_gains_errors_name_the_file_and_key(tuned, tmp_path):
             r"evaluation seeds \[2, 3\] overlap the tuning seeds \[1, 2\]",
         ),
         ({"extra": "tuning_seeds = 0"}, r"tuning_seeds' = 0"),
+        (
+            {"extra": "validation_seeds = 3\nvalidation_seed = 10"},
+            r"keys 'validation_seed'/'validation_seeds': the validation seeds 10-12 overlap "
+            r"the evaluation seeds \[11, 12\]",
+        ),
+        (
+            {"extra": "validation_seeds = 2\nvalidation_seed = 0"},
+            r"validation seeds 0-1 overlap the tuning seeds \[1, 2\]",
+        ),
+        ({"extra": "validation_seeds = -1"}, r"validation_seeds' = -1"),
+        (
+            {"extra": 'case = "tracks"\nvalidation_seeds = 2'},
+            r"key 'validation_seeds' = 2 is read only in case 'appendix_d'",
+        ),
         (
             {"table": 'from_gains = "g.json"'},
             r"controllers\[0\]\.from_gains' = 'g.json' is not read here: the grid sets rho",
