@@ -575,6 +575,13 @@ def run_cell(kind: str, cfg: dict, source: str) -> dict[str, float]:
     return _flat_metrics(res.metrics)
 
 
+def _seed_mean(values: list[float]) -> float:
+    """The mean over a cell's road seeds, as ``np.mean``. One seed gives its value plus
+    0.0, which is what ``np.mean`` returns for one element (its sum starts from +0.0, so
+    -0.0 becomes +0.0), without building an array."""
+    return values[0] + 0.0 if len(values) == 1 else float(np.array(values).mean())
+
+
 def _batch_metrics(signals: dict, fs: float) -> dict[str, np.ndarray]:
     """The quarter-car contract metrics (:func:`experiments.quarter_car.quarter_car_metrics`)
     of every run of a batch at once (signals ``(runs, samples)``)."""
@@ -839,9 +846,14 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             return take_rows(values, members), dt
 
     groups: dict[Any, list[int]] = {}
+    # Runs share the cached parameter and controller objects: one signature per pair.
+    sig_of: dict[tuple[int, int], tuple] = {}
     for j, (_, _, params, ctrl, *_rest) in enumerate(runs):
-        state = getattr(ctrl, "observation", "signals") == "state"
-        sig = (jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(ctrl), state)
+        sig = sig_of.get((id(params), id(ctrl)))
+        if sig is None:
+            state = getattr(ctrl, "observation", "signals") == "state"
+            sig = (jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(ctrl), state)
+            sig_of[(id(params), id(ctrl))] = sig
         groups.setdefault(sig, []).append(j)
     per: list[dict[str, dict[str, list[float]]]] = [{} for _ in cfgs]
     for (_, _, state), members in groups.items():
@@ -862,15 +874,16 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             )
             jax.block_until_ready(traj.signals)
         m = _batch_metrics(traj.signals, rate)
+        cols = {k: m[k].tolist() for k in METRIC_NAMES}  # the float64 values as floats
         for pos, j in enumerate(members):
             ci, cname = runs[j][0], runs[j][1]
             slot = per[ci].setdefault(cname, {k: [] for k in METRIC_NAMES})
             for k in METRIC_NAMES:
-                slot[k].append(float(m[k][pos]))
+                slot[k].append(cols[k][pos])
     out = []
     for ci, cfg in enumerate(cfgs):
         means = {
-            c["name"]: {k: float(np.array(per[ci][c["name"]][k]).mean()) for k in METRIC_NAMES}
+            c["name"]: {k: _seed_mean(per[ci][c["name"]][k]) for k in METRIC_NAMES}
             for c in cfg["controllers"]
         }
         means = reduction_metrics(means, cfg["reduction_against"])
