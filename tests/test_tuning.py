@@ -376,6 +376,38 @@ def test_a_diverging_run_stops_with_the_last_good_parameters():
     assert abs(res2.values[0] - 0.6) <= 0.03 and len(res2.history) >= 1
 
 
+def test_a_tuning_run_whose_loss_turns_nan_saves_the_last_good_parameters(tmp_path, monkeypatch):
+    """The whole kind, with the closed loop's second gradient evaluation made NaN (the
+    first is the real one, at the start point): the run completes, gains.json holds the
+    start values (the last ones whose loss was finite) with ``diverged: true`` and the
+    message, the reported objective is the exact law's at those values, and the report
+    says that the run stopped."""
+    load_kinds()
+    original = ClosedLoopProblem.value_and_grad
+    calls = []
+
+    def nan_after_one(self, u, scale, roads):
+        calls.append(scale)
+        if len(calls) == 1:
+            return original(self, u, scale, roads)
+        return float("nan"), np.full(len(u), np.nan), np.zeros(len(u))
+
+    monkeypatch.setattr(ClosedLoopProblem, "value_and_grad", nan_after_one)
+    path = write(tmp_path)
+    res = run_config(path, tmp_path / "out")
+    gains = json.loads((tmp_path / "out" / "tune" / "gains.json").read_text())
+    assert len(calls) == 2
+    assert gains["optimiser"]["diverged"] is True
+    assert gains["optimiser"]["message"].startswith("non-finite loss at step 1")
+    assert gains["optimiser"]["n_simulations"] == 2  # the one good evaluation, two roads
+    assert_allclose([gains["values"]["rho"], gains["values"]["mu"]], [0.6, 0.3], rtol=1e-12)
+    assert "(**stopped: non-finite loss**)" in res.report_md
+    assert math.isfinite(res.metrics["tuned"]["objective"])
+    assert_allclose(
+        res.metrics["tuned"]["objective"], res.metrics["start"]["objective"], rtol=1e-12
+    )
+
+
 def test_lbfgsb_reaches_a_bound_and_adam_descends():
     """On the bowl without the NaN region (bounds rho in [0, 0.5]): L-BFGS-B ends on the
     minimum (0.2, 0.8) to 1e-6; Adam lowers the loss."""
