@@ -16,7 +16,12 @@ paired road seeds; each cell one 20 s run at 400 Hz control, 2 kHz RK4) is run
 Prints ratios measured in one process; the machine's load average is printed with
 them (other processes on the cores slow every column).
 
-    python benchmarks/bench_sweep.py [--cells 4096] [--duration 20] [--no-dask]
+    python benchmarks/bench_sweep.py [--cells 4096] [--duration 20] [--no-dask] [--rounds N]
+
+``--rounds N`` repeats (b) and (c), each time against its own baseline (bare, sweep,
+bare, sweep, ..., bare: each sweep against the bare runs on either side; 1 worker then
+2 workers), and prints the median: on a shared machine the load drifts between runs by
+more than the effect measured.
 """
 
 from __future__ import annotations
@@ -141,6 +146,8 @@ def dask_rate(cfg: Path, out: Path, workers: int) -> tuple[float, float, int]:
     )
     total = time.perf_counter() - t0
     # drop the first chunk of each worker (start-up and compilation)
+    if len(stamps) <= workers:  # too few chunks to leave the first of each worker out
+        return float("nan"), s.n_computed / total, s.n_computed
     (ta, na), (tb, nb) = stamps[workers - 1], stamps[-1]
     steady = (nb - na) / (tb - ta) if tb > ta else float("nan")
     return steady, s.n_computed / total, s.n_computed
@@ -153,6 +160,13 @@ def main() -> None:
     ap.add_argument("--runs-per-chunk", type=int, default=256)
     ap.add_argument("--no-dask", action="store_true")
     ap.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="(b) and (c) measured this many times, alternating with their baselines "
+        "(bare, sweep, bare, ...; 1 worker, 2 workers, ...); the median is printed too",
+    )
+    ap.add_argument(
         "--keep-freed-memory",
         action="store_true",
         help="keep freed memory mapped (workbench.batch.keep_freed_memory, as the CLI does)",
@@ -163,7 +177,7 @@ def main() -> None:
 
         print(f"# keep_freed_memory(): {keep_freed_memory()}")
 
-    from experiments.sweep import load_sweep, plan_chunks, run_chunk, run_sweep
+    from experiments.sweep import load_sweep, plan_chunks, run_chunk
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     cfg = write_config(tmp, args.cells, args.duration, args.runs_per_chunk)
@@ -183,8 +197,68 @@ def main() -> None:
         run_chunk(sw.kind, sw.source, [sw.cells[i].cfg for i in first])
     print(f"warm-up (compilation): {time.perf_counter() - t0:.1f} s")
 
+    if args.rounds < 1:
+        ap.error(f"--rounds = {args.rounds} must be at least 1")
     inputs = bare_inputs(sw, chunks)
     bare1, traj = run_bare(inputs, args.duration)
+    bares, sweeps, insides = [bare1], [], []
+    for r in range(args.rounds):
+        s, inside_s, roads_s = timed_sweep(cfg, tmp / f"out_b{r}")
+        bare2, _ = run_bare(inputs, args.duration)
+        bares.append(bare2)
+        sweeps.append(s)
+        insides.append(inside_s)
+        report_b(len(sw.cells), bares[-2], bare2, s, inside_s, roads_s)
+    if args.rounds > 1:
+        over = [
+            100 * (s.wall_s / statistics.mean(bares[i : i + 2]) - 1) for i, s in enumerate(sweeps)
+        ]
+        own = [100 * (s.wall_s / t - 1) for s, t in zip(sweeps, insides, strict=True)]
+        print(
+            f"(b) {args.rounds} rounds: overhead over the mean of the bare runs before and "
+            f"after each sweep {', '.join(f'{v:+.1f}' for v in over)} % (median "
+            f"{statistics.median(over):+.1f} %, target <= 10 %); over its own run_batch calls "
+            f"{', '.join(f'{v:+.1f}' for v in own)} % (median {statistics.median(own):+.1f} %)"
+        )
+
+    per_run = sum(v.nbytes for v in traj.signals.values()) / traj.t.shape[0]
+    per_run += traj.t.nbytes / traj.t.shape[0]
+    road = inputs[0][2][0].values.nbytes
+    files = list((tmp / "out_b0" / "bench" / "cells").glob("*.json"))
+    disk = statistics.mean(f.stat().st_size for f in files)
+    csv_row = (tmp / "out_b0" / "bench" / "cells.csv").stat().st_size / len(files)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        f"(d) memory per cell: {per_run / 1e6:.2f} MB of trajectory and {road / 1e6:.2f} MB "
+        f"of road while its chunk runs ({(per_run + road) * len(chunks[0]) / 1e6:.0f} MB per "
+        f"chunk of {len(chunks[0])}); on disk "
+        f"{disk / 1e3:.2f} kB cell file + {csv_row:.0f} B cells.csv row; peak resident "
+        f"memory of this process {rss:.0f} MB"
+    )
+    if not args.no_dask:
+        ratios = []
+        for r in range(args.rounds):
+            r1, e1, _ = dask_rate(cfg, tmp / f"out_c1_{r}", 1)
+            r2, e2, _ = dask_rate(cfg, tmp / f"out_c2_{r}", 2)
+            ratios.append(r2 / r1)
+            print(
+                f"(c) Dask 1 worker: {r1:.0f} cells/s after compilation ({e1:.0f} end to end); "
+                f"2 workers: {r2:.0f} cells/s ({e2:.0f}); ratio {r2 / r1:.2f}x after "
+                f"compilation, {e2 / e1:.2f}x end to end (target >= 1.6x)"
+            )
+        if args.rounds > 1:
+            print(
+                f"(c) {args.rounds} rounds: {', '.join(f'{v:.2f}' for v in ratios)}x after "
+                f"compilation (median {statistics.median(ratios):.2f}x, target >= 1.6x)"
+            )
+    print(f"load average after: {os.getloadavg()}")
+
+
+def timed_sweep(cfg: Path, out: Path):
+    """``run_sweep`` in this process with its own ``run_batch`` calls and road generation
+    timed: ``(summary, run_batch seconds, road seconds)``."""
+    from experiments.sweep import run_sweep
+
     # The sweep's own run_batch calls are timed as well: their sum is the bare runner's
     # time in the same seconds as the sweep's, which other processes' load cannot skew.
     inside = [0.0]
@@ -210,49 +284,29 @@ def main() -> None:
     wbb.run_batch = timed
     sweep_mod.batched_roads = timed_roads
     try:
-        s = run_sweep(cfg, tmp / "out_b", quiet=True)
+        s = run_sweep(cfg, out, quiet=True)
     finally:
         wbb.run_batch = original
         sweep_mod.batched_roads = original_roads
-    bare2, _ = run_bare(inputs, args.duration)
+    return s, inside[0], roads_s[0]
+
+
+def report_b(n_cells: int, bare1: float, bare2: float, s, inside: float, roads_s: float) -> None:
+    """Print one round of (b): the sweep against the bare runs before and after it."""
     bare = statistics.mean([bare1, bare2])
     print(
         f"(b) bare run_batch before and after: {bare1:.2f} s and {bare2:.2f} s (mean "
-        f"{bare:.2f} s, {len(sw.cells) / bare:.0f} runs/s); workbench sweep: {s.wall_s:.2f} s "
+        f"{bare:.2f} s, {n_cells / bare:.0f} runs/s); workbench sweep: {s.wall_s:.2f} s "
         f"(parse+validate {s.timing['load_s']:.2f}, chunks {s.timing['run_s']:.2f} of which "
-        f"run_batch {inside[0]:.2f} and road generation {roads_s[0]:.2f}, csv+report "
+        f"run_batch {inside:.2f} and road generation {roads_s:.2f}, csv+report "
         f"{s.timing['report_s']:.2f})"
     )
     print(
         f"(b) overhead of the sweep over its own run_batch calls: "
-        f"{100 * (s.wall_s / inside[0] - 1):+.1f} %; over the mean bare run: "
+        f"{100 * (s.wall_s / inside - 1):+.1f} %; over the mean bare run: "
         f"{100 * (s.wall_s / bare - 1):+.1f} % (target <= 10 %); over its run_batch calls "
-        f"and roads (the runs' own input): {100 * (s.wall_s / (inside[0] + roads_s[0]) - 1):+.1f} %"
+        f"and roads (the runs' own input): {100 * (s.wall_s / (inside + roads_s) - 1):+.1f} %"
     )
-
-    per_run = sum(v.nbytes for v in traj.signals.values()) / traj.t.shape[0]
-    per_run += traj.t.nbytes / traj.t.shape[0]
-    road = inputs[0][2][0].values.nbytes
-    files = list((tmp / "out_b" / "bench" / "cells").glob("*.json"))
-    disk = statistics.mean(f.stat().st_size for f in files)
-    csv_row = (tmp / "out_b" / "bench" / "cells.csv").stat().st_size / len(files)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(
-        f"(d) memory per cell: {per_run / 1e6:.2f} MB of trajectory and {road / 1e6:.2f} MB "
-        f"of road while its chunk runs ({(per_run + road) * len(chunks[0]) / 1e6:.0f} MB per "
-        f"chunk of {len(chunks[0])}); on disk "
-        f"{disk / 1e3:.2f} kB cell file + {csv_row:.0f} B cells.csv row; peak resident "
-        f"memory of this process {rss:.0f} MB"
-    )
-    if not args.no_dask:
-        r1, e1, _ = dask_rate(cfg, tmp / "out_c1", 1)
-        r2, e2, _ = dask_rate(cfg, tmp / "out_c2", 2)
-        print(
-            f"(c) Dask 1 worker: {r1:.0f} cells/s after compilation ({e1:.0f} end to end); "
-            f"2 workers: {r2:.0f} cells/s ({e2:.0f}); ratio {r2 / r1:.2f}x after "
-            f"compilation, {e2 / e1:.2f}x end to end (target >= 1.6x)"
-        )
-    print(f"load average after: {os.getloadavg()}")
 
 
 if __name__ == "__main__":
