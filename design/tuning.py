@@ -40,12 +40,14 @@ import optax
 from identification.params import BoundsError, ParameterSpace
 from workbench.attitude import MixedController, SmoothMixedController
 from workbench.batch import stack_trees
+from workbench.controllers import ADD, SHADD, Groundhook, HybridSkyGround, SkyHook, smooth_surrogate
 from workbench.simulate import closed_loop
 from workbench.validate import ParameterError
 
 __all__ = [
     "GRADIENT_MODES",
     "METRICS",
+    "ON_OFF_LAWS",
     "SMOOTH_WIDTHS",
     "TUNABLE",
     "ClosedLoopProblem",
@@ -78,10 +80,33 @@ class TunableParam:
 
 
 _DEG = math.pi / 180.0
+
+
 # Per registered controller type, the parameters a tuning run may free. The keys are
 # the [[controllers]] table's own (experiments.controllers), so a gains.json merges
 # into a table as it is.
+def _currents() -> dict[str, TunableParam]:
+    return {
+        "i_max_a": TunableParam("i_max_a", "i_max", 1.0, 0.0, 3.0, "on-current [A]"),
+        "i_min_a": TunableParam("i_min_a", "i_min", 1.0, 0.0, 3.0, "off-current [A]"),
+    }
+
+
 TUNABLE: dict[str, dict[str, TunableParam]] = {
+    # the on/off laws (surrogate: workbench.controllers.smooth_surrogate)
+    "skyhook": _currents(),
+    "groundhook": _currents(),
+    "hybrid": {
+        "weight": TunableParam("weight", "weight", 1.0, 0.0, 1.0, "1 sky-hook, 0 groundhook"),
+        **_currents(),
+    },
+    "add": _currents(),
+    "sh_add": {
+        "alpha_hz": TunableParam(
+            "alpha_hz", "alpha_rad_s", 2.0 * math.pi, 0.0, 50.0, "crossover frequency [Hz]"
+        ),
+        **_currents(),
+    },
     "mixed": {
         "rho": TunableParam("rho", "rho", 1.0, 0.0, 1.0, "share of I_max, vertical only"),
         "mu": TunableParam("mu", "mu", 1.0, 0.0, 1.0, "share of I_max, attitude only"),
@@ -291,6 +316,9 @@ class _Setup(NamedTuple):
 
 
 GRADIENT_MODES = ("reverse", "forward")
+# Exact laws whose surrogate is workbench.controllers.smooth_surrogate (the default
+# ``smooth`` of a ClosedLoopProblem on one of them).
+ON_OFF_LAWS = (SkyHook, Groundhook, HybridSkyGround, ADD, SHADD)
 # The unit widths of SmoothMixedController (scale 1), its defaults.
 SMOOTH_WIDTHS = {
     "width_sky_m2_per_s2": 1e-4,
@@ -446,7 +474,9 @@ class ClosedLoopProblem:
     objective : :class:`Objective`.
     duration_s, control_rate_hz, integration_rate_hz : the simulator's settings [s, Hz].
     smooth : ``(controller, scale) -> surrogate``, hashable (it is part of the compiled
-        function's static setup); default None: :class:`SmoothMixedController`.
+        function's static setup); default None: :class:`SmoothMixedController` for the
+        mixed rule, :func:`workbench.controllers.smooth_surrogate` for the on/off laws
+        (:data:`ON_OFF_LAWS`).
     observer, key : the simulator's observer and noise key (shared by every road).
     widths : unit widths of the default surrogate (keys of :data:`SMOOTH_WIDTHS`).
     gradient : ``"reverse"`` (reverse mode through the scan, one backward pass) or
@@ -475,6 +505,8 @@ class ClosedLoopProblem:
     n_gradient_runs: int = 0
 
     def __post_init__(self) -> None:
+        if self.smooth is None and isinstance(self.controller, ON_OFF_LAWS):
+            self.smooth = smooth_surrogate
         if self.smooth is None and not isinstance(self.controller, MixedController):
             raise ParameterError(
                 f"no smooth surrogate known for {type(self.controller).__name__}; give "

@@ -38,6 +38,19 @@ def assert_allclose(actual, desired, *, rtol: float = 1e-7, atol: float = 0.0, e
     )
 
 
+def tuning_central_differences(problem, u, scale: float, roads, h: float = 1e-5) -> np.ndarray:
+    """Central differences of a ``design.tuning.ClosedLoopProblem``'s smooth objective
+    (mean over ``roads``) in the optimiser's coordinates ``u``, step ``h``."""
+    fd = []
+    for i in range(len(u)):
+        e = np.zeros(len(u))
+        e[i] = h
+        up = problem.smooth_values(u + e, scale, roads).mean()
+        dn = problem.smooth_values(u - e, scale, roads).mean()
+        fd.append((up - dn) / (2 * h))
+    return np.array(fd)
+
+
 @pytest.fixture
 def key():
     """Fixed PRNG key; tests that need several split it."""

@@ -23,7 +23,7 @@ from experiments.plants import build_full_vehicle
 from experiments.registry import load_kinds
 from experiments.tuning import build_tuning
 from identification.params import BoundsError
-from tests.conftest import assert_allclose
+from tests.conftest import assert_allclose, tuning_central_differences
 from workbench.attitude import MixedController
 from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
 from workbench.tracks import white_noise_road
@@ -116,13 +116,7 @@ def test_closed_loop_gradient_matches_central_differences(tuned):
     prob, roads = setup.problem, setup.tuning_roads
     u = prob.space.to_u([0.6, 0.3])
     loss, g, se = prob.value_and_grad(u, 1.0, roads)
-    fd = []
-    for i in range(2):
-        e = np.zeros(2)
-        e[i] = 1e-5
-        up = prob.smooth_values(u + e, 1.0, roads).mean()
-        dn = prob.smooth_values(u - e, 1.0, roads).mean()
-        fd.append((up - dn) / 2e-5)
+    fd = tuning_central_differences(prob, u, 1.0, roads)
     print(f"loss {loss:.6f}, grad {g}, fd {fd}, standard error {se}")
     assert_allclose(g, fd, rtol=1e-5)
     assert prob.n_simulations == 2 + 8 and prob.n_gradient_runs == 2
@@ -328,7 +322,8 @@ def test_tuning_space_sets_fields_in_si_units():
 
 
 def test_tuning_space_and_objective_refuse_bad_values():
-    with pytest.raises(BoundsError, match="no tunable parameters; allowed: mixed"):
+    allowed = "add, groundhook, hybrid, mixed, sh_add, skyhook"
+    with pytest.raises(BoundsError, match=f"no tunable parameters; allowed: {allowed}"):
         TuningSpace.create("fuzzy", {"gain": 1.0})
     with pytest.raises(BoundsError, match="no parameter to tune"):
         TuningSpace.create("mixed", {})

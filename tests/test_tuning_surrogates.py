@@ -9,6 +9,7 @@ tests/test_tuning.py, on the tuning kind's own problem).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import equinox as eqx
@@ -17,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.conftest import assert_allclose
+from design.tuning import ClosedLoopProblem, Objective, TuningSpace
+from tests.conftest import assert_allclose, tuning_central_differences
 from workbench.attitude import (
     MixedController,
     SmoothMixedController,
@@ -28,8 +30,24 @@ from workbench.attitude import (
     smooth_attitude_demand,
     smooth_mixed_current,
 )
-from workbench.controllers import SkyHook, SmoothSkyHook
+from workbench.controllers import (
+    ADD,
+    SHADD,
+    SWITCH_WIDTHS,
+    Groundhook,
+    HybridSkyGround,
+    Passive,
+    SkyHook,
+    SmoothOnOff,
+    SmoothSkyHook,
+    smooth_surrogate,
+)
+from workbench.damper import TABLE1_CORRECTED
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicleObs
+from workbench.quarter_car import SECTION41_SWAPPED, QuarterCar, QuarterCarObs
+from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
+from workbench.simulate import closed_loop
+from workbench.validate import ParameterError
 
 N = 2000
 MARGIN = 0.2  # every decision's argument at least this many unit widths from its surface
@@ -150,3 +168,145 @@ def test_grad_of_the_smooth_law_matches_central_differences():
         fd.append((float(total(x0 + e)) - float(total(x0 - e))) / (2 * h))
     print("grad", g, "fd", fd)
     assert_allclose(g, fd, rtol=1e-5)
+
+
+# -- the on/off laws of the quarter car (workbench.controllers.smooth_surrogate) ----------
+def _corner_obs(seed: int):
+    """Random quarter-car signals (SI), N samples: v_s, v_u [m/s], a_s [m/s^2]."""
+    rng = np.random.default_rng(seed)
+    return QuarterCarObs(
+        v_s=jnp.asarray(rng.normal(0, 0.05, N)),
+        v_u=jnp.asarray(rng.normal(0, 0.2, N)),
+        a_s=jnp.asarray(rng.normal(0, 1.0, N)),
+        x_rel=jnp.zeros(N),
+    )
+
+
+ON_OFF = {
+    "skyhook": SkyHook(0.1, 2.5),
+    "groundhook": Groundhook(0.1, 2.5),
+    "hybrid": HybridSkyGround(0.3, 0.1, 2.5),
+    "add": ADD(0.1, 2.5),
+    "sh_add": SHADD(2 * np.pi * 1.5, 0.1, 2.5),
+}
+
+
+def _switching(obs, law: str, alpha: float) -> list[np.ndarray]:
+    """Each decision's argument of the exact law over its unit width (SWITCH_WIDTHS)."""
+    w = SWITCH_WIDTHS
+    v_rel = obs.v_s - obs.v_u
+    sky = obs.v_s * v_rel / w["sky_m2_per_s2"]
+    ground = -obs.v_u * v_rel / w["ground_m2_per_s2"]
+    add = obs.a_s * v_rel / w["add_m2_per_s3"]
+    cross = ((alpha * obs.v_s) ** 2 - obs.a_s**2) / w["crossover_m2_per_s4"]
+    return [
+        np.asarray(x)
+        for x in {
+            "skyhook": [sky],
+            "groundhook": [ground],
+            "hybrid": [sky, ground],
+            "add": [add],
+            "sh_add": [sky, add, cross],
+        }[law]
+    ]
+
+
+@pytest.mark.parametrize("law", list(ON_OFF))
+def test_on_off_surrogates_tend_to_their_exact_laws(law):
+    """Over samples at least 1 unit width from every switching surface, the surrogate's
+    current tends to the exact law's as the scale goes to 0: the gap is at most
+    ``(I_max - I_min) * k * sigmoid(-1 / scale)`` (k decisions), below 1e-12 A at scale
+    1e-2, and every sample far from the surfaces is decided alike."""
+    exact_law = ON_OFF[law]
+    obs = _corner_obs(3)
+    alpha = getattr(exact_law, "alpha_rad_s", 0.0)
+    args = _switching(obs, law, alpha)
+    mask = np.all([np.abs(x) >= 1.0 for x in args], axis=0)
+    assert mask.mean() > 0.3  # enough samples away from the surfaces
+    exact = np.asarray(exact_law.step((), obs, None)[1])
+    gaps = []
+    for scale in (1.0, 0.1, 0.03, 1e-2):
+        u = np.asarray(smooth_surrogate(exact_law, scale).step((), obs, None)[1])
+        gap = float(np.max(np.abs(u - exact)[mask]))
+        assert gap <= 2.4 * len(args) * float(jax.nn.sigmoid(-1.0 / scale)) + 1e-15, scale
+        gaps.append(gap)
+    print(law, "gaps at scale 1, 0.1, 0.03, 0.01:", gaps)
+    assert gaps[0] > 1e-3  # the surrogate differs from the law at scale 1
+    assert gaps[-1] < 1e-12
+
+
+def test_on_off_surrogates_keep_the_exact_laws_settings():
+    """The surrogate copies the currents, the hybrid weight and the crossover; a law
+    without a surrogate, an unknown width key and a bad law name are refused."""
+    s = smooth_surrogate(ON_OFF["hybrid"], 0.5, sky_m2_per_s2=2e-4)
+    assert (s.law, s.weight, s.i_min, s.i_max) == ("hybrid", 0.3, 0.1, 2.5)
+    assert_allclose(s.width_sky, 1e-4, rtol=1e-15)
+    assert_allclose(s.width_ground, 0.5 * SWITCH_WIDTHS["ground_m2_per_s2"], rtol=1e-15)
+    assert_allclose(smooth_surrogate(ON_OFF["sh_add"]).alpha_rad_s, 2 * np.pi * 1.5, rtol=0)
+    with pytest.raises(ParameterError, match="no surrogate for Passive; allowed: SkyHook"):
+        smooth_surrogate(Passive(1.0))
+    with pytest.raises(ParameterError, match=r"unknown widths \['sky'\]; allowed: sky_m2"):
+        smooth_surrogate(ON_OFF["skyhook"], sky=1.0)
+    with pytest.raises(ParameterError, match=r"SmoothOnOff\.law = 'bang'; allowed: skyhook"):
+        SmoothOnOff("bang")
+
+
+@pytest.mark.parametrize(
+    ("law", "field", "x0"),
+    [("hybrid", "weight", 0.3), ("sh_add", "alpha_rad_s", 2 * np.pi * 1.5), ("add", "i_max", 2.5)],
+)
+def test_grad_of_the_on_off_surrogates_matches_central_differences(law, field, x0):
+    """d (summed current) / d (hybrid weight, SH-ADD crossover, ADD on-current) of the
+    surrogate at scale 0.3, by jax.grad and by central differences (h = 1e-6 x0): 1e-5
+    relative."""
+    obs = _corner_obs(11)
+    base = ON_OFF[law]
+
+    @jax.jit
+    def total(x):
+        ctrl = eqx.tree_at(lambda c: getattr(c, field), base, x)
+        return jnp.sum(smooth_surrogate(ctrl, 0.3).step((), obs, None)[1])
+
+    g = float(jax.grad(total)(jnp.asarray(x0)))
+    h = 1e-6 * x0
+    fd = float((total(jnp.asarray(x0 + h)) - total(jnp.asarray(x0 - h))) / (2 * h))
+    print(law, field, g, fd)
+    assert abs(g) > 1e-3
+    assert_allclose(g, fd, rtol=1e-5)
+
+
+def test_quarter_car_closed_loop_gradient_of_the_hybrid_law():
+    """The hybrid law on the quarter car (ISO class B at 20 km/h, 0.5 s, two roads; RMS
+    body acceleration + 1e-4 RMS tyre load): ClosedLoopProblem takes the on/off law's
+    surrogate by default. Its reverse-mode gradient w.r.t. (weight, i_max_a) equals
+    central differences (h = 1e-5 in the optimiser's coordinates) to 1e-5 relative at
+    width scale 1, forward mode equals reverse mode to 1e-9, and the exact objective
+    equals the exact law's own closed loop to 1e-12."""
+    params = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
+    plant = QuarterCar()
+    roads = [
+        iso8608_white_noise(jax.random.PRNGKey(k), iso8608_gd("B"), kmh_to_ms(20.0), 0.5, 5e-4)
+        for k in (1, 2)
+    ]
+    exact = HybridSkyGround(0.4, 0.0, 2.0)
+    space = TuningSpace.create("hybrid", {"weight": 0.4, "i_max_a": 2.0})
+    objective = Objective({"rms_body_acc": 1.0, "rms_tyre_load": 1e-4})
+    prob = ClosedLoopProblem(plant, params, exact, space, objective, 0.5, 400.0, 2000.0)
+    assert prob.smooth is smooth_surrogate
+    batch = prob.stack(roads)
+    u = space.to_u([0.4, 2.0])
+    loss, g, _ = prob.value_and_grad(u, 1.0, batch)
+    fd = tuning_central_differences(prob, u, 1.0, batch)
+    print(f"loss {loss:.6f}, grad {g}, fd {fd}")
+    assert np.all(np.abs(g) > 1e-6)
+    assert_allclose(g, fd, rtol=1e-5)
+    fwd = dataclasses.replace(prob, gradient="forward")
+    assert_allclose(fwd.value_and_grad(u, 1.0, batch)[1], g, rtol=1e-9)
+    j = []
+    for r in roads:
+        sig = closed_loop(plant, params, exact, r, duration_s=0.5).signals
+        j.append(
+            np.sqrt(np.mean(np.asarray(sig["body_acc"]) ** 2))
+            + 1e-4 * np.sqrt(np.mean(np.asarray(sig["tyre_load"]) ** 2))
+        )
+    assert_allclose(prob.exact_values([0.4, 2.0], batch), j, rtol=1e-12)

@@ -22,14 +22,17 @@ __all__ = [
     "ADD",
     "FUZZY_TABLE_C1",
     "SHADD",
+    "SWITCH_WIDTHS",
     "Controller",
     "FuzzyController",
     "Groundhook",
     "HybridSkyGround",
     "Passive",
     "SkyHook",
+    "SmoothOnOff",
     "SmoothSkyHook",
     "skyhook_on",
+    "smooth_surrogate",
 ]
 
 
@@ -192,6 +195,122 @@ class SHADD(Controller):
         low = obs.a_s**2 <= (self.alpha_rad_s * obs.v_s) ** 2
         on = jnp.where(low, obs.v_s * v_rel > 0.0, obs.a_s * v_rel > 0.0)
         return state, jnp.where(on, self.i_max, self.i_min)
+
+
+# Unit widths (scale 1) of the on/off laws' sigmoid surrogates, each in the unit of the
+# switching function it relaxes.
+SWITCH_WIDTHS = {
+    "sky_m2_per_s2": 1e-4,  # v_s (v_s - v_u), eq. (4)
+    "ground_m2_per_s2": 1e-4,  # -v_u (v_s - v_u)
+    "add_m2_per_s3": 1e-3,  # a_s (v_s - v_u)
+    "crossover_m2_per_s4": 1e-2,  # alpha^2 v_s^2 - a_s^2 (SH-ADD's choice of law)
+}
+SMOOTH_LAWS = ("skyhook", "groundhook", "hybrid", "add", "sh_add")
+
+
+class SmoothOnOff(Controller):
+    """Sigmoid surrogate of an on/off law, for gradient-based tuning.
+
+    ``I = I_min + (I_max - I_min) d``. The degree ``d`` replaces each decision
+    ``x >= 0`` of the exact law with ``sigmoid(x / width)``:
+
+    - ``skyhook``: ``x = v_s (v_s - v_u)`` (eq. 4);
+    - ``groundhook``: ``x = -v_u (v_s - v_u)``;
+    - ``hybrid``: ``weight`` times sky-hook's degree plus ``1 - weight`` times
+      groundhook's;
+    - ``add``: ``x = a_s (v_s - v_u)``;
+    - ``sh_add``: ADD's and sky-hook's degrees, mixed by the degree of
+      ``alpha^2 v_s^2 - a_s^2 >= 0`` (sky-hook below the crossover).
+
+    The widths are in the unit of their switching function (:data:`SWITCH_WIDTHS`). The
+    surrogate tends to the exact law as the widths go to 0, away from the switching
+    surfaces. Build it from an exact law with :func:`smooth_surrogate`. Results are
+    always checked on the exact law.
+    """
+
+    law: str = eqx.field(static=True)
+    weight: float = 0.5
+    alpha_rad_s: float = 2.0 * np.pi * 2.0
+    width_sky: float = SWITCH_WIDTHS["sky_m2_per_s2"]
+    width_ground: float = SWITCH_WIDTHS["ground_m2_per_s2"]
+    width_add: float = SWITCH_WIDTHS["add_m2_per_s3"]
+    width_crossover: float = SWITCH_WIDTHS["crossover_m2_per_s4"]
+    i_min: float = 0.0
+    i_max: float = CURRENT_LIMITS_A[1]
+
+    def __check_init__(self) -> None:
+        if self.law not in SMOOTH_LAWS:
+            raise ParameterError(
+                f"SmoothOnOff.law = {self.law!r}; allowed: {', '.join(SMOOTH_LAWS)}"
+            )
+        check_range("SmoothOnOff", "weight", self.weight, 0.0, 1.0)
+        for name in ("alpha_rad_s", "width_sky", "width_ground", "width_add", "width_crossover"):
+            check_positive("SmoothOnOff", name, getattr(self, name))
+        _check_limits("SmoothOnOff", self.i_min, self.i_max)
+
+    def degree(self, obs):
+        """The relaxed on-degree in [0, 1] (1: the exact law's ``I_max``)."""
+        v_rel = obs.v_s - obs.v_u
+        sky = jax.nn.sigmoid(obs.v_s * v_rel / self.width_sky)
+        if self.law == "skyhook":
+            return sky
+        ground = jax.nn.sigmoid(-obs.v_u * v_rel / self.width_ground)
+        if self.law == "groundhook":
+            return ground
+        if self.law == "hybrid":
+            return self.weight * sky + (1.0 - self.weight) * ground
+        add = jax.nn.sigmoid(obs.a_s * v_rel / self.width_add)
+        if self.law == "add":
+            return add
+        low = jax.nn.sigmoid(
+            ((self.alpha_rad_s * obs.v_s) ** 2 - obs.a_s**2) / self.width_crossover
+        )
+        return low * sky + (1.0 - low) * add
+
+    def step(self, state, obs, ctx):
+        return state, self.i_min + (self.i_max - self.i_min) * self.degree(obs)
+
+
+def smooth_surrogate(controller: Controller, scale: Any = 1.0, **widths: float) -> SmoothOnOff:
+    """The :class:`SmoothOnOff` surrogate of an exact on/off law (:class:`SkyHook`,
+    :class:`Groundhook`, :class:`HybridSkyGround`, :class:`ADD`, :class:`SHADD`), with
+    the same currents, weight and crossover, and every width :data:`SWITCH_WIDTHS` (or
+    ``widths``, same keys) times ``scale``. Traceable in the exact law's fields and in
+    ``scale``; hashable, so it can be a :class:`design.tuning.ClosedLoopProblem`'s
+    ``smooth``.
+
+    Raises
+    ------
+    ParameterError
+        Another controller type, or an unknown width key.
+    """
+    unknown = sorted(set(widths) - set(SWITCH_WIDTHS))
+    if unknown:
+        raise ParameterError(
+            f"smooth_surrogate: unknown widths {unknown}; allowed: {', '.join(SWITCH_WIDTHS)}"
+        )
+    w = {k: widths.get(k, v) * scale for k, v in SWITCH_WIDTHS.items()}
+    laws = {SkyHook: "skyhook", Groundhook: "groundhook", HybridSkyGround: "hybrid", ADD: "add"}
+    if type(controller) in laws:
+        law = laws[type(controller)]
+    elif type(controller) is SHADD:
+        law = "sh_add"
+    else:
+        raise ParameterError(
+            f"smooth_surrogate: no surrogate for {type(controller).__name__}; allowed: "
+            "SkyHook, Groundhook, HybridSkyGround, ADD, SHADD"
+        )
+    return SmoothOnOff(
+        law,
+        getattr(controller, "weight", 0.5),
+        getattr(controller, "alpha_rad_s", 2.0 * np.pi * 2.0),
+        w["sky_m2_per_s2"],
+        w["ground_m2_per_s2"],
+        w["add_m2_per_s3"],
+        w["crossover_m2_per_s4"],
+        controller.i_min,
+        controller.i_max,
+    )
 
 
 # Table C1: rows are dz_s/dt, columns dz_s/dt - dz_u/dt, both in the order
