@@ -91,6 +91,7 @@ def load_kinds() -> None:
         quarter_car,
         table3,
         tuning,
+        tuning_quarter_car,
     )
 
 

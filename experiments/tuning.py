@@ -65,9 +65,11 @@ __all__ = [
     "TuningSetup",
     "build_tuning",
     "config_hash",
+    "gains_head",
     "git_commit",
     "run_tuning",
     "tuning_space",
+    "write_pareto_history",
 ]
 
 GAINS_VERSION = 1
@@ -169,6 +171,33 @@ def tuning_space(cfg: dict, source: str, controller_type: str) -> TuningSpace:
         return TuningSpace.create(controller_type, start, bounds)
     except BoundsError as exc:
         raise ConfigError(f"{source}: keys 'start'/'bounds': {exc}") from exc
+
+
+def gains_head(controller_type: str, space: TuningSpace, values, start) -> dict:
+    """The first keys of every ``gains.json``: version, controller type, the values,
+    their bounds and the start (config units)."""
+    return {
+        "version": GAINS_VERSION,
+        "controller": controller_type,
+        "values": space.as_dict(values),
+        "bounds": {
+            n: [float(lo), float(hi)]
+            for n, lo, hi in zip(space.names, space.lower, space.upper, strict=True)
+        },
+        "start": space.as_dict(start),
+    }
+
+
+def write_pareto_history(out_dir: Path, res) -> None:
+    """``history.json`` of an :func:`design.tuning.adam_pareto` run."""
+    write_json(
+        out_dir / "history.json",
+        {
+            "objective_smooth": res.smooth_history,
+            "objective_exact": res.exact_history,
+            "scale": res.scales,
+        },
+    )
 
 
 def _objective(cfg: dict, source: str) -> Objective:
@@ -403,14 +432,7 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     if has_grid:
         write_json(out_dir / "grid.json", grid_file)
     gains = {
-        "version": GAINS_VERSION,
-        "controller": table["type"],
-        "values": space.as_dict(tuned),
-        "bounds": {
-            n: [float(lo), float(hi)]
-            for n, lo, hi in zip(space.names, space.lower, space.upper, strict=True)
-        },
-        "start": space.as_dict(start),
+        **gains_head(table["type"], space, tuned, start),
         "objective": {"weights": dict(objective.weights), "peak_order": objective.peak_order},
         "objective_tuning_seeds_exact": float(exact_tune.mean()),
         "objective_tuning_seeds_smooth_last": float(res.history[-1]) if res.history else None,

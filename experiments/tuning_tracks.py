@@ -41,7 +41,13 @@ from experiments.full_vehicle import (
 from experiments.plants import build_full_vehicle, check_step
 from experiments.progress import progress_bar
 from experiments.results import ExperimentResult, write_json
-from experiments.tuning import GAINS_VERSION, config_hash, git_commit, tuning_space
+from experiments.tuning import (
+    config_hash,
+    gains_head,
+    git_commit,
+    tuning_space,
+    write_pareto_history,
+)
 from workbench.attitude import MixedController
 from workbench.full_vehicle import FullVehicle
 from workbench.paper import SECTION34_MIXED_RULE, TABLE5_SPEEDS_KMH
@@ -326,23 +332,9 @@ def run_tracks(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         for k in range(len(w))
     ]
     write_json(out_dir / "front.json", {"front": front, "chosen": pick, "per_track": per_track})
-    write_json(
-        out_dir / "history.json",
-        {
-            "objective_smooth": res.smooth_history,
-            "objective_exact": res.exact_history,
-            "scale": res.scales,
-        },
-    )
+    write_pareto_history(out_dir, res)
     gains = {
-        "version": GAINS_VERSION,
-        "controller": "mixed",
-        "values": space.as_dict(front_pts[pick]),
-        "bounds": {
-            n: [float(lo), float(hi)]
-            for n, lo, hi in zip(space.names, space.lower, space.upper, strict=True)
-        },
-        "start": space.as_dict(start),
+        **gains_head("mixed", space, front_pts[pick], start),
         "objective": {
             "what": "weighted mean over tracks of RMS angle / sky-hook's, per table's angles",
             "weights": w[pick].tolist(),

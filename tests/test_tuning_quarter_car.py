@@ -1,0 +1,174 @@
+"""Kind ``tuning_quarter_car``: the comfort / road-holding front of an on/off law on the
+quarter car (issue 12, experiment 5c), on a short case (0.5 s, two tuning and two unseen
+roads, two weightings, two Adam steps)."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import numpy as np
+import pytest
+
+from experiments.cli import parse_config, run_config
+from experiments.config import ConfigError
+from experiments.controllers import BuildContext, build_controller
+from experiments.plants import build_quarter_car
+from experiments.quarter_car import make_roads
+from experiments.registry import load_kinds
+from tests.conftest import assert_allclose
+from workbench.controllers import HybridSkyGround
+from workbench.quarter_car import QuarterCar
+from workbench.roads import SampledRoad
+from workbench.simulate import closed_loop
+
+CONFIG = """
+kind = "tuning_quarter_car"
+eval_seeds = [11, 12]
+pareto_weights = [0.0, 1.0]
+start = {{ weight = 0.5, i_max_a = 2.0 }}
+{extra}
+[road]
+class = "B"
+speed_kmh = 20.0
+duration_s = 0.5
+seeds = [1, 2]
+[plant]
+type = "quarter_car"
+[[controllers]]
+name = "hybrid"
+type = "hybrid"
+{table}
+[optimiser]
+steps = 2
+learning_rate = 0.5
+"""
+
+
+def write(tmp_path, extra="", table=""):
+    """The short config; a top-level ``key = value`` line of ``extra`` replaces the
+    template's line of that key."""
+    text = CONFIG
+    for line in extra.splitlines():
+        key = line.split("=")[0].strip()
+        text = "\n".join(t for t in text.split("\n") if not t.startswith(f"{key} ="))
+    p = tmp_path / "tqc.toml"
+    p.write_text(textwrap.dedent(text.format(extra=extra, table=table)))
+    return p
+
+
+@pytest.fixture(scope="module")
+def front(tmp_path_factory):
+    load_kinds()
+    tmp = tmp_path_factory.mktemp("tqc")
+    path = write(tmp)
+    res = run_config(path, tmp / "out")
+    folder = tmp / "out" / "tqc"
+    return path, res, folder, tmp
+
+
+def _metrics(path, table: dict, seeds) -> np.ndarray:
+    """RMS body acceleration and RMS tyre load of ``table``'s law on the roads ``seeds``,
+    each run alone through the closed loop (true signals): shape (roads, 2)."""
+    cfg, source = parse_config(path)
+    params = build_quarter_car(cfg, source)
+    ctx = BuildContext("quarter_car", params, source, "c", control_rate_hz=400.0)
+    ctrl = build_controller(table, ctx)
+    roads = make_roads(cfg["road"], list(seeds))
+    out = []
+    for i in range(len(seeds)):
+        road = SampledRoad(roads.values[i], roads.dt)
+        sig = closed_loop(QuarterCar(), params, ctrl, road, duration_s=0.5).signals
+        out.append(
+            [
+                np.sqrt(np.mean(np.asarray(sig["body_acc"]) ** 2)),
+                np.sqrt(np.mean(np.asarray(sig["tyre_load"]) ** 2)),
+            ]
+        )
+    return np.array(out)
+
+
+def test_front_writes_every_point_and_counts_runs(front):
+    """Two weightings, two steps, two roads: 2 x 2 x 2 forward-mode gradient runs and as
+    many exact runs; values inside the bounds; gains.json holds the weighting nearest
+    0.5 (here w = 0, the first of the two equally near) with its type, bounds, roads,
+    config hash and commit."""
+    _, res, folder, _ = front
+    fr = json.loads((folder / "front.json").read_text())
+    gains = json.loads((folder / "gains.json").read_text())
+    assert [p["weight"] for p in fr["front"]] == [0.0, 1.0]
+    assert gains["controller"] == "hybrid" and gains["n_simulations_tuning"] == 16
+    assert gains["objective"]["weight"] == 0.0
+    for p in fr["front"]:
+        assert 0.0 < p["values"]["weight"] < 1.0 and 0.0 < p["values"]["i_max_a"] < 3.0
+        assert not p["diverged"]
+    assert gains["roads"]["tuning_seeds"] == [1, 2] and gains["roads"]["eval_seeds"] == [11, 12]
+    assert len(gains["config_sha256"]) == 64 and gains["git_commit"]
+    assert set(res.metrics) == {"start", "w0.000", "w1.000"}
+    assert "| start | weight 0.5, i_max_a 2 |" in res.report_md
+    assert (folder / "front.png").stat().st_size > 1000
+
+
+def test_reported_front_is_the_exact_law_on_the_unseen_roads(front):
+    """Each point's metrics and the start's equal the exact law's own closed loop on the
+    unseen roads 11-12 (1e-12), and gains.json loaded with ``from_gains`` builds the law
+    of the chosen point."""
+    path, res, folder, _ = front
+    fr = json.loads((folder / "front.json").read_text())
+    base = {"name": "h", "type": "hybrid", "i_min_a": 0.0}
+    start = _metrics(path, {**base, "weight": 0.5, "i_max_a": 2.0}, (11, 12)).mean(axis=0)
+    assert_allclose(
+        [res.metrics["start"]["rms_body_acc"], res.metrics["start"]["rms_tyre_load"]],
+        start,
+        rtol=1e-12,
+    )
+    for p in fr["front"]:
+        m = _metrics(path, {**base, **p["values"]}, (11, 12)).mean(axis=0)
+        got = res.metrics[f"w{p['weight']:.3f}"]
+        assert_allclose([got["rms_body_acc"], got["rms_tyre_load"]], m, rtol=1e-12)
+    cfg, source = parse_config(path)
+    ctx = BuildContext("quarter_car", build_quarter_car(cfg, source), str(path), "c")
+    table = {**base, "from_gains": str(folder / "gains.json"), "weight": 0.1, "i_max_a": 1.0}
+    ctrl = build_controller(table, ctx)
+    gains = json.loads((folder / "gains.json").read_text())
+    assert isinstance(ctrl, HybridSkyGround)
+    assert ctrl.weight == gains["values"]["weight"] and ctrl.i_max == gains["values"]["i_max_a"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "table", "message"),
+    [
+        ("", 'weight = 0.3\n[[controllers]]\nname = "b"\ntype = "skyhook"', "exactly one"),
+        ("eval_seeds = [2, 3]", "", r"evaluation seeds \[2, 3\] overlap the tuning seeds \[1, 2\]"),
+        ("pareto_weights = [0.5, 1.5]", "", r"'pareto_weights\[1\]' = 1.5 is out of range"),
+        ("pareto_weights = []", "", "'pareto_weights' is empty"),
+        ('road_holding = "rms_body_acc"', "", "are both 'rms_body_acc'"),
+        ("bounds = { weight = [0.8, 0.2] }", "", "lower 0.8 > upper 0.2"),
+        ("bounds = { gain = [0.0, 1.0] }", "", "unknown parameter 'gain'"),
+    ],
+)
+def test_bad_input_names_the_file_and_key(tmp_path, extra, table, message):
+    load_kinds()
+    p = write(tmp_path, extra=extra, table=table)
+    with pytest.raises(ConfigError, match=message) as exc:
+        run_config(p, tmp_path / "out")
+    assert str(p) in str(exc.value)
+    assert not (tmp_path / "out" / "tqc" / "gains.json").exists()
+
+
+def test_a_law_without_a_surrogate_and_a_missing_start_are_refused(tmp_path):
+    load_kinds()
+    text = textwrap.dedent(CONFIG.format(extra="", table="")).replace(
+        'type = "hybrid"', 'type = "fuzzy"'
+    )
+    p = tmp_path / "tqc.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=r"'controllers\[0\].type' = 'fuzzy': no smooth"):
+        run_config(p, tmp_path / "out")
+    p.write_text(
+        textwrap.dedent(CONFIG.format(extra="", table="")).replace(
+            "start = { weight = 0.5, i_max_a = 2.0 }\n", ""
+        )
+    )
+    with pytest.raises(ConfigError, match="key 'start' must name the parameters to tune"):
+        run_config(p, tmp_path / "out")
