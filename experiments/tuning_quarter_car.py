@@ -72,7 +72,11 @@ TUNING_QUARTER_CAR_SCHEMA = {
     ),
     "start": Field((dict,), default=None, doc="free parameter -> start value (config units)"),
     "bounds": Field((dict,), default=None, doc="free parameter -> [lower, upper]"),
-    "optimiser": OPTIMISER_SCHEMA,
+    # Adam on every weighting at once, forward mode: the tuning kind's optimiser keys
+    # that apply (no method, gradient or L-BFGS-B keys, which this kind does not read).
+    "optimiser": {
+        k: OPTIMISER_SCHEMA[k] for k in ("steps", "learning_rate", "scale_start", "scale_end")
+    },
     "plant": plant_schema("quarter_car"),
     "simulation": SIMULATION_SCHEMA,
     "controllers": [controller_schema()],

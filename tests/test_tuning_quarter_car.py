@@ -156,6 +156,17 @@ def test_bad_input_names_the_file_and_key(tmp_path, extra, table, message):
     assert not (tmp_path / "out" / "tqc" / "gains.json").exists()
 
 
+def test_optimiser_keys_this_kind_does_not_read_are_refused(tmp_path):
+    """The kind runs Adam in forward mode: an L-BFGS-B method key is an unknown key."""
+    load_kinds()
+    p = write(tmp_path)
+    p.write_text(p.read_text().replace("steps = 2\n", 'steps = 2\nmethod = "lbfgsb"\n'))
+    with pytest.raises(ConfigError, match=r"optimiser\.method") as exc:
+        run_config(p, tmp_path / "out")
+    print(exc.value)
+    assert str(p) in str(exc.value)
+
+
 def test_a_law_without_a_surrogate_and_a_missing_start_are_refused(tmp_path):
     load_kinds()
     text = textwrap.dedent(CONFIG.format(extra="", table="")).replace(
