@@ -40,7 +40,7 @@ import optax
 from identification.params import BoundsError, ParameterSpace
 from workbench.attitude import MixedController, SmoothMixedController
 from workbench.batch import stack_trees
-from workbench.controllers import ADD, SHADD, Groundhook, HybridSkyGround, SkyHook, smooth_surrogate
+from workbench.controllers import SMOOTH_LAW_OF, smooth_surrogate
 from workbench.simulate import closed_loop
 from workbench.validate import ParameterError
 
@@ -318,7 +318,7 @@ class _Setup(NamedTuple):
 GRADIENT_MODES = ("reverse", "forward")
 # Exact laws whose surrogate is workbench.controllers.smooth_surrogate (the default
 # ``smooth`` of a ClosedLoopProblem on one of them).
-ON_OFF_LAWS = (SkyHook, Groundhook, HybridSkyGround, ADD, SHADD)
+ON_OFF_LAWS = tuple(SMOOTH_LAW_OF)
 # The unit widths of SmoothMixedController (scale 1), its defaults.
 SMOOTH_WIDTHS = {
     "width_sky_m2_per_s2": 1e-4,

@@ -67,6 +67,8 @@ __all__ = [
     "config_hash",
     "gains_head",
     "git_commit",
+    "mean_se",
+    "refuse_overlap",
     "run_tuning",
     "tuning_space",
     "write_pareto_history",
@@ -173,6 +175,17 @@ def tuning_space(cfg: dict, source: str, controller_type: str) -> TuningSpace:
         raise ConfigError(f"{source}: keys 'start'/'bounds': {exc}") from exc
 
 
+def refuse_overlap(source: str, keys: str, tuning, evaluation) -> None:
+    """Refuse evaluation seeds that the tuning also used (``keys``: the config keys that
+    set them, quoted)."""
+    if set(tuning) & set(evaluation):
+        raise ConfigError(
+            f"{source}: keys {keys}: the evaluation seeds {list(evaluation)} overlap the "
+            f"tuning seeds {list(tuning)}; reported numbers must come from roads not used "
+            "for tuning"
+        )
+
+
 def gains_head(controller_type: str, space: TuningSpace, values, start) -> dict:
     """The first keys of every ``gains.json``: version, controller type, the values,
     their bounds and the start (config units)."""
@@ -261,12 +274,7 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
     objective = _objective(cfg, source)
     tune_ids = tuple(range(cfg["tuning_seed"], cfg["tuning_seed"] + cfg["tuning_seeds"]))
     eval_ids = tuple(range(cfg["eval_seed"], cfg["eval_seed"] + cfg["eval_seeds"]))
-    if set(tune_ids) & set(eval_ids):
-        raise ConfigError(
-            f"{source}: keys 'tuning_seed'/'eval_seed': the evaluation seeds "
-            f"{list(eval_ids)} overlap the tuning seeds {list(tune_ids)}; reported "
-            "numbers must come from roads not used for tuning"
-        )
+    refuse_overlap(source, "'tuning_seed'/'eval_seed'", tune_ids, eval_ids)
     val_ids = tuple(range(cfg["validation_seed"], cfg["validation_seed"] + cfg["validation_seeds"]))
     for ids, what in ((tune_ids, "tuning"), (eval_ids, "evaluation")):
         if set(val_ids) & set(ids):
@@ -506,7 +514,7 @@ def _report(
     cfg, space, res, tuned, start, exact_eval, start_eval, exact_tune, n_tune, grid, objective
 ):
     n_e = cfg["eval_seeds"]
-    se = exact_eval.std(ddof=1) / math.sqrt(n_e) if n_e > 1 else float("nan")
+    se = mean_se(exact_eval)[1]
     obj = " + ".join(f"{w:g} {m}" for m, w in objective.weights.items())
     peak_note = (
         f"; the smooth tuning objective replaces a peak by an L^{objective.peak_order:g} norm"
@@ -537,7 +545,7 @@ def _report(
         ]
         ratio = n_tune / grid["n_simulations_eval_seeds"]
         diff = exact_eval - grid["argmin_eval_per_seed"]
-        d_se = diff.std(ddof=1) / math.sqrt(n_e) if n_e > 1 else float("nan")
+        d_se = mean_se(diff)[1]
         verdict = "at least as good as" if exact_eval.mean() <= grid["min_eval"] else "worse than"
         lines += [
             "",
@@ -553,15 +561,21 @@ def _report(
     return "\n".join(lines)
 
 
+def mean_se(x) -> tuple[float, float]:
+    """Mean and standard error of the mean over the first axis of ``x`` (one value per
+    road; NaN standard error for one road)."""
+    x = np.asarray(x, float)
+    n = x.shape[0]
+    se = x.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else float("nan")
+    return float(x.mean()), float(se)
+
+
 def _mean_se(x: np.ndarray) -> str:
-    se = x.std(ddof=1) / math.sqrt(x.size) if x.size > 1 else float("nan")
-    return f"{x.mean():.5f} ± {se:.5f}"
+    return "{:.5f} ± {:.5f}".format(*mean_se(x))
 
 
 def _diff_se(a: np.ndarray, b: np.ndarray) -> str:
-    d = np.asarray(a) - np.asarray(b)
-    se = d.std(ddof=1) / math.sqrt(d.size) if d.size > 1 else float("nan")
-    return f"{d.mean():+.5f} ± {se:.5f}"
+    return "{:+.5f} ± {:.5f}".format(*mean_se(np.asarray(a) - np.asarray(b)))
 
 
 def _validation_report(space, val, tuned, start, grid) -> str:

@@ -47,9 +47,12 @@ from experiments.tuning import (
     config_hash,
     gains_head,
     git_commit,
+    mean_se,
+    refuse_overlap,
     tuning_space,
     write_pareto_history,
 )
+from workbench.controllers import SMOOTH_LAWS
 from workbench.quarter_car import QuarterCar
 
 __all__ = ["QC_METRICS", "TUNING_QUARTER_CAR_SCHEMA", "run_tuning_quarter_car"]
@@ -109,17 +112,8 @@ def _check(cfg: dict, source: str) -> tuple[list[float], list[int], list[int]]:
     for key, seeds in (("road.seeds", tune), ("eval_seeds", ev)):
         if not seeds:
             raise ConfigError(f"{source}: key {key!r} must list at least one seed")
-    if set(tune) & set(ev):
-        raise ConfigError(
-            f"{source}: keys 'road.seeds'/'eval_seeds': the evaluation seeds {ev} overlap the "
-            f"tuning seeds {tune}; reported numbers must come from roads not used for tuning"
-        )
+    refuse_overlap(source, "'road.seeds'/'eval_seeds'", tune, ev)
     return w, tune, ev
-
-
-def _mean_se(x: np.ndarray) -> tuple[float, float]:
-    n = x.shape[0]
-    return float(x.mean()), float(x.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
 
 
 @register_kind("tuning_quarter_car", TUNING_QUARTER_CAR_SCHEMA)
@@ -138,7 +132,7 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
     if not isinstance(exact, ON_OFF_LAWS):
         raise ConfigError(
             f"{source}: key 'controllers[0].type' = {table['type']!r}: no smooth surrogate; "
-            "allowed: skyhook, groundhook, hybrid, add, sh_add"
+            f"allowed: {', '.join(SMOOTH_LAWS)}"
         )
     space = tuning_space(cfg, source, table["type"])
     plant = QuarterCar()
@@ -195,7 +189,7 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
     pick = int(np.argmin(np.abs(np.asarray(w) - 0.5)))
     front = []
     for k in range(len(w)):
-        m = {n: _mean_se(ev[k, :, i]) for i, n in enumerate(names)}
+        m = {n: mean_se(ev[k, :, i]) for i, n in enumerate(names)}
         front.append(
             {
                 "weight": w[k],
@@ -253,17 +247,17 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
         f"{names[1]} - start's |",
         "|---|---|---|---|---|---|",
         f"| start | {_fmt(space.as_dict(start))} | "
-        + " | ".join("{:.5g} ± {:.2g}".format(*_mean_se(ev_start[:, i])) for i in range(2))
+        + " | ".join("{:.5g} ± {:.2g}".format(*mean_se(ev_start[:, i])) for i in range(2))
         + " | - | - |",
     ]
     for k in range(len(w)):
         flag = " (stopped: non-finite loss)" if res.diverged[k] else ""
         lines.append(
             f"| {w[k]:g}{flag} | {_fmt(space.as_dict(res.values[k]))} | "
-            + " | ".join("{:.5g} ± {:.2g}".format(*_mean_se(ev[k, :, i])) for i in range(2))
+            + " | ".join("{:.5g} ± {:.2g}".format(*mean_se(ev[k, :, i])) for i in range(2))
             + " | "
             + " | ".join(
-                "{:+.4g} ± {:.2g}".format(*_mean_se(ev[k, :, i] - ev_start[:, i])) for i in range(2)
+                "{:+.4g} ± {:.2g}".format(*mean_se(ev[k, :, i] - ev_start[:, i])) for i in range(2)
             )
             + " |"
         )

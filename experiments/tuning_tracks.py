@@ -45,6 +45,7 @@ from experiments.tuning import (
     config_hash,
     gains_head,
     git_commit,
+    refuse_overlap,
     tuning_space,
     write_pareto_history,
 )
@@ -217,11 +218,7 @@ def run_tracks(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     w = _weights(cfg, source, n_t)
     tune_ids = tuple(range(cfg["tuning_seed"], cfg["tuning_seed"] + cfg["tuning_seeds"]))
     eval_ids = tuple(range(cfg["eval_seed"], cfg["eval_seed"] + cfg["eval_seeds"]))
-    if set(tune_ids) & set(eval_ids):
-        raise ConfigError(
-            f"{source}: keys 'tuning_seed'/'eval_seed': the evaluation seeds "
-            f"{list(eval_ids)} overlap the tuning seeds {list(tune_ids)}"
-        )
+    refuse_overlap(source, "'tuning_seed'/'eval_seed'", tune_ids, eval_ids)
     plant = FullVehicle.for_params(veh, signal_set="full")
     sim = cfg0["simulation"]
     check_step(plant, veh, sim, src0, sensor_rate)

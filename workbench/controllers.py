@@ -22,6 +22,8 @@ __all__ = [
     "ADD",
     "FUZZY_TABLE_C1",
     "SHADD",
+    "SMOOTH_LAWS",
+    "SMOOTH_LAW_OF",
     "SWITCH_WIDTHS",
     "Controller",
     "FuzzyController",
@@ -205,7 +207,6 @@ SWITCH_WIDTHS = {
     "add_m2_per_s3": 1e-3,  # a_s (v_s - v_u)
     "crossover_m2_per_s4": 1e-2,  # alpha^2 v_s^2 - a_s^2 (SH-ADD's choice of law)
 }
-SMOOTH_LAWS = ("skyhook", "groundhook", "hybrid", "add", "sh_add")
 
 
 class SmoothOnOff(Controller):
@@ -289,28 +290,36 @@ def smooth_surrogate(controller: Controller, scale: Any = 1.0, **widths: float) 
         raise ParameterError(
             f"smooth_surrogate: unknown widths {unknown}; allowed: {', '.join(SWITCH_WIDTHS)}"
         )
-    w = {k: widths.get(k, v) * scale for k, v in SWITCH_WIDTHS.items()}
-    laws = {SkyHook: "skyhook", Groundhook: "groundhook", HybridSkyGround: "hybrid", ADD: "add"}
-    if type(controller) in laws:
-        law = laws[type(controller)]
-    elif type(controller) is SHADD:
-        law = "sh_add"
-    else:
+    law = SMOOTH_LAW_OF.get(type(controller))
+    if law is None:
         raise ParameterError(
             f"smooth_surrogate: no surrogate for {type(controller).__name__}; allowed: "
-            "SkyHook, Groundhook, HybridSkyGround, ADD, SHADD"
+            f"{', '.join(c.__name__ for c in SMOOTH_LAW_OF)}"
         )
+    w = {k: widths.get(k, v) * scale for k, v in SWITCH_WIDTHS.items()}
+    # the law's own settings (the hybrid weight, SH-ADD's crossover) where it has them
+    own = {f: getattr(controller, f) for f in ("weight", "alpha_rad_s") if hasattr(controller, f)}
     return SmoothOnOff(
         law,
-        getattr(controller, "weight", 0.5),
-        getattr(controller, "alpha_rad_s", 2.0 * np.pi * 2.0),
-        w["sky_m2_per_s2"],
-        w["ground_m2_per_s2"],
-        w["add_m2_per_s3"],
-        w["crossover_m2_per_s4"],
-        controller.i_min,
-        controller.i_max,
+        **own,
+        width_sky=w["sky_m2_per_s2"],
+        width_ground=w["ground_m2_per_s2"],
+        width_add=w["add_m2_per_s3"],
+        width_crossover=w["crossover_m2_per_s4"],
+        i_min=controller.i_min,
+        i_max=controller.i_max,
     )
+
+
+# The exact on/off laws and the SmoothOnOff law of each (smooth_surrogate).
+SMOOTH_LAW_OF: dict[type, str] = {
+    SkyHook: "skyhook",
+    Groundhook: "groundhook",
+    HybridSkyGround: "hybrid",
+    ADD: "add",
+    SHADD: "sh_add",
+}
+SMOOTH_LAWS = tuple(SMOOTH_LAW_OF.values())
 
 
 # Table C1: rows are dz_s/dt, columns dz_s/dt - dz_u/dt, both in the order
