@@ -12,11 +12,16 @@ Cases, each the median of ``--repeats`` steady calls after compilation:
   and gradient w.r.t. (rho, mu), by reverse and by forward mode, against its value
   alone;
 * the Appendix D tuning of ``experiments/tuning_appendix_d.toml`` (Adam steps x tuning
-  seeds) against the 11 x 11 grid on the same tuning seeds, wall time of each.
+  seeds) against the 11 x 11 grid on the same tuning seeds, wall time of each;
+* checkpointing (``closed_loop(checkpoint_every=k)``): the full vehicle's reverse-mode
+  gradient of RMS body acceleration w.r.t. (rho, mu) on one road, 20 s, plain and in
+  checkpointed blocks of k periods: XLA's temporary memory of the compiled gradient
+  (``memory_analysis``), its compile time and its run time.
 
 Target: a gradient at most 4 times the forward cost.
 
-Run: ``python benchmarks/bench_tuning.py [--repeats 5] [--skip-appendix-d]``.
+Run: ``python benchmarks/bench_tuning.py [--repeats 5] [--skip-appendix-d]
+[--checkpoint 90,400]``.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import statistics
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,6 +44,7 @@ from design.tuning import adam_tune
 from experiments.cli import parse_config
 from experiments.registry import load_kinds
 from experiments.tuning import build_tuning
+from workbench.attitude import SmoothMixedController
 from workbench.controllers import SmoothSkyHook
 from workbench.damper import TABLE1_CORRECTED
 from workbench.quarter_car import SECTION41_SWAPPED, QuarterCar
@@ -119,10 +126,51 @@ def appendix_d(setup) -> tuple[float, float, int, int]:
     return t_tune, t_grid, res.n_simulations, prob.n_simulations - n0
 
 
+def checkpointing(setup, blocks: list[int], repeats: int) -> list[tuple[int, float, float, float]]:
+    """Per block length k (0: plain scan): temporary memory [bytes] of the compiled
+    reverse-mode gradient, compile time and run time [s]. The road and the controller
+    are arguments of the compiled function (as in ClosedLoopProblem), not constants."""
+    prob = setup.problem
+    road = jax.tree_util.tree_map(lambda v: v[0], setup.tuning_roads)
+
+    def loss(x, road, ctrl, every):
+        ctrl = SmoothMixedController.from_exact(prob.space.apply(ctrl, x), scale=1.0)
+        traj = closed_loop(
+            prob.plant,
+            prob.params,
+            ctrl,
+            road,
+            duration_s=prob.duration_s,
+            control_rate_hz=prob.control_rate_hz,
+            integration_rate_hz=prob.integration_rate_hz,
+            checkpoint_every=every,
+        )
+        return jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2))
+
+    x = jnp.asarray(setup.start)
+    args = (x, road, prob.controller)
+    out = []
+    for every in [0, *blocks]:
+        t = time.perf_counter()
+        vg = eqx.filter_jit(lambda y, r, c, e=every: jax.value_and_grad(loss)(y, r, c, e))
+        compiled = vg.lower(*args).compile()
+        t_compile = time.perf_counter() - t
+        jax.block_until_ready(compiled(*args))
+        mem = compiled.compiled.memory_analysis()
+        temp = float(getattr(mem, "temp_size_in_bytes", float("nan")))
+        out.append((every, temp, t_compile, _median(lambda c=compiled: c(*args), repeats)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-appendix-d", action="store_true")
+    ap.add_argument(
+        "--checkpoint",
+        default="90,400",
+        help="block lengths k to time beside the plain scan (comma-separated; '' skips)",
+    )
     args = ap.parse_args()
     print(
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
@@ -146,6 +194,17 @@ def main() -> None:
             f"Appendix D: Adam {t_tune:.1f} s for {n_tune} gradient runs; the 11 x 11 grid on "
             f"the same seeds {t_grid:.1f} s for {n_grid} forward runs"
         )
+    blocks = [int(v) for v in args.checkpoint.split(",") if v.strip()]
+    if blocks:
+        rows = checkpointing(setup, blocks, args.repeats)
+        base = rows[0]
+        for every, temp, t_c, t_r in rows:
+            what = "plain scan" if every == 0 else f"checkpointed blocks of {every} periods"
+            print(
+                f"reverse mode, full vehicle, 20 s, {what}: temporary memory {temp / 1e6:.1f} MB "
+                f"({temp / base[1]:.2f} of plain), compile {t_c:.1f} s, gradient "
+                f"{1e3 * t_r:.0f} ms ({t_r / base[3]:.2f} of plain)"
+            )
 
 
 if __name__ == "__main__":

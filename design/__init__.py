@@ -10,7 +10,9 @@
   its JAX twin (:mod:`design.boxqp`'s solver) inside the jitted loop;
 - :mod:`design.nmpc`: nonlinear MPC on CasADi (quarter car), in the host loop;
 - :mod:`design.bound`: the offline optimal bound (whole road known), by CasADi/IPOPT
-  and by L-BFGS-B with JAX gradients.
+  and by L-BFGS-B with JAX gradients;
+- :mod:`design.tuning`: gradient tuning of the controllers through the closed loop
+  (:class:`design.lqr.WeightedLQR`: the clipped LQR with its weights differentiable).
 """
 
 # workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
@@ -28,12 +30,18 @@ from design.bound import (
 )
 from design.boxqp import BoxQPResult, box_qp
 from design.lqr import (
+    LQR_OUTPUTS,
+    LQR_WEIGHT_KEYS,
     ClippedLQR,
     LQRDesign,
+    WeightedLQR,
+    clipped_current,
     clipped_lqr,
+    dare,
     force_model,
     lqr_design,
     output_weights,
+    weighted_lqr,
 )
 from design.mpc import QP_SOLVERS, QPMPC, QPData, QPMPCJax, qp_mpc, qp_mpc_jax
 from design.nmpc import NMPCState, NonlinearMPC, casadi_outputs, casadi_rhs, nonlinear_mpc
@@ -48,6 +56,8 @@ from design.semiactive import (
 __all__ = [
     "BOUND_OUTPUTS",
     "COMFORT",
+    "LQR_OUTPUTS",
+    "LQR_WEIGHT_KEYS",
     "QPMPC",
     "QP_SOLVERS",
     "BoundResult",
@@ -60,15 +70,18 @@ __all__ = [
     "NonlinearMPC",
     "QPData",
     "QPMPCJax",
+    "WeightedLQR",
     "bound_casadi",
     "bound_jax",
     "box_qp",
     "casadi_outputs",
     "casadi_rhs",
     "check_weights",
+    "clipped_current",
     "clipped_lqr",
     "coil_state_indices",
     "current_for_force",
+    "dare",
     "force_interval",
     "force_model",
     "lqr_design",
@@ -81,4 +94,5 @@ __all__ = [
     "stage_roads",
     "symbolic_period",
     "symbolic_rhs",
+    "weighted_lqr",
 ]

@@ -16,6 +16,11 @@ the plant's linear outputs (``body_acc``, ``suspension_travel``, ``tyre_load``, 
 the operating point. The output weighting has a cross term ``N = C' W D`` because body
 acceleration depends directly on the damper force. The gain solves the discrete
 algebraic Riccati equation with that cross term (scipy).
+
+:class:`WeightedLQR` is the same controller with its weights as fields: it solves the
+Riccati equation in JAX (:func:`dare`, the structure-preserving doubling algorithm) when
+a closed loop starts, so the closed loop is differentiable in the weights (tuning,
+:mod:`design.tuning`).
 """
 
 from __future__ import annotations
@@ -35,12 +40,18 @@ from workbench.controllers import Controller
 from workbench.validate import ParameterError
 
 __all__ = [
+    "LQR_OUTPUTS",
+    "LQR_WEIGHT_KEYS",
     "ClippedLQR",
     "LQRDesign",
+    "WeightedLQR",
+    "clipped_current",
     "clipped_lqr",
+    "dare",
     "force_model",
     "lqr_design",
     "output_weights",
+    "weighted_lqr",
 ]
 
 
@@ -144,12 +155,19 @@ class ClippedLQR(Controller):
     params: Any
 
     def step(self, state, obs, ctx):
-        n2 = self.gain.shape[1]
-        x_static = self.x_rest + self.sens @ jnp.reshape(obs.road, (-1,))
-        delta = obs.x[:n2] - x_static[:n2]
-        f_eq = self.plant.damper_force(x_static, self.params)
-        force = f_eq - jnp.reshape(self.gain @ delta, jnp.shape(f_eq))
-        return state, current_for_force(self.plant, self.params, obs.x, force)
+        return state, clipped_current(self, self.gain, obs)
+
+
+def clipped_current(ctrl, gain, obs) -> jax.Array:
+    """The currents of the clipped LQR ``ctrl`` (its ``plant``, ``params``, ``x_rest``,
+    ``sens``) with gain ``gain`` at the state observation ``obs``: the LQR force on the
+    deviation from the static equilibrium on the road, through the damper's inverse."""
+    n2 = gain.shape[1]
+    x_static = ctrl.x_rest + ctrl.sens @ jnp.reshape(obs.road, (-1,))
+    delta = obs.x[:n2] - x_static[:n2]
+    f_eq = ctrl.plant.damper_force(x_static, ctrl.params)
+    force = f_eq - jnp.reshape(gain @ delta, jnp.shape(f_eq))
+    return current_for_force(ctrl.plant, ctrl.params, obs.x, force)
 
 
 def clipped_lqr(
@@ -168,3 +186,161 @@ def clipped_lqr(
     )
     x_rest, sens = plant.static_response(params)
     return ClippedLQR(jnp.asarray(d.K), x_rest, sens, plant, params)
+
+
+# -- the same design, differentiable in the weights --------------------------------------
+# The weighable outputs of Plant.linearize (design.lqr.output_weights keys); a
+# WeightedLQR has one field ``w_<name>`` per entry.
+LQR_OUTPUTS = (
+    "body_acc",
+    "suspension_travel",
+    "tyre_load",
+    "body_vel",
+    "pitch_acc",
+    "roll_acc",
+    "pitch_rate",
+    "roll_rate",
+)
+
+# Config key (unit in the name) -> output of LQR_OUTPUTS it weighs: the keys of a
+# ``clipped_lqr`` [[controllers]] table and of its tuning space.
+LQR_WEIGHT_KEYS = {
+    "weight_body_acc_s4_per_m2": "body_acc",
+    "weight_suspension_travel_per_m2": "suspension_travel",
+    "weight_tyre_load_per_n2": "tyre_load",
+    "weight_pitch_acc_s4_per_rad2": "pitch_acc",
+    "weight_roll_acc_s4_per_rad2": "roll_acc",
+    "weight_body_vel_s2_per_m2": "body_vel",
+    "weight_pitch_rate_s2_per_rad2": "pitch_rate",
+    "weight_roll_rate_s2_per_rad2": "roll_rate",
+}
+
+
+def dare(F, B, Q, R, N=None, *, iterations: int = 48) -> jax.Array:
+    """Stabilising solution ``P`` of the discrete algebraic Riccati equation with cross
+    term ``N`` (as :func:`scipy.linalg.solve_discrete_are` with ``s=N``), in JAX and
+    differentiable in every argument.
+
+    The cross term is removed first (``A = F - B R^-1 N'``, ``H = Q - N R^-1 N'``), then
+    the structure-preserving doubling algorithm (Chu, Fan & Lin, Linear Algebra Appl.
+    396, 2005, eq. 2.4) runs a fixed number of steps: ``H_k -> P`` quadratically, the
+    error falls as ``rho(A_cl)^(2^k)``, so 48 steps reach rounding for any closed-loop
+    spectral radius below ``1 - 1e-12`` (a fixed count keeps forward and reverse mode
+    simple). Needs ``(F, B)`` stabilisable and the usual detectability.
+    """
+    F, B, Q, R = (jnp.asarray(a) for a in (F, B, Q, R))
+    N = jnp.zeros((F.shape[0], B.shape[1]), F.dtype) if N is None else jnp.asarray(N)
+    eye = jnp.eye(F.shape[0], dtype=F.dtype)
+    rinv_nt = jnp.linalg.solve(R, N.T)
+    a0 = F - B @ rinv_nt
+    h0 = Q - N @ rinv_nt
+    g0 = B @ jnp.linalg.solve(R, B.T)
+
+    def sym(m):
+        return 0.5 * (m + m.T)
+
+    def step(_, c):
+        a, g, h = c
+        w = eye + g @ h
+        wa = jnp.linalg.solve(w, a)  # (I + G H)^-1 A
+        wg = jnp.linalg.solve(w, g)  # (I + G H)^-1 G
+        return a @ wa, sym(g + a @ wg @ a.T), sym(h + a.T @ h @ wa)
+
+    _, _, p = jax.lax.fori_loop(0, iterations, step, (a0, sym(g0), sym(h0)))
+    return p
+
+
+class WeightedLQR(Controller):
+    """:class:`ClippedLQR` with its weights as fields: ``w_<output>`` (one per
+    :data:`LQR_OUTPUTS`, SI units of the output squared, inverse; 0 leaves it out) and
+    ``force_weight`` [1/N^2]. ``init`` designs the gain from them (:func:`dare`), once
+    per closed loop, so a closed loop is differentiable in the weights. With the same
+    weights it is :func:`clipped_lqr`'s controller (the gains agree to rounding: a
+    test). Build with :func:`weighted_lqr`."""
+
+    observation: ClassVar[str] = "state"
+
+    w_body_acc: Any
+    w_suspension_travel: Any
+    w_tyre_load: Any
+    w_body_vel: Any
+    w_pitch_acc: Any
+    w_roll_acc: Any
+    w_pitch_rate: Any
+    w_roll_rate: Any
+    force_weight: Any
+    F: jax.Array  # discrete force model at the control period
+    B: jax.Array
+    C: jax.Array
+    D: jax.Array
+    x_rest: jax.Array
+    sens: jax.Array
+    plant: Any = eqx.field(static=True)
+    params: Any
+    output_bases: tuple[str, ...] = eqx.field(static=True)  # LQR_OUTPUTS entry per row of C
+
+    def weight_vector(self) -> jax.Array:
+        """Diagonal of ``W`` over the model's outputs."""
+        return jnp.stack(
+            [jnp.asarray(getattr(self, f"w_{b}"), float) if b else 0.0 for b in self.output_bases]
+        )
+
+    def gain(self) -> jax.Array:
+        """The LQR gain ``K`` of the current weights (as :func:`lqr_design`)."""
+        w = self.weight_vector()
+        C, D = self.C, self.D
+        Q = C.T @ (w[:, None] * C)
+        N = C.T @ (w[:, None] * D)
+        R = D.T @ (w[:, None] * D) + self.force_weight * jnp.eye(D.shape[1])
+        P = dare(self.F, self.B, Q, R, N)
+        return jnp.linalg.solve(R + self.B.T @ P @ self.B, self.B.T @ P @ self.F + N.T)
+
+    def init(self, plant, params):
+        return self.gain()
+
+    def step(self, state, obs, ctx):
+        return state, clipped_current(self, state, obs)
+
+
+def weighted_lqr(
+    plant,
+    params,
+    *,
+    weights: Mapping[str, float],
+    force_weight: float = 0.0,
+    control_rate_hz: float = 400.0,
+) -> WeightedLQR:
+    """A :class:`WeightedLQR` of ``plant`` at ``params`` (arguments as
+    :func:`clipped_lqr`; ``weights`` keys from :data:`LQR_OUTPUTS` that the plant's
+    model has).
+
+    Raises
+    ------
+    ParameterError
+        As :func:`lqr_design`: an unknown output, a negative or non-finite weight, a
+        bad control rate, or a singular force weighting.
+    """
+    if not (isinstance(control_rate_hz, int | float) and control_rate_hz > 0):
+        raise ParameterError(f"control_rate_hz = {control_rate_hz!r} must be a number > 0")
+    # The scipy design checks every argument (and that the Riccati equation is solvable).
+    lqr_design(plant, params, weights=weights, force_weight=force_weight, dt=1.0 / control_rate_hz)
+    lin = force_model(plant, params)
+    disc = lin.discretize(1.0 / control_rate_hz)
+    bases = tuple(
+        n.split("[")[0] if n.split("[")[0] in LQR_OUTPUTS else "" for n in lin.output_names
+    )
+    x_rest, sens = plant.static_response(params)
+    w = {f"w_{b}": float(weights.get(b, 0.0)) for b in LQR_OUTPUTS}
+    return WeightedLQR(
+        **w,
+        force_weight=float(force_weight),
+        F=jnp.asarray(disc.F),
+        B=jnp.asarray(disc.B),
+        C=jnp.asarray(lin.C),
+        D=jnp.asarray(lin.D),
+        x_rest=x_rest,
+        sens=sens,
+        plant=plant,
+        params=params,
+        output_bases=bases,
+    )

@@ -37,14 +37,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from design.lqr import LQR_WEIGHT_KEYS, WeightedLQR
 from identification.params import BoundsError, ParameterSpace
 from workbench.attitude import MixedController, SmoothMixedController
 from workbench.batch import stack_trees
-from workbench.controllers import SMOOTH_LAW_OF, smooth_surrogate
+from workbench.controllers import SMOOTH_LAW_OF, FuzzyController, smooth_surrogate
 from workbench.simulate import closed_loop
 from workbench.validate import ParameterError
 
 __all__ = [
+    "CONTINUOUS_LAWS",
     "GRADIENT_MODES",
     "METRICS",
     "ON_OFF_LAWS",
@@ -59,6 +61,7 @@ __all__ = [
     "adam_pareto",
     "adam_tune",
     "anneal_schedule",
+    "exact_law",
     "lbfgsb_tune",
     "soft_peak",
     "trajectory_objective",
@@ -77,6 +80,7 @@ class TunableParam:
     lo: float
     hi: float
     doc: str
+    log: bool = False  # tuned in log coordinates (a weight over decades; bounds > 0)
 
 
 _DEG = math.pi / 180.0
@@ -90,6 +94,20 @@ def _currents() -> dict[str, TunableParam]:
         "i_max_a": TunableParam("i_max_a", "i_max", 1.0, 0.0, 3.0, "on-current [A]"),
         "i_min_a": TunableParam("i_min_a", "i_min", 1.0, 0.0, 3.0, "off-current [A]"),
     }
+
+
+def _lqr_weights() -> dict[str, TunableParam]:
+    # The clipped_lqr table's keys; each sets design.lqr.WeightedLQR's field, in log
+    # coordinates. Only ratios of the weights matter (scaling all of them leaves the
+    # gain unchanged), so a run should keep one of them fixed.
+    out = {
+        k: TunableParam(k, f"w_{v}", 1.0, 0.0, math.inf, f"LQR weight on {v}", log=True)
+        for k, v in LQR_WEIGHT_KEYS.items()
+    }
+    out["force_weight_per_n2"] = TunableParam(
+        "force_weight_per_n2", "force_weight", 1.0, 0.0, math.inf, "LQR force weight", log=True
+    )
+    return out
 
 
 TUNABLE: dict[str, dict[str, TunableParam]] = {
@@ -107,6 +125,22 @@ TUNABLE: dict[str, dict[str, TunableParam]] = {
         ),
         **_currents(),
     },
+    # continuous laws: tuned on the exact law (exact_law), no surrogate needed
+    "fuzzy": {
+        "v_s_scale_m_per_s": TunableParam(
+            "v_s_scale_m_per_s", "v_s_scale", 1.0, 1e-3, 10.0, "body velocity scale [m/s]"
+        ),
+        "v_rel_scale_m_per_s": TunableParam(
+            "v_rel_scale_m_per_s",
+            "v_rel_scale",
+            1.0,
+            1e-3,
+            10.0,
+            "relative velocity scale [m/s]",
+        ),
+        **_currents(),
+    },
+    "clipped_lqr": _lqr_weights(),
     "mixed": {
         "rho": TunableParam("rho", "rho", 1.0, 0.0, 1.0, "share of I_max, vertical only"),
         "mu": TunableParam("mu", "mu", 1.0, 0.0, 1.0, "share of I_max, attitude only"),
@@ -180,6 +214,11 @@ class TuningSpace:
                     f"bounds for {name!r} = [{lo:g}, {hi:g}] leave the parameter's range "
                     f"[{p.lo:g}, {p.hi:g}]"
                 )
+            if p.log and not lo > 0:
+                raise BoundsError(
+                    f"bounds for {name!r} = [{lo:g}, {hi:g}]: it is tuned in log "
+                    "coordinates; need 0 < lower < upper"
+                )
             full[name] = (lo, hi)
         space = ParameterSpace.create(dict(start), list(start), full)
         return cls(controller, tuple(known[n] for n in start), space)
@@ -196,13 +235,28 @@ class TuningSpace:
     def upper(self) -> np.ndarray:
         return self.space.hi
 
+    @property
+    def logs(self) -> tuple[bool, ...]:
+        """Per parameter: tuned in log coordinates (:attr:`TunableParam.log`)."""
+        return tuple(p.log for p in self.params)
+
     def from_u(self, u: jax.Array) -> jax.Array:
-        """Values (config units) from the unconstrained vector (sigmoid transform)."""
-        return self.space.from_u(u)
+        """Values (config units) from the unconstrained vector: a sigmoid between the
+        bounds, in log coordinates for a log parameter."""
+        if not any(self.logs):
+            return self.space.from_u(u)
+        return _interval_from_u(self.lower, self.upper, self.logs, u)
 
     def to_u(self, values: Sequence[float]) -> np.ndarray:
         """Unconstrained vector from values strictly inside the bounds."""
-        return self.space.to_u(np.asarray(values, dtype=float))
+        values = np.asarray(values, dtype=float)
+        u = self.space.to_u(values)  # checks the bounds
+        for i, is_log in enumerate(self.logs):
+            if is_log:
+                lo, hi = math.log(self.lower[i]), math.log(self.upper[i])
+                p = (math.log(values[i]) - lo) / (hi - lo)
+                u[i] = math.log(p / (1.0 - p))
+        return u
 
     def apply(self, controller: Any, values: jax.Array) -> Any:
         """``controller`` with the free parameters set to ``values`` (config units;
@@ -215,6 +269,17 @@ class TuningSpace:
     def as_dict(self, values: Sequence[float]) -> dict[str, float]:
         """``{name: value}`` in config units."""
         return {n: float(v) for n, v in zip(self.names, np.asarray(values), strict=True)}
+
+
+def _interval_from_u(lower, upper, logs, u):
+    """``lo + (hi - lo) sigmoid(u)`` per entry, between the logs of the bounds (then
+    exponentiated) where ``logs`` says so."""
+    g = np.asarray(logs, bool)
+    lo = jnp.asarray(np.where(g, np.log(np.where(g, lower, 1.0)), lower))
+    hi = jnp.asarray(np.where(g, np.log(np.where(g, upper, 1.0)), upper))
+    x = lo + (hi - lo) * jax.nn.sigmoid(u)
+    # exp only where wanted, so no other entry can overflow (and spoil the gradient)
+    return jnp.where(g, jnp.exp(jnp.where(g, x, 0.0)), x)
 
 
 # -- objective --------------------------------------------------------------------------
@@ -313,12 +378,24 @@ class _Setup(NamedTuple):
     widths: tuple[tuple[str, float], ...]
     smooth: Callable[[Any, Any], Any] | None
     gradient: str
+    logs: tuple[bool, ...] = ()
+    checkpoint_every: int = 0
 
 
 GRADIENT_MODES = ("reverse", "forward")
 # Exact laws whose surrogate is workbench.controllers.smooth_surrogate (the default
 # ``smooth`` of a ClosedLoopProblem on one of them).
 ON_OFF_LAWS = tuple(SMOOTH_LAW_OF)
+# Laws that are continuous in their inputs and parameters (piecewise linear or smooth:
+# no switching), tuned on the exact law itself (the default ``smooth``: exact_law).
+CONTINUOUS_LAWS = (FuzzyController, WeightedLQR)
+
+
+def exact_law(controller: Any, scale: Any = None) -> Any:
+    """The controller itself: the "surrogate" of a continuous law (``scale`` unused)."""
+    return controller
+
+
 # The unit widths of SmoothMixedController (scale 1), its defaults.
 SMOOTH_WIDTHS = {
     "width_sky_m2_per_s2": 1e-4,
@@ -334,6 +411,8 @@ def _set(setup: _Setup, ctrl, values):
 
 
 def _from_u(setup: _Setup, u):
+    if any(setup.logs):
+        return _interval_from_u(setup.lower, setup.upper, setup.logs, u)
     lo, hi = jnp.asarray(setup.lower), jnp.asarray(setup.upper)
     return lo + (hi - lo) * jax.nn.sigmoid(u)
 
@@ -350,6 +429,7 @@ def _objective_of(setup: _Setup, args, ctrl, road, exact: bool):
         integration_rate_hz=setup.integration_rate_hz,
         observer=observer,
         key=key,
+        checkpoint_every=setup.checkpoint_every,
     )
     obj = Objective(dict(setup.weights), setup.peak_order)
     return trajectory_objective(traj.signals, obj, exact=exact)
@@ -441,6 +521,7 @@ def _run_metrics(setup: _Setup, args, values, scale, road, key, names, exact: bo
         integration_rate_hz=setup.integration_rate_hz,
         observer=observer,
         key=key,
+        checkpoint_every=setup.checkpoint_every,
     )
     return _metric_vector(traj.signals, names, exact, setup.peak_order)
 
@@ -476,12 +557,16 @@ class ClosedLoopProblem:
     smooth : ``(controller, scale) -> surrogate``, hashable (it is part of the compiled
         function's static setup); default None: :class:`SmoothMixedController` for the
         mixed rule, :func:`workbench.controllers.smooth_surrogate` for the on/off laws
-        (:data:`ON_OFF_LAWS`).
+        (:data:`ON_OFF_LAWS`), :func:`exact_law` for the continuous laws
+        (:data:`CONTINUOUS_LAWS`: the fuzzy law, :class:`design.lqr.WeightedLQR`).
     observer, key : the simulator's observer and noise key (shared by every road).
     widths : unit widths of the default surrogate (keys of :data:`SMOOTH_WIDTHS`).
     gradient : ``"reverse"`` (reverse mode through the scan, one backward pass) or
         ``"forward"`` (one tangent per free parameter; cheaper for a few parameters,
         ``benchmarks/bench_tuning.py``). Both give the same gradient to rounding.
+    checkpoint_every : reverse mode on long runs: periods per checkpointed block of the
+        closed loop (:func:`workbench.simulate.closed_loop`; 0 off). Less memory, one
+        more forward pass, the same numbers.
 
     Every call adds its closed-loop runs to ``n_simulations`` (a gradient run, forward
     and reverse pass, counts as one; ``n_gradient_runs`` counts those apart). Problems
@@ -501,12 +586,15 @@ class ClosedLoopProblem:
     key: Any = None
     widths: Mapping[str, float] = field(default_factory=dict)
     gradient: str = "reverse"
+    checkpoint_every: int = 0
     n_simulations: int = 0
     n_gradient_runs: int = 0
 
     def __post_init__(self) -> None:
         if self.smooth is None and isinstance(self.controller, ON_OFF_LAWS):
             self.smooth = smooth_surrogate
+        if self.smooth is None and isinstance(self.controller, CONTINUOUS_LAWS):
+            self.smooth = exact_law
         if self.smooth is None and not isinstance(self.controller, MixedController):
             raise ParameterError(
                 f"no smooth surrogate known for {type(self.controller).__name__}; give "
@@ -537,6 +625,8 @@ class ClosedLoopProblem:
             tuple((k, float(self.widths.get(k, v))) for k, v in SMOOTH_WIDTHS.items()),
             self.smooth,
             self.gradient,
+            sp.logs,
+            int(self.checkpoint_every),
         )
 
     def _args(self):

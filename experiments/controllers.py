@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from design.lqr import clipped_lqr
+from design.lqr import LQR_WEIGHT_KEYS, clipped_lqr
 from design.mpc import QP_SOLVERS, qp_mpc, qp_mpc_jax
 from design.nmpc import SOLVERS as NMPC_SOLVERS
 from design.nmpc import nonlinear_mpc
@@ -358,17 +358,6 @@ def _attitude(c, ctx):
     return AttitudeCompensation.for_vehicle(ctx.params, **_att(c), **_lim(c))
 
 
-_LQR_WEIGHTS = {
-    # config key -> linear output of Plant.linearize (design.lqr.output_weights)
-    "weight_body_acc_s4_per_m2": "body_acc",
-    "weight_suspension_travel_per_m2": "suspension_travel",
-    "weight_tyre_load_per_n2": "tyre_load",
-    "weight_pitch_acc_s4_per_rad2": "pitch_acc",
-    "weight_roll_acc_s4_per_rad2": "roll_acc",
-    "weight_body_vel_s2_per_m2": "body_vel",
-    "weight_pitch_rate_s2_per_rad2": "pitch_rate",
-    "weight_roll_rate_s2_per_rad2": "roll_rate",
-}
 _LQR_DEFAULTS = {
     "weight_body_vel_s2_per_m2": 0.0,
     "weight_pitch_rate_s2_per_rad2": 0.0,
@@ -386,7 +375,7 @@ _LQR_DEFAULTS = {
     {
         **{
             k: Field((float,), default=_LQR_DEFAULTS[k], lo=0.0, doc=f"LQR weight on {v}")
-            for k, v in _LQR_WEIGHTS.items()
+            for k, v in LQR_WEIGHT_KEYS.items()
         },
         "force_weight_per_n2": Field(
             (float,), default=1e-8, lo=0.0, doc="LQR weight on each damper force"
@@ -397,7 +386,7 @@ _LQR_DEFAULTS = {
     observation="state",
 )
 def _clipped_lqr(c, ctx):
-    weights = {v: c[k] for k, v in _LQR_WEIGHTS.items() if c[k] > 0.0}
+    weights = {v: c[k] for k, v in LQR_WEIGHT_KEYS.items() if c[k] > 0.0}
     return clipped_lqr(
         ctx.plant_model,
         ctx.params,
@@ -408,12 +397,12 @@ def _clipped_lqr(c, ctx):
 
 
 def _weights(c: dict) -> dict:
-    return {v: c[k] for k, v in _LQR_WEIGHTS.items() if c[k] > 0.0}
+    return {v: c[k] for k, v in LQR_WEIGHT_KEYS.items() if c[k] > 0.0}
 
 
 _WEIGHT_FIELDS = {
     k: Field((float,), default=_LQR_DEFAULTS[k], lo=0.0, doc=f"weight on {v}")
-    for k, v in _LQR_WEIGHTS.items()
+    for k, v in LQR_WEIGHT_KEYS.items()
 }
 
 

@@ -93,6 +93,13 @@ OPTIMISER_SCHEMA = {
         choices=GRADIENT_MODES,
         doc="reverse or forward mode through the closed loop",
     ),
+    "checkpoint_every": Field(
+        (int,),
+        default=0,
+        lo=0,
+        doc="reverse mode: control periods per checkpointed block (0: off; saves memory "
+        "on long runs, workbench.simulate.closed_loop)",
+    ),
     "learning_rate": Field((float,), default=0.5, **_W, doc="Adam step in the sigmoid space"),
     "scale_start": Field((float,), default=1.0, **_W, doc="width scale at the first step"),
     "scale_end": Field((float,), default=0.1, **_W, doc="width scale at the last step"),
@@ -295,6 +302,13 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
     c0.update(zip(space.names, map(float, start), strict=True))
     ctx = BuildContext("full_vehicle", veh, source, "controllers[0]")
     controller = build_controller(c0, ctx)
+    if cfg["optimiser"]["checkpoint_every"] and cfg["optimiser"]["gradient"] != "reverse":
+        raise ConfigError(
+            f"{source}: key 'optimiser.checkpoint_every' = "
+            f"{cfg['optimiser']['checkpoint_every']} applies to gradient = 'reverse' only "
+            f"(gradient = {cfg['optimiser']['gradient']!r} keeps no trajectory for a "
+            "backward pass); remove it or set it to 0"
+        )
     prob = ClosedLoopProblem(
         plant,
         veh,
@@ -306,6 +320,7 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
         sim["integration_rate_hz"],
         widths=cfg["widths"],
         gradient=cfg["optimiser"]["gradient"],
+        checkpoint_every=cfg["optimiser"]["checkpoint_every"],
     )
     return TuningSetup(
         prob,
@@ -330,6 +345,11 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
             raise ConfigError(
                 f"{source}: key 'validation_seeds' = {cfg['validation_seeds']} is read only "
                 "in case 'appendix_d'; remove it or set it to 0"
+            )
+        if cfg["optimiser"]["checkpoint_every"]:
+            raise ConfigError(
+                f"{source}: key 'optimiser.checkpoint_every' is read only in case "
+                "'appendix_d' with gradient = 'reverse' (case 'tracks' runs forward mode)"
             )
 
         return run_tracks(cfg, source, out_dir)

@@ -1,9 +1,12 @@
-"""Experiment kind ``tuning_quarter_car``: the comfort / road-holding front of an on/off
-law on the quarter car, tuned by gradients (issue 12, experiment 5c).
+"""Experiment kind ``tuning_quarter_car``: the comfort / road-holding front of a law on
+the quarter car, tuned by gradients (issue 12, experiment 5c).
 
-One ``[[controllers]]`` table (sky-hook, groundhook, hybrid, ADD or SH-ADD) and the
-parameters ``start`` frees (``design.tuning.TUNABLE``). Each of the ``pareto_weights``
-``w`` gives one weighting
+One ``[[controllers]]`` table (:data:`TUNABLE_TYPES`: sky-hook, groundhook, hybrid, ADD
+or SH-ADD on their smooth surrogates; the fuzzy law and the clipped LQR, which are
+continuous, on the exact law; a ``clipped_lqr`` table runs as
+:class:`design.lqr.WeightedLQR`, whose gain is solved in JAX, and its weights are tuned
+in log coordinates) and the parameters ``start`` frees (``design.tuning.TUNABLE``).
+Each of the ``pareto_weights`` ``w`` gives one weighting
 
     J_w = w * comfort / comfort(start) + (1 - w) * road_holding / road_holding(start),
 
@@ -28,7 +31,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from design.tuning import ON_OFF_LAWS, ClosedLoopProblem, Objective, adam_pareto
+from design.lqr import LQR_WEIGHT_KEYS, WeightedLQR, weighted_lqr
+from design.tuning import (
+    CONTINUOUS_LAWS,
+    ON_OFF_LAWS,
+    ClosedLoopProblem,
+    Objective,
+    adam_pareto,
+)
 from experiments.config import ConfigError, Field
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.plants import (
@@ -54,8 +64,13 @@ from experiments.tuning import (
 )
 from workbench.controllers import SMOOTH_LAWS
 from workbench.quarter_car import QuarterCar
+from workbench.simulate import FullStateObserver
 
-__all__ = ["QC_METRICS", "TUNING_QUARTER_CAR_SCHEMA", "run_tuning_quarter_car"]
+__all__ = ["QC_METRICS", "TUNABLE_TYPES", "TUNING_QUARTER_CAR_SCHEMA", "run_tuning_quarter_car"]
+
+# The [[controllers]] types this kind tunes: the on/off laws (on their smooth
+# surrogates) and the continuous laws (on the exact law).
+TUNABLE_TYPES = (*SMOOTH_LAWS, "fuzzy", "clipped_lqr")
 
 # The design.tuning.METRICS a quarter car has.
 QC_METRICS = ("rms_body_acc", "peak_body_acc", "rms_suspension_travel", "rms_tyre_load")
@@ -129,12 +144,29 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
         "quarter_car", params, source, "controllers[0]", control_rate_hz=rate, state_feedback=True
     )
     exact = build_controller(table, ctx)
-    if not isinstance(exact, ON_OFF_LAWS):
+    if table["type"] == "clipped_lqr":
+        # The same design with its weights as fields (the gain solved in JAX per run).
+        exact = weighted_lqr(
+            QuarterCar(),
+            params,
+            weights={v: table[k] for k, v in LQR_WEIGHT_KEYS.items() if table[k] > 0.0},
+            force_weight=table["force_weight_per_n2"],
+            control_rate_hz=rate,
+        )
+    if not isinstance(exact, ON_OFF_LAWS + CONTINUOUS_LAWS):
         raise ConfigError(
             f"{source}: key 'controllers[0].type' = {table['type']!r}: no smooth surrogate; "
-            f"allowed: {', '.join(SMOOTH_LAWS)}"
+            f"allowed: {', '.join(TUNABLE_TYPES)}"
         )
     space = tuning_space(cfg, source, table["type"])
+    if isinstance(exact, WeightedLQR):
+        for name in space.names:
+            out = LQR_WEIGHT_KEYS.get(name)
+            if out is not None and out not in exact.output_bases:
+                raise ConfigError(
+                    f"{source}: key 'start.{name}': the quarter car has no output {out!r}; "
+                    f"allowed outputs: {', '.join(sorted(set(exact.output_bases) - {''}))}"
+                )
     plant = QuarterCar()
     check_step(plant, params, sim, source)
     names = (cfg["comfort"], cfg["road_holding"])
@@ -147,6 +179,7 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
         cfg["road"]["duration_s"],
         rate,
         rate * integration_substeps(sim, source),
+        observer=FullStateObserver() if exact.observation == "state" else None,
         gradient="forward",
     )
 
@@ -236,9 +269,14 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
     lines = [
         f"## {cfg['title'] or 'Tuning: quarter-car front'}",
         "",
-        f"`{table['type']}` law, parameters {', '.join(space.names)} tuned by Adam on its "
-        f"smooth surrogate ({opt['steps']} steps, width scale {opt['scale_start']:g} -> "
-        f"{opt['scale_end']:g}), {len(w)} weightings at once, tuning seeds {tune_ids}; "
+        f"`{table['type']}` law, parameters {', '.join(space.names)} tuned by Adam "
+        + (
+            f"on its smooth surrogate ({opt['steps']} steps, width scale "
+            f"{opt['scale_start']:g} -> {opt['scale_end']:g})"
+            if isinstance(exact, ON_OFF_LAWS)
+            else f"on the exact law, which is continuous ({opt['steps']} steps)"
+        )
+        + f", {len(w)} weightings at once, tuning seeds {tune_ids}; "
         f"exact law on unseen seeds {eval_ids} (mean ± standard error over the roads; the "
         f"differences to the start are paired, same roads). Each weighting "
         f"minimises w {names[0]} / start's + (1 - w) {names[1]} / start's.",

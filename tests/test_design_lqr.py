@@ -13,11 +13,13 @@ from __future__ import annotations
 import json
 
 import cvxpy as cp
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from design.lqr import clipped_lqr, lqr_design, output_weights
+from design.lqr import clipped_lqr, dare, lqr_design, output_weights, weighted_lqr
 from experiments.cli import run_config
 from experiments.config import ConfigError
 from tests.conftest import ROOT, assert_allclose, edited_config
@@ -166,3 +168,62 @@ def test_state_feedback_is_refused_where_the_kind_feeds_signals(tmp_path):
     assert "road_washboard.toml: key 'controllers[1].type' = 'clipped_lqr' feeds back" in msg
     assert "it runs in kind 'quarter_car'" in msg
     assert not (tmp_path / "r").exists()
+
+
+FV_WEIGHTS = {"body_acc": 1.0, "pitch_acc": 1.0, "roll_acc": 1.0, "tyre_load": 1e-6}
+
+
+@pytest.mark.parametrize(
+    ("plant", "params", "weights"),
+    [(QuarterCar(), CALIBRATED, QC_WEIGHTS), (FullVehicle(), SUV_DEFAULT, FV_WEIGHTS)],
+)
+def test_jax_riccati_solution_equals_scipy(plant, params, weights):
+    """design.lqr.dare (doubling, in JAX) against scipy.linalg.solve_discrete_are with
+    the cross term, and WeightedLQR's gain against lqr_design's: 1e-10 relative on both
+    plants."""
+    d = lqr_design(plant, params, weights=weights, force_weight=1e-8, dt=1 / 400)
+    P = np.asarray(dare(d.F, d.B, d.Q, d.R, d.N))
+    print(np.max(np.abs(P - d.P)) / np.max(np.abs(d.P)))
+    assert_allclose(P, d.P, rtol=0, atol=1e-10 * np.max(np.abs(d.P)))
+    K = np.asarray(weighted_lqr(plant, params, weights=weights, force_weight=1e-8).gain())
+    assert_allclose(K, d.K, rtol=0, atol=1e-10 * np.max(np.abs(d.K)))
+
+
+def test_gain_derivative_in_a_weight_matches_central_differences():
+    """d K / d (log tyre-load weight) by forward and reverse mode through the doubling
+    iteration, against central differences of scipy's design (h = 1e-4 in the log):
+    to 1e-6 of the largest entry (measured: 2e-9); forward equals reverse mode to 1e-10."""
+    c = weighted_lqr(QuarterCar(), CALIBRATED, weights=QC_WEIGHTS)
+
+    def k_of(log_w):
+        return eqx.tree_at(lambda m: m.w_tyre_load, c, jnp.exp(log_w)).gain()[0]
+
+    x0 = np.log(QC_WEIGHTS["tyre_load"])
+    jf = np.asarray(jax.jacfwd(k_of)(x0))
+    jr = np.asarray(jax.jacrev(k_of)(x0))
+
+    def k_scipy(log_w):
+        w = {**QC_WEIGHTS, "tyre_load": float(np.exp(log_w))}
+        return lqr_design(QuarterCar(), CALIBRATED, weights=w, force_weight=0.0, dt=1 / 400).K[0]
+
+    h = 1e-4
+    fd = (k_scipy(x0 + h) - k_scipy(x0 - h)) / (2 * h)
+    print(jf, fd)
+    assert np.max(np.abs(fd)) > 1.0
+    assert_allclose(jf, fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(fd)))
+    assert_allclose(jr, jf, rtol=1e-10, atol=1e-10 * np.max(np.abs(jf)))
+
+
+def test_weighted_lqr_runs_the_clipped_lqr_loop():
+    """WeightedLQR (gain solved in JAX when the loop starts) and ClippedLQR (scipy) give
+    the same closed loop: quarter car, ISO road, 2 s, body acceleration to 1e-9
+    relative of its RMS."""
+    road = iso8608_white_noise(jax.random.PRNGKey(3), CALIBRATED_GD, kmh_to_ms(20.0), 2.0, 5e-4)
+    plant, p = QuarterCar(), CALIBRATED
+    obs = FullStateObserver()
+    a = simulate(plant, p, clipped_lqr(plant, p, weights=QC_WEIGHTS), road, 2.0, observer=obs)
+    b = simulate(plant, p, weighted_lqr(plant, p, weights=QC_WEIGHTS), road, 2.0, observer=obs)
+    acc_a, acc_b = np.asarray(a.signals["body_acc"]), np.asarray(b.signals["body_acc"])
+    assert_allclose(acc_b, acc_a, rtol=0, atol=1e-9 * rms(acc_a))
+    with pytest.raises(ParameterError, match="names no output"):
+        weighted_lqr(plant, p, weights={"pitch_acc": 1.0}, force_weight=1e-8)

@@ -5,13 +5,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from tests.conftest import assert_allclose
 from workbench.controllers import Passive
 from workbench.damper import TABLE1_CORRECTED, energy_per_cycle, sinusoid_loop
 from workbench.quarter_car import SECTION41_SWAPPED, QuarterCar
 from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
-from workbench.simulate import closed_loop
+from workbench.simulate import closed_loop, simulate
+from workbench.validate import ParameterError
 
 # Table 1 with the corrected sign of A and a moderate hysteretic force (alpha = 500 N).
 BASE = TABLE1_CORRECTED.replace(alpha=500.0)
@@ -87,3 +89,28 @@ def test_closed_loop_rms_gradient_matches_finite_differences():
     for name, g, d in zip(NAMES, grad, fd, strict=True):
         assert_allclose(g, d, rtol=1e-4, err_msg=name)
     assert np.all(grad != 0.0)
+
+
+def _rms_checkpointed(theta, every: int):
+    p = SECTION41_SWAPPED.replace(damper=_damper(theta))
+    traj = closed_loop(QuarterCar(), p, Passive(1.0), ROAD, duration_s=0.5, checkpoint_every=every)
+    return jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2))
+
+
+def test_checkpointed_closed_loop_gives_the_plain_gradient():
+    """``closed_loop(checkpoint_every=k)`` (the periods in blocks of k under
+    jax.checkpoint, for reverse mode on long runs): the value and the reverse-mode
+    gradient in the ten damper parameters equal the plain loop's to 1e-12 relative, for
+    k = 7 (blocks and a remainder) and k = 1; a negative k is refused, and simulate
+    (forward only) refuses any k."""
+    theta = jnp.asarray(THETA0)
+    v0, g0 = jax.jit(jax.value_and_grad(lambda t: _rms_checkpointed(t, 0)))(theta)
+    for every in (7, 1):
+        v, g = jax.jit(jax.value_and_grad(lambda t, e=every: _rms_checkpointed(t, e)))(theta)
+        assert_allclose(v, v0, rtol=1e-12)
+        assert_allclose(g, g0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(g0))))
+    p = SECTION41_SWAPPED.replace(damper=BASE)
+    with pytest.raises(ParameterError, match=r"checkpoint_every = -1; allowed: a whole number"):
+        closed_loop(QuarterCar(), p, Passive(1.0), ROAD, duration_s=0.1, checkpoint_every=-1)
+    with pytest.raises(ParameterError, match="simulate runs forward only"):
+        simulate(QuarterCar(), p, Passive(1.0), ROAD, 0.1, checkpoint_every=10)

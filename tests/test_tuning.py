@@ -110,7 +110,8 @@ def test_closed_loop_gradient_matches_central_differences(tuned):
     """Reverse mode through the closed loop's ``lax.scan`` (per road, then the mean) on
     the kind's own problem, against central differences of the smooth objective in the
     optimiser's coordinates (h = 1e-5) at width scale 1: 1e-5 relative; forward mode
-    equal to reverse mode to 1e-9. Counts: two gradient runs and eight forward runs."""
+    and checkpointed reverse mode equal to reverse mode to 1e-9 and 1e-10. Counts: two
+    gradient runs and eight forward runs."""
     path, _, _, _ = tuned
     setup = build_tuning(*parse_config(path))
     prob, roads = setup.problem, setup.tuning_roads
@@ -127,6 +128,12 @@ def test_closed_loop_gradient_matches_central_differences(tuned):
     assert_allclose(loss_f, loss, rtol=1e-13)
     assert_allclose(g_f, g, rtol=1e-9)
     assert_allclose(se_f, se, rtol=1e-7)
+    # Reverse mode through checkpointed blocks of 37 periods (200 periods: five blocks
+    # and a remainder) gives the plain gradient.
+    ck = dataclasses.replace(prob, checkpoint_every=37, n_simulations=0, n_gradient_runs=0)
+    loss_c, g_c, _ = ck.value_and_grad(u, 1.0, roads)
+    assert_allclose(loss_c, loss, rtol=1e-12)
+    assert_allclose(g_c, g, rtol=1e-10)
     with pytest.raises(ParameterError, match="gradient = 'sideways'; allowed: reverse, forward"):
         dataclasses.replace(prob, gradient="sideways")
 
@@ -283,6 +290,14 @@ def test_from_gains_errors_name_the_file_and_key(tuned, tmp_path):
             r"key 'validation_seeds' = 2 is read only in case 'appendix_d'",
         ),
         (
+            {"optimiser": 'gradient = "forward"\ncheckpoint_every = 50'},
+            r"key 'optimiser.checkpoint_every' = 50 applies to gradient = 'reverse' only",
+        ),
+        (
+            {"optimiser": "checkpoint_every = -2"},
+            r"key 'optimiser.checkpoint_every' = -2 is out of range",
+        ),
+        (
             {"table": 'from_gains = "g.json"'},
             r"controllers\[0\]\.from_gains' = 'g.json' is not read here: the grid sets rho",
         ),
@@ -322,9 +337,13 @@ def test_tuning_space_sets_fields_in_si_units():
 
 
 def test_tuning_space_and_objective_refuse_bad_values():
-    allowed = "add, groundhook, hybrid, mixed, sh_add, skyhook"
+    allowed = "add, clipped_lqr, fuzzy, groundhook, hybrid, mixed, sh_add, skyhook"
     with pytest.raises(BoundsError, match=f"no tunable parameters; allowed: {allowed}"):
+        TuningSpace.create("passive", {"current_a": 1.0})
+    with pytest.raises(BoundsError, match="unknown parameter 'gain' of controller type 'fuzzy'"):
         TuningSpace.create("fuzzy", {"gain": 1.0})
+    with pytest.raises(BoundsError, match=r"bounds for 'force_weight_per_n2' must be finite"):
+        TuningSpace.create("clipped_lqr", {"force_weight_per_n2": 1e-6})  # no bounds given
     with pytest.raises(BoundsError, match="no parameter to tune"):
         TuningSpace.create("mixed", {})
     with pytest.raises(ParameterError, match="objective has no weights"):

@@ -10,9 +10,10 @@ import textwrap
 import numpy as np
 import pytest
 
+from design.lqr import ClippedLQR
 from experiments.cli import parse_config, run_config
 from experiments.config import ConfigError
-from experiments.controllers import BuildContext, build_controller
+from experiments.controllers import BuildContext, build_controller, controller_types
 from experiments.plants import build_quarter_car
 from experiments.quarter_car import make_roads
 from experiments.registry import load_kinds
@@ -20,7 +21,7 @@ from tests.conftest import assert_allclose
 from workbench.controllers import HybridSkyGround
 from workbench.quarter_car import QuarterCar
 from workbench.roads import SampledRoad
-from workbench.simulate import closed_loop
+from workbench.simulate import FullStateObserver, closed_loop
 
 CONFIG = """
 kind = "tuning_quarter_car"
@@ -69,16 +70,20 @@ def front(tmp_path_factory):
 
 def _metrics(path, table: dict, seeds) -> np.ndarray:
     """RMS body acceleration and RMS tyre load of ``table``'s law on the roads ``seeds``,
-    each run alone through the closed loop (true signals): shape (roads, 2)."""
+    each run alone through the closed loop (true signals, or the state for a
+    state-feedback law): shape (roads, 2)."""
     cfg, source = parse_config(path)
     params = build_quarter_car(cfg, source)
-    ctx = BuildContext("quarter_car", params, source, "c", control_rate_hz=400.0)
+    ctx = BuildContext(
+        "quarter_car", params, source, "c", control_rate_hz=400.0, state_feedback=True
+    )
     ctrl = build_controller(table, ctx)
+    obs = FullStateObserver() if ctrl.observation == "state" else None
     roads = make_roads(cfg["road"], list(seeds))
     out = []
     for i in range(len(seeds)):
         road = SampledRoad(roads.values[i], roads.dt)
-        sig = closed_loop(QuarterCar(), params, ctrl, road, duration_s=0.5).signals
+        sig = closed_loop(QuarterCar(), params, ctrl, road, duration_s=0.5, observer=obs).signals
         out.append(
             [
                 np.sqrt(np.mean(np.asarray(sig["body_acc"]) ** 2)),
@@ -170,11 +175,11 @@ def test_optimiser_keys_this_kind_does_not_read_are_refused(tmp_path):
 def test_a_law_without_a_surrogate_and_a_missing_start_are_refused(tmp_path):
     load_kinds()
     text = textwrap.dedent(CONFIG.format(extra="", table="")).replace(
-        'type = "hybrid"', 'type = "fuzzy"'
+        'type = "hybrid"', 'type = "passive"'
     )
     p = tmp_path / "tqc.toml"
     p.write_text(text)
-    with pytest.raises(ConfigError, match=r"'controllers\[0\].type' = 'fuzzy': no smooth"):
+    with pytest.raises(ConfigError, match=r"'controllers\[0\].type' = 'passive': no smooth"):
         run_config(p, tmp_path / "out")
     p.write_text(
         textwrap.dedent(CONFIG.format(extra="", table="")).replace(
@@ -183,3 +188,89 @@ def test_a_law_without_a_surrogate_and_a_missing_start_are_refused(tmp_path):
     )
     with pytest.raises(ConfigError, match="key 'start' must name the parameters to tune"):
         run_config(p, tmp_path / "out")
+
+
+LQR_CONFIG = """
+kind = "tuning_quarter_car"
+eval_seeds = [11, 12]
+pareto_weights = [0.0, 1.0]
+start = { weight_tyre_load_per_n2 = 1e-6, force_weight_per_n2 = 1e-6 }
+bounds = { weight_tyre_load_per_n2 = [1e-9, 1e-3], force_weight_per_n2 = [1e-9, 1e-3] }
+[road]
+class = "B"
+speed_kmh = 20.0
+duration_s = 0.5
+seeds = [1, 2]
+[plant]
+type = "quarter_car"
+[[controllers]]
+name = "lqr"
+type = "clipped_lqr"
+weight_body_acc_s4_per_m2 = 1.0
+weight_suspension_travel_per_m2 = 1e4
+[optimiser]
+steps = 2
+learning_rate = 0.5
+"""
+
+
+def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_path):
+    """A ``clipped_lqr`` table is tuned as WeightedLQR (gain solved in JAX, weights in
+    log coordinates, exact law: it is continuous). Each point's reported metrics equal
+    the registered clipped_lqr law (gain by scipy) built from the table and the point's
+    weights, run alone on the unseen roads, to 1e-9 (the two gains agree to about
+    1e-13); the weights stay inside their bounds; gains.json merges into a clipped_lqr
+    table."""
+    load_kinds()
+    p = tmp_path / "lqr.toml"
+    p.write_text(LQR_CONFIG)
+    res = run_config(p, tmp_path / "out")
+    folder = tmp_path / "out" / "lqr"
+    fr = json.loads((folder / "front.json").read_text())
+    # the registered type's defaults, then the config's table
+    base = {k: f.default for k, f in controller_types()["clipped_lqr"].schema.items()}
+    base.update(name="l", type="clipped_lqr", from_gains=None)
+    base.update(weight_body_acc_s4_per_m2=1.0, weight_suspension_travel_per_m2=1e4)
+    for pt in fr["front"]:
+        for k, v in pt["values"].items():
+            assert 1e-9 < v < 1e-3, (k, v)
+        m = _metrics(p, {**base, **pt["values"]}, (11, 12)).mean(axis=0)
+        got = res.metrics[f"w{pt['weight']:.3f}"]
+        print(pt["values"], m, got)
+        assert_allclose([got["rms_body_acc"], got["rms_tyre_load"]], m, rtol=1e-9)
+    assert "on the exact law, which is continuous" in res.report_md
+    cfg, source = parse_config(p)
+    ctx = BuildContext(
+        "quarter_car", build_quarter_car(cfg, source), str(p), "c", state_feedback=True
+    )
+    ctrl = build_controller({**base, "from_gains": str(folder / "gains.json")}, ctx)
+    assert isinstance(ctrl, ClippedLQR)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        (
+            "weight_tyre_load_per_n2 = [1e-9, 1e-3]",
+            "weight_tyre_load_per_n2 = [0.0, 1e-3]",
+            r"tuned in log coordinates; need 0 < lower < upper",
+        ),
+        (
+            "start = { weight_tyre_load_per_n2 = 1e-6,",
+            "start = { weight_pitch_acc_s4_per_rad2 = 1.0,",
+            r"key 'start.weight_pitch_acc_s4_per_rad2': the quarter car has no output "
+            r"'pitch_acc'",
+        ),
+    ],
+)
+def test_bad_lqr_weights_name_the_file_and_key(tmp_path, old, new, message):
+    load_kinds()
+    text = LQR_CONFIG.replace(old, new)
+    if "pitch" in new:
+        text = text.replace("bounds = {", "bounds = { weight_pitch_acc_s4_per_rad2 = [0.1, 10.0],")
+    p = tmp_path / "lqr.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=message) as exc:
+        run_config(p, tmp_path / "out")
+    assert str(p) in str(exc.value)
+    assert not (tmp_path / "out" / "lqr" / "gains.json").exists()

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from design.tuning import ClosedLoopProblem, Objective, TuningSpace
+from design.lqr import weighted_lqr
+from design.tuning import ClosedLoopProblem, Objective, TuningSpace, exact_law
 from tests.conftest import assert_allclose, tuning_central_differences
 from workbench.attitude import (
     MixedController,
@@ -34,6 +35,7 @@ from workbench.controllers import (
     ADD,
     SHADD,
     SWITCH_WIDTHS,
+    FuzzyController,
     Groundhook,
     HybridSkyGround,
     Passive,
@@ -46,7 +48,7 @@ from workbench.damper import TABLE1_CORRECTED
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicleObs
 from workbench.quarter_car import SECTION41_SWAPPED, QuarterCar, QuarterCarObs
 from workbench.roads import iso8608_gd, iso8608_white_noise, kmh_to_ms
-from workbench.simulate import closed_loop
+from workbench.simulate import FullStateObserver, closed_loop
 from workbench.validate import ParameterError
 
 N = 2000
@@ -275,6 +277,19 @@ def test_grad_of_the_on_off_surrogates_matches_central_differences(law, field, x
     assert_allclose(g, fd, rtol=1e-5)
 
 
+def _check_gradients(prob, u, batch) -> float:
+    """Reverse mode against central differences (1e-5 relative, width scale 1) and
+    forward mode against reverse mode (1e-9); returns the smooth objective."""
+    loss, g, _ = prob.value_and_grad(u, 1.0, batch)
+    fd = tuning_central_differences(prob, u, 1.0, batch)
+    print(f"loss {loss:.6f}, grad {g}, fd {fd}")
+    assert np.all(np.abs(g) > 1e-6)
+    assert_allclose(g, fd, rtol=1e-5)
+    fwd = dataclasses.replace(prob, gradient="forward")
+    assert_allclose(fwd.value_and_grad(u, 1.0, batch)[1], g, rtol=1e-9)
+    return loss
+
+
 def test_quarter_car_closed_loop_gradient_of_the_hybrid_law():
     """The hybrid law on the quarter car (ISO class B at 20 km/h, 0.5 s, two roads; RMS
     body acceleration + 1e-4 RMS tyre load): ClosedLoopProblem takes the on/off law's
@@ -294,14 +309,7 @@ def test_quarter_car_closed_loop_gradient_of_the_hybrid_law():
     prob = ClosedLoopProblem(plant, params, exact, space, objective, 0.5, 400.0, 2000.0)
     assert prob.smooth is smooth_surrogate
     batch = prob.stack(roads)
-    u = space.to_u([0.4, 2.0])
-    loss, g, _ = prob.value_and_grad(u, 1.0, batch)
-    fd = tuning_central_differences(prob, u, 1.0, batch)
-    print(f"loss {loss:.6f}, grad {g}, fd {fd}")
-    assert np.all(np.abs(g) > 1e-6)
-    assert_allclose(g, fd, rtol=1e-5)
-    fwd = dataclasses.replace(prob, gradient="forward")
-    assert_allclose(fwd.value_and_grad(u, 1.0, batch)[1], g, rtol=1e-9)
+    _check_gradients(prob, space.to_u([0.4, 2.0]), batch)
     j = []
     for r in roads:
         sig = closed_loop(plant, params, exact, r, duration_s=0.5).signals
@@ -310,3 +318,59 @@ def test_quarter_car_closed_loop_gradient_of_the_hybrid_law():
             + 1e-4 * np.sqrt(np.mean(np.asarray(sig["tyre_load"]) ** 2))
         )
     assert_allclose(prob.exact_values([0.4, 2.0], batch), j, rtol=1e-12)
+
+
+def _lqr_law(plant, params):
+    return weighted_lqr(
+        plant,
+        params,
+        weights={"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-6},
+        force_weight=1e-6,
+    )
+
+
+@pytest.mark.parametrize(
+    ("law", "start", "bounds"),
+    [
+        (
+            "fuzzy",
+            {"v_s_scale_m_per_s": 0.1, "v_rel_scale_m_per_s": 0.2, "i_max_a": 2.0},
+            None,
+        ),
+        (
+            "clipped_lqr",
+            {"weight_tyre_load_per_n2": 1e-6, "force_weight_per_n2": 1e-6},
+            {"weight_tyre_load_per_n2": [1e-9, 1e-3], "force_weight_per_n2": [1e-9, 1e-3]},
+        ),
+    ],
+)
+def test_quarter_car_closed_loop_gradient_of_the_continuous_laws(law, start, bounds):
+    """The fuzzy law's scales and on-current, and the clipped LQR's weights (in log
+    coordinates, gain by design.lqr.dare in each run), on the quarter car (ISO class B,
+    20 km/h, 0.5 s, two roads; RMS body acceleration + 1e-4 RMS tyre load). Neither law
+    switches, so ClosedLoopProblem tunes the exact law (``exact_law``). Reverse mode
+    equals central differences (h = 1e-5 in the optimiser's coordinates) to 1e-5
+    relative, forward mode equals reverse mode to 1e-9, the smooth objective is the
+    exact one (to 1e-12), and the log transform round-trips."""
+    params = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
+    plant = QuarterCar()
+    roads = [
+        iso8608_white_noise(jax.random.PRNGKey(k), iso8608_gd("B"), kmh_to_ms(20.0), 0.5, 5e-4)
+        for k in (1, 2)
+    ]
+    space = TuningSpace.create(law, start, bounds)
+    x0 = list(start.values())
+    assert_allclose(space.from_u(space.to_u(x0)), x0, rtol=1e-12)
+    if law == "fuzzy":
+        exact, observer = FuzzyController(0.1, 0.2, 0.0, 2.0), None
+    else:
+        exact, observer = _lqr_law(plant, params), FullStateObserver()
+        assert space.logs == (True, True)
+    objective = Objective({"rms_body_acc": 1.0, "rms_tyre_load": 1e-4})
+    prob = ClosedLoopProblem(
+        plant, params, exact, space, objective, 0.5, 400.0, 2000.0, observer=observer
+    )
+    assert prob.smooth is exact_law
+    batch = prob.stack(roads)
+    loss = _check_gradients(prob, space.to_u(x0), batch)
+    assert_allclose(prob.exact_values(x0, batch).mean(), loss, rtol=1e-12)

@@ -531,6 +531,7 @@ def closed_loop(
     x0: jax.Array | None = None,
     preview: bool = True,
     split_state: bool = False,
+    checkpoint_every: int = 0,
 ) -> Trajectory:
     """Pure closed loop (traceable, ``vmap``-able; no divergence check).
 
@@ -538,10 +539,33 @@ def closed_loop(
     (Python numbers); everything else may be traced. ``split_state`` carries the plant
     state through the loops as separate scalars (see :func:`advance`; the same
     numbers, faster under ``vmap``; :func:`workbench.batch.run_batch` sets it).
+
+    ``checkpoint_every = k > 0`` (static) is for reverse mode on long runs: the control
+    periods run in blocks of ``k`` under :func:`jax.checkpoint`, so the backward pass
+    keeps one carry per block and recomputes each block's periods when it reaches them
+    (memory about ``n / k`` carries plus ``k`` periods' intermediates instead of ``n``
+    periods', for one more forward pass; ``k`` near ``sqrt(n)`` is the classic choice).
+    The numbers are the plain loop's to rounding (1e-12 relative: a test).
     """
+    if not (isinstance(checkpoint_every, int) and checkpoint_every >= 0):
+        raise ParameterError(
+            f"checkpoint_every = {checkpoint_every!r}; allowed: a whole number >= 0 (0: off)"
+        )
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     check_road_length(road, duration_s)
-    return _scan(plant, params, controller, road, timing, x0, observer, key, preview, split_state)
+    return _scan(
+        plant,
+        params,
+        controller,
+        road,
+        timing,
+        x0,
+        observer,
+        key,
+        preview,
+        split_state,
+        checkpoint_every,
+    )
 
 
 _X64_WARNED = False
@@ -629,8 +653,39 @@ def _preview(road, t, n: int, dt: float, on: bool):
     return vals if on else jnp.zeros_like(vals)
 
 
+def _periods(period, carry0, n_steps: int, every: int):
+    """``lax.scan`` of ``period`` over ``k = 0 .. n_steps - 1``; with ``every > 0``, in
+    checkpointed blocks of ``every`` periods (and a plain scan of the remainder)."""
+    ks = jnp.arange(n_steps)
+    if every <= 0 or every >= n_steps:
+        return jax.lax.scan(period, carry0, ks)
+    nb = n_steps // every
+
+    # prevent_cse=False: the scan already keeps the recomputation apart (JAX's advice).
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def block(c, kb):
+        return jax.lax.scan(period, c, kb)
+
+    carry, outs = jax.lax.scan(block, carry0, ks[: nb * every].reshape(nb, every))
+    outs = jax.tree.map(lambda a: a.reshape(nb * every, *a.shape[2:]), outs)
+    if nb * every < n_steps:
+        carry, rest = jax.lax.scan(period, carry, ks[nb * every :])
+        outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, rest)
+    return carry, outs
+
+
 def _scan(
-    plant, params, controller, road, timing: LoopTiming, x0, observer, key, preview, split=False
+    plant,
+    params,
+    controller,
+    road,
+    timing: LoopTiming,
+    x0,
+    observer,
+    key,
+    preview,
+    split=False,
+    checkpoint_every: int = 0,
 ):
     given = controller
     controller, observer, key = _prepare(plant, controller, observer, key, timing)
@@ -664,7 +719,7 @@ def _scan(
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
     c0, o0 = controller.init(plant, params), observer.init(plant, params)
     carry0 = ((_split(x0) if split else x0), u0, c0, o0)
-    (_, _, c_final, _), (xs, us) = jax.lax.scan(period, carry0, jnp.arange(n_steps))
+    (_, _, c_final, _), (xs, us) = _periods(period, carry0, n_steps, checkpoint_every)
     t = jnp.arange(n_steps) * dt_control
     # Signals need no loop: x, the command held before each instant and the road
     # there determine them (the same rhs call the observer saw).
@@ -803,6 +858,10 @@ def simulate(plant, params, controller, road, duration_s: float, **options) -> T
     a = bound.arguments
     control_rate_hz, integration_rate_hz = a["control_rate_hz"], a["integration_rate_hz"]
     observer, key, x0, preview = a["observer"], a["key"], a["x0"], a["preview"]
+    if a["checkpoint_every"]:
+        raise ParameterError(
+            "simulate runs forward only; checkpoint_every is for gradients through closed_loop"
+        )
     timing = loop_timing(duration_s, control_rate_hz, integration_rate_hz, observer)
     warn_if_not_x64()
     check_road_length(road, duration_s, preview_seconds(controller, control_rate_hz, preview))
