@@ -595,6 +595,14 @@ class ClosedLoopProblem:
             self.smooth = smooth_surrogate
         if self.smooth is None and isinstance(self.controller, CONTINUOUS_LAWS):
             self.smooth = exact_law
+        if isinstance(self.controller, WeightedLQR):
+            have = set(self.controller.output_bases)
+            for p in self.space.params:
+                if p.field.startswith("w_") and p.field[2:] not in have:
+                    raise ParameterError(
+                        f"{p.key} weighs {p.field[2:]!r}, which the plant's model does not "
+                        f"output; allowed outputs: {', '.join(sorted(have - {''}))}"
+                    )
         if self.smooth is None and not isinstance(self.controller, MixedController):
             raise ParameterError(
                 f"no smooth surrogate known for {type(self.controller).__name__}; give "

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from design.lqr import LQR_WEIGHT_KEYS, WeightedLQR, weighted_lqr
+from design.lqr import LQR_WEIGHT_KEYS, weighted_lqr
 from design.tuning import (
     CONTINUOUS_LAWS,
     ON_OFF_LAWS,
@@ -65,6 +65,7 @@ from experiments.tuning import (
 from workbench.controllers import SMOOTH_LAWS
 from workbench.quarter_car import QuarterCar
 from workbench.simulate import FullStateObserver
+from workbench.validate import ParameterError
 
 __all__ = ["QC_METRICS", "TUNABLE_TYPES", "TUNING_QUARTER_CAR_SCHEMA", "run_tuning_quarter_car"]
 
@@ -159,29 +160,24 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
             f"allowed: {', '.join(TUNABLE_TYPES)}"
         )
     space = tuning_space(cfg, source, table["type"])
-    if isinstance(exact, WeightedLQR):
-        for name in space.names:
-            out = LQR_WEIGHT_KEYS.get(name)
-            if out is not None and out not in exact.output_bases:
-                raise ConfigError(
-                    f"{source}: key 'start.{name}': the quarter car has no output {out!r}; "
-                    f"allowed outputs: {', '.join(sorted(set(exact.output_bases) - {''}))}"
-                )
     plant = QuarterCar()
     check_step(plant, params, sim, source)
     names = (cfg["comfort"], cfg["road_holding"])
-    prob = ClosedLoopProblem(
-        plant,
-        params,
-        exact,
-        space,
-        Objective({n: 1.0 for n in names}),
-        cfg["road"]["duration_s"],
-        rate,
-        rate * integration_substeps(sim, source),
-        observer=FullStateObserver() if exact.observation == "state" else None,
-        gradient="forward",
-    )
+    try:
+        prob = ClosedLoopProblem(
+            plant,
+            params,
+            exact,
+            space,
+            Objective({n: 1.0 for n in names}),
+            cfg["road"]["duration_s"],
+            rate,
+            rate * integration_substeps(sim, source),
+            observer=FullStateObserver() if exact.observation == "state" else None,
+            gradient="forward",
+        )
+    except ParameterError as exc:  # a tuned LQR weight of an output the plant lacks
+        raise ConfigError(f"{source}: key 'start': {exc}") from exc
 
     def roads_of(seeds):
         r = make_roads(cfg["road"], seeds)

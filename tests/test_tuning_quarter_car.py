@@ -258,8 +258,8 @@ def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_pat
         (
             "start = { weight_tyre_load_per_n2 = 1e-6,",
             "start = { weight_pitch_acc_s4_per_rad2 = 1.0,",
-            r"key 'start.weight_pitch_acc_s4_per_rad2': the quarter car has no output "
-            r"'pitch_acc'",
+            r"key 'start': weight_pitch_acc_s4_per_rad2 weighs 'pitch_acc', which the "
+            r"plant's model does not output",
         ),
     ],
 )
