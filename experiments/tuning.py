@@ -17,6 +17,9 @@ writes ``gains.json`` (values, bounds, objective on tuning and evaluation seeds,
 config hash, git commit), which any ``[[controllers]]`` table loads with
 ``from_gains = "path"``.
 
+``case = "iso8608"`` runs the same comparison on ISO 8608 roads instead (eq. 12 in
+space, class ``road_class``, left/right correlation ``lr_coherence``, the rear axle on
+the front axle's track a wheelbase later, at ``speed_kmh``; one road per seed);
 ``case = "tracks"`` (:mod:`experiments.tuning_tracks`) tunes the combined controller
 jointly over road-test tracks (Tables 7-10) against sky-hook instead.
 """
@@ -57,13 +60,17 @@ from experiments.results import ExperimentResult, write_json
 from identification.params import BoundsError
 from workbench.full_vehicle import FullVehicle
 from workbench.paper import SECTION34_MIXED_RULE
+from workbench.roads import kmh_to_ms
+from workbench.tracks import four_wheel_road, make_track
 from workbench.validate import ParameterError
 
 __all__ = [
     "GAINS_VERSION",
+    "ISO_KEYS",
     "TUNING_SCHEMA",
     "TuningSetup",
     "build_tuning",
+    "check_road_keys",
     "config_hash",
     "gains_head",
     "git_commit",
@@ -112,7 +119,26 @@ WIDTH_SCHEMA = {
 }
 TUNING_SCHEMA = {
     "case": Field(
-        (str,), default="appendix_d", choices=("appendix_d", "tracks"), doc="tuning case"
+        (str,),
+        default="appendix_d",
+        choices=("appendix_d", "iso8608", "tracks"),
+        doc="tuning case: Appendix D's white noise, ISO 8608 roads, or road-test tracks",
+    ),
+    "road_class": Field(
+        (str,),
+        default=None,
+        choices=tuple("ABCDEFGH"),
+        doc="case 'iso8608': ISO 8608 class (required there)",
+    ),
+    "speed_kmh": Field(
+        (float,), default=None, lo=0.0, lo_open=True, doc="case 'iso8608': speed (required)"
+    ),
+    "lr_coherence": Field(
+        (float,),
+        default=None,
+        lo=0.0,
+        hi=1.0,
+        doc="case 'iso8608': left/right correlation (default 0, independent)",
     ),
     "tracks": Field(
         (list,),
@@ -229,9 +255,53 @@ def _objective(cfg: dict, source: str) -> Objective:
         raise ConfigError(f"{source}: [objective]: {exc}") from exc
 
 
-def _roads(cfg: dict, source: str, first: int, n: int) -> list:
-    """The Appendix D roads of seeds ``first``, ..., ``first + n - 1``."""
-    return [appendix_d_road({**cfg, "seed": first + s}, source) for s in range(n)]
+# The white-noise keys of case 'appendix_d' (read there only) and their defaults.
+_WHITE_NOISE_KEYS = ("f_lo_hz", "f_hi_hz", "rms_mm", "independent_wheels")
+ISO_KEYS = ("road_class", "speed_kmh", "lr_coherence")
+
+
+def check_road_keys(cfg: dict, source: str) -> None:
+    """Each case reads its own road keys: refuse the other case's (errors name the file
+    and key)."""
+    if cfg["case"] == "iso8608":
+        for k in ("road_class", "speed_kmh"):
+            if cfg[k] is None:
+                raise ConfigError(f"{source}: key {k!r} is required in case 'iso8608'")
+        for k in _WHITE_NOISE_KEYS:
+            if cfg[k] != TUNING_SCHEMA[k].default:
+                raise ConfigError(
+                    f"{source}: key {k!r} = {cfg[k]!r} is read only in case 'appendix_d' "
+                    "(white noise); remove it"
+                )
+    else:
+        for k in ISO_KEYS:
+            if cfg[k] is not None:
+                raise ConfigError(
+                    f"{source}: key {k!r} = {cfg[k]!r} is read only in case 'iso8608'; remove it"
+                )
+
+
+def _roads(cfg: dict, source: str, first: int, n: int, wheelbase: float) -> list:
+    """The roads of seeds ``first``, ..., ``first + n - 1``: Appendix D's white noise, or
+    ISO 8608 roads in case 'iso8608'."""
+    if cfg["case"] != "iso8608":
+        return [appendix_d_road({**cfg, "seed": first + s}, source) for s in range(n)]
+    length = kmh_to_ms(cfg["speed_kmh"]) * cfg["duration_s"] + wheelbase + 20.0
+    try:
+        track = make_track(
+            "iso8608",
+            road_class=cfg["road_class"],
+            lr_coherence=cfg["lr_coherence"] or 0.0,
+            length_m=length,
+        )
+        return [
+            four_wheel_road(
+                track, wheelbase, cfg["speed_kmh"], cfg["duration_s"], cfg["road_dt_s"], first + s
+            )
+            for s in range(n)
+        ]
+    except ParameterError as exc:
+        raise ConfigError(f"{source}: keys 'road_class'/'speed_kmh'/'duration_s': {exc}") from exc
 
 
 def git_commit() -> str:
@@ -275,7 +345,9 @@ class TuningSetup:
 
 def build_tuning(cfg: dict, source: str) -> TuningSetup:
     """The problem of a validated ``tuning`` config (errors name the file and key)."""
+    check_road_keys(cfg, source)
     veh, _ = build_full_vehicle(cfg, source)
+    wheelbase = float(veh.wheelbase)
     sim, table = cfg["simulation"], appendix_d_table(cfg, source)
     space = tuning_space(cfg, source, table["type"])
     objective = _objective(cfg, source)
@@ -290,8 +362,8 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
                 f"{val_ids[0]}-{val_ids[-1]} overlap the {what} seeds {list(ids)}; "
                 "validation roads must be new roads"
             )
-    tune_roads = _roads(cfg, source, cfg["tuning_seed"], cfg["tuning_seeds"])
-    eval_roads = _roads(cfg, source, cfg["eval_seed"], cfg["eval_seeds"])
+    tune_roads = _roads(cfg, source, cfg["tuning_seed"], cfg["tuning_seeds"], wheelbase)
+    eval_roads = _roads(cfg, source, cfg["eval_seed"], cfg["eval_seeds"], wheelbase)
     # Only body acceleration wanted: the lighter signal set (Appendix D's).
     signal_set = "body_acc" if objective.signals == ("body_acc",) else "full"
     plant = FullVehicle.for_params(veh, signal_set=signal_set)
@@ -330,7 +402,9 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
         tune_ids,
         eval_ids,
         table["type"],
-        prob.stack(_roads(cfg, source, cfg["validation_seed"], len(val_ids))) if val_ids else None,
+        prob.stack(_roads(cfg, source, cfg["validation_seed"], len(val_ids), wheelbase))
+        if val_ids
+        else None,
         val_ids,
     )
 
@@ -338,6 +412,7 @@ def build_tuning(cfg: dict, source: str) -> TuningSetup:
 @register_kind("tuning", TUNING_SCHEMA)
 def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     """Tune rho/mu (and any other free parameter) of the mixed rule by gradients."""
+    check_road_keys(cfg, source)
     if cfg["case"] == "tracks":
         from experiments.tuning_tracks import run_tracks
 
@@ -466,13 +541,7 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
         "objective_tuning_seeds_smooth_last": float(res.history[-1]) if res.history else None,
         "objective_eval_seeds_exact": float(exact_eval.mean()),
         "objective_eval_seeds_per_seed": exact_eval,
-        "roads": {
-            "type": "white_noise",
-            "tuning_seeds": list(tune_ids),
-            "eval_seeds": list(eval_ids),
-            **{k: cfg[k] for k in ("duration_s", "f_lo_hz", "f_hi_hz", "rms_mm", "road_dt_s")},
-            "independent_wheels": cfg["independent_wheels"],
-        },
+        "roads": _roads_entry(cfg, tune_ids, eval_ids),
         "optimiser": {
             **opt,
             "n_simulations": n_tune,
@@ -526,6 +595,36 @@ def run_tuning(cfg: dict, source: str, out_dir: Path) -> ExperimentResult:
     return ExperimentResult(cfg["name"], report, metrics, timing)
 
 
+def _road_text(cfg: dict) -> str:
+    if cfg["case"] != "iso8608":
+        return ""
+    return (
+        f", ISO 8608 class {cfg['road_class']} at {cfg['speed_kmh']:g} km/h (left/right "
+        f"correlation {cfg['lr_coherence'] or 0.0:g})"
+    )
+
+
+def _roads_entry(cfg: dict, tune_ids, eval_ids) -> dict:
+    """``gains.json``'s ``roads``: the road type, the seeds and the road's keys."""
+    if cfg["case"] == "iso8608":
+        keys = {
+            "type": "iso8608",
+            "tuning_seeds": list(tune_ids),
+            "eval_seeds": list(eval_ids),
+            "road_class": cfg["road_class"],
+            "speed_kmh": cfg["speed_kmh"],
+            "lr_coherence": cfg["lr_coherence"] or 0.0,
+        }
+        return {**keys, "duration_s": cfg["duration_s"], "road_dt_s": cfg["road_dt_s"]}
+    return {
+        "type": "white_noise",
+        "tuning_seeds": list(tune_ids),
+        "eval_seeds": list(eval_ids),
+        **{k: cfg[k] for k in ("duration_s", "f_lo_hz", "f_hi_hz", "rms_mm", "road_dt_s")},
+        "independent_wheels": cfg["independent_wheels"],
+    }
+
+
 def _fmt(names, values) -> str:
     return ", ".join(f"{n} {v:.3f}" for n, v in zip(names, values, strict=True))
 
@@ -546,7 +645,8 @@ def _report(
         "",
         f"Objective J = {obj} (exact law{peak_note}). {cfg['optimiser']['method']} on the smooth "
         f"surrogate, {cfg['tuning_seeds']} tuning seed(s) from {cfg['tuning_seed']}; "
-        f"J on {n_e} unseen seed(s) from {cfg['eval_seed']}, {cfg['duration_s']:g} s each. "
+        f"J on {n_e} unseen seed(s) from {cfg['eval_seed']}, {cfg['duration_s']:g} s each"
+        f"{_road_text(cfg)}. "
         f"{res.message}{' (**stopped: non-finite loss**)' if res.diverged else ''}.",
         "",
         "| | parameters | J, unseen seeds (exact) | closed-loop runs |",

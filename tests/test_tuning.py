@@ -26,7 +26,9 @@ from identification.params import BoundsError
 from tests.conftest import assert_allclose, tuning_central_differences
 from workbench.attitude import MixedController
 from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
-from workbench.tracks import white_noise_road
+from workbench.roads import kmh_to_ms
+from workbench.simulate import closed_loop
+from workbench.tracks import four_wheel_road, make_track, white_noise_road
 from workbench.validate import ParameterError
 
 # The same case as tests/test_tuning_surrogates.py's closed-loop problem (0.5 s, two
@@ -455,3 +457,67 @@ def test_lbfgsb_reaches_a_bound_and_adam_descends():
     )
     assert res.history[-1] < 0.2 * res.history[0]
     assert seen == list(enumerate(res.history))
+
+
+ISO_CONFIG = CONFIG.replace(
+    'kind = "tuning"\n', 'kind = "tuning"\ncase = "iso8608"\nroad_class = "C"\nspeed_kmh = 40.0\n'
+).replace("duration_s = 0.5", "duration_s = 1.0")
+
+
+def test_iso8608_case_tunes_on_iso_roads(tmp_path):
+    """Case 'iso8608': the roads are ISO 8608 class C at 40 km/h (workbench.tracks'
+    iso8608 track under the four wheels, the rear axle a wheelbase behind), one per
+    seed, equal bit for bit to roads built directly; the reported start objective (peak
+    + RMS body acceleration) equals the exact mixed rule's own closed loops on the unseen
+    roads (1e-12); gains.json names the road type, class and speed."""
+    load_kinds()
+    p = tmp_path / "iso.toml"
+    p.write_text(ISO_CONFIG.format(extra="", objective="", optimiser='gradient = "forward"'))
+    cfg, source = parse_config(p)
+    setup = build_tuning(cfg, source)
+    veh, _ = build_full_vehicle(cfg, source)
+    wb = float(veh.wheelbase)
+    track = make_track("iso8608", road_class="C", length_m=kmh_to_ms(40.0) * 1.0 + wb + 20.0)
+    direct = [four_wheel_road(track, wb, 40.0, 1.0, 1e-3, seed=s) for s in (11, 12)]
+    assert np.array_equal(np.asarray(setup.eval_roads.values), np.stack([r.values for r in direct]))
+    assert float(np.std(direct[0].values)) > 1e-3  # a rough road, not the flat lead-in
+    res = run_config(p, tmp_path / "out")
+    gains = json.loads((tmp_path / "out" / "iso" / "gains.json").read_text())
+    assert gains["roads"]["type"] == "iso8608"
+    assert (gains["roads"]["road_class"], gains["roads"]["speed_kmh"]) == ("C", 40.0)
+    plant = FullVehicle.for_params(veh, signal_set="full")
+    ctrl = MixedController.for_vehicle(veh, rho=0.6, mu=0.3)
+    ctrl = dataclasses.replace(
+        ctrl, theta_threshold=math.radians(0.1), phi_threshold=math.radians(0.1)
+    )
+    j = []
+    for r in direct:
+        acc = np.asarray(closed_loop(plant, veh, ctrl, r, duration_s=1.0).signals["body_acc"])
+        j.append(np.max(np.abs(acc)) + np.sqrt(np.mean(acc**2)))
+    assert_allclose(res.metrics["start"]["objective"], np.mean(j), rtol=1e-12)
+    assert "ISO 8608 class C at 40 km/h" in res.report_md
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (ISO_CONFIG.replace('road_class = "C"\n', ""), "key 'road_class' is required"),
+        (
+            ISO_CONFIG.replace("speed_kmh = 40.0\n", "speed_kmh = 40.0\nrms_mm = 3.0\n"),
+            r"key 'rms_mm' = 3.0 is read only in case 'appendix_d'",
+        ),
+        (
+            CONFIG.replace('kind = "tuning"\n', 'kind = "tuning"\nroad_class = "B"\n'),
+            r"key 'road_class' = 'B' is read only in case 'iso8608'",
+        ),
+        (ISO_CONFIG.replace('road_class = "C"', 'road_class = "Z"'), "road_class"),
+    ],
+)
+def test_iso8608_case_bad_road_keys_name_the_file_and_key(tmp_path, text, message):
+    load_kinds()
+    p = tmp_path / "iso.toml"
+    p.write_text(text.format(extra="", objective="", optimiser=""))
+    with pytest.raises(ConfigError, match=message) as exc:
+        run_config(p, tmp_path / "out")
+    assert str(p) in str(exc.value)
+    assert not (tmp_path / "out" / "iso" / "gains.json").exists()
