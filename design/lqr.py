@@ -295,6 +295,10 @@ class WeightedLQR(Controller):
         P = dare(self.F, self.B, Q, R, N)
         return jnp.linalg.solve(R + self.B.T @ P @ self.B, self.B.T @ P @ self.F + N.T)
 
+    def clipped(self) -> ClippedLQR:
+        """The :class:`ClippedLQR` of the current weights' gain (for export)."""
+        return ClippedLQR(self.gain(), self.x_rest, self.sens, self.plant, self.params)
+
     def init(self, plant, params):
         return self.gain()
 

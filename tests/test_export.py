@@ -22,7 +22,7 @@ import workbench  # noqa: F401
 from design.export import ExportError, compile_program, find_gcc, quarter_car_program
 from design.export import harness as export_harness
 from design.export.harness import CController, c_inputs
-from design.lqr import clipped_lqr
+from design.lqr import ClippedLQR, clipped_lqr, weighted_lqr
 from design.semiactive import force_interval
 from estimation.baseline import QuarterCarBaseline
 from experiments.cli import main, parse_config
@@ -31,6 +31,7 @@ from experiments.controllers import controller_schema
 from experiments.export import config_hash, controller_table, export, load_export
 from experiments.quarter_car import run_study
 from experiments.registry import load_kinds
+from tests.conftest import assert_allclose
 from workbench.controllers import (
     ADD,
     SHADD,
@@ -416,3 +417,17 @@ def test_float64_build_and_single_table(tmp_path):
     header = (Path(tmp_path / "out") / "sky.h").read_text()
     assert "typedef double sky_real;" in header
     assert "SKY_I_MIN_A = 4.00000000000000022e-01;" in header
+
+
+def test_a_tuned_weighted_lqr_exports_as_the_clipped_lqr_of_its_gain(lqr):
+    """design.lqr.WeightedLQR (the tuning's form of the clipped LQR) exports as the
+    ClippedLQR of its gain: the same C source as that ClippedLQR's, and a gain equal to
+    scipy's design of the same weights to 1e-10 of its largest entry."""
+    weights = {"body_acc": 1.0, "suspension_travel": 100.0, "tyre_load": 1e-6}
+    w = weighted_lqr(QuarterCar(), CALIBRATED, weights=weights, force_weight=1e-8)
+    c = w.clipped()
+    assert isinstance(c, ClippedLQR)
+    assert_allclose(c.gain, lqr.gain, rtol=0, atol=1e-10 * float(np.max(np.abs(lqr.gain))))
+    src = quarter_car_program(w, "qc_lqr", "float64").source()
+    assert "QC_LQR" in src
+    assert src == quarter_car_program(c, "qc_lqr", "float64").source()

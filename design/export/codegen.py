@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from design.lqr import ClippedLQR
+from design.lqr import ClippedLQR, WeightedLQR
 from workbench.attitude import CornerSkyHook, MixedController
 from workbench.controllers import (
     ADD,
@@ -421,6 +421,8 @@ def quarter_car_program(
     acceleration the JAX law reads; output: the current command [A])."""
     check_prefix(prefix)
     check_precision(precision)
+    if isinstance(ctrl, WeightedLQR):  # a tuned LQR: its gain, designed once here
+        ctrl = ctrl.clipped()
     if isinstance(ctrl, ClippedLQR):
         return _lqr_program(ctrl, prefix, precision, rate_hz)
     law = quarter_car_law(ctrl)
@@ -1119,7 +1121,8 @@ def full_vehicle_program(
 
     Parameters
     ----------
-    ctrl : CornerSkyHook, MixedController, Passive or design.lqr.ClippedLQR
+    ctrl : CornerSkyHook, MixedController, Passive, design.lqr.ClippedLQR or
+        design.lqr.WeightedLQR (exported as the ClippedLQR of its gain)
         The rule (gains in SI units).
     estimator : PaperEstimator, FullVehicleKalman or None
         The paper's integrate-and-filter estimator (estimation.baseline), or the Kalman
@@ -1137,6 +1140,8 @@ def full_vehicle_program(
 
     check_prefix(prefix)
     check_precision(precision)
+    if isinstance(ctrl, WeightedLQR):  # a tuned LQR: its gain, designed once here
+        ctrl = ctrl.clipped()
     if isinstance(ctrl, ClippedLQR):
         if estimator is not None:
             raise ExportError(
