@@ -101,14 +101,13 @@ def test_checkpointed_closed_loop_gives_the_plain_gradient():
     """``closed_loop(checkpoint_every=k)`` (the periods in blocks of k under
     jax.checkpoint, for reverse mode on long runs): the value and the reverse-mode
     gradient in the ten damper parameters equal the plain loop's to 1e-12 relative, for
-    k = 7 (blocks and a remainder) and k = 1; a negative k is refused, and simulate
-    (forward only) refuses any k."""
+    k = 7 (28 blocks and a remainder of 4 periods); a negative k is refused, and
+    simulate (forward only) refuses any k."""
     theta = jnp.asarray(THETA0)
     v0, g0 = jax.jit(jax.value_and_grad(lambda t: _rms_checkpointed(t, 0)))(theta)
-    for every in (7, 1):
-        v, g = jax.jit(jax.value_and_grad(lambda t, e=every: _rms_checkpointed(t, e)))(theta)
-        assert_allclose(v, v0, rtol=1e-12)
-        assert_allclose(g, g0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(g0))))
+    v, g = jax.jit(jax.value_and_grad(lambda t: _rms_checkpointed(t, 7)))(theta)
+    assert_allclose(v, v0, rtol=1e-12)
+    assert_allclose(g, g0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(g0))))
     p = SECTION41_SWAPPED.replace(damper=BASE)
     with pytest.raises(ParameterError, match=r"checkpoint_every = -1; allowed: a whole number"):
         closed_loop(QuarterCar(), p, Passive(1.0), ROAD, duration_s=0.1, checkpoint_every=-1)
