@@ -917,7 +917,8 @@ def adam_pareto(
 ) -> ParetoResult:
     """Adam on ``K`` weightings at once, batched by ``vmap``: weighting ``k`` minimises
     ``J_k = sum_{r, m} coef[k, r, m] * metric_m(road r)`` (``coef`` of shape
-    ``(K, R, M)``, ``M = len(names)``), each from ``start`` in the sigmoid space, the
+    ``(K, R, M)``, ``M = len(names)``), each from ``start`` in the sigmoid space
+    (between the logs of the bounds for a log parameter, as :meth:`TuningSpace.from_u`), the
     width scale annealed geometrically. Each step evaluates the smooth metrics and
     their forward-mode derivatives and the exact law's metrics at the same points;
     the returned values are, per weighting, the iterate of lowest exact ``J_k`` (all
@@ -935,9 +936,17 @@ def adam_pareto(
     smooth_h, exact_h, pts_h = [], [], []
     alive = np.ones(n_k, bool)
     n0 = problem.n_simulations
+    logs = np.asarray(space.logs, bool)
     for s in scales:
         sig = 1.0 / (1.0 + np.exp(-u))
-        x = lo + (hi - lo) * sig
+        if logs.any():  # a sigmoid between the logs of the bounds (TuningSpace.from_u)
+            lo_t = np.where(logs, np.log(np.where(logs, lo, 1.0)), lo)
+            hi_t = np.where(logs, np.log(np.where(logs, hi, 1.0)), hi)
+            y = lo_t + (hi_t - lo_t) * sig
+            x = np.where(logs, np.exp(np.where(logs, y, 0.0)), y)
+            dx_du = (hi_t - lo_t) * sig * (1.0 - sig) * np.where(logs, x, 1.0)
+        else:
+            x = lo + (hi - lo) * sig
         val, jac = problem.metrics_and_jacobian(x, float(s), roads, keys, names)
         ex = problem.exact_metrics(x, roads, keys, names)
         loss = np.einsum("krm,krm->k", coef, val)
@@ -952,7 +961,8 @@ def adam_pareto(
             callback(len(exact_h) - 1, exact_h[-1])
         if not alive.any():
             break
-        g_u = np.where(alive[:, None], g_x * (hi - lo) * sig * (1.0 - sig), 0.0)
+        g_u = g_x * dx_du if logs.any() else g_x * (hi - lo) * sig * (1.0 - sig)
+        g_u = np.where(alive[:, None], g_u, 0.0)
         upd, state = opt.update(jnp.asarray(g_u), state, jnp.asarray(u))
         u = np.where(alive[:, None], np.asarray(optax.apply_updates(jnp.asarray(u), upd)), u)
     exact_h_arr = np.asarray(exact_h)

@@ -110,6 +110,8 @@ def test_front_writes_every_point_and_counts_runs(front):
     assert gains["roads"]["tuning_seeds"] == [1, 2] and gains["roads"]["eval_seeds"] == [11, 12]
     assert len(gains["config_sha256"]) == 64 and gains["git_commit"]
     assert set(res.metrics) == {"start", "w0.000", "w1.000"}
+    hist = json.loads((folder / "history.json").read_text())
+    assert_allclose(hist["objective_exact"][0], [1.0, 1.0], rtol=1e-12)  # the start
     assert "| start | weight 0.5, i_max_a 2 |" in res.report_md
     assert (folder / "front.png").stat().st_size > 1000
 
@@ -219,8 +221,8 @@ def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_pat
     log coordinates, exact law: it is continuous). Each point's reported metrics equal
     the registered clipped_lqr law (gain by scipy) built from the table and the point's
     weights, run alone on the unseen roads, to 1e-9 (the two gains agree to about
-    1e-13); the weights stay inside their bounds; gains.json merges into a clipped_lqr
-    table."""
+    1e-13); the first iterate is the start; the weights stay inside their bounds;
+    gains.json merges into a clipped_lqr table."""
     load_kinds()
     p = tmp_path / "lqr.toml"
     p.write_text(LQR_CONFIG)
@@ -239,6 +241,10 @@ def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_pat
         print(pt["values"], m, got)
         assert_allclose([got["rms_body_acc"], got["rms_tyre_load"]], m, rtol=1e-9)
     assert "on the exact law, which is continuous" in res.report_md
+    # The first iterate is the start (log coordinates: its geometric mid-point here),
+    # where each weighting's normalised objective is 1 by construction.
+    hist = json.loads((folder / "history.json").read_text())
+    assert_allclose(hist["objective_exact"][0], [1.0, 1.0], rtol=1e-12)
     cfg, source = parse_config(p)
     ctx = BuildContext(
         "quarter_car", build_quarter_car(cfg, source), str(p), "c", state_feedback=True
