@@ -170,6 +170,11 @@ def clipped_current(ctrl, gain, obs) -> jax.Array:
     return current_for_force(ctrl.plant, ctrl.params, obs.x, force)
 
 
+def _check_rate(control_rate_hz) -> None:
+    if not (isinstance(control_rate_hz, int | float) and control_rate_hz > 0):
+        raise ParameterError(f"control_rate_hz = {control_rate_hz!r} must be a number > 0")
+
+
 def clipped_lqr(
     plant,
     params,
@@ -179,8 +184,7 @@ def clipped_lqr(
     control_rate_hz: float = 400.0,
 ) -> ClippedLQR:
     """A :class:`ClippedLQR` designed by :func:`lqr_design` at the control rate [Hz]."""
-    if not (isinstance(control_rate_hz, int | float) and control_rate_hz > 0):
-        raise ParameterError(f"control_rate_hz = {control_rate_hz!r} must be a number > 0")
+    _check_rate(control_rate_hz)
     d = lqr_design(
         plant, params, weights=weights, force_weight=force_weight, dt=1.0 / control_rate_hz
     )
@@ -324,12 +328,13 @@ def weighted_lqr(
         As :func:`lqr_design`: an unknown output, a negative or non-finite weight, a
         bad control rate, or a singular force weighting.
     """
-    if not (isinstance(control_rate_hz, int | float) and control_rate_hz > 0):
-        raise ParameterError(f"control_rate_hz = {control_rate_hz!r} must be a number > 0")
-    # The scipy design checks every argument (and that the Riccati equation is solvable).
-    lqr_design(plant, params, weights=weights, force_weight=force_weight, dt=1.0 / control_rate_hz)
+    _check_rate(control_rate_hz)
+    # The scipy design checks every argument (and that the Riccati equation is solvable)
+    # and gives the discrete model.
+    d = lqr_design(
+        plant, params, weights=weights, force_weight=force_weight, dt=1.0 / control_rate_hz
+    )
     lin = force_model(plant, params)
-    disc = lin.discretize(1.0 / control_rate_hz)
     bases = tuple(
         n.split("[")[0] if n.split("[")[0] in LQR_OUTPUTS else "" for n in lin.output_names
     )
@@ -338,8 +343,8 @@ def weighted_lqr(
     return WeightedLQR(
         **w,
         force_weight=float(force_weight),
-        F=jnp.asarray(disc.F),
-        B=jnp.asarray(disc.B),
+        F=jnp.asarray(d.F),
+        B=jnp.asarray(d.B),
         C=jnp.asarray(lin.C),
         D=jnp.asarray(lin.D),
         x_rest=x_rest,

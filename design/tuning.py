@@ -271,12 +271,19 @@ class TuningSpace:
         return {n: float(v) for n, v in zip(self.names, np.asarray(values), strict=True)}
 
 
+def _transformed_bounds(lower, upper, logs) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds in the coordinates the sigmoid spans: their logs where ``logs``."""
+    g = np.asarray(logs, bool)
+    lo = np.where(g, np.log(np.where(g, lower, 1.0)), lower)
+    hi = np.where(g, np.log(np.where(g, upper, 1.0)), upper)
+    return lo, hi
+
+
 def _interval_from_u(lower, upper, logs, u):
     """``lo + (hi - lo) sigmoid(u)`` per entry, between the logs of the bounds (then
     exponentiated) where ``logs`` says so."""
     g = np.asarray(logs, bool)
-    lo = jnp.asarray(np.where(g, np.log(np.where(g, lower, 1.0)), lower))
-    hi = jnp.asarray(np.where(g, np.log(np.where(g, upper, 1.0)), upper))
+    lo, hi = (jnp.asarray(b) for b in _transformed_bounds(lower, upper, logs))
     x = lo + (hi - lo) * jax.nn.sigmoid(u)
     # exp only where wanted, so no other entry can overflow (and spoil the gradient)
     return jnp.where(g, jnp.exp(jnp.where(g, x, 0.0)), x)
@@ -937,11 +944,11 @@ def adam_pareto(
     alive = np.ones(n_k, bool)
     n0 = problem.n_simulations
     logs = np.asarray(space.logs, bool)
+    # a log parameter's sigmoid spans the logs of its bounds (TuningSpace.from_u)
+    lo_t, hi_t = _transformed_bounds(lo, hi, logs)
     for s in scales:
         sig = 1.0 / (1.0 + np.exp(-u))
-        if logs.any():  # a sigmoid between the logs of the bounds (TuningSpace.from_u)
-            lo_t = np.where(logs, np.log(np.where(logs, lo, 1.0)), lo)
-            hi_t = np.where(logs, np.log(np.where(logs, hi, 1.0)), hi)
+        if logs.any():
             y = lo_t + (hi_t - lo_t) * sig
             x = np.where(logs, np.exp(np.where(logs, y, 0.0)), y)
             dx_du = (hi_t - lo_t) * sig * (1.0 - sig) * np.where(logs, x, 1.0)

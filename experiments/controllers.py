@@ -51,6 +51,7 @@ __all__ = [
     "build_controller",
     "controller_schema",
     "controller_types",
+    "lqr_weights",
     "register_controller",
 ]
 
@@ -386,17 +387,18 @@ _LQR_DEFAULTS = {
     observation="state",
 )
 def _clipped_lqr(c, ctx):
-    weights = {v: c[k] for k, v in LQR_WEIGHT_KEYS.items() if c[k] > 0.0}
     return clipped_lqr(
         ctx.plant_model,
         ctx.params,
-        weights=weights,
+        weights=lqr_weights(c),
         force_weight=c["force_weight_per_n2"],
         control_rate_hz=ctx.control_rate_hz,
     )
 
 
-def _weights(c: dict) -> dict:
+def lqr_weights(c: dict) -> dict:
+    """Output -> weight of a ``clipped_lqr`` or ``qp_mpc`` table (the positive ones;
+    keys of :func:`design.lqr.output_weights`)."""
     return {v: c[k] for k, v in LQR_WEIGHT_KEYS.items() if c[k] > 0.0}
 
 
@@ -438,7 +440,7 @@ _WEIGHT_FIELDS = {
 )
 def _qp_mpc(c, ctx):
     opts = {
-        "weights": _weights(c),
+        "weights": lqr_weights(c),
         "force_weight": c["force_weight_per_n2"],
         "horizon": c["horizon"],
         "control_rate_hz": ctx.control_rate_hz,

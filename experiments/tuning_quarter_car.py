@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from design.lqr import LQR_WEIGHT_KEYS, weighted_lqr
+from design.lqr import weighted_lqr
 from design.tuning import (
     CONTINUOUS_LAWS,
     ON_OFF_LAWS,
@@ -40,7 +40,12 @@ from design.tuning import (
     adam_pareto,
 )
 from experiments.config import ConfigError, Field
-from experiments.controllers import BuildContext, build_controller, controller_schema
+from experiments.controllers import (
+    BuildContext,
+    build_controller,
+    controller_schema,
+    lqr_weights,
+)
 from experiments.plants import (
     SIMULATION_SCHEMA,
     build_quarter_car,
@@ -150,7 +155,7 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
         exact = weighted_lqr(
             QuarterCar(),
             params,
-            weights={v: table[k] for k, v in LQR_WEIGHT_KEYS.items() if table[k] > 0.0},
+            weights=lqr_weights(table),
             force_weight=table["force_weight_per_n2"],
             control_rate_hz=rate,
         )

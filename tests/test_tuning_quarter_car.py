@@ -192,28 +192,19 @@ def test_a_law_without_a_surrogate_and_a_missing_start_are_refused(tmp_path):
         run_config(p, tmp_path / "out")
 
 
-LQR_CONFIG = """
-kind = "tuning_quarter_car"
-eval_seeds = [11, 12]
-pareto_weights = [0.0, 1.0]
-start = { weight_tyre_load_per_n2 = 1e-6, force_weight_per_n2 = 1e-6 }
-bounds = { weight_tyre_load_per_n2 = [1e-9, 1e-3], force_weight_per_n2 = [1e-9, 1e-3] }
-[road]
-class = "B"
-speed_kmh = 20.0
-duration_s = 0.5
-seeds = [1, 2]
-[plant]
-type = "quarter_car"
-[[controllers]]
-name = "lqr"
-type = "clipped_lqr"
-weight_body_acc_s4_per_m2 = 1.0
-weight_suspension_travel_per_m2 = 1e4
-[optimiser]
-steps = 2
-learning_rate = 0.5
-"""
+# The short config with a clipped_lqr table: its tyre-load and force weights tuned.
+LQR_CONFIG = (
+    CONFIG.format(
+        extra="bounds = { weight_tyre_load_per_n2 = [1e-9, 1e-3], "
+        "force_weight_per_n2 = [1e-9, 1e-3] }",
+        table="weight_body_acc_s4_per_m2 = 1.0\nweight_suspension_travel_per_m2 = 1e4",
+    )
+    .replace(
+        "start = { weight = 0.5, i_max_a = 2.0 }",
+        "start = { weight_tyre_load_per_n2 = 1e-6, force_weight_per_n2 = 1e-6 }",
+    )
+    .replace('name = "hybrid"\ntype = "hybrid"', 'name = "lqr"\ntype = "clipped_lqr"')
+)
 
 
 def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_path):
