@@ -42,6 +42,7 @@ from design.tuning import (
 from experiments.config import ConfigError, Field
 from experiments.controllers import (
     BuildContext,
+    apply_gains,
     build_controller,
     controller_schema,
     lqr_weights,
@@ -151,12 +152,14 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
     )
     exact = build_controller(table, ctx)
     if table["type"] == "clipped_lqr":
-        # The same design with its weights as fields (the gain solved in JAX per run).
+        # The same design with its weights as fields (the gain solved in JAX per run),
+        # from the table as build_controller read it (from_gains included).
+        merged = apply_gains(table, ctx) if table["from_gains"] is not None else table
         exact = weighted_lqr(
             QuarterCar(),
             params,
-            weights=lqr_weights(table),
-            force_weight=table["force_weight_per_n2"],
+            weights=lqr_weights(merged),
+            force_weight=merged["force_weight_per_n2"],
             control_rate_hz=rate,
         )
     if not isinstance(exact, ON_OFF_LAWS + CONTINUOUS_LAWS):

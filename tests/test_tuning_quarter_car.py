@@ -271,3 +271,35 @@ def test_bad_lqr_weights_name_the_file_and_key(tmp_path, old, new, message):
         run_config(p, tmp_path / "out")
     assert str(p) in str(exc.value)
     assert not (tmp_path / "out" / "lqr" / "gains.json").exists()
+
+
+def test_clipped_lqr_table_with_from_gains_starts_from_the_gains(tmp_path):
+    """A clipped_lqr table that loads its tyre-load and force weights from a gains.json
+    and tunes only the travel weight: the reported start is the registered law of the
+    gains' weights (1e-9), not of the table's own."""
+    load_kinds()
+    g = tmp_path / "gains.json"
+    values = {"weight_tyre_load_per_n2": 1e-5, "force_weight_per_n2": 1e-7}
+    g.write_text(json.dumps({"version": 1, "controller": "clipped_lqr", "values": values}))
+    text = (
+        LQR_CONFIG.replace(
+            "start = { weight_tyre_load_per_n2 = 1e-6, force_weight_per_n2 = 1e-6 }",
+            "start = { weight_suspension_travel_per_m2 = 1e4 }",
+        )
+        .replace(
+            "bounds = { weight_tyre_load_per_n2 = [1e-9, 1e-3], force_weight_per_n2 = [1e-9, "
+            "1e-3] }",
+            "bounds = { weight_suspension_travel_per_m2 = [1.0, 1e8] }",
+        )
+        .replace('type = "clipped_lqr"\n', 'type = "clipped_lqr"\nfrom_gains = "gains.json"\n')
+        .replace("steps = 2", "steps = 1")
+    )
+    p = tmp_path / "lqr.toml"
+    p.write_text(text)
+    res = run_config(p, tmp_path / "out")
+    base = {k: f.default for k, f in controller_types()["clipped_lqr"].schema.items()}
+    base.update(name="l", type="clipped_lqr", from_gains=None, **values)
+    base.update(weight_body_acc_s4_per_m2=1.0, weight_suspension_travel_per_m2=1e4)
+    m = _metrics(p, base, (11, 12)).mean(axis=0)
+    got = res.metrics["start"]
+    assert_allclose([got["rms_body_acc"], got["rms_tyre_load"]], m, rtol=1e-9)
