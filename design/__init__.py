@@ -12,7 +12,8 @@
 - :mod:`design.bound`: the offline optimal bound (whole road known), by CasADi/IPOPT
   and by L-BFGS-B with JAX gradients;
 - :mod:`design.tuning`: gradient tuning of the controllers through the closed loop
-  (:class:`design.lqr.WeightedLQR`: the clipped LQR with its weights differentiable).
+  (:class:`design.lqr.WeightedLQR` and :class:`design.mpc.WeightedQPMPC`: the clipped
+  LQR and the JAX QP-MPC with their weights differentiable).
 """
 
 # workbench first: it sets XLA's flags, which XLA reads only when its first backend starts.
@@ -40,10 +41,21 @@ from design.lqr import (
     dare,
     force_model,
     lqr_design,
+    output_bases,
     output_weights,
+    weight_vector,
     weighted_lqr,
 )
-from design.mpc import QP_SOLVERS, QPMPC, QPData, QPMPCJax, qp_mpc, qp_mpc_jax
+from design.mpc import (
+    QP_SOLVERS,
+    QPMPC,
+    QPData,
+    QPMPCJax,
+    WeightedQPMPC,
+    qp_mpc,
+    qp_mpc_jax,
+    weighted_qp_mpc,
+)
 from design.nmpc import NMPCState, NonlinearMPC, casadi_outputs, casadi_rhs, nonlinear_mpc
 from design.objective import COMFORT, check_weights, objective
 from design.semiactive import (
@@ -71,6 +83,7 @@ __all__ = [
     "QPData",
     "QPMPCJax",
     "WeightedLQR",
+    "WeightedQPMPC",
     "bound_casadi",
     "bound_jax",
     "box_qp",
@@ -87,6 +100,7 @@ __all__ = [
     "lqr_design",
     "nonlinear_mpc",
     "objective",
+    "output_bases",
     "output_weights",
     "qp_mpc",
     "qp_mpc_jax",
@@ -94,5 +108,7 @@ __all__ = [
     "stage_roads",
     "symbolic_period",
     "symbolic_rhs",
+    "weight_vector",
     "weighted_lqr",
+    "weighted_qp_mpc",
 ]

@@ -16,6 +16,13 @@ updates (a ``lax.while_loop``: it traces, jits and vmaps, where it runs until ev
 member of the batch has stopped; it has no reverse-mode derivative). A result whose
 sets still changed at the last update is reported as not converged, and the caller
 falls back to a safe law.
+
+With ``implicit=True`` the loop runs on constants (``stop_gradient``) and the solution
+is solved once more on its final sets, in the differentiated arguments: at a solution
+whose active sets are locally constant (strict complementarity) this is the derivative
+of the QP's minimiser in ``H``, ``q``, ``lo`` and ``hi`` (the free variables solve the
+free block, the active ones follow their bounds), so forward and reverse mode reach
+the QP's data through the step (tuning the QP-MPC's weights, :mod:`design.tuning`).
 """
 
 from __future__ import annotations
@@ -58,6 +65,7 @@ def box_qp(
     *,
     iterations: int = 8,
     c: float = 1.0,
+    implicit: bool = False,
 ) -> BoxQPResult:
     """Solve the box QP by at most ``iterations`` primal-dual active-set steps (module
     docstring).
@@ -69,9 +77,16 @@ def box_qp(
     iterations : the most set updates (linear solves), >= 1.
     c : the weight of the primal infeasibility in the set update (scale of ``H``'s
         diagonal; the QP-MPC scales ``H`` to a unit diagonal).
+    implicit : differentiable in ``H``, ``q``, ``lo``, ``hi`` (module docstring); one
+        more linear solve.
     """
     if iterations < 1:
         raise ValueError(f"iterations = {iterations} must be >= 1")
+    if implicit:
+        sg = jax.lax.stop_gradient
+        res = box_qp(sg(H), sg(q), sg(lo), sg(hi), at_lo, at_hi, iterations=iterations, c=c)
+        x = _solve_on_sets(H, q, lo, hi, res.at_lo, res.at_hi)
+        return res._replace(x=x)
     fixed = lo >= hi  # a box of zero width: held at lo, never switched to hi
     at_lo = fixed if at_lo is None else (at_lo | fixed)
     at_hi = jnp.zeros(q.shape, bool) if at_hi is None else (at_hi & ~at_lo)

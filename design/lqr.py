@@ -50,7 +50,9 @@ __all__ = [
     "dare",
     "force_model",
     "lqr_design",
+    "output_bases",
     "output_weights",
+    "weight_vector",
     "weighted_lqr",
 ]
 
@@ -254,6 +256,21 @@ def dare(F, B, Q, R, N=None, *, iterations: int = 48) -> jax.Array:
     return p
 
 
+def weight_vector(ctrl: Any) -> jax.Array:
+    """Diagonal of ``W`` over a model's outputs from a controller's ``w_<output>``
+    fields and its ``output_bases`` (the :data:`LQR_OUTPUTS` entry of each output, ""
+    for an output no weight reaches); traceable."""
+    return jnp.stack(
+        [jnp.asarray(getattr(ctrl, f"w_{b}"), float) if b else 0.0 for b in ctrl.output_bases]
+    )
+
+
+def output_bases(output_names: tuple[str, ...]) -> tuple[str, ...]:
+    """The :data:`LQR_OUTPUTS` entry of each output name (``tyre_load[2]`` ->
+    ``tyre_load``), "" for the others."""
+    return tuple(n.split("[")[0] if n.split("[")[0] in LQR_OUTPUTS else "" for n in output_names)
+
+
 class WeightedLQR(Controller):
     """:class:`ClippedLQR` with its weights as fields: ``w_<output>`` (one per
     :data:`LQR_OUTPUTS`, SI units of the output squared, inverse; 0 leaves it out) and
@@ -285,9 +302,7 @@ class WeightedLQR(Controller):
 
     def weight_vector(self) -> jax.Array:
         """Diagonal of ``W`` over the model's outputs."""
-        return jnp.stack(
-            [jnp.asarray(getattr(self, f"w_{b}"), float) if b else 0.0 for b in self.output_bases]
-        )
+        return weight_vector(self)
 
     def gain(self) -> jax.Array:
         """The LQR gain ``K`` of the current weights (as :func:`lqr_design`)."""
@@ -335,9 +350,7 @@ def weighted_lqr(
         plant, params, weights=weights, force_weight=force_weight, dt=1.0 / control_rate_hz
     )
     lin = force_model(plant, params)
-    bases = tuple(
-        n.split("[")[0] if n.split("[")[0] in LQR_OUTPUTS else "" for n in lin.output_names
-    )
+    bases = output_bases(tuple(lin.output_names))
     x_rest, sens = plant.static_response(params)
     w = {f"w_{b}": float(weights.get(b, 0.0)) for b in LQR_OUTPUTS}
     return WeightedLQR(

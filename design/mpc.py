@@ -41,6 +41,7 @@ NaN current: the step falls back to on/off sky-hook (eq. 4) and counts it
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from collections.abc import Mapping
@@ -55,13 +56,22 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from design.boxqp import box_qp
-from design.lqr import force_model, output_weights
+from design.lqr import LQR_OUTPUTS, dare, force_model, output_bases, output_weights, weight_vector
 from design.semiactive import coil_state_indices
 from workbench.controllers import Controller
 from workbench.host import HostController, skyhook_fallback
 from workbench.validate import ParameterError
 
-__all__ = ["QPMPC", "QP_SOLVERS", "QPData", "QPMPCJax", "qp_mpc", "qp_mpc_jax"]
+__all__ = [
+    "QPMPC",
+    "QP_SOLVERS",
+    "QPData",
+    "QPMPCJax",
+    "WeightedQPMPC",
+    "qp_mpc",
+    "qp_mpc_jax",
+    "weighted_qp_mpc",
+]
 
 QP_SOLVERS = ("osqp", "daqp", "proxqp")
 _KN = 1e3  # forces in kN inside the QP
@@ -339,6 +349,55 @@ def qp_mpc(
     solver : ``"osqp"`` (default), ``"daqp"`` or ``"proxqp"``; ``settings`` go to it.
     coil_lag : model the coil lag on the force (else the force follows at once).
     """
+    return _build(
+        plant,
+        params,
+        weights=weights,
+        force_weight=force_weight,
+        horizon=horizon,
+        control_rate_hz=control_rate_hz,
+        preview=preview,
+        solver=solver,
+        coil_lag=coil_lag,
+        settings=settings,
+    )[0]
+
+
+class _CostPieces(NamedTuple):
+    """The parts of :func:`qp_mpc`'s QP that do not depend on the weights (NumPy): the
+    stage rows ``A_k U + Z_k z`` of the outputs (before the weights), the terminal state
+    ``gam U + z_n z``, the prediction model (``Fd``, ``Bd``, ``Cs``, ``Du``) the terminal
+    cost's Riccati equation needs, and the map ``T``, ``t0`` from the step's vector to
+    ``z`` (its first ``n_s + n_rr + m`` rows)."""
+
+    A: np.ndarray  # (N, n_e, N m)
+    Z: np.ndarray  # (N, n_e, n_s + n_rr + m)
+    gam: np.ndarray  # (n_s, N m)
+    z_n: np.ndarray  # (n_s, n_s + n_rr + m)
+    Fd: np.ndarray
+    Bd: np.ndarray
+    Cs: np.ndarray
+    Du: np.ndarray
+    T: np.ndarray
+    t0: np.ndarray
+    output_names: tuple[str, ...]
+
+
+def _build(
+    plant,
+    params,
+    *,
+    weights,
+    force_weight,
+    horizon,
+    control_rate_hz,
+    preview,
+    solver,
+    coil_lag,
+    settings,
+) -> tuple[QPMPC, _CostPieces]:
+    """:func:`qp_mpc`'s controller and the weight-free parts of its QP (every argument
+    given: :func:`qp_mpc` holds the defaults)."""
     horizon = _check_int("horizon", horizon, 1)
     if solver not in QP_SOLVERS:
         raise ParameterError(f"solver = {solver!r}; allowed: {', '.join(QP_SOLVERS)}")
@@ -450,6 +509,7 @@ def qp_mpc(
     M_r = np.zeros((rows_e, n_rr))
     M_w = np.zeros((rows_e, m))
     maps = [s_k_maps(k) for k in range(n + 1)]
+    a_st, z_st = [], []  # the stage rows before the weights (_CostPieces)
     for k, (ms, mu_, mr, mw) in enumerate(maps):
         rk = np.zeros((n_r, n_rr))
         rk[:, k * n_r : (k + 1) * n_r] = np.eye(n_r)
@@ -457,6 +517,8 @@ def qp_mpc(
             uk = np.zeros((m, n * m))
             uk[:, k * m : (k + 1) * m] = np.eye(m)
             rows = slice(k * n_e, (k + 1) * n_e)
+            a_st.append(Cs @ mu_ + Du @ uk)
+            z_st.append(np.hstack([Cs @ ms, Cs @ mr - E @ rk, Cs @ mw + Dw]))
             M_s[rows] = wh[:, None] * (Cs @ ms)
             M_u[rows] = wh[:, None] * (Cs @ mu_ + Du @ uk)
             M_r[rows] = wh[:, None] * (Cs @ mr - E @ rk)
@@ -468,6 +530,7 @@ def qp_mpc(
             rows = slice(n * n_e, n * n_e + n_s)
             M_s[rows], M_u[rows] = L @ ms, L @ mu_
             M_r[rows], M_w[rows] = L @ (mr - s_sens @ rk), L @ mw
+            gam, z_n = mu_, np.hstack([ms, mr - s_sens @ rk, mw])
     H = 2.0 * M_u.T @ M_u * _KN**2
     H = 0.5 * (H + H.T)
     if np.min(np.linalg.eigvalsh(H)) <= 1e-12 * np.max(np.abs(np.diag(H))):
@@ -534,7 +597,22 @@ def qp_mpc(
         span_tol=1e-9 * (1.0 + np.abs(f_min)),
         coil_idx=idx,
     )
-    return QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
+    nz = n_s + n_rr + m
+    pieces = _CostPieces(
+        A=np.stack(a_st),
+        Z=np.stack(z_st),
+        gam=gam,
+        z_n=z_n,
+        Fd=Fd,
+        Bd=Bd,
+        Cs=Cs,
+        Du=Du,
+        T=T[:nz],
+        t0=t0[:nz],
+        output_names=tuple(lin.output_names),
+    )
+    host = QPMPC(plant, params, horizon, bool(preview), solver, model, dict(settings or {}))
+    return host, pieces
 
 
 class QPMPCJax(Controller):
@@ -584,49 +662,139 @@ class QPMPCJax(Controller):
         return {"u": jnp.zeros(n_u), "at_lo": none, "at_hi": none, "fallbacks": jnp.int32(0)}
 
     def step(self, state, obs, ctx):
-        m, n_u = self.m, self.horizon * self.m
-        x = jnp.asarray(obs.x)
-        dx = x - self.x_eq
-        span_now = self.f_span + self.j_span @ dx
-        r0 = jnp.reshape(obs.road, (-1,)) - self.r_eq
-        if self.preview:
-            rr = jnp.concatenate([r0, jnp.reshape(ctx.preview, (-1,)) - self.r_eq_n])
-        else:
-            rr = r0[self.hold_idx]
-        u_prev = state["u"]
-        shift = lambda v: jnp.concatenate([v[m:], v[-m:]])  # noqa: E731
-        parts = [dx, rr, shift(u_prev)]
-        if self.lag:
-            parts.insert(1, span_now * ((x[self.coil_idx] - self.i_min) * self.inv_span))
-        out = self.g_c + self.g_z @ jnp.concatenate(parts)
-        q, span = out[:n_u], out[n_u:]
-        res = box_qp(
-            self.H,
-            q,
-            jnp.minimum(span, 0.0),
-            jnp.maximum(span, 0.0),
-            shift(state["at_lo"]),
-            shift(state["at_hi"]),
-            iterations=self.iterations,
-        )
-        safe = jnp.where(jnp.abs(span_now) > self.span_tol, span_now, jnp.inf)
-        i = jnp.clip(self.i_min + res.x[:m] * self.i_gain / safe, self.i_min, self.i_max)
-        o = self.plant.observe(x, jnp.zeros_like(x), self.plant.road_array(obs.road), self.params)
-        v_s = jnp.reshape(o.v_s, (-1,))
-        i_sh = jnp.where(v_s * (v_s - jnp.reshape(o.v_u, (-1,))) >= 0.0, self.i_max, self.i_min)
-        ok = res.converged
-        state = {
-            "u": jnp.where(ok, res.x, u_prev),
-            "at_lo": res.at_lo,
-            "at_hi": res.at_hi,
-            "fallbacks": state["fallbacks"] + jnp.where(ok, 0, 1).astype(jnp.int32),
-        }
-        u = jnp.where(ok, i, i_sh)
-        return state, (u.reshape(()) if m == 1 else u)
+        return _jax_step(self, self.H, self.g_z, self.g_c, state, obs, ctx, implicit=False)
 
     def stats(self, state) -> dict[str, float]:
         """``fallbacks``: steps that used the sky-hook law."""
         return {"fallbacks": float(state["fallbacks"])}
+
+
+class WeightedQPMPC(Controller):
+    """:class:`QPMPCJax` with its weights as fields: ``w_<output>`` (one per
+    :data:`design.lqr.LQR_OUTPUTS`, SI units of the output squared, inverse; 0 leaves it
+    out) and ``force_weight`` [1/N^2]. ``init`` assembles the QP from them in JAX, once
+    per closed loop: the terminal cost by :func:`design.lqr.dare`, the Hessian and the
+    linear term from the weight-free stage rows of :func:`qp_mpc`'s build. Each step
+    solves its QP by :func:`design.boxqp.box_qp` with ``implicit=True``, so a closed
+    loop is differentiable in the weights (forward and reverse mode; tuning,
+    :mod:`design.tuning`). With the same weights it is :func:`qp_mpc_jax`'s controller
+    (the QP's data agree to rounding: a test). Build with :func:`weighted_qp_mpc`.
+    """
+
+    observation: ClassVar[str] = "state"
+
+    w_body_acc: Any
+    w_suspension_travel: Any
+    w_tyre_load: Any
+    w_body_vel: Any
+    w_pitch_acc: Any
+    w_roll_acc: Any
+    w_pitch_rate: Any
+    w_roll_rate: Any
+    force_weight: Any
+    Hs: jax.Array  # (n_e, N m, N m): per output, sum_k A_k[e]' A_k[e]
+    Qs: jax.Array  # (n_e, N m, n_z): per output, sum_k A_k[e]' Z_k[e]
+    gam: jax.Array
+    z_n: jax.Array
+    Fd: jax.Array
+    Bd: jax.Array
+    Cs: jax.Array
+    Du: jax.Array
+    T: jax.Array
+    t0: jax.Array
+    law: QPMPCJax  # the twin at the build's weights: every part of the step but its QP
+    output_bases: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def preview_steps(self) -> int:  # type: ignore[override]
+        return self.law.preview_steps
+
+    def qp(self) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``H``, ``g_z``, ``g_c`` of the current weights (as :func:`qp_mpc` builds
+        them: kN, the cost scaled to a unit Hessian diagonal)."""
+        w = weight_vector(self)
+        Cs, Du, fw = self.Cs, self.Du, self.force_weight
+        eye = jnp.eye(Du.shape[1])
+        P = dare(
+            self.Fd,
+            self.Bd,
+            Cs.T @ (w[:, None] * Cs),
+            Du.T @ (w[:, None] * Du) + fw * eye,
+            Cs.T @ (w[:, None] * Du),
+        )
+        n_u = self.Hs.shape[1]
+        h = jnp.einsum("e,eij->ij", w, self.Hs) + fw * jnp.eye(n_u)
+        h = 2.0 * (h + self.gam.T @ P @ self.gam) * _KN**2
+        h = 0.5 * (h + h.T)
+        scale = jnp.max(jnp.diag(h))
+        q_z = jnp.einsum("e,eij->ij", w, self.Qs) + self.gam.T @ P @ self.z_n
+        q_z = 2.0 * q_z * _KN / scale
+        # the span rows of g_z, g_c: no weight reaches them
+        g_z = jnp.concatenate([q_z @ self.T, self.law.g_z[n_u:]])
+        g_c = jnp.concatenate([q_z @ self.t0, self.law.g_c[n_u:]])
+        return h / scale, g_z, g_c
+
+    def fixed(self) -> QPMPCJax:
+        """The :class:`QPMPCJax` of the current weights' QP (for export and checks)."""
+        qp = self.qp()
+        return eqx.tree_at(lambda c: (c.H, c.g_z, c.g_c), self.law, qp)
+
+    def init(self, plant, params):
+        return {**self.law.init(plant, params), "qp": self.qp()}
+
+    def step(self, state, obs, ctx):
+        H, g_z, g_c = state["qp"]
+        new, u = _jax_step(self.law, H, g_z, g_c, state, obs, ctx, implicit=True)
+        return {**new, "qp": state["qp"]}, u
+
+    def stats(self, state) -> dict[str, float]:
+        """``fallbacks``: steps that used the sky-hook law."""
+        return self.law.stats(state)
+
+
+def _jax_step(c, H, g_z, g_c, state, obs, ctx, *, implicit: bool):
+    """One step of the JAX QP-MPC ``c`` with the QP ``H``, ``g_z``, ``g_c`` (of
+    :class:`QPMPCJax` or :class:`WeightedQPMPC`)."""
+    m, n_u = c.m, c.horizon * c.m
+    x = jnp.asarray(obs.x)
+    dx = x - c.x_eq
+    span_now = c.f_span + c.j_span @ dx
+    r0 = jnp.reshape(obs.road, (-1,)) - c.r_eq
+    if c.preview:
+        rr = jnp.concatenate([r0, jnp.reshape(ctx.preview, (-1,)) - c.r_eq_n])
+    else:
+        rr = r0[c.hold_idx]
+    u_prev = state["u"]
+    shift = lambda v: jnp.concatenate([v[m:], v[-m:]])  # noqa: E731
+    parts = [dx, rr, shift(u_prev)]
+    if c.lag:
+        parts.insert(1, span_now * ((x[c.coil_idx] - c.i_min) * c.inv_span))
+    out = g_c + g_z @ jnp.concatenate(parts)
+    q, span = out[:n_u], out[n_u:]
+    res = box_qp(
+        H,
+        q,
+        jnp.minimum(span, 0.0),
+        jnp.maximum(span, 0.0),
+        shift(state["at_lo"]),
+        shift(state["at_hi"]),
+        iterations=c.iterations,
+        implicit=implicit,
+    )
+    safe = jnp.where(jnp.abs(span_now) > c.span_tol, span_now, jnp.inf)
+    i = jnp.clip(c.i_min + res.x[:m] * c.i_gain / safe, c.i_min, c.i_max)
+    o = c.plant.observe(x, jnp.zeros_like(x), c.plant.road_array(obs.road), c.params)
+    v_s = jnp.reshape(o.v_s, (-1,))
+    i_sh = jnp.where(v_s * (v_s - jnp.reshape(o.v_u, (-1,))) >= 0.0, c.i_max, c.i_min)
+    ok = res.converged
+    state = {
+        "u": jnp.where(ok, res.x, u_prev),
+        "at_lo": res.at_lo,
+        "at_hi": res.at_hi,
+        "fallbacks": state["fallbacks"] + jnp.where(ok, 0, 1).astype(jnp.int32),
+    }
+    u = jnp.where(ok, i, i_sh)
+    return state, (u.reshape(()) if m == 1 else u)
 
 
 def qp_mpc_jax(plant, params, *, iterations: int = 20, **options) -> QPMPCJax:
@@ -636,7 +804,11 @@ def qp_mpc_jax(plant, params, *, iterations: int = 20, **options) -> QPMPCJax:
         if key in options:
             raise ParameterError(f"{key} does not apply to the JAX QP-MPC (it has one solver)")
     iterations = _check_int("iterations", iterations, 1)
-    host = qp_mpc(plant, params, solver="daqp", **options)
+    return _twin(qp_mpc(plant, params, solver="daqp", **options), iterations)
+
+
+def _twin(host: QPMPC, iterations: int) -> QPMPCJax:
+    """The :class:`QPMPCJax` of ``host``'s QP."""
     md = host.model
     a = jnp.asarray
     return QPMPCJax(
@@ -644,6 +816,47 @@ def qp_mpc_jax(plant, params, *, iterations: int = 20, **options) -> QPMPCJax:
         r_eq_n=a(md.r_eq_n), hold_idx=a(md.hold_idx), f_span=a(md.f_span),
         j_span=a(md.j_span), i_min=a(md.i_min), i_max=a(md.i_max), i_gain=a(md.i_gain),
         span_tol=a(md.span_tol), inv_span=a(md.inv_span), coil_idx=a(md.coil_idx),
-        plant=plant, params=params, m=md.m, horizon=host.horizon, preview=host.preview,
-        lag=md.lag, iterations=iterations,
+        plant=host.plant, params=host.params, m=md.m, horizon=host.horizon,
+        preview=host.preview, lag=md.lag, iterations=iterations,
+    )  # fmt: skip
+
+
+def weighted_qp_mpc(
+    plant,
+    params,
+    *,
+    weights: Mapping[str, float],
+    iterations: int = 20,
+    **options,
+) -> WeightedQPMPC:
+    """A :class:`WeightedQPMPC` of ``plant`` at ``params``: ``weights`` (keys from
+    :data:`design.lqr.LQR_OUTPUTS` that the plant's model has) and ``options`` as
+    :func:`qp_mpc_jax`.
+
+    Raises
+    ------
+    ParameterError
+        As :func:`qp_mpc` (which builds and checks the same QP at these weights).
+    """
+    for key in ("solver", "settings"):
+        if key in options:
+            raise ParameterError(f"{key} does not apply to the JAX QP-MPC (it has one solver)")
+    iterations = _check_int("iterations", iterations, 1)
+    defaults = {
+        k: p.default
+        for k, p in inspect.signature(qp_mpc).parameters.items()
+        if p.default is not inspect.Parameter.empty
+    }
+    opts = {**defaults, **options, "solver": "daqp"}
+    host, pc = _build(plant, params, weights=weights, **opts)
+    a = jnp.asarray
+    w = {f"w_{b}": float(weights.get(b, 0.0)) for b in LQR_OUTPUTS}
+    return WeightedQPMPC(
+        **w,
+        force_weight=float(opts["force_weight"]),
+        Hs=a(np.einsum("kei,kej->eij", pc.A, pc.A)),
+        Qs=a(np.einsum("kei,kej->eij", pc.A, pc.Z)),
+        gam=a(pc.gam), z_n=a(pc.z_n), Fd=a(pc.Fd), Bd=a(pc.Bd), Cs=a(pc.Cs), Du=a(pc.Du),
+        T=a(pc.T), t0=a(pc.t0), law=_twin(host, iterations),
+        output_bases=output_bases(pc.output_names),
     )  # fmt: skip

@@ -38,6 +38,7 @@ import numpy as np
 import optax
 
 from design.lqr import LQR_WEIGHT_KEYS, WeightedLQR
+from design.mpc import WeightedQPMPC
 from identification.params import BoundsError, ParameterSpace
 from workbench.attitude import MixedController, SmoothMixedController
 from workbench.batch import stack_trees
@@ -97,9 +98,10 @@ def _currents() -> dict[str, TunableParam]:
 
 
 def _lqr_weights() -> dict[str, TunableParam]:
-    # The clipped_lqr table's keys; each sets design.lqr.WeightedLQR's field, in log
-    # coordinates. Only ratios of the weights matter (scaling all of them leaves the
-    # gain unchanged), so a run should keep one of them fixed.
+    # The clipped_lqr and qp_mpc tables' keys; each sets the field of design.lqr.
+    # WeightedLQR or design.mpc.WeightedQPMPC, in log coordinates. Only ratios of the
+    # weights matter (scaling all of them leaves the law unchanged), so a run should
+    # keep one of them fixed.
     out = {
         k: TunableParam(k, f"w_{v}", 1.0, 0.0, math.inf, f"LQR weight on {v}", log=True)
         for k, v in LQR_WEIGHT_KEYS.items()
@@ -141,6 +143,8 @@ TUNABLE: dict[str, dict[str, TunableParam]] = {
         **_currents(),
     },
     "clipped_lqr": _lqr_weights(),
+    # the QP-MPC's weights, on design.mpc.WeightedQPMPC (the QP solved in JAX)
+    "qp_mpc": _lqr_weights(),
     "mixed": {
         "rho": TunableParam("rho", "rho", 1.0, 0.0, 1.0, "share of I_max, vertical only"),
         "mu": TunableParam("mu", "mu", 1.0, 0.0, 1.0, "share of I_max, attitude only"),
@@ -395,7 +399,8 @@ GRADIENT_MODES = ("reverse", "forward")
 ON_OFF_LAWS = tuple(SMOOTH_LAW_OF)
 # Laws that are continuous in their inputs and parameters (piecewise linear or smooth:
 # no switching), tuned on the exact law itself (the default ``smooth``: exact_law).
-CONTINUOUS_LAWS = (FuzzyController, WeightedLQR)
+# The QP-MPC's first move is continuous (piecewise affine) in the QP's data.
+CONTINUOUS_LAWS = (FuzzyController, WeightedLQR, WeightedQPMPC)
 
 
 def exact_law(controller: Any, scale: Any = None) -> Any:
@@ -565,7 +570,8 @@ class ClosedLoopProblem:
         function's static setup); default None: :class:`SmoothMixedController` for the
         mixed rule, :func:`workbench.controllers.smooth_surrogate` for the on/off laws
         (:data:`ON_OFF_LAWS`), :func:`exact_law` for the continuous laws
-        (:data:`CONTINUOUS_LAWS`: the fuzzy law, :class:`design.lqr.WeightedLQR`).
+        (:data:`CONTINUOUS_LAWS`: the fuzzy law, :class:`design.lqr.WeightedLQR`,
+        :class:`design.mpc.WeightedQPMPC`).
     observer, key : the simulator's observer and noise key (shared by every road).
     widths : unit widths of the default surrogate (keys of :data:`SMOOTH_WIDTHS`).
     gradient : ``"reverse"`` (reverse mode through the scan, one backward pass) or
@@ -602,7 +608,7 @@ class ClosedLoopProblem:
             self.smooth = smooth_surrogate
         if self.smooth is None and isinstance(self.controller, CONTINUOUS_LAWS):
             self.smooth = exact_law
-        if isinstance(self.controller, WeightedLQR):
+        if isinstance(self.controller, WeightedLQR | WeightedQPMPC):
             have = set(self.controller.output_bases)
             for p in self.space.params:
                 if p.field.startswith("w_") and p.field[2:] not in have:

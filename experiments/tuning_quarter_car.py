@@ -4,8 +4,10 @@ the quarter car, tuned by gradients (issue 12, experiment 5c).
 One ``[[controllers]]`` table (:data:`TUNABLE_TYPES`: sky-hook, groundhook, hybrid, ADD
 or SH-ADD on their smooth surrogates; the fuzzy law and the clipped LQR, which are
 continuous, on the exact law; a ``clipped_lqr`` table runs as
-:class:`design.lqr.WeightedLQR`, whose gain is solved in JAX, and its weights are tuned
-in log coordinates) and the parameters ``start`` frees (``design.tuning.TUNABLE``).
+:class:`design.lqr.WeightedLQR`, whose gain is solved in JAX, a ``qp_mpc`` table with
+``solver = "jax"`` as :class:`design.mpc.WeightedQPMPC`, whose QP is assembled in JAX,
+and their weights are tuned in log coordinates) and the parameters ``start`` frees
+(``design.tuning.TUNABLE``).
 Each of the ``pareto_weights`` ``w`` gives one weighting
 
     J_w = w * comfort / comfort(start) + (1 - w) * road_holding / road_holding(start),
@@ -32,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from design.lqr import weighted_lqr
+from design.mpc import weighted_qp_mpc
 from design.tuning import (
     CONTINUOUS_LAWS,
     ON_OFF_LAWS,
@@ -77,7 +80,7 @@ __all__ = ["QC_METRICS", "TUNABLE_TYPES", "TUNING_QUARTER_CAR_SCHEMA", "run_tuni
 
 # The [[controllers]] types this kind tunes: the on/off laws (on their smooth
 # surrogates) and the continuous laws (on the exact law).
-TUNABLE_TYPES = (*SMOOTH_LAWS, "fuzzy", "clipped_lqr")
+TUNABLE_TYPES = (*SMOOTH_LAWS, "fuzzy", "clipped_lqr", "qp_mpc")
 
 # The design.tuning.METRICS a quarter car has.
 QC_METRICS = ("rms_body_acc", "peak_body_acc", "rms_suspension_travel", "rms_tyre_load")
@@ -151,17 +154,8 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
         "quarter_car", params, source, "controllers[0]", control_rate_hz=rate, state_feedback=True
     )
     exact = build_controller(table, ctx)
-    if table["type"] == "clipped_lqr":
-        # The same design with its weights as fields (the gain solved in JAX per run),
-        # from the table as build_controller read it (from_gains included).
-        merged = apply_gains(table, ctx) if table["from_gains"] is not None else table
-        exact = weighted_lqr(
-            QuarterCar(),
-            params,
-            weights=lqr_weights(merged),
-            force_weight=merged["force_weight_per_n2"],
-            control_rate_hz=rate,
-        )
+    if table["type"] in ("clipped_lqr", "qp_mpc"):
+        exact = _weighted(table, ctx, source)
     if not isinstance(exact, ON_OFF_LAWS + CONTINUOUS_LAWS):
         raise ConfigError(
             f"{source}: key 'controllers[0].type' = {table['type']!r}: no smooth surrogate; "
@@ -312,6 +306,39 @@ def run_tuning_quarter_car(cfg: dict, source: str, out_dir: Path) -> ExperimentR
     ]
     timing = {"tuning_s": t_tune, "total_s": time.perf_counter() - t_all}
     return ExperimentResult(cfg["name"], "\n".join(lines), metrics, timing)
+
+
+def _weighted(table: dict, ctx: BuildContext, source: str):
+    """The clipped LQR or QP-MPC of ``table`` with its weights as fields (its gain or
+    QP assembled in JAX per run), from the table as build_controller read it
+    (from_gains included)."""
+    merged = apply_gains(table, ctx) if table["from_gains"] is not None else table
+    opts = {
+        "weights": lqr_weights(merged),
+        "force_weight": merged["force_weight_per_n2"],
+        "control_rate_hz": ctx.control_rate_hz,
+    }
+    if table["type"] == "clipped_lqr":
+        return weighted_lqr(QuarterCar(), ctx.params, **opts)
+    if merged["solver"] != "jax":
+        raise ConfigError(
+            f"{source}: key 'controllers[0].solver' = {merged['solver']!r}: a tuned QP-MPC "
+            "solves its QP inside the differentiable loop; allowed: 'jax'"
+        )
+    if merged["preview"]:
+        raise ConfigError(
+            f"{source}: key 'controllers[0].preview' = true: this kind's roads carry no "
+            "preview; allowed: false"
+        )
+    updates = merged.get("jax_set_updates")
+    return weighted_qp_mpc(
+        QuarterCar(),
+        ctx.params,
+        horizon=merged["horizon"],
+        coil_lag=merged["coil_lag"],
+        **({} if updates is None else {"iterations": updates}),
+        **opts,
+    )
 
 
 def _fmt(values: dict[str, float]) -> str:

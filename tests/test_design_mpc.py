@@ -271,3 +271,67 @@ def test_jax_twin_falls_back_to_skyhook_when_its_sets_do_not_settle():
         qp_mpc_jax(plant, CALIBRATED, weights=W, iterations=0)
     with pytest.raises(ParameterError, match="solver does not apply"):
         qp_mpc_jax(plant, CALIBRATED, weights=W, solver="osqp")
+
+
+# -- the weighted twin (WeightedQPMPC: QP assembled in JAX, differentiable) -------------
+
+
+def test_box_qp_implicit_derivative_matches_central_differences():
+    """``implicit=True``: the same minimiser, and its Jacobian in q and in the upper
+    bounds equals central differences (h = 1e-6) to 1e-7 on random QPs with active
+    bounds (away from a change of the active sets); reverse mode equals forward mode."""
+    from design.boxqp import box_qp
+
+    rng = np.random.default_rng(3)
+    n = 12
+    a = rng.normal(size=(n, n))
+    H = a @ a.T / n + 0.1 * np.eye(n)
+    q, lo, hi = rng.normal(size=n), -rng.uniform(0.1, 0.5, n), rng.uniform(0.1, 0.5, n)
+
+    def x_of(q, hi, implicit=True):
+        return box_qp(H, q, lo, hi, iterations=40, implicit=implicit).x
+
+    ref = box_qp(H, q, lo, hi, iterations=40)
+    assert bool(ref.converged) and int(np.sum(ref.at_lo | ref.at_hi)) >= 3
+    assert_allclose(x_of(q, hi), ref.x, rtol=0, atol=1e-14)
+    h = 1e-6
+    for arg, f in ((0, lambda v: x_of(v, hi)), (1, lambda v: x_of(q, v))):
+        v0 = (q, hi)[arg]
+        jac = np.asarray(jax.jacfwd(f)(v0))
+        fd = np.stack([(f(v0 + h * e) - f(v0 - h * e)) / (2 * h) for e in np.eye(n)], axis=1)
+        assert_allclose(jac, fd, rtol=0, atol=1e-7 * np.max(np.abs(jac)))
+        assert_allclose(jax.jacrev(f)(v0), jac, rtol=0, atol=1e-12)
+        assert np.max(np.abs(jac)) > 0.1
+
+
+@pytest.mark.parametrize(
+    "opts",
+    [
+        {"force_weight": 1e-8},
+        {"force_weight": 1e-7, "preview": True, "coil_lag": False, "horizon": 7},
+    ],
+)
+def test_weighted_qp_mpc_is_the_jax_twin(opts):
+    """WeightedQPMPC assembles the QP of qp_mpc (NumPy, the Riccati terminal cost by
+    scipy) in JAX from its weight fields (terminal cost by design.lqr.dare): the Hessian
+    and the linear maps agree to 1e-11 of their largest entry, and the closed loop
+    (0.5 s) gives the twin's body acceleration to 1e-10 of its RMS and its fallback
+    count; ``fixed()`` is that twin."""
+    from design.mpc import QPMPCJax, qp_mpc_jax, weighted_qp_mpc
+
+    plant = QuarterCar()
+    twin = qp_mpc_jax(plant, CALIBRATED, weights=W, **opts)
+    wq = weighted_qp_mpc(plant, CALIBRATED, weights=W, **opts)
+    for got, ref in zip(wq.qp(), (twin.H, twin.g_z, twin.g_c), strict=True):
+        assert_allclose(got, ref, rtol=0, atol=1e-11 * max(1.0, float(np.max(np.abs(ref)))))
+    fixed = wq.fixed()
+    assert isinstance(fixed, QPMPCJax)
+    assert_allclose(fixed.H, wq.qp()[0], rtol=0, atol=0)
+    road = _road(3, 0.5)
+    a = simulate(plant, CALIBRATED, twin, road, 0.5, observer=FullStateObserver())
+    b = simulate(plant, CALIBRATED, wq, road, 0.5, observer=FullStateObserver())
+    acc = np.asarray(a.signals["body_acc"])
+    assert_allclose(b.signals["body_acc"], acc, rtol=0, atol=1e-10 * np.sqrt(np.mean(acc**2)))
+    assert wq.stats(b.controller_state) == twin.stats(a.controller_state)
+    with pytest.raises(ParameterError, match="settings does not apply"):
+        weighted_qp_mpc(plant, CALIBRATED, weights=W, settings={})

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from design.lqr import ClippedLQR
+from design.mpc import QPMPC
 from experiments.cli import parse_config, run_config
 from experiments.config import ConfigError
 from experiments.controllers import BuildContext, build_controller, controller_types
@@ -207,22 +208,40 @@ LQR_CONFIG = (
 )
 
 
-def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_path):
-    """A ``clipped_lqr`` table is tuned as WeightedLQR (gain solved in JAX, weights in
-    log coordinates, exact law: it is continuous). Each point's reported metrics equal
-    the registered clipped_lqr law (gain by scipy) built from the table and the point's
-    weights, run alone on the unseen roads, to 1e-9 (the two gains agree to about
-    1e-13); the first iterate is the start; the weights stay inside their bounds;
-    gains.json merges into a clipped_lqr table."""
+MPC_CONFIG = LQR_CONFIG.replace(
+    'name = "lqr"\ntype = "clipped_lqr"',
+    'name = "mpc"\ntype = "qp_mpc"\nsolver = "jax"\nhorizon = 10',
+)
+
+
+@pytest.mark.parametrize(
+    ("config", "table", "gains_table", "kind"),
+    [
+        (LQR_CONFIG, {"type": "clipped_lqr"}, {}, ClippedLQR),
+        (MPC_CONFIG, {"type": "qp_mpc", "solver": "jax", "horizon": 10}, {"solver": "daqp"}, QPMPC),
+    ],
+    ids=["clipped_lqr", "qp_mpc"],
+)
+def test_lqr_and_mpc_fronts_are_the_registered_laws_on_the_unseen_roads(
+    tmp_path, config, table, gains_table, kind
+):
+    """A ``clipped_lqr`` table is tuned as WeightedLQR (gain solved in JAX), a
+    ``qp_mpc`` table with solver = "jax" as WeightedQPMPC (QP assembled in JAX, its
+    solution differentiated on its active sets); weights in log coordinates, exact law
+    (both are continuous). Each point's reported metrics equal the registered law
+    (gain by scipy; QP built in NumPy) of the table and the point's weights, run alone
+    on the unseen roads, to 1e-9 (the two gains agree to about 1e-13); the first
+    iterate is the start; the weights stay inside their bounds; gains.json merges into
+    a table of the type (a QP-MPC on another solver too)."""
     load_kinds()
-    p = tmp_path / "lqr.toml"
-    p.write_text(LQR_CONFIG)
+    p = tmp_path / "law.toml"
+    p.write_text(config)
     res = run_config(p, tmp_path / "out")
-    folder = tmp_path / "out" / "lqr"
+    folder = tmp_path / "out" / "law"
     fr = json.loads((folder / "front.json").read_text())
     # the registered type's defaults, then the config's table
-    base = {k: f.default for k, f in controller_types()["clipped_lqr"].schema.items()}
-    base.update(name="l", type="clipped_lqr", from_gains=None)
+    base = {k: f.default for k, f in controller_types()[table["type"]].schema.items()}
+    base.update(name="l", from_gains=None, **table)
     base.update(weight_body_acc_s4_per_m2=1.0, weight_suspension_travel_per_m2=1e4)
     for pt in fr["front"]:
         for k, v in pt["values"].items():
@@ -240,29 +259,44 @@ def test_clipped_lqr_front_is_the_scipy_designed_law_on_the_unseen_roads(tmp_pat
     ctx = BuildContext(
         "quarter_car", build_quarter_car(cfg, source), str(p), "c", state_feedback=True
     )
-    ctrl = build_controller({**base, "from_gains": str(folder / "gains.json")}, ctx)
-    assert isinstance(ctrl, ClippedLQR)
+    gains = {**base, **gains_table, "from_gains": str(folder / "gains.json")}
+    assert isinstance(build_controller(gains, ctx), kind)
 
 
 @pytest.mark.parametrize(
-    ("old", "new", "message"),
+    ("config", "old", "new", "message"),
     [
         (
+            LQR_CONFIG,
             "weight_tyre_load_per_n2 = [1e-9, 1e-3]",
             "weight_tyre_load_per_n2 = [0.0, 1e-3]",
             r"tuned in log coordinates; need 0 < lower < upper",
         ),
         (
+            LQR_CONFIG,
             "start = { weight_tyre_load_per_n2 = 1e-6,",
             "start = { weight_pitch_acc_s4_per_rad2 = 1.0,",
             r"key 'start': weight_pitch_acc_s4_per_rad2 weighs 'pitch_acc', which the "
             r"plant's model does not output",
         ),
+        (
+            MPC_CONFIG,
+            "start = { weight_tyre_load_per_n2 = 1e-6,",
+            "start = { weight_pitch_acc_s4_per_rad2 = 1.0,",
+            r"key 'start': weight_pitch_acc_s4_per_rad2 weighs 'pitch_acc'",
+        ),
+        (MPC_CONFIG, 'solver = "jax"', 'solver = "osqp"', r"'controllers\[0\].solver' = 'osqp'"),
+        (
+            MPC_CONFIG,
+            'solver = "jax"',
+            'solver = "jax"\npreview = true',
+            r"'controllers\[0\].preview'",
+        ),
     ],
 )
-def test_bad_lqr_weights_name_the_file_and_key(tmp_path, old, new, message):
+def test_bad_lqr_and_mpc_tables_name_the_file_and_key(tmp_path, config, old, new, message):
     load_kinds()
-    text = LQR_CONFIG.replace(old, new)
+    text = config.replace(old, new)
     if "pitch" in new:
         text = text.replace("bounds = {", "bounds = { weight_pitch_acc_s4_per_rad2 = [0.1, 10.0],")
     p = tmp_path / "lqr.toml"

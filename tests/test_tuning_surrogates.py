@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from design.lqr import weighted_lqr
+from design.mpc import weighted_qp_mpc
 from design.tuning import ClosedLoopProblem, Objective, TuningSpace, exact_law
 from tests.conftest import assert_allclose, tuning_central_differences
 from workbench.attitude import (
@@ -329,6 +330,16 @@ def _lqr_law(plant, params):
     )
 
 
+def _mpc_law(plant, params):
+    return weighted_qp_mpc(
+        plant,
+        params,
+        weights={"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-6},
+        force_weight=1e-6,
+        horizon=10,
+    )
+
+
 @pytest.mark.parametrize(
     ("law", "start", "bounds"),
     [
@@ -342,13 +353,20 @@ def _lqr_law(plant, params):
             {"weight_tyre_load_per_n2": 1e-6, "force_weight_per_n2": 1e-6},
             {"weight_tyre_load_per_n2": [1e-9, 1e-3], "force_weight_per_n2": [1e-9, 1e-3]},
         ),
+        (
+            "qp_mpc",
+            {"weight_tyre_load_per_n2": 1e-6, "force_weight_per_n2": 1e-6},
+            {"weight_tyre_load_per_n2": [1e-9, 1e-3], "force_weight_per_n2": [1e-9, 1e-3]},
+        ),
     ],
 )
 def test_quarter_car_closed_loop_gradient_of_the_continuous_laws(law, start, bounds):
-    """The fuzzy law's scales and on-current, and the clipped LQR's weights (in log
-    coordinates, gain by design.lqr.dare in each run), on the quarter car (ISO class B,
-    20 km/h, 0.5 s, two roads; RMS body acceleration + 1e-4 RMS tyre load). Neither law
-    switches, so ClosedLoopProblem tunes the exact law (``exact_law``). Reverse mode
+    """The fuzzy law's scales and on-current, and the weights (in log coordinates) of
+    the clipped LQR (gain by design.lqr.dare in each run) and of the QP-MPC (horizon 10,
+    QP assembled in JAX, its solution differentiated on its active sets), on the
+    quarter car (ISO class B, 20 km/h, 0.5 s, two roads; RMS body acceleration + 1e-4
+    RMS tyre load). No law switches (the QP's minimiser is piecewise affine in its
+    data), so ClosedLoopProblem tunes the exact law (``exact_law``). Reverse mode
     equals central differences (h = 1e-5 in the optimiser's coordinates) to 1e-5
     relative, forward mode equals reverse mode to 1e-9, the smooth objective is the
     exact one (to 1e-12), and the log transform round-trips."""
@@ -363,9 +381,11 @@ def test_quarter_car_closed_loop_gradient_of_the_continuous_laws(law, start, bou
     assert_allclose(space.from_u(space.to_u(x0)), x0, rtol=1e-12)
     if law == "fuzzy":
         exact, observer = FuzzyController(0.1, 0.2, 0.0, 2.0), None
-    else:
+    elif law == "clipped_lqr":
         exact, observer = _lqr_law(plant, params), FullStateObserver()
         assert space.logs == (True, True)
+    else:
+        exact, observer = _mpc_law(plant, params), FullStateObserver()
     objective = Objective({"rms_body_acc": 1.0, "rms_tyre_load": 1e-4})
     prob = ClosedLoopProblem(
         plant, params, exact, space, objective, 0.5, 400.0, 2000.0, observer=observer
