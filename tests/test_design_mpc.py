@@ -288,8 +288,9 @@ def test_box_qp_implicit_derivative_matches_central_differences():
     H = a @ a.T / n + 0.1 * np.eye(n)
     q, lo, hi = rng.normal(size=n), -rng.uniform(0.1, 0.5, n), rng.uniform(0.1, 0.5, n)
 
-    def x_of(q, hi, implicit=True):
-        return box_qp(H, q, lo, hi, iterations=40, implicit=implicit).x
+    @jax.jit
+    def x_of(q, hi):
+        return box_qp(H, q, lo, hi, iterations=40, implicit=True).x
 
     ref = box_qp(H, q, lo, hi, iterations=40)
     assert bool(ref.converged) and int(np.sum(ref.at_lo | ref.at_hi)) >= 3
@@ -298,7 +299,8 @@ def test_box_qp_implicit_derivative_matches_central_differences():
     for arg, f in ((0, lambda v: x_of(v, hi)), (1, lambda v: x_of(q, v))):
         v0 = (q, hi)[arg]
         jac = np.asarray(jax.jacfwd(f)(v0))
-        fd = np.stack([(f(v0 + h * e) - f(v0 - h * e)) / (2 * h) for e in np.eye(n)], axis=1)
+        steps = h * np.eye(n)
+        fd = (jax.vmap(f)(v0 + steps) - jax.vmap(f)(v0 - steps)).T / (2 * h)
         assert_allclose(jac, fd, rtol=0, atol=1e-7 * np.max(np.abs(jac)))
         assert_allclose(jax.jacrev(f)(v0), jac, rtol=0, atol=1e-12)
         assert np.max(np.abs(jac)) > 0.1

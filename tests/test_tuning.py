@@ -339,7 +339,7 @@ def test_tuning_space_sets_fields_in_si_units():
 
 
 def test_tuning_space_and_objective_refuse_bad_values():
-    allowed = "add, clipped_lqr, fuzzy, groundhook, hybrid, mixed, sh_add, skyhook"
+    allowed = "add, clipped_lqr, fuzzy, groundhook, hybrid, mixed, qp_mpc, sh_add, skyhook"
     with pytest.raises(BoundsError, match=f"no tunable parameters; allowed: {allowed}"):
         TuningSpace.create("passive", {"current_a": 1.0})
     with pytest.raises(BoundsError, match="unknown parameter 'gain' of controller type 'fuzzy'"):

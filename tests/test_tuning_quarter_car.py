@@ -210,7 +210,7 @@ LQR_CONFIG = (
 
 MPC_CONFIG = LQR_CONFIG.replace(
     'name = "lqr"\ntype = "clipped_lqr"',
-    'name = "mpc"\ntype = "qp_mpc"\nsolver = "jax"\nhorizon = 10',
+    'name = "mpc"\ntype = "qp_mpc"\nsolver = "jax"\nhorizon = 5',
 )
 
 
@@ -218,7 +218,7 @@ MPC_CONFIG = LQR_CONFIG.replace(
     ("config", "table", "gains_table", "kind"),
     [
         (LQR_CONFIG, {"type": "clipped_lqr"}, {}, ClippedLQR),
-        (MPC_CONFIG, {"type": "qp_mpc", "solver": "jax", "horizon": 10}, {"solver": "daqp"}, QPMPC),
+        (MPC_CONFIG, {"type": "qp_mpc", "solver": "jax", "horizon": 5}, {"solver": "daqp"}, QPMPC),
     ],
     ids=["clipped_lqr", "qp_mpc"],
 )

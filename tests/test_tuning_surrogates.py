@@ -336,7 +336,7 @@ def _mpc_law(plant, params):
         params,
         weights={"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-6},
         force_weight=1e-6,
-        horizon=10,
+        horizon=5,
     )
 
 
@@ -362,7 +362,7 @@ def _mpc_law(plant, params):
 )
 def test_quarter_car_closed_loop_gradient_of_the_continuous_laws(law, start, bounds):
     """The fuzzy law's scales and on-current, and the weights (in log coordinates) of
-    the clipped LQR (gain by design.lqr.dare in each run) and of the QP-MPC (horizon 10,
+    the clipped LQR (gain by design.lqr.dare in each run) and of the QP-MPC (horizon 5,
     QP assembled in JAX, its solution differentiated on its active sets), on the
     quarter car (ISO class B, 20 km/h, 0.5 s, two roads; RMS body acceleration + 1e-4
     RMS tyre load). No law switches (the QP's minimiser is piecewise affine in its
