@@ -11,6 +11,10 @@ Cases, each the median of ``--repeats`` steady calls after compilation:
   :class:`design.tuning.ClosedLoopProblem` on one road: the smooth objective's value
   and gradient w.r.t. (rho, mu), by reverse and by forward mode, against its value
   alone;
+* QP-MPC (:class:`design.mpc.WeightedQPMPC`, horizon 20, coil lag, the QP assembled
+  in JAX from the weights), the same quarter car and road: RMS body acceleration and
+  its gradient w.r.t. the log travel, tyre-load and force weights, by reverse and by
+  forward mode, against one forward run;
 * the Appendix D tuning of ``experiments/tuning_appendix_d.toml`` (Adam steps x tuning
   seeds) against the 11 x 11 grid on the same tuning seeds, wall time of each;
 * checkpointing (``closed_loop(checkpoint_every=k)``): the full vehicle's reverse-mode
@@ -20,7 +24,7 @@ Cases, each the median of ``--repeats`` steady calls after compilation:
 
 Target: a gradient at most 4 times the forward cost.
 
-Run: ``python benchmarks/bench_tuning.py [--repeats 5] [--skip-appendix-d]
+Run: ``python benchmarks/bench_tuning.py [--repeats 5] [--skip-appendix-d] [--skip-mpc]
 [--checkpoint 90,400]``.
 """
 
@@ -83,6 +87,36 @@ def quarter_car(repeats: int) -> tuple[float, float, float]:
     for f in (fwd, grad, tangent):
         jax.block_until_ready(f(x))
     return tuple(_median(lambda f=f: f(x), repeats) for f in (fwd, grad, tangent))
+
+
+def qp_mpc(repeats: int) -> tuple[float, float, float]:
+    from design.mpc import weighted_qp_mpc
+    from workbench.simulate import FullStateObserver
+
+    params = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
+    plant = QuarterCar()
+    road = iso8608_white_noise(
+        jax.random.PRNGKey(1), iso8608_gd("B"), kmh_to_ms(20.0), 20.0, 1.0 / 2000.0
+    )
+    weights = {"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-7}
+    base = weighted_qp_mpc(plant, params, weights=weights, force_weight=1e-6, horizon=20)
+
+    def rms(log_w):
+        w = jnp.exp(log_w)
+        ctrl = eqx.tree_at(
+            lambda c: (c.w_suspension_travel, c.w_tyre_load, c.force_weight), base, tuple(w)
+        )
+        obs = FullStateObserver()
+        traj = closed_loop(plant, params, ctrl, road, duration_s=20.0, observer=obs)
+        return jnp.sqrt(jnp.mean(traj.signals["body_acc"] ** 2))
+
+    fwd = jax.jit(rms)
+    grad = jax.jit(jax.value_and_grad(rms))
+    jac = jax.jit(lambda x: (rms(x), jax.jacfwd(rms)(x)))
+    x = jnp.log(jnp.asarray([1e4, 1e-7, 1e-6]))
+    for f in (fwd, grad, jac):
+        jax.block_until_ready(f(x))
+    return tuple(_median(lambda f=f: f(x), repeats) for f in (fwd, grad, jac))
 
 
 def full_vehicle(repeats: int):
@@ -166,6 +200,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-appendix-d", action="store_true")
+    ap.add_argument("--skip-mpc", action="store_true")
     ap.add_argument(
         "--checkpoint",
         default="90,400",
@@ -182,6 +217,13 @@ def main() -> None:
         f"{1e3 * g:.1f} ms, ratio {g / f:.2f}; by forward mode {1e3 * gf:.1f} ms, ratio "
         f"{gf / f:.2f} (target <= {TARGET_RATIO:g})"
     )
+    if not args.skip_mpc:
+        f, g, gf = qp_mpc(args.repeats)
+        print(
+            f"QP-MPC (horizon 20), quarter car, 20 s: forward {1e3 * f:.1f} ms, value and "
+            f"gradient in 3 weights by reverse mode {1e3 * g:.1f} ms, ratio {g / f:.2f}; by "
+            f"forward mode {1e3 * gf:.1f} ms, ratio {gf / f:.2f} (target <= {TARGET_RATIO:g})"
+        )
     f, g, gf, setup = full_vehicle(args.repeats)
     print(
         f"full vehicle, 20 s, one road: forward {1e3 * f:.1f} ms, value and gradient "

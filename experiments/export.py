@@ -192,6 +192,14 @@ def resolve_source(
         )
     plant_type = cfg["plant"]["type"]
     i, table = _pick(tables, controller, source, plant_type)
+    gains_file = table.get("from_gains")
+    if gains_file is not None:
+        # the export records the values the C holds: the table with its gains.json
+        # merged in (NAME.json then needs no other file), and where they came from
+        from experiments.controllers import BuildContext, apply_gains
+
+        ctx = BuildContext(plant_type, None, source, f"controllers[{i}]")
+        table = {k: v for k, v in apply_gains(table, ctx).items() if k != "from_gains"}
     config = {
         "kind": kind,
         "plant": cfg["plant"],
@@ -204,6 +212,8 @@ def resolve_source(
         "controller_index": i,
         "estimator": _estimator_option(estimator, plant_type, source),
     }
+    if gains_file is not None:
+        config["gains_file"] = gains_file
     if config["sensors"] is None and plant_type == "full_vehicle":
         from experiments.full_vehicle import SENSOR_SCHEMA
 

@@ -431,3 +431,31 @@ def test_a_tuned_weighted_lqr_exports_as_the_clipped_lqr_of_its_gain(lqr):
     src = quarter_car_program(w, "qc_lqr", "float64").source()
     assert "QC_LQR" in src
     assert src == quarter_car_program(c, "qc_lqr", "float64").source()
+
+
+def test_a_table_with_from_gains_exports_the_merged_values(tmp_path):
+    """A table that loads a gains.json (``from_gains``) exports the values the C holds:
+    NAME.json's controller table carries the gains' values (and no ``from_gains``), the
+    file it came from is recorded (``config.gains_file``), the C source equals the
+    export of a table with those values written in, and re-exporting NAME.json needs
+    the gains file no more (the same C after the file is gone)."""
+    gains = tmp_path / "gains.json"
+    values = {"weight_tyre_load_per_n2": 2.5e-6, "force_weight_per_n2": 3e-8}
+    gains.write_text(json.dumps({"controller": "clipped_lqr", "values": values}))
+    keys = "weight_suspension_travel_per_m2 = 100.0\n"
+    src = tmp_path / "lqr.toml"
+    src.write_text(SINGLE.format(type="clipped_lqr", keys=keys + f'from_gains = "{gains}"'))
+    doc = export(src, tmp_path / "out", prefix="lqr")
+    table = doc["config"]["controller"]
+    assert "from_gains" not in table and doc["config"]["gains_file"] == str(gains)
+    assert {k: table[k] for k in values} == values
+    plain = tmp_path / "plain.toml"
+    written = "".join(f"{k} = {v!r}\n" for k, v in values.items())
+    plain.write_text(SINGLE.format(type="clipped_lqr", keys=keys + written))
+    export(plain, tmp_path / "plain_out", prefix="lqr")
+    c_source = (tmp_path / "out" / "lqr.c").read_text()
+    assert c_source == (tmp_path / "plain_out" / "lqr.c").read_text()
+    gains.unlink()
+    again = export(tmp_path / "out" / "lqr.json", tmp_path / "again", prefix="lqr")
+    assert (tmp_path / "again" / "lqr.c").read_text() == c_source
+    assert again["gains"] == doc["gains"]
