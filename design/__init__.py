@@ -35,6 +35,7 @@ from design.lqr import (
     LQR_WEIGHT_KEYS,
     ClippedLQR,
     LQRDesign,
+    OutputWeighted,
     WeightedLQR,
     clipped_current,
     clipped_lqr,
@@ -43,7 +44,6 @@ from design.lqr import (
     lqr_design,
     output_bases,
     output_weights,
-    weight_vector,
     weighted_lqr,
 )
 from design.mpc import (
@@ -80,6 +80,7 @@ __all__ = [
     "LQRDesign",
     "NMPCState",
     "NonlinearMPC",
+    "OutputWeighted",
     "QPData",
     "QPMPCJax",
     "WeightedLQR",
@@ -108,7 +109,6 @@ __all__ = [
     "stage_roads",
     "symbolic_period",
     "symbolic_rhs",
-    "weight_vector",
     "weighted_lqr",
     "weighted_qp_mpc",
 ]

@@ -44,6 +44,7 @@ __all__ = [
     "LQR_WEIGHT_KEYS",
     "ClippedLQR",
     "LQRDesign",
+    "OutputWeighted",
     "WeightedLQR",
     "clipped_current",
     "clipped_lqr",
@@ -52,7 +53,6 @@ __all__ = [
     "lqr_design",
     "output_bases",
     "output_weights",
-    "weight_vector",
     "weighted_lqr",
 ]
 
@@ -256,30 +256,18 @@ def dare(F, B, Q, R, N=None, *, iterations: int = 48) -> jax.Array:
     return p
 
 
-def weight_vector(ctrl: Any) -> jax.Array:
-    """Diagonal of ``W`` over a model's outputs from a controller's ``w_<output>``
-    fields and its ``output_bases`` (the :data:`LQR_OUTPUTS` entry of each output, ""
-    for an output no weight reaches); traceable."""
-    return jnp.stack(
-        [jnp.asarray(getattr(ctrl, f"w_{b}"), float) if b else 0.0 for b in ctrl.output_bases]
-    )
-
-
 def output_bases(output_names: tuple[str, ...]) -> tuple[str, ...]:
     """The :data:`LQR_OUTPUTS` entry of each output name (``tyre_load[2]`` ->
     ``tyre_load``), "" for the others."""
     return tuple(n.split("[")[0] if n.split("[")[0] in LQR_OUTPUTS else "" for n in output_names)
 
 
-class WeightedLQR(Controller):
-    """:class:`ClippedLQR` with its weights as fields: ``w_<output>`` (one per
-    :data:`LQR_OUTPUTS`, SI units of the output squared, inverse; 0 leaves it out) and
-    ``force_weight`` [1/N^2]. ``init`` designs the gain from them (:func:`dare`), once
-    per closed loop, so a closed loop is differentiable in the weights. With the same
-    weights it is :func:`clipped_lqr`'s controller (the gains agree to rounding: a
-    test). Build with :func:`weighted_lqr`."""
-
-    observation: ClassVar[str] = "state"
+class OutputWeighted(Controller):
+    """Base of the laws tuned by their output weights (:class:`WeightedLQR`,
+    :class:`design.mpc.WeightedQPMPC`): ``w_<output>`` (one per :data:`LQR_OUTPUTS`, SI
+    units of the output squared, inverse; 0 leaves it out), ``force_weight`` [1/N^2],
+    and ``output_bases``, the :data:`LQR_OUTPUTS` entry of each row of the model's
+    outputs (:func:`output_bases`). The tuning sets the weight fields by name."""
 
     w_body_acc: Any
     w_suspension_travel: Any
@@ -290,6 +278,35 @@ class WeightedLQR(Controller):
     w_pitch_rate: Any
     w_roll_rate: Any
     force_weight: Any
+    output_bases: tuple[str, ...] = eqx.field(static=True)
+
+    def weight_vector(self) -> jax.Array:
+        """Diagonal of ``W`` over the model's outputs; traceable."""
+        return jnp.stack(
+            [jnp.asarray(getattr(self, f"w_{b}"), float) if b else 0.0 for b in self.output_bases]
+        )
+
+    def riccati(self, F, B, C, D) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``(P, R, N)`` of the discrete model ``F, B`` with outputs ``y = C x + D u``
+        weighted by :meth:`weight_vector` and ``force_weight`` on each input:
+        ``Q = C'WC``, ``N = C'WD``, ``R = D'WD + force_weight I`` and ``P`` by
+        :func:`dare` (as :func:`lqr_design`, in JAX)."""
+        w = self.weight_vector()
+        Q = C.T @ (w[:, None] * C)
+        N = C.T @ (w[:, None] * D)
+        R = D.T @ (w[:, None] * D) + self.force_weight * jnp.eye(D.shape[1])
+        return dare(F, B, Q, R, N), R, N
+
+
+class WeightedLQR(OutputWeighted):
+    """:class:`ClippedLQR` with its weights as fields (:class:`OutputWeighted`).
+    ``init`` designs the gain from them (:func:`dare`), once per closed loop, so a
+    closed loop is differentiable in the weights. With the same weights it is
+    :func:`clipped_lqr`'s controller (the gains agree to rounding: a test). Build with
+    :func:`weighted_lqr`."""
+
+    observation: ClassVar[str] = "state"
+
     F: jax.Array  # discrete force model at the control period
     B: jax.Array
     C: jax.Array
@@ -298,20 +315,10 @@ class WeightedLQR(Controller):
     sens: jax.Array
     plant: Any = eqx.field(static=True)
     params: Any
-    output_bases: tuple[str, ...] = eqx.field(static=True)  # LQR_OUTPUTS entry per row of C
-
-    def weight_vector(self) -> jax.Array:
-        """Diagonal of ``W`` over the model's outputs."""
-        return weight_vector(self)
 
     def gain(self) -> jax.Array:
         """The LQR gain ``K`` of the current weights (as :func:`lqr_design`)."""
-        w = self.weight_vector()
-        C, D = self.C, self.D
-        Q = C.T @ (w[:, None] * C)
-        N = C.T @ (w[:, None] * D)
-        R = D.T @ (w[:, None] * D) + self.force_weight * jnp.eye(D.shape[1])
-        P = dare(self.F, self.B, Q, R, N)
+        P, R, N = self.riccati(self.F, self.B, self.C, self.D)
         return jnp.linalg.solve(R + self.B.T @ P @ self.B, self.B.T @ P @ self.F + N.T)
 
     def clipped(self) -> ClippedLQR:

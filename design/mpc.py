@@ -56,7 +56,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from design.boxqp import box_qp
-from design.lqr import LQR_OUTPUTS, dare, force_model, output_bases, output_weights, weight_vector
+from design.lqr import LQR_OUTPUTS, OutputWeighted, force_model, output_bases, output_weights
 from design.semiactive import coil_state_indices
 from workbench.controllers import Controller
 from workbench.host import HostController, skyhook_fallback
@@ -669,10 +669,9 @@ class QPMPCJax(Controller):
         return {"fallbacks": float(state["fallbacks"])}
 
 
-class WeightedQPMPC(Controller):
-    """:class:`QPMPCJax` with its weights as fields: ``w_<output>`` (one per
-    :data:`design.lqr.LQR_OUTPUTS`, SI units of the output squared, inverse; 0 leaves it
-    out) and ``force_weight`` [1/N^2]. ``init`` assembles the QP from them in JAX, once
+class WeightedQPMPC(OutputWeighted):
+    """:class:`QPMPCJax` with its weights as fields (:class:`design.lqr.
+    OutputWeighted`). ``init`` assembles the QP from them in JAX, once
     per closed loop: the terminal cost by :func:`design.lqr.dare`, the Hessian and the
     linear term from the weight-free stage rows of :func:`qp_mpc`'s build. Each step
     solves its QP by :func:`design.boxqp.box_qp` with ``implicit=True``, so a closed
@@ -683,15 +682,6 @@ class WeightedQPMPC(Controller):
 
     observation: ClassVar[str] = "state"
 
-    w_body_acc: Any
-    w_suspension_travel: Any
-    w_tyre_load: Any
-    w_body_vel: Any
-    w_pitch_acc: Any
-    w_roll_acc: Any
-    w_pitch_rate: Any
-    w_roll_rate: Any
-    force_weight: Any
     Hs: jax.Array  # (n_e, N m, N m): per output, sum_k A_k[e]' A_k[e]
     Qs: jax.Array  # (n_e, N m, n_z): per output, sum_k A_k[e]' Z_k[e]
     gam: jax.Array
@@ -703,7 +693,6 @@ class WeightedQPMPC(Controller):
     T: jax.Array
     t0: jax.Array
     law: QPMPCJax  # the twin at the build's weights: every part of the step but its QP
-    output_bases: tuple[str, ...] = eqx.field(static=True)
 
     @property
     def preview_steps(self) -> int:  # type: ignore[override]
@@ -712,18 +701,10 @@ class WeightedQPMPC(Controller):
     def qp(self) -> tuple[jax.Array, jax.Array, jax.Array]:
         """``H``, ``g_z``, ``g_c`` of the current weights (as :func:`qp_mpc` builds
         them: kN, the cost scaled to a unit Hessian diagonal)."""
-        w = weight_vector(self)
-        Cs, Du, fw = self.Cs, self.Du, self.force_weight
-        eye = jnp.eye(Du.shape[1])
-        P = dare(
-            self.Fd,
-            self.Bd,
-            Cs.T @ (w[:, None] * Cs),
-            Du.T @ (w[:, None] * Du) + fw * eye,
-            Cs.T @ (w[:, None] * Du),
-        )
+        w = self.weight_vector()
+        P = self.riccati(self.Fd, self.Bd, self.Cs, self.Du)[0]
         n_u = self.Hs.shape[1]
-        h = jnp.einsum("e,eij->ij", w, self.Hs) + fw * jnp.eye(n_u)
+        h = jnp.einsum("e,eij->ij", w, self.Hs) + self.force_weight * jnp.eye(n_u)
         h = 2.0 * (h + self.gam.T @ P @ self.gam) * _KN**2
         h = 0.5 * (h + h.T)
         scale = jnp.max(jnp.diag(h))
@@ -735,7 +716,7 @@ class WeightedQPMPC(Controller):
         return h / scale, g_z, g_c
 
     def fixed(self) -> QPMPCJax:
-        """The :class:`QPMPCJax` of the current weights' QP (for export and checks)."""
+        """The :class:`QPMPCJax` of the current weights' QP."""
         qp = self.qp()
         return eqx.tree_at(lambda c: (c.H, c.g_z, c.g_c), self.law, qp)
 

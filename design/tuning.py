@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from design.lqr import LQR_WEIGHT_KEYS, WeightedLQR
+from design.lqr import LQR_WEIGHT_KEYS, OutputWeighted, WeightedLQR
 from design.mpc import WeightedQPMPC
 from identification.params import BoundsError, ParameterSpace
 from workbench.attitude import MixedController, SmoothMixedController
@@ -608,7 +608,7 @@ class ClosedLoopProblem:
             self.smooth = smooth_surrogate
         if self.smooth is None and isinstance(self.controller, CONTINUOUS_LAWS):
             self.smooth = exact_law
-        if isinstance(self.controller, WeightedLQR | WeightedQPMPC):
+        if isinstance(self.controller, OutputWeighted):
             have = set(self.controller.output_bases)
             for p in self.space.params:
                 if p.field.startswith("w_") and p.field[2:] not in have:
