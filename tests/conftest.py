@@ -3,9 +3,24 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
-import jax
+# One persistent compilation cache for the whole run, set before JAX starts so that
+# the xdist workers and the CLI subprocesses the tests start inherit it: many tests
+# compile the same closed loops (in other processes, under other jit wrappers), and a
+# program found in the cache is the same executable, so no number changes. A fresh
+# folder per run unless the user gives JAX_COMPILATION_CACHE_DIR; the process that made
+# it removes it at the end (xdist's controller, or the single pytest process).
+_OWN_CACHE = None
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _OWN_CACHE = tempfile.mkdtemp(prefix="workbench-tests-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+    # every program, however quick to compile (the default keeps only those over 1 s)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -49,6 +64,11 @@ def tuning_central_differences(problem, u, scale: float, roads, h: float = 1e-5)
         dn = problem.smooth_values(u - e, scale, roads).mean()
         fd.append((up - dn) / (2 * h))
     return np.array(fd)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

@@ -68,6 +68,32 @@ def test_step_check_finds_the_wheel_mode_and_the_smallest_rate():
     assert check_integration_step(FullVehicle(), SUV_DEFAULT, 2000.0) < 400.0
 
 
+def test_step_check_compiles_once_for_every_parameter_value():
+    """The step check's linearisation is one compiled program per plant and parameter
+    structure: other values (a cell of a sweep) compile nothing, and the smallest rate
+    is the one of the eager ``linearize``'s eigenvalues (to rounding)."""
+    compiles: list[str] = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(kw.get("fun_name", ""))
+
+    plant = FullVehicle()
+    check_integration_step(plant, SUV_DEFAULT, 2000.0)  # compiled (or found) here
+    # other tyre rates (arrays) and another damper (Python floats)
+    damper = SUV_DEFAULT.damper.replace(c0=1.5 * SUV_DEFAULT.damper.c0)
+    stiff = SUV_DEFAULT.replace(k_t=1.3 * np.asarray(SUV_DEFAULT.k_t), damper=damper)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        rate = check_integration_step(plant, stiff, 2000.0)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert not [c for c in compiles if "rest_state_matrix" in c], compiles
+    lam = np.linalg.eigvals(np.asarray(plant.linearize(stiff).A))
+    assert_allclose(rate, RK4_STEP_MARGIN / rk4_step_limit(lam), rtol=1e-9)
+    assert rate > check_integration_step(plant, SUV_DEFAULT, 2000.0)  # stiffer tyres
+
+
 def test_the_margin_separates_accurate_from_inaccurate_steps():
     """At one RK4 step per 400 Hz period (|h lambda| = 1.04, inside the stability region
     but outside the margin) the stiff-tyre car's RMS body acceleration is off by 16 %,

@@ -387,6 +387,19 @@ def rk4_step_limit(eigenvalues: Any) -> float:
     return float(np.min(reach / np.abs(lam)))
 
 
+def _traced(tree):
+    # Python floats of a parameter set as arrays: the compiled matrix below then serves
+    # every parameter set of the same structure (a sweep checks one per cell).
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v) if type(v) is float else v, tree)
+
+
+@eqx.filter_jit
+def _rest_state_matrix(plant, params):
+    # Compiled once per plant and parameter structure: op by op, the Jacobians of one
+    # full-vehicle linearisation take about 0.5 s of dispatch.
+    return plant.linearize(params).A
+
+
 def check_integration_step(
     plant,
     params,
@@ -419,7 +432,7 @@ def check_integration_step(
     rate = _check_rate(rate_name, integration_rate_hz)
     if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 1):
         raise ParameterError(f"margin = {margin!r} must be a number >= 1")
-    lam = np.linalg.eigvals(np.asarray(plant.linearize(params).A, dtype=float))
+    lam = np.linalg.eigvals(np.asarray(_rest_state_matrix(plant, _traced(params)), dtype=float))
     h_lim = rk4_step_limit(lam)
     need = margin / h_lim if math.isfinite(h_lim) else 0.0
     base = None if sensor_rate_hz is None else _check_rate("sensor_rate_hz", sensor_rate_hz)
