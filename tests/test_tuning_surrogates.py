@@ -321,23 +321,15 @@ def test_quarter_car_closed_loop_gradient_of_the_hybrid_law():
     assert_allclose(prob.exact_values([0.4, 2.0], batch), j, rtol=1e-12)
 
 
+LAW_WEIGHTS = {"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-6}
+
+
 def _lqr_law(plant, params):
-    return weighted_lqr(
-        plant,
-        params,
-        weights={"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-6},
-        force_weight=1e-6,
-    )
+    return weighted_lqr(plant, params, weights=LAW_WEIGHTS, force_weight=1e-6)
 
 
 def _mpc_law(plant, params):
-    return weighted_qp_mpc(
-        plant,
-        params,
-        weights={"body_acc": 1.0, "suspension_travel": 1e4, "tyre_load": 1e-6},
-        force_weight=1e-6,
-        horizon=5,
-    )
+    return weighted_qp_mpc(plant, params, weights=LAW_WEIGHTS, force_weight=1e-6, horizon=5)
 
 
 @pytest.mark.parametrize(

@@ -37,6 +37,7 @@ from workbench.simulate import (
     diverged_error,
     first_bad_step,
     loop_timing,
+    numbers_as_arrays,
     road_reference,
     state_limits,
     warn_if_not_x64,
@@ -64,13 +65,6 @@ class Batched(NamedTuple):
 
     tree: Any
     axes: Any
-
-
-def _as_leaves(tree):
-    """Python numbers as arrays, so that they are batched and traced, not static."""
-    return jax.tree_util.tree_map(
-        lambda v: jnp.asarray(v, dtype=float) if isinstance(v, float | int) else v, tree
-    )
 
 
 def stack_trees(trees: Sequence[Any]) -> Any:
@@ -133,9 +127,10 @@ def take_rows(values: np.ndarray, rows: Sequence[int] | np.ndarray) -> jax.Array
 
 
 def _stack_leaf(xs: list) -> jax.Array:
-    """One leaf of every tree stacked: the values :func:`_as_leaves` and ``jnp.stack``
-    give, assembled in NumPy (one transfer instead of one dispatch per item, which
-    for a chunk of a few hundred controllers took seconds)."""
+    """One leaf of every tree stacked: the values
+    :func:`workbench.simulate.numbers_as_arrays` and ``jnp.stack`` give, assembled in
+    NumPy (one transfer instead of one dispatch per item, which for a chunk of a few
+    hundred controllers took seconds)."""
     if all(isinstance(x, float | int) for x in xs):
         return jnp.asarray(np.asarray(xs, dtype=float))
     if all(isinstance(x, np.ndarray) or _on_host(x) for x in xs):
@@ -145,7 +140,7 @@ def _stack_leaf(xs: list) -> jax.Array:
             buf = _host_buffer((len(xs), *x0.shape), x0.dtype)
             np.stack([np.asarray(x) for x in xs], out=buf)
             return _to_jax(buf)
-    return jnp.stack([jnp.asarray(_as_leaves(x)) for x in xs])
+    return jnp.stack([jnp.asarray(numbers_as_arrays(x)) for x in xs])
 
 
 class SelectController(eqx.Module):

@@ -69,6 +69,7 @@ __all__ = [
     "first_bad_step",
     "loop_timing",
     "memory_limit_bytes",
+    "numbers_as_arrays",
     "preview_seconds",
     "rk4_step",
     "rk4_step_limit",
@@ -387,10 +388,13 @@ def rk4_step_limit(eigenvalues: Any) -> float:
     return float(np.min(reach / np.abs(lam)))
 
 
-def _traced(tree):
-    # Python floats of a parameter set as arrays: the compiled matrix below then serves
-    # every parameter set of the same structure (a sweep checks one per cell).
-    return jax.tree_util.tree_map(lambda v: jnp.asarray(v) if type(v) is float else v, tree)
+def numbers_as_arrays(tree):
+    """``tree`` with its Python numbers as float arrays, so that a compiled function
+    traces them instead of compiling one program per value (the batched runner stacks
+    them; the step check reuses one compiled linearisation for every parameter set)."""
+    return jax.tree_util.tree_map(
+        lambda v: jnp.asarray(v, dtype=float) if isinstance(v, float | int) else v, tree
+    )
 
 
 @eqx.filter_jit
@@ -432,7 +436,9 @@ def check_integration_step(
     rate = _check_rate(rate_name, integration_rate_hz)
     if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 1):
         raise ParameterError(f"margin = {margin!r} must be a number >= 1")
-    lam = np.linalg.eigvals(np.asarray(_rest_state_matrix(plant, _traced(params)), dtype=float))
+    lam = np.linalg.eigvals(
+        np.asarray(_rest_state_matrix(plant, numbers_as_arrays(params)), dtype=float)
+    )
     h_lim = rk4_step_limit(lam)
     need = margin / h_lim if math.isfinite(h_lim) else 0.0
     base = None if sensor_rate_hz is None else _check_rate("sensor_rate_hz", sensor_rate_hz)
