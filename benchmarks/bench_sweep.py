@@ -110,13 +110,17 @@ def bare_inputs(sw, chunks):
     return out
 
 
-def run_bare(inputs, duration: float):
+def run_bare(inputs, duration: float, metrics: list[float] | None = None):
+    """The bare runs, back to back: ``(seconds, last trajectory)``. With ``metrics``, each
+    chunk's cell metrics are computed after it (``experiments.sweep``'s batched metrics,
+    untimed in the seconds returned) and their total time appended to ``metrics``."""
     from workbench.batch import run_batch
     from workbench.quarter_car import QuarterCar
 
-    t0 = time.perf_counter()
+    t_sim = t_metrics = 0.0
     traj = None
     for params, ctrls, roads in inputs:
+        t0 = time.perf_counter()
         traj = run_batch(
             QuarterCar(),
             params,
@@ -128,7 +132,14 @@ def run_bare(inputs, duration: float):
             keep_states=False,
         )
         traj.signals["body_acc"].block_until_ready()
-    return time.perf_counter() - t0, traj
+        t1 = time.perf_counter()
+        t_sim += t1 - t0
+        if metrics is not None:
+            sweep_mod.per_run_metrics(traj.signals, 400.0)
+            t_metrics += time.perf_counter() - t1
+    if metrics is not None:
+        metrics.append(t_metrics)
+    return t_sim, traj
 
 
 def dask_rate(cfg: Path, out: Path, workers: int) -> tuple[float, float, int]:
@@ -200,15 +211,23 @@ def main() -> None:
     if args.rounds < 1:
         ap.error(f"--rounds = {args.rounds} must be at least 1")
     inputs = bare_inputs(sw, chunks)
-    bare1, traj = run_bare(inputs, args.duration)
+    metric_s: list[float] = []
+    bare1, traj = run_bare(inputs, args.duration, metric_s)
     bares, sweeps, insides = [bare1], [], []
     for r in range(args.rounds):
         s, inside_s, roads_s = timed_sweep(cfg, tmp / f"out_b{r}")
-        bare2, _ = run_bare(inputs, args.duration)
+        bare2, _ = run_bare(inputs, args.duration, metric_s)
         bares.append(bare2)
         sweeps.append(s)
         insides.append(inside_s)
         report_b(len(sw.cells), bares[-2], bare2, s, inside_s, roads_s)
+    m_s = statistics.median(metric_s)
+    print(
+        f"(b) the cells' metrics alone (experiments.sweep.per_run_metrics on each chunk's "
+        f"signals, one thread, after the bare runs): {m_s:.2f} s for {len(sw.cells)} cells "
+        f"(median of {len(metric_s)}), {100 * m_s / statistics.median(bares):.1f} % of the "
+        "median bare run"
+    )
     if args.rounds > 1:
         over = [
             100 * (s.wall_s / statistics.mean(bares[i : i + 2]) - 1) for i, s in enumerate(sweeps)
@@ -259,16 +278,17 @@ def timed_sweep(cfg: Path, out: Path):
     timed: ``(summary, run_batch seconds, road seconds)``."""
     from experiments.sweep import run_sweep
 
-    # The sweep's own run_batch calls are timed as well: their sum is the bare runner's
+    # The sweep's own run_batch calls are timed as well: the time during which at least
+    # one of them runs (two chunks' calls overlap in the pipeline) is the bare runner's
     # time in the same seconds as the sweep's, which other processes' load cannot skew.
-    inside = [0.0]
+    spans: list[tuple[float, float]] = []
     original = wbb.run_batch
 
     def timed(*a, **k):
         t = time.perf_counter()
         out = original(*a, **k)
         out.signals["body_acc"].block_until_ready()
-        inside[0] += time.perf_counter() - t
+        spans.append((t, time.perf_counter()))
         return out
 
     roads_s = [0.0]
@@ -288,7 +308,17 @@ def timed_sweep(cfg: Path, out: Path):
     finally:
         wbb.run_batch = original
         sweep_mod.batched_roads = original_roads
-    return s, inside[0], roads_s[0]
+    return s, _union(spans), roads_s[0]
+
+
+def _union(spans: list[tuple[float, float]]) -> float:
+    """Length [s] of the union of the intervals ``spans``."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
 
 
 def report_b(n_cells: int, bare1: float, bare2: float, s, inside: float, roads_s: float) -> None:
@@ -302,7 +332,7 @@ def report_b(n_cells: int, bare1: float, bare2: float, s, inside: float, roads_s
         f"{s.timing['report_s']:.2f})"
     )
     print(
-        f"(b) overhead of the sweep over its own run_batch calls: "
+        f"(b) overhead of the sweep over the time its own run_batch calls run: "
         f"{100 * (s.wall_s / inside - 1):+.1f} %; over the mean bare run: "
         f"{100 * (s.wall_s / bare - 1):+.1f} % (target <= 10 %); over its run_batch calls "
         f"and roads (the runs' own input): {100 * (s.wall_s / (inside + roads_s) - 1):+.1f} %"

@@ -53,6 +53,7 @@ __all__ = [
     "code_version",
     "load_sweep",
     "open_folder",
+    "per_run_metrics",
     "plan_chunks",
     "read_cell",
     "run_cell",
@@ -582,7 +583,7 @@ def _seed_mean(values: list[float]) -> float:
     return values[0] + 0.0 if len(values) == 1 else float(np.array(values).mean())
 
 
-def _batch_metrics(signals: dict, fs: float) -> dict[str, np.ndarray]:
+def per_run_metrics(signals: dict, fs: float) -> dict[str, np.ndarray]:
     """The quarter-car contract metrics (:func:`experiments.quarter_car.quarter_car_metrics`)
     of every run of a batch at once (signals ``(runs, samples)``)."""
     from workbench.metrics import wk_response
@@ -677,7 +678,6 @@ ROAD_CACHE_BYTES = 512 << 20
 
 
 _ROAD_LOCK = threading.Lock()
-_LOOP_LOCK = threading.Lock()
 
 
 def cached_roads(road_tables: list[dict], seeds: list[int]) -> tuple[np.ndarray, float]:
@@ -859,21 +859,20 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
     for (_, _, state), members in groups.items():
         ps = [runs[j][2] for j in members]
         cs = [runs[j][3] for j in members]
-        with _LOOP_LOCK:  # one compiled loop at a time (the in-process chunk pipeline)
-            traj = run_batch(
-                plant,
-                _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
-                _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
-                Batched(SampledRoad(*group_roads(members)), 0),
-                duration_s=float(duration),
-                control_rate_hz=float(rate),
-                integration_rate_hz=float(rate) * substeps,
-                observers=FullStateObserver() if state else None,
-                keep_states=False,
-                labels=[runs[j][6] for j in members],
-            )
-            jax.block_until_ready(traj.signals)
-        m = _batch_metrics(traj.signals, rate)
+        traj = run_batch(
+            plant,
+            _as_arrays(ps[0]) if all(p is ps[0] for p in ps) else ps,
+            _as_arrays(cs[0]) if all(c is cs[0] for c in cs) else cs,
+            Batched(SampledRoad(*group_roads(members)), 0),
+            duration_s=float(duration),
+            control_rate_hz=float(rate),
+            integration_rate_hz=float(rate) * substeps,
+            observers=FullStateObserver() if state else None,
+            keep_states=False,
+            labels=[runs[j][6] for j in members],
+        )
+        jax.block_until_ready(traj.signals)
+        m = per_run_metrics(traj.signals, rate)
         cols = {k: m[k].tolist() for k in METRIC_NAMES}  # the float64 values as floats
         for pos, j in enumerate(members):
             ci, cname = runs[j][0], runs[j][1]
@@ -1118,11 +1117,12 @@ def _results(sweep, chunks, client) -> Iterator[tuple[list[int], list]]:
     """``(cell indices, results)`` of each chunk as it finishes."""
     cells = sweep.cells
     if client is None and sweep.kind in BATCHED_KINDS and len(chunks) > 1:
-        # A pipeline of two chunks: one chunk's compiled loops run (one batch at a time,
-        # under _LOOP_LOCK, on the process's cores) while the next one's cells,
-        # controllers and roads are built and the last one's metrics computed (JAX
-        # releases the GIL in the loop). Each chunk computes exactly what it computes
-        # alone.
+        # A pipeline of two chunks: one chunk's compiled loops run on the process's
+        # cores while the next one's cells, controllers and roads are built and the
+        # last one's metrics computed (JAX releases the GIL in the loop); the next
+        # chunk's loops queue behind them on run_batch's threads (no lock: JAX compiles
+        # a loop once when two threads call it first), so no core waits between chunks.
+        # Each chunk computes exactly what it computes alone.
         pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sweep-chunk")
 
         def submit(idx):

@@ -10,8 +10,10 @@ is that of the per-seed differences.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -134,8 +136,7 @@ def _plots(
             ax.set_title(f"{m} (mean over {agg[0]['n']} seeds)", fontsize=9)
             fig.tight_layout()
             name = f"heatmap_{_safe(m)}.png"
-            fig.savefig(folder / name, dpi=100)
-            plt.close(fig)
+            _save(fig, folder, name)
             files.append(name)
     one_axis = [a for a in axes if layout[a] in ("grid", "zip", "random")]
     if len(one_axis) >= 1 and (len(axes) == 1 or all(layout[a] == "zip" for a in axes)):
@@ -158,9 +159,17 @@ def _plots(
         last.set_xlabel(xa)
         if not numeric:
             last.set_xticks(pos, [_fmt(x) for x in xs])
-        fig.tight_layout()
-        fig.savefig(folder / "lines.png", dpi=100)
-        plt.close(fig)
+        # Fixed margins [in] instead of tight_layout, which measured every tick label
+        # again (a third of this plot's time): the labels here are short numbers.
+        height = 2.2 * len(shown)
+        fig.subplots_adjust(
+            left=0.95 / 6,
+            right=1 - 0.15 / 6,
+            top=1 - 0.25 / height,
+            bottom=0.55 / height,
+            hspace=0.12,
+        )
+        _save(fig, folder, "lines.png")
         files.append("lines.png")
     if "case" in layout:
         diffs = paired_differences(cells, "case", "baseline")
@@ -181,10 +190,26 @@ def _plots(
                 ax.axvline(0.0, color="k", lw=0.8)
                 ax.set_title(f"{m}: case - baseline (paired-seed SE)", fontsize=8)
             fig.tight_layout()
-            fig.savefig(folder / "tornado.png", dpi=100)
-            plt.close(fig)
+            _save(fig, folder, "tornado.png")
             files.append("tornado.png")
     return files
+
+
+def _save(fig, folder: Path, name: str) -> None:
+    """Save ``fig`` as ``folder/name`` (PNG, 100 dpi) through a temporary name, so that
+    a killed report leaves the earlier plot as it was; closes the figure."""
+    import matplotlib.pyplot as plt
+
+    tmp = folder / f".{name}.{os.getpid()}.partial"
+    try:
+        fig.savefig(tmp, dpi=100, format="png")
+        os.replace(tmp, folder / name)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+    finally:
+        plt.close(fig)
 
 
 def _sort_key(v: Any) -> tuple:

@@ -451,3 +451,37 @@ def test_cached_roads_draw_each_road_once_and_equal_a_batched_draw():
     np.testing.assert_array_equal(np.asarray(runs), np.asarray(direct))
     np.testing.assert_array_equal(np.asarray(fewer), np.asarray(direct)[1:])
     assert runs_again is runs and fewer is not runs
+
+
+def test_pipeline_compiles_the_loop_once_and_equals_chunks_alone(tmp_path):
+    """The in-process pipeline runs two chunks' batches beside each other: one
+    compilation of the batched loop for three chunks, and each chunk's cells as that
+    chunk run alone."""
+    import jax
+
+    text = SMALL.replace("duration_s = 1.0", "duration_s = 0.37")  # a loop shape of its own
+    text = text.replace('seed_key = "road.seeds"', 'seed_key = "road.seeds"\nruns_per_chunk = 2')
+    text = text.replace('"road.speed_kmh" = [10.0, 20.0]', "")
+    text = text.replace(
+        '"controllers.sky.i_max_a" = [1.0, 3.0]', '"controllers.sky.i_max_a" = [1.0, 2.0, 3.0]'
+    )
+    sw = load_sweep(_write(tmp_path, text))
+    assert len(sw.cells) == 6
+    compiles: list[str] = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(kw.get("fun_name", ""))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        run_sweep(sw, tmp_path / "out", quiet=True)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    loops = [c for c in compiles if c.endswith("_run)") or c.endswith("_one_chunk)")]
+    assert len(loops) == 1, compiles
+    rows = _rows(tmp_path / "out" / "small" / "cells.csv")
+    for i in (0, 2, 4):  # chunk by chunk, alone
+        alone = run_chunk("quarter_car", sw.source, [c.cfg for c in sw.cells[i : i + 2]])
+        for row, (metrics, _) in zip(rows[i : i + 2], alone, strict=True):
+            assert {k: float(row[k]) for k in metrics} == metrics
