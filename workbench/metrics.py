@@ -73,8 +73,8 @@ def wk_response(f) -> np.ndarray:
 def wk_weighted_rms(a, fs: float) -> float:
     """Wk-weighted RMS acceleration [m/s^2], weighting applied in the frequency domain.
 
-    The signal's mean is removed (Wk has zero gain at 0 Hz); Parseval's theorem
-    gives the RMS of the weighted signal from its one-sided spectrum.
+    The signal's mean is removed (Wk has zero gain at 0 Hz); the one-sided spectrum
+    is weighted and transformed back, and the RMS is taken of that weighted signal.
     """
     a = np.asarray(a, dtype=float)
     a = a - a.mean()
