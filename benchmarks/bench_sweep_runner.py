@@ -8,7 +8,11 @@ section 4.1 masses with k_s and k_t swapped.
 Measured in one process, after compilation, each case the median of ``--repeats``
 interleaved calls (``block_until_ready``):
 
-* ``run_batch`` as the sweeps call it (a list of 1024 roads, default chunking),
+* ``run_batch`` with a list of 1024 roads (stacked in the call), default chunking: the
+  target's case,
+* ``run_batch`` as a sweep calls it (``experiments.sweep``): the roads already stacked
+  (``Batched``), the parameters and the controller as arrays (traced, so the Bouc-Wen
+  power's branch is not folded away), no states kept,
 * ``run_batch`` with ``chunk_size=0`` (one ``vmap`` over all 1024 runs),
 * the loop as ``run_batch`` ran it before chunking and the split state: one ``jax.vmap``
   of ``closed_loop`` with the state carried as one array, with the same outputs and
@@ -49,7 +53,7 @@ import numpy as np
 
 import workbench._xla_flags  # noqa: F401  (before any JAX computation: sets the XLA flag)
 from workbench._xla_flags import small_loop_flag_status
-from workbench.batch import auto_chunk_size, run_batch
+from workbench.batch import Batched, auto_chunk_size, run_batch
 from workbench.controllers import SkyHook
 from workbench.damper import TABLE1_CORRECTED
 from workbench.quarter_car import SECTION41_SWAPPED, QuarterCar
@@ -58,6 +62,7 @@ from workbench.simulate import (
     ControlContext,
     closed_loop,
     first_bad_step,
+    numbers_as_arrays,
     rk4_step,
     road_reference,
     simulate,
@@ -327,8 +332,15 @@ def main() -> None:
     def batch(chunk=None):
         return run_batch(PLANT, PARAMS, CONTROLLER, roads, duration_s=DURATION, chunk_size=chunk)
 
+    stacked = Batched(SampledRoad(values, DT_ROAD), 0)
+    p_arr, c_arr = numbers_as_arrays(PARAMS), numbers_as_arrays(CONTROLLER)
+
+    def as_sweep():
+        return run_batch(PLANT, p_arr, c_arr, stacked, duration_s=DURATION, keep_states=False)
+
     cases = {
         "run_batch (default chunks)": batch,
+        "run_batch as a sweep calls it": as_sweep,
         "run_batch, chunk_size=0 (one vmap)": lambda: batch(0),
         "before: one vmap, state as one array": lambda: _before(values, PARAMS),
         "plain lax.scan reference (vmap)": lambda: _plain_scan(values),
