@@ -78,7 +78,7 @@ from workbench.sensors import (
     Measurements,
     SensorSpec,
 )
-from workbench.simulate import Observer, check_rates
+from workbench.simulate import Observer, check_rates, numbers_as_arrays
 from workbench.tracks import TABLE5_SPEEDS_KMH, TRACK_NAMES, four_wheel_road, make_track
 from workbench.validate import ParameterError
 
@@ -273,12 +273,6 @@ def _batched(
     return traj.signals, traj.states[..., 18:22]
 
 
-def _as_float_leaves(tree):
-    return jax.tree_util.tree_map(
-        lambda v: jnp.asarray(v, dtype=float) if isinstance(v, float | int) else v, tree
-    )
-
-
 def _sensor_spec(s: dict, bias: dict | None = None) -> SensorSpec:
     bias = bias or {"acc": 0.0, "imu": 0.0, "angle": 0.0}
     return SensorSpec(
@@ -401,7 +395,7 @@ def _run_case(cfg, source, case, veh, loops, plant, baseline):
     runs = [(lr, r) for lr in loops for r in range(n_seeds)]
     sig, currents = _batched(
         plant,
-        stack_trees([_as_float_leaves(lr.params) for lr, _ in runs]),
+        stack_trees([numbers_as_arrays(lr.params) for lr, _ in runs]),
         stack_controllers([lr.ctrl for lr, _ in runs]),
         stack_trees([roads[r] for _, r in runs]),
         jnp.stack([jax.random.PRNGKey(cfg["seed"] * 1000 + r) for _, r in runs]),

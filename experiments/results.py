@@ -31,6 +31,7 @@ import numpy as np
 __all__ = [
     "OUT_HELP",
     "ExperimentResult",
+    "atomic_write_bytes",
     "atomic_write_text",
     "clean_leftovers",
     "commit_dir",
@@ -94,6 +95,11 @@ _NEW_FILE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary name in the same folder, then rename over ``path``.
 
     The temporary file ``.NAME.PID-N`` is created exclusively with mode 0666, which the
@@ -102,7 +108,6 @@ def atomic_write_text(path: Path, text: str) -> None:
     folder is made when it is missing.
     """
     folder, name = os.path.split(os.fspath(path))
-    data = text.encode("utf-8")
     pid = os.getpid()
     while True:
         tmp = os.path.join(folder, f".{name}.{pid}-{next(_TMP_NUMBERS)}")

@@ -10,17 +10,16 @@ is that of the per-seed differences.
 
 from __future__ import annotations
 
-import contextlib
+import io
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from experiments.config import ConfigError
-from experiments.results import atomic_write_text
+from experiments.results import atomic_write_bytes, atomic_write_text
 
 __all__ = ["aggregate", "paired_differences", "report_folder", "write_report"]
 
@@ -196,20 +195,16 @@ def _plots(
 
 
 def _save(fig, folder: Path, name: str) -> None:
-    """Save ``fig`` as ``folder/name`` (PNG, 100 dpi) through a temporary name, so that
-    a killed report leaves the earlier plot as it was; closes the figure."""
+    """Save ``fig`` as ``folder/name`` (PNG, 100 dpi) atomically, so that a killed report
+    leaves the earlier plot as it was; closes the figure."""
     import matplotlib.pyplot as plt
 
-    tmp = folder / f".{name}.{os.getpid()}.partial"
+    buf = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=100, format="png")
-        os.replace(tmp, folder / name)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
+        fig.savefig(buf, dpi=100, format="png")
     finally:
         plt.close(fig)
+    atomic_write_bytes(folder / name, buf.getvalue())
 
 
 def _sort_key(v: Any) -> tuple:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -64,6 +65,26 @@ def tuning_central_differences(problem, u, scale: float, roads, h: float = 1e-5)
         dn = problem.smooth_values(u - e, scale, roads).mean()
         fd.append((up - dn) / (2 * h))
     return np.array(fd)
+
+
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # jax.monitoring event
+
+
+@contextlib.contextmanager
+def backend_compiles():
+    """The names of the functions XLA compiles (or finds in the persistent cache) inside
+    the block, in order: a list filled while the block runs."""
+    names: list[str] = []
+
+    def listener(event, duration, **kw):
+        if event == BACKEND_COMPILE_EVENT:
+            names.append(kw.get("fun_name", ""))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def pytest_unconfigure(config):

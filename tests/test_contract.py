@@ -29,7 +29,7 @@ from estimation.kalman_qc import quarter_car_kalman
 from experiments.config import validate
 from experiments.controllers import BuildContext, build_controller, controller_schema
 from experiments.controllers import controller_types as registered
-from tests.conftest import assert_allclose
+from tests.conftest import assert_allclose, backend_compiles
 from workbench.batch import run_batch
 from workbench.full_vehicle import SECTION22_LINEAR, SUV_DEFAULT, FullVehicle
 from workbench.host import is_traceable, simulate_host
@@ -39,7 +39,6 @@ from workbench.sensors import AccelerometerSpec, QuarterCarSensors, SensorSpec
 from workbench.simulate import FullStateObserver, TrueStateObserver, closed_loop
 from workbench.tracks import four_wheel_road, make_track
 
-BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 DURATION = 0.5  # s: long enough for the observers to settle into their recursions
 SEEDS = (0, 1, 2, 3)
 SPEED_KMH = 20.0
@@ -164,15 +163,8 @@ def _runs(plant: str, observer: str, seeds):
 @functools.cache
 def _batch(plant: str, observer: str):
     """Both batches of one plant and observer (seeds 0-3, then 4-7), and the compiles."""
-    compiles: list[str] = []
-
-    def listener(event, duration, **kw):
-        if event == BACKEND_COMPILE_EVENT:
-            compiles.append(kw.get("fun_name", ""))
-
     out = []
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with backend_compiles() as compiles:
         for seeds in (SEEDS, tuple(s + 4 for s in SEEDS)):
             p, params, names, ctrls, roads, obs, keys = _runs(plant, observer, seeds)
             traj = run_batch(
@@ -185,8 +177,6 @@ def _batch(plant: str, observer: str):
                 keys=keys,
             )
             out.append(jax.tree_util.tree_map(np.asarray, traj))
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     return names, out, [c for c in compiles if "_run" in c]
 
 

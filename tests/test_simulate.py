@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.conftest import assert_allclose
+from tests.conftest import assert_allclose, backend_compiles
 from workbench import ParameterError
 from workbench._xla_flags import small_loop_flag_status
 from workbench.controllers import HybridSkyGround, Passive, SkyHook
@@ -20,7 +20,6 @@ from workbench.roads import SampledRoad, SineRoad, iso8608_gd, iso8608_white_noi
 from workbench.simulate import STATE_LIMIT, SimulationDiverged, closed_loop, rk4_step, simulate
 
 PLANT = QuarterCar()
-BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # jax.monitoring event
 PARAMS = SECTION41_SWAPPED.replace(damper=TABLE1_CORRECTED)
 X0_COIL = jnp.zeros(6).at[5].set(1.5)  # coil already at the passive current
 
@@ -109,12 +108,6 @@ def test_loop_equals_rk4_step_reference():
 def test_closed_loop_compiles_once():
     """New parameter values, road realisations and controller gains of the same type reuse
     the one compiled loop (counted through jax.monitoring's backend-compile events)."""
-    compiles: list[str] = []
-
-    def listener(event, duration, **kw):
-        if event == BACKEND_COMPILE_EVENT:
-            compiles.append(kw.get("fun_name", ""))
-
     v = kmh_to_ms(20.0)
     roads = [iso8608_white_noise(jax.random.PRNGKey(s), 64e-6, v, 0.7, 5e-4) for s in range(3)]
     cases = [
@@ -126,11 +119,8 @@ def test_closed_loop_compiles_once():
             roads[2],
         ),
     ]
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with backend_compiles() as compiles:
         outs = [simulate(PLANT, p, c, r, 0.65) for p, c, r in cases]  # 0.65 s: unique length
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles.count("jit(_jitted_loop)") == 1, compiles
     assert len(compiles) == 1, compiles  # nothing else compiled per call either
     rms = [float(jnp.sqrt(jnp.mean(o.signals["body_acc"] ** 2))) for o in outs]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.conftest import assert_allclose, run_python
+from tests.conftest import assert_allclose, backend_compiles, run_python
 from workbench.batch import run_batch
 from workbench.controllers import Passive, SkyHook
 from workbench.full_vehicle import SUV_DEFAULT, FullVehicle
@@ -72,22 +72,13 @@ def test_step_check_compiles_once_for_every_parameter_value():
     """The step check's linearisation is one compiled program per plant and parameter
     structure: other values (a cell of a sweep) compile nothing, and the smallest rate
     is the one of the eager ``linearize``'s eigenvalues (to rounding)."""
-    compiles: list[str] = []
-
-    def listener(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(kw.get("fun_name", ""))
-
     plant = FullVehicle()
     check_integration_step(plant, SUV_DEFAULT, 2000.0)  # compiled (or found) here
     # other tyre rates (arrays) and another damper (Python floats)
     damper = SUV_DEFAULT.damper.replace(c0=1.5 * SUV_DEFAULT.damper.c0)
     stiff = SUV_DEFAULT.replace(k_t=1.3 * np.asarray(SUV_DEFAULT.k_t), damper=damper)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with backend_compiles() as compiles:
         rate = check_integration_step(plant, stiff, 2000.0)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert not [c for c in compiles if "rest_state_matrix" in c], compiles
     lam = np.linalg.eigvals(np.asarray(plant.linearize(stiff).A))
     assert_allclose(rate, RK4_STEP_MARGIN / rk4_step_limit(lam), rtol=1e-9)

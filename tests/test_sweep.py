@@ -21,7 +21,7 @@ from experiments.config import ConfigError
 from experiments.quarter_car import make_roads
 from experiments.sweep import batched_roads, load_sweep, run_cell, run_chunk, run_sweep
 from experiments.sweep_report import paired_differences
-from tests.conftest import ROOT, assert_allclose
+from tests.conftest import ROOT, assert_allclose, backend_compiles
 
 BASE = """
 kind = "quarter_car"
@@ -457,8 +457,6 @@ def test_pipeline_compiles_the_loop_once_and_equals_chunks_alone(tmp_path):
     """The in-process pipeline runs two chunks' batches beside each other: one
     compilation of the batched loop for three chunks, and each chunk's cells as that
     chunk run alone."""
-    import jax
-
     text = SMALL.replace("duration_s = 1.0", "duration_s = 0.37")  # a loop shape of its own
     text = text.replace('seed_key = "road.seeds"', 'seed_key = "road.seeds"\nruns_per_chunk = 2')
     text = text.replace('"road.speed_kmh" = [10.0, 20.0]', "")
@@ -467,17 +465,8 @@ def test_pipeline_compiles_the_loop_once_and_equals_chunks_alone(tmp_path):
     )
     sw = load_sweep(_write(tmp_path, text))
     assert len(sw.cells) == 6
-    compiles: list[str] = []
-
-    def listener(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(kw.get("fun_name", ""))
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with backend_compiles() as compiles:
         run_sweep(sw, tmp_path / "out", quiet=True)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     loops = [c for c in compiles if c.endswith("_run)") or c.endswith("_one_chunk)")]
     assert len(loops) == 1, compiles
     rows = _rows(tmp_path / "out" / "small" / "cells.csv")
