@@ -556,8 +556,10 @@ def closed_loop(
 
     See :func:`simulate` for the arguments. The rates and the duration are static
     (Python numbers); everything else may be traced. ``split_state`` carries the plant
-    state through the loops as separate scalars (see :func:`advance`; the same
-    numbers, faster under ``vmap``; :func:`workbench.batch.run_batch` sets it).
+    state through the loops as separate scalars (see :func:`advance`) and, without
+    checkpoints, stores the trajectory in buffers the loop carries
+    (:func:`_periods_run_major`): the same arithmetic, faster under ``vmap``, rounded
+    to within 1e-12 relative of the plain loop; :func:`workbench.batch.run_batch` sets it.
 
     ``checkpoint_every = k > 0`` (static) is for reverse mode on long runs: the control
     periods run in blocks of ``k`` under :func:`jax.checkpoint`, so the backward pass
@@ -693,6 +695,31 @@ def _periods(period, carry0, n_steps: int, every: int):
     return carry, outs
 
 
+def _periods_run_major(period, carry0, n_steps: int, x0, u0):
+    """The periods of :func:`_periods` (no checkpoints), each period's state and command
+    written into buffers that the loop carries instead of stacked by the scan.
+
+    Under ``vmap`` a scan's stacked outputs are time-major (periods, then runs) and take a
+    transpose to the batch's run-major layout after the loop; the buffers are run-major
+    from the start. Used for the chunks of :func:`workbench.batch.run_batch`
+    (``split_state``), where those transposes were a sixth of a chunk's time
+    (docs/scaling.md). The arithmetic is the same; the loop compiles to another kernel,
+    whose fused multiply-adds can round differently (about 1e-13 relative in the states).
+    """
+
+    def step(c, k):
+        carry, (xb, ub) = c
+        carry, (x, u) = period(carry, k)
+        return (carry, (xb.at[k].set(x), ub.at[k].set(u))), None
+
+    bufs = (
+        jnp.zeros((n_steps, *jnp.shape(x0)), x0.dtype),
+        jnp.zeros((n_steps, *jnp.shape(u0)), u0.dtype),
+    )
+    (carry, outs), _ = jax.lax.scan(step, (carry0, bufs), jnp.arange(n_steps))
+    return carry, outs
+
+
 def _scan(
     plant,
     params,
@@ -738,7 +765,10 @@ def _scan(
     u0 = jnp.asarray(plant.initial_command(params), dtype=x0.dtype)
     c0, o0 = controller.init(plant, params), observer.init(plant, params)
     carry0 = ((_split(x0) if split else x0), u0, c0, o0)
-    (_, _, c_final, _), (xs, us) = _periods(period, carry0, n_steps, checkpoint_every)
+    if split and checkpoint_every == 0:
+        (_, _, c_final, _), (xs, us) = _periods_run_major(period, carry0, n_steps, x0, u0)
+    else:
+        (_, _, c_final, _), (xs, us) = _periods(period, carry0, n_steps, checkpoint_every)
     t = jnp.arange(n_steps) * dt_control
     # Signals need no loop: x, the command held before each instant and the road
     # there determine them (the same rhs call the observer saw).
