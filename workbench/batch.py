@@ -272,7 +272,8 @@ def _chunked(plant, values, axes, setup, n: int, chunk: int):
     (``workbench._xla_flags``), with the runs as the vectorised axis, instead of ~10
     runtime dispatches per control period; the last chunk is padded with copies of run 0
     and the padding is cut off again. The arithmetic of each run is that of the plain
-    ``vmap``; only the rounding of fused multiply-adds may differ (about 1e-14).
+    ``vmap``; only the rounding of fused multiply-adds may differ (up to about 1e-13 in
+    the states).
     """
     n_chunks = -(-n // chunk)
 
