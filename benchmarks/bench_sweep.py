@@ -110,10 +110,10 @@ def bare_inputs(sw, chunks):
     return out
 
 
-def run_bare(inputs, duration: float, metrics: list[float] | None = None):
-    """The bare runs, back to back: ``(seconds, last trajectory)``. With ``metrics``, each
-    chunk's cell metrics are computed after it (``experiments.sweep``'s batched metrics,
-    untimed in the seconds returned) and their total time appended to ``metrics``."""
+def run_bare(inputs, duration: float):
+    """The bare runs, back to back: ``(simulation seconds, metrics seconds, last
+    trajectory)``. Each chunk's cell metrics (``experiments.sweep``'s batched metrics) are
+    computed after it and timed apart from the simulations."""
     from workbench.batch import run_batch
     from workbench.quarter_car import QuarterCar
 
@@ -134,12 +134,9 @@ def run_bare(inputs, duration: float, metrics: list[float] | None = None):
         traj.signals["body_acc"].block_until_ready()
         t1 = time.perf_counter()
         t_sim += t1 - t0
-        if metrics is not None:
-            sweep_mod.per_run_metrics(traj.signals, 400.0)
-            t_metrics += time.perf_counter() - t1
-    if metrics is not None:
-        metrics.append(t_metrics)
-    return t_sim, traj
+        sweep_mod.per_run_metrics(traj.signals, 400.0)
+        t_metrics += time.perf_counter() - t1
+    return t_sim, t_metrics, traj
 
 
 def dask_rate(cfg: Path, out: Path, workers: int) -> tuple[float, float, int]:
@@ -211,12 +208,13 @@ def main() -> None:
     if args.rounds < 1:
         ap.error(f"--rounds = {args.rounds} must be at least 1")
     inputs = bare_inputs(sw, chunks)
-    metric_s: list[float] = []
-    bare1, traj = run_bare(inputs, args.duration, metric_s)
+    bare1, m1, traj = run_bare(inputs, args.duration)
+    metric_s = [m1]
     bares, sweeps, insides = [bare1], [], []
     for r in range(args.rounds):
         s, inside_s, roads_s = timed_sweep(cfg, tmp / f"out_b{r}")
-        bare2, _ = run_bare(inputs, args.duration, metric_s)
+        bare2, m2, _ = run_bare(inputs, args.duration)
+        metric_s.append(m2)
         bares.append(bare2)
         sweeps.append(s)
         insides.append(inside_s)
