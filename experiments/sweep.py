@@ -19,11 +19,13 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
+import gc
 import hashlib
 import io
 import itertools
 import json
 import math
+import os
 import shutil
 import sys
 import tempfile
@@ -82,6 +84,9 @@ BATCHED_KINDS = ("quarter_car",)
 DEFAULT_RUNS_PER_CHUNK = 256
 CONNECT_TIMEOUT_S = 8.0
 _LABEL_KEYS = ("name", "title", "order", "reproduce")
+# Stands for the seed in a combination's canonical text (a string no config holds).
+_SEED_MARK = "\x00seed\x00"
+_SEED_MARK_TEXT = json.dumps(_SEED_MARK)
 
 
 @dataclass(frozen=True)
@@ -196,6 +201,27 @@ def _plain_copy(obj: Any) -> Any:
 def _set(data: dict, key: str, value: Any, source: str) -> None:
     node, last = _walk(data, key, source, create=True)
     node[last] = value
+
+
+def _swapped(cfg: dict, key: str, value: Any, source: str) -> dict:
+    """``cfg`` with the existing dotted ``key`` set to ``value``: new tables (and arrays
+    of tables) along the key's path, every other part shared with ``cfg``. A sweep's
+    cell configs are read-only (a kind's own code gets copies: run_cell, run_chunk), so the cells
+    that differ only in their seed share the rest of one config."""
+    top = dict(cfg)
+    node: Any = top
+    parts = key.split(".")
+    for part in parts[:-1]:
+        if isinstance(node, list):  # an array of tables, indexed by name as in _walk
+            j = next(i for i, t in enumerate(node) if isinstance(t, dict) and t.get("name") == part)
+            node[j] = dict(node[j])
+            node = node[j]
+            continue
+        child = node[part]
+        node[part] = child = dict(child) if isinstance(child, dict) else list(child)
+        node = child
+    _set(node, parts[-1], value, source)
+    return top
 
 
 def _get(data: dict, key: str, source: str) -> Any:
@@ -428,6 +454,8 @@ def load_sweep(path: str | Path) -> Sweep:
     first_seed: dict[tuple, dict] = {}  # combination -> its validated first-seed config
     seed_value: dict[Any, Any] = {}  # seed -> validated value at the seed key
     derive = seeds is not None and len(seeds) > 1
+    templates: dict[tuple, str | None] = {}  # combination -> its text, seed marked
+    version = code_version()
     for g, z, (case, sets), draw, seed in itertools.product(
         grid_combos, zip_combos, case_list, draw_list, seed_list
     ):
@@ -446,9 +474,9 @@ def load_sweep(path: str | Path) -> Sweep:
             overrides[seed_key] = [seed] if wrap_seed else seed
         index = len(cells)
         combo = (g, z, case, tuple(sorted(draw.items())))
-        if derive and combo in first_seed and seed in seed_value:
-            cfg = _plain_copy(first_seed[combo])
-            _set(cfg, seed_key, _plain_copy(seed_value[seed]), source)
+        derived = derive and combo in first_seed and seed in seed_value
+        if derived:
+            cfg = _swapped(first_seed[combo], seed_key, _plain_copy(seed_value[seed]), source)
         else:
             resolved = _plain_copy(data)
             try:
@@ -463,12 +491,25 @@ def load_sweep(path: str | Path) -> Sweep:
                     first_seed[combo] = cfg
                 if seed not in seed_value:
                     seed_value[seed] = _get(cfg, seed_key, source)
-                    swapped = _plain_copy(first_seed[combo])
-                    _set(swapped, seed_key, _plain_copy(seed_value[seed]), source)
+                    swapped = _swapped(
+                        first_seed[combo], seed_key, _plain_copy(seed_value[seed]), source
+                    )
                     derive = swapped == cfg
         # Labels that do not change what a cell computes stay out of its key.
-        physics = {k: v for k, v in cfg.items() if k not in _LABEL_KEYS}
-        key = hashlib.sha256((_canonical(physics) + code_version()).encode()).hexdigest()[:20]
+        if derived:
+            # the combination's canonical text with the seed's spliced in: the same
+            # text as the cell's own (one seed key, sorted keys), made without walking
+            # the whole config again
+            if combo not in templates:
+                marked = _swapped(first_seed[combo], seed_key, _SEED_MARK, source)
+                text = _canonical({k: v for k, v in marked.items() if k not in _LABEL_KEYS})
+                templates[combo] = text if text.count(_SEED_MARK_TEXT) == 1 else None
+            template = templates[combo]
+        if derived and template is not None:
+            text = template.replace(_SEED_MARK_TEXT, _canonical(seed_value[seed]))
+        else:
+            text = _canonical({k: v for k, v in cfg.items() if k not in _LABEL_KEYS})
+        key = hashlib.sha256((text + version).encode()).hexdigest()[:20]
         if key in seen_keys:
             raise ConfigError(
                 f"{source}: sweep cells {seen_keys[key]} and {index} have the same resolved "
@@ -498,9 +539,14 @@ def _runs_per_cell(cfg: dict) -> int:
     return len(cfg["controllers"]) * len(cfg["road"]["seeds"]) if "road" in cfg else 1
 
 
-def _shape_signature(cfg: dict) -> str:
+def _shape_signature(cfg: dict, cache: dict | None = None) -> str:
     """What must agree for quarter-car cells to share one compiled batch: everything but
-    the numbers, except the numbers that fix array shapes (rates, durations, seeds)."""
+    the numbers, except the numbers that fix array shapes (rates, durations, seeds).
+
+    ``cache`` (one per sweep: its cells' tables, alive while it is used) keeps each
+    top-level table's part by identity: cells that differ only in their seed share all
+    their tables but the one holding the seed (load_sweep). The text is the same with or
+    without it: the canonical JSON of the stripped config."""
 
     def strip(v: Any, path: str) -> Any:
         if isinstance(v, dict):
@@ -513,7 +559,16 @@ def _shape_signature(cfg: dict) -> str:
             return "#"
         return v
 
-    return _canonical(strip(cfg, ""))
+    if cache is None:
+        return _canonical(strip(cfg, ""))
+    parts = []
+    for k in sorted(cfg):
+        v = cfg[k]
+        part = cache.get((k, id(v)))
+        if part is None:
+            part = cache[(k, id(v))] = f"{json.dumps(k)}:{_canonical(strip(v, f'.{k}'))}"
+        parts.append(part)
+    return "{" + ",".join(parts) + "}"
 
 
 def plan_chunks(sweep: Sweep, todo: list[Cell]) -> list[list[int]]:
@@ -534,7 +589,11 @@ def plan_chunks(sweep: Sweep, todo: list[Cell]) -> list[list[int]]:
     want = {c.index for c in todo}
     chunk_key = sweep_hooks(sweep.kind).chunk_key
     if sweep.kind in BATCHED_KINDS:
-        chunk_key = _shape_signature
+        cache: dict = {}
+
+        def chunk_key(cfg: dict) -> str:
+            return _shape_signature(cfg, cache)
+
     if chunk_key is None:
         return [[c.index] for c in todo]
     groups: dict[str, list[Cell]] = {}
@@ -570,7 +629,8 @@ def run_cell(kind: str, cfg: dict, source: str) -> dict[str, float]:
     runner, _ = runners()[kind]
     stage = Path(tempfile.mkdtemp(prefix="workbench-sweep-cell-"))
     try:
-        res = runner(cfg, source, stage)
+        # a copy: the cells of a sweep share tables (load_sweep) and a runner may edit its own
+        res = runner(_plain_copy(cfg), source, stage)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return _flat_metrics(res.metrics)
@@ -795,6 +855,17 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
     plant = QuarterCar()
     params_cache: dict[str, Any] = {}
     ctrl_cache: dict[str, Any] = {}
+    # Cells that differ only in their seed share their tables (load_sweep), so each
+    # table's canonical text is made once per chunk, by identity (the cfgs outlive this
+    # call, so no id is reused).
+    texts: dict[int, str] = {}
+
+    def text(table: Any) -> str:
+        t = texts.get(id(table))
+        if t is None:
+            t = texts[id(table)] = _canonical(table)
+        return t
+
     runs = []  # (cell, controller name, params, controller, road table, seed, label)
     for ci, cfg in enumerate(cfgs):
         if not cfg["controllers"]:
@@ -802,7 +873,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
         if not cfg["road"]["seeds"]:
             raise ConfigError(f"{source}: key 'road.seeds' must list at least one seed")
         check_reduction_against(cfg, source)
-        pkey = _canonical(cfg["plant"])
+        pkey = text(cfg["plant"])
         if pkey not in params_cache:
             params = build_quarter_car(cfg, source)
             # The step check linearises the plant (about 0.3 s): once per parameter set
@@ -816,7 +887,7 @@ def _batched_quarter_car(cfgs: list[dict], source: str) -> list[dict[str, float]
             params_cache[pkey] = params
         params = params_cache[pkey]
         for i, c in enumerate(cfg["controllers"]):
-            ckey = pkey + _canonical(c)
+            ckey = pkey + text(c)
             if ckey not in ctrl_cache:
                 ctx = BuildContext(
                     "quarter_car",
@@ -918,11 +989,14 @@ def run_chunk(
     with contextlib.nullcontext() if threads is None else batch_threads(threads):
         t0 = time.perf_counter()
         batched = sweep_hooks(kind).run_chunk
+        own = cfgs
         if kind in BATCHED_KINDS:
-            batched = _batched_quarter_car
+            batched = _batched_quarter_car  # reads its cfgs only
+        elif batched is not None:
+            own = [_plain_copy(c) for c in cfgs]  # as run_cell: a kind's code may edit them
         if batched is not None:
             try:
-                rows = batched(cfgs, source)
+                rows = batched(own, source)
             except SimulationDiverged:
                 rows = None  # each cell on its own below, to tell which diverged
             if rows is not None:
@@ -958,6 +1032,16 @@ def _manifest(sweep: Sweep) -> dict:
     if sweep.report_metrics is not None:
         man["report_metrics"] = list(sweep.report_metrics)
     return man
+
+
+def _manifest_text(man: dict) -> str:
+    """The manifest as JSON: indented, with one line per cell (a cell's line made by the
+    C encoder, which ``indent`` would turn off: 4096 cells 85 -> 10 ms)."""
+    head = {k: v for k, v in man.items() if k != "cells"}
+    text = json.dumps(head, indent=2)
+    lines = ",\n".join(f"    {json.dumps(c)}" for c in man["cells"])
+    cells = f'"cells": [\n{lines}\n  ]' if lines else '"cells": []'
+    return f"{text[:-2]},\n  {cells}\n}}\n" if head else f"{{\n  {cells}\n}}\n"
 
 
 def open_folder(sweep: Sweep, out: Path, resume: bool, folder: Path | None = None) -> Path:
@@ -996,11 +1080,18 @@ def open_folder(sweep: Sweep, out: Path, resume: bool, folder: Path | None = Non
             "nothing written: choose another --out or 'sweep.name'"
         )
     (folder / "cells").mkdir(parents=True, exist_ok=True)
-    write_json(man, _manifest(sweep))
+    atomic_write_text(man, _manifest_text(_manifest(sweep)))
     # Temporary files of cell writes that a killed run left (ours: only this folder's).
     for tmp in (folder / "cells").glob(".*.json.*"):
         tmp.unlink(missing_ok=True)
     return folder
+
+
+def _write_cells(cdir: Path, recs: list[dict]) -> None:
+    """Write each record to ``cdir/<key>.json``, each file atomically (one chunk's cells:
+    one task of the writer thread)."""
+    for rec in recs:
+        write_json(cdir / f"{rec['key']}.json", rec, indent=None)
 
 
 def read_cell(path: Path) -> dict | None:
@@ -1055,6 +1146,35 @@ def _fmt(v: Any) -> str:
     if isinstance(v, list | dict):
         return _canonical(v)
     return str(v)
+
+
+@contextlib.contextmanager
+def _long_lived_heap() -> Iterator[Callable[[], None]]:
+    """Keep the cyclic garbage collector's full passes off what a sweep holds for its
+    whole run; yields ``freeze()``, to call once the cells are built.
+
+    A sweep builds its cells (hundreds of thousands of small dicts and lists) and then
+    a record per cell; each time the objects made since the last full pass reach a
+    quarter of those that survived it, the collector walks every object of the process
+    (JAX's included): two such passes took 0.4 s of a 4096-cell sweep. What exists at
+    entry, and the cells, go to the collector's permanent generation (:func:`gc.freeze`)
+    and back on exit (:func:`gc.unfreeze`). Garbage without cycles is freed at once as
+    always; cycles made during the sweep are still collected, by passes that skip the
+    frozen objects. When something else has frozen objects already, nothing is frozen
+    (``gc.unfreeze`` cannot tell theirs from ours).
+    """
+    outer = gc.get_freeze_count() == 0
+
+    def freeze() -> None:
+        if outer:
+            gc.freeze()
+
+    freeze()
+    try:
+        yield freeze
+    finally:
+        if outer:
+            gc.unfreeze()
 
 
 # ---------------------------------------------------------------------------- the driver
@@ -1194,6 +1314,34 @@ def run_sweep(
         A simulation that diverged outside any cell's own run (a cell whose simulation
         diverges is stored as failed, with the message, and the sweep goes on).
     """
+    with _long_lived_heap() as freeze:
+        return _run_sweep(
+            sweep,
+            out,
+            workers=workers,
+            scheduler=scheduler,
+            resume=resume,
+            quiet=quiet,
+            connect_timeout_s=connect_timeout_s,
+            on_chunk=on_chunk,
+            folder=folder,
+            freeze=freeze,
+        )
+
+
+def _run_sweep(
+    sweep: Sweep | str | Path,
+    out: str | Path,
+    *,
+    workers: int | None,
+    scheduler: str | None,
+    resume: bool,
+    quiet: bool | None,
+    connect_timeout_s: float,
+    on_chunk: Callable[[int], None] | None,
+    folder: Path | None,
+    freeze: Callable[[], None],
+) -> SweepSummary:
     from workbench.simulate import SimulationDiverged
 
     if workers is not None and scheduler is not None:
@@ -1203,6 +1351,7 @@ def run_sweep(
     t0 = time.perf_counter()
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
+    freeze()  # the cells live as long as the sweep
     out = Path(out)
     client = cluster = None
     if scheduler is not None:
@@ -1215,7 +1364,9 @@ def run_sweep(
         raise
     manifest = _manifest(sweep)
     cdir = folder / "cells"
-    todo = [c for c in sweep.cells if not (cdir / f"{c.key}.json").is_file()]
+    with os.scandir(cdir) as entries:  # one listing, not a stat per cell
+        stored_files = {e.name for e in entries if e.is_file()}
+    todo = [c for c in sweep.cells if f"{c.key}.json" not in stored_files]
     n_stored = len(sweep.cells) - len(todo)
     if quiet is False:
         print(
@@ -1239,6 +1390,7 @@ def run_sweep(
         with _progress(len(todo), quiet, sweep.name) as bar:
             for idx, res in _results(sweep, chunks, client):
                 new = 0
+                batch = []
                 for i, (metrics, wall) in zip(idx, res, strict=True):
                     c = sweep.cells[i]
                     if c.key in stored:
@@ -1255,9 +1407,8 @@ def run_sweep(
                     if isinstance(metrics, CellFailed):
                         rec["error"] = metrics.message
                     records[c.key] = rec
-                    pending.append(
-                        writer.submit(write_json, cdir / f"{c.key}.json", rec, indent=None)
-                    )
+                    batch.append(rec)
+                pending.append(writer.submit(_write_cells, cdir, batch))
                 done += new
                 bar.update(new)
                 if on_chunk is not None:
