@@ -645,15 +645,29 @@ def _seed_mean(values: list[float]) -> float:
 
 def per_run_metrics(signals: dict, fs: float) -> dict[str, np.ndarray]:
     """The quarter-car contract metrics (:func:`experiments.quarter_car.quarter_car_metrics`)
-    of every run of a batch at once (signals ``(runs, samples)``)."""
+    of every run of a batch at once (signals ``(runs, samples)``).
+
+    The Wk-weighted RMS is that of :func:`workbench.metrics.wk_weighted_rms` (the
+    weighted one-sided spectrum of the mean-free signal, as ``irfft`` reads it) taken in
+    the frequency domain by Parseval's theorem, ``sum(w**2) = sum(|W_k|**2) / n`` over the
+    two-sided spectrum, instead of transforming back: the same value up to rounding (a
+    test compares them), without the inverse transform (a third of the metrics' time).
+    """
     from workbench.metrics import wk_response
 
     acc = np.asarray(signals["body_acc"], dtype=float)
     travel = np.asarray(signals["suspension_travel"], dtype=float)
     load = np.asarray(signals["tyre_load"], dtype=float)
+    n = acc.shape[1]
     a = acc - acc.mean(axis=1, keepdims=True)
-    f = np.fft.rfftfreq(a.shape[1], 1.0 / fs)
-    weighted = np.fft.irfft(np.fft.rfft(a, axis=1) * wk_response(f), n=a.shape[1], axis=1)
+    spec = np.fft.rfft(a, axis=1) * wk_response(np.fft.rfftfreq(n, 1.0 / fs))
+    power = spec.real**2 + spec.imag**2
+    # irfft takes the real part of the 0 Hz bin and (n even) of the Nyquist bin, once
+    # each; every other bin stands for itself and its conjugate
+    edges = [0, n // 2] if n % 2 == 0 else [0]
+    power[:, edges] = spec[:, edges].real ** 2
+    inner = power[:, 1 : n // 2] if n % 2 == 0 else power[:, 1:]
+    total = power[:, edges].sum(axis=1) + 2.0 * inner.sum(axis=1)
 
     def rms(x):
         return np.sqrt(np.mean(x**2, axis=1))
@@ -664,7 +678,7 @@ def per_run_metrics(signals: dict, fs: float) -> dict[str, np.ndarray]:
         "rms_suspension_travel": rms(travel),
         "rms_tyre_load": rms(load),
         "peak_tyre_load": np.max(np.abs(load), axis=1),
-        "wk_rms_body_acc": rms(weighted),
+        "wk_rms_body_acc": np.sqrt(total) / n,
     }
 
 

@@ -19,9 +19,17 @@ import pytest
 from experiments.cli import main
 from experiments.config import ConfigError
 from experiments.quarter_car import make_roads
-from experiments.sweep import batched_roads, load_sweep, run_cell, run_chunk, run_sweep
+from experiments.sweep import (
+    batched_roads,
+    load_sweep,
+    per_run_metrics,
+    run_cell,
+    run_chunk,
+    run_sweep,
+)
 from experiments.sweep_report import paired_differences
 from tests.conftest import ROOT, assert_allclose, backend_compiles
+from workbench.metrics import rms, wk_weighted_rms
 
 BASE = """
 kind = "quarter_car"
@@ -198,6 +206,24 @@ def test_batched_roads_equal_make_roads():
     assert_allclose(values[0], make_roads(road, [5]).values[0], rtol=1e-12, atol=1e-15)
     assert_allclose(values[1], make_roads(other, [9]).values[0], rtol=1e-12, atol=1e-15)
     assert dt == 1 / 2000.0
+
+
+@pytest.mark.parametrize("n", [8001, 8000, 2, 1])
+def test_batched_metrics_equal_the_single_run_metrics(n):
+    """per_run_metrics takes the Wk RMS by Parseval's theorem from the weighted spectrum;
+    workbench.metrics.wk_weighted_rms transforms it back first (odd and even lengths; a
+    mean, and a component at the Nyquist frequency, which irfft reads from its real
+    part alone)."""
+    rng = np.random.default_rng(7)
+    acc = 3.0 * rng.standard_normal((4, n)) + 0.7
+    acc[1] += np.cos(np.pi * np.arange(n))
+    acc[2] += np.sin(2 * np.pi * 4.0 * np.arange(n) / 400.0)  # 4 Hz, near Wk's peak
+    m = per_run_metrics({"body_acc": acc, "suspension_travel": -acc, "tyre_load": acc}, 400.0)
+    for i, x in enumerate(acc):
+        assert_allclose(m["wk_rms_body_acc"][i], wk_weighted_rms(x, 400.0), rtol=1e-13, atol=0)
+        assert_allclose(m["rms_body_acc"][i], rms(x), rtol=1e-15, atol=0)
+    if n > 2:  # not 0 == 0: the signals have weighted energy
+        assert np.all(m["wk_rms_body_acc"] > 0.1)
 
 
 def test_batched_chunk_equals_the_kinds_runner(tmp_path):
