@@ -30,13 +30,20 @@ import argparse
 import os
 import resource
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import workbench  # noqa: F401  (XLA flags and 64-bit JAX first)
-import workbench.batch as wbb
-from experiments import sweep as sweep_mod
+from experiments.malloc import one_malloc_arena
+
+# --keep-freed-memory sets the process up as the simulating commands do; glibc's one
+# arena must come before JAX's backend starts its threads (experiments.malloc).
+ONE_ARENA = "--keep-freed-memory" in sys.argv[1:] and one_malloc_arena()
+
+import workbench  # noqa: E402, F401  (XLA flags and 64-bit JAX first)
+import workbench.batch as wbb  # noqa: E402
+from experiments import sweep as sweep_mod  # noqa: E402
 
 CONFIG = """
 kind = "quarter_car"
@@ -177,13 +184,14 @@ def main() -> None:
     ap.add_argument(
         "--keep-freed-memory",
         action="store_true",
-        help="keep freed memory mapped (workbench.batch.keep_freed_memory, as the CLI does)",
+        help="keep freed memory mapped and every thread on glibc's main arena "
+        "(workbench.batch.keep_freed_memory, experiments.malloc.one_malloc_arena), as the CLI does",
     )
     args = ap.parse_args()
     if args.keep_freed_memory:
         from workbench.batch import keep_freed_memory
 
-        print(f"# keep_freed_memory(): {keep_freed_memory()}")
+        print(f"# keep_freed_memory(): {keep_freed_memory()}; one_malloc_arena(): {ONE_ARENA}")
 
     from experiments.sweep import load_sweep, plan_chunks, run_chunk
 

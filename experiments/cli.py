@@ -26,6 +26,7 @@ from experiments.compare import CompareError, add_compare_command
 from experiments.config import ConfigError, Field, RunError, Tagged, load_toml, validate
 from experiments.export import add_export_command
 from experiments.identify_cli import add_identify_command
+from experiments.malloc import one_malloc_arena
 from experiments.progress import progress_bar, showing
 from experiments.registry import load_kinds, runners
 from experiments.results import (
@@ -402,6 +403,10 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``workbench`` console command; returns the exit code."""
     args = build_parser().parse_args(argv)
     try:
+        if args.command in ("run", "reproduce", "sweep"):
+            # A simulating command owns its process: its threads share glibc's main
+            # arena, set before JAX's backend starts its threads (experiments.malloc).
+            one_malloc_arena()
         if args.command in ("run", "reproduce", "identify", "kinds", "sweep", "report"):
             import jax
 

@@ -189,6 +189,46 @@ def test_keep_freed_memory_takes_glibcs_settings():
     assert out.stdout.strip().splitlines()[-1] == "True"
 
 
+_ARENA_CHILD = """
+import ctypes, os, sys
+from experiments.cli import main
+
+code = main(["sweep", "no-such-sweep.toml", "--quiet"])  # fails on the config, after the setup
+import jax.numpy as jnp
+import workbench  # starts JAX's backend and its threads
+(jnp.arange(1 << 16) * 2.0).block_until_ready()
+r, w = os.pipe()
+saved = os.dup(2)
+os.dup2(w, 2)
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc_stats()  # one "Arena N:" block per arena, to stderr
+libc.fflush(None)
+os.dup2(saved, 2)
+os.close(w)
+print(code, os.read(r, 1 << 20).decode().count("Arena "))
+"""
+
+
+def test_simulating_commands_put_every_thread_on_one_arena():
+    """`workbench sweep` (as run and reproduce) sets glibc's arena limit before JAX's
+    backend starts its threads (experiments.malloc): once the backend runs, the process
+    has one arena. Without it the backend's threads take their own (16 on two cores)."""
+    import subprocess
+    import sys
+
+    _needs_glibc()
+    out = subprocess.run(
+        [sys.executable, "-c", _ARENA_CHILD], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["2", "1"], out.stdout + out.stderr
+    call = 'code = main(["sweep", "no-such-sweep.toml", "--quiet"])'
+    plain = _ARENA_CHILD.replace(call, "code = 2")
+    assert plain != _ARENA_CHILD
+    out = subprocess.run([sys.executable, "-c", plain], capture_output=True, text=True, check=True)
+    code, n = out.stdout.split()
+    assert code == "2" and int(n) > 1, out.stdout + out.stderr
+
+
 _REUSE_CHILD = """
 import resource
 import jax
