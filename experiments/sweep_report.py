@@ -24,6 +24,7 @@ from experiments.results import atomic_write_bytes, atomic_write_text
 __all__ = ["aggregate", "paired_differences", "report_folder", "write_report"]
 
 MAX_PLOTTED_METRICS = 6
+CAPPED_POINTS = 24  # the lines plot draws caps on its error bars up to this many points
 MAX_TABLE_ROWS = 200
 
 
@@ -151,7 +152,8 @@ def _plots(
                 [agg[i]["metrics"][m][0] for i in order],
                 yerr=[agg[i]["metrics"][m][1] for i in order],
                 marker="o",
-                capsize=3,
+                # caps only where they can be told apart (64 points: 0.33 -> 0.21 s a plot)
+                capsize=3 if len(order) <= CAPPED_POINTS else 0,
             )
             ax.set_ylabel(m, fontsize=7)
         last = np.atleast_1d(plot_axes)[-1]
