@@ -35,6 +35,8 @@ def one_malloc_arena() -> bool:
     bool
         Whether glibc took the setting (``False`` off glibc: nothing changed).
     """
+    # Loaded as workbench.batch.keep_freed_memory loads it: this module may not import
+    # workbench (importing it starts the backend), and workbench imports nothing of here.
     name = ctypes.util.find_library("c")
     if name is None:
         return False
