@@ -496,18 +496,18 @@ def load_sweep(path: str | Path) -> Sweep:
                     )
                     derive = swapped == cfg
         # Labels that do not change what a cell computes stay out of its key.
+        text = None
         if derived:
             # the combination's canonical text with the seed's spliced in: the same
             # text as the cell's own (one seed key, sorted keys), made without walking
             # the whole config again
             if combo not in templates:
                 marked = _swapped(first_seed[combo], seed_key, _SEED_MARK, source)
-                text = _canonical({k: v for k, v in marked.items() if k not in _LABEL_KEYS})
-                templates[combo] = text if text.count(_SEED_MARK_TEXT) == 1 else None
-            template = templates[combo]
-        if derived and template is not None:
-            text = template.replace(_SEED_MARK_TEXT, _canonical(seed_value[seed]))
-        else:
+                t = _canonical({k: v for k, v in marked.items() if k not in _LABEL_KEYS})
+                templates[combo] = t if t.count(_SEED_MARK_TEXT) == 1 else None
+            if templates[combo] is not None:
+                text = templates[combo].replace(_SEED_MARK_TEXT, _canonical(seed_value[seed]))
+        if text is None:
             text = _canonical({k: v for k, v in cfg.items() if k not in _LABEL_KEYS})
         key = hashlib.sha256((text + version).encode()).hexdigest()[:20]
         if key in seen_keys:
@@ -539,14 +539,14 @@ def _runs_per_cell(cfg: dict) -> int:
     return len(cfg["controllers"]) * len(cfg["road"]["seeds"]) if "road" in cfg else 1
 
 
-def _shape_signature(cfg: dict, cache: dict | None = None) -> str:
+def _shape_signature(cfg: dict, cache: dict) -> str:
     """What must agree for quarter-car cells to share one compiled batch: everything but
-    the numbers, except the numbers that fix array shapes (rates, durations, seeds).
+    the numbers, except the numbers that fix array shapes (rates, durations, seeds); the
+    canonical JSON of the config so stripped.
 
     ``cache`` (one per sweep: its cells' tables, alive while it is used) keeps each
     top-level table's part by identity: cells that differ only in their seed share all
-    their tables but the one holding the seed (load_sweep). The text is the same with or
-    without it: the canonical JSON of the stripped config."""
+    their tables but the one holding the seed (load_sweep)."""
 
     def strip(v: Any, path: str) -> Any:
         if isinstance(v, dict):
@@ -559,8 +559,6 @@ def _shape_signature(cfg: dict, cache: dict | None = None) -> str:
             return "#"
         return v
 
-    if cache is None:
-        return _canonical(strip(cfg, ""))
     parts = []
     for k in sorted(cfg):
         v = cfg[k]
@@ -1055,7 +1053,7 @@ def _manifest_text(man: dict) -> str:
     text = json.dumps(head, indent=2)
     lines = ",\n".join(f"    {json.dumps(c)}" for c in man["cells"])
     cells = f'"cells": [\n{lines}\n  ]' if lines else '"cells": []'
-    return f"{text[:-2]},\n  {cells}\n}}\n" if head else f"{{\n  {cells}\n}}\n"
+    return f"{text[:-2]},\n  {cells}\n}}\n"
 
 
 def open_folder(sweep: Sweep, out: Path, resume: bool, folder: Path | None = None) -> Path:
